@@ -1,0 +1,48 @@
+"""The ``mrviz`` command: discovers sub-commands in :mod:`mrviz.commands`."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+
+from mrviz.errors import InputError, JobFailed
+
+
+def build_parser() -> argparse.ArgumentParser:
+    import mrviz.commands as commands
+
+    parser = argparse.ArgumentParser(
+        prog="mrviz",
+        description="Parallel visualization of out-of-core data as MapReduce jobs.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        if info.name.startswith("_"):
+            continue
+        module = importlib.import_module(f"mrviz.commands.{info.name}")
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; returns the exit status (2 user error, 1 job failed)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except InputError as e:
+        print(f"mrviz: error: {e}", file=sys.stderr)
+        return 2
+    except JobFailed as e:
+        print(f"mrviz: job failed: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("mrviz: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,69 @@
+"""Engines: run a :class:`mrviz.job.Job` by name.
+
+* ``inline`` (:mod:`mrviz.engines.driver`): one process, deterministic,
+  exceptions raised where they happen.
+* ``local`` (:mod:`mrviz.engines.local`): a process pool with map outputs in
+  local files, retries, bounded memory. The default.
+* ``spark`` (:mod:`mrviz.engines.spark`): PySpark RDDs.
+"""
+
+from __future__ import annotations
+
+from mrviz.engines.report import JobResult
+from mrviz.engines.settings import Settings, resolve
+from mrviz.job import Job
+
+
+def run(job: Job, engine: str = "local", *, workers: int | None = None,
+        reducers: int | None = None, memory: int | None = None,
+        split_bytes: int | None = None, spark_master: str | None = None,
+        max_attempts: int = 4, progress: bool | None = False,
+        tmp_dir: str | None = None) -> JobResult:
+    """Run ``job`` on an engine and return its outputs and report.
+
+    Parameters
+    ----------
+    job : mrviz.job.Job
+    engine : {"inline", "local", "spark"}
+    workers : int, optional
+        Concurrent tasks (default: the cores).
+    reducers : int, optional
+        Reduce tasks per step (default: chosen by each step from its data).
+    memory : int, optional
+        Memory budget of one task in bytes (default 512 MiB).
+    split_bytes : int, optional
+        Target split size for record files (default ``min(64 MiB, memory/4)``).
+    spark_master : str, optional
+        Spark master URL (default ``local[workers, max_attempts]``).
+    max_attempts : int
+        Attempts per task before the job fails (``mrviz.errors.JobFailed``).
+    progress : bool or None
+        Progress bar on stderr; None: when stderr is a terminal.
+    tmp_dir : str, optional
+        Directory for map outputs and spills.
+
+    Returns
+    -------
+    JobResult
+    """
+    s = resolve(engine, workers, reducers, memory, split_bytes, spark_master, max_attempts,
+                progress, tmp_dir)
+    return run_with(job, s)
+
+
+def run_with(job: Job, settings: Settings) -> JobResult:
+    """Run ``job`` with resolved :class:`Settings`."""
+    if settings.engine == "inline":
+        from mrviz.engines.driver import InlineDriver
+
+        return InlineDriver(settings).run(job)
+    if settings.engine == "local":
+        from mrviz.engines.local import LocalDriver
+
+        return LocalDriver(settings).run(job)
+    from mrviz.engines.spark import SparkDriver
+
+    return SparkDriver(settings).run(job)
+
+
+__all__ = ["JobResult", "Settings", "resolve", "run", "run_with"]

@@ -1,0 +1,166 @@
+"""The local engine: a pool of worker processes with map outputs in local files.
+
+Each worker runs one task at a time and reports progress and its result over a
+pipe. The driver watches every worker's pipe and process sentinel, so a task
+that raises is retried, and a worker killed mid-task (SIGKILL, out of memory)
+is detected, replaced, and its task re-run. Map outputs that were completed are
+files and are never recomputed when a reduce task fails.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import pickle
+import signal
+import traceback
+from collections import deque
+from multiprocessing.connection import wait
+
+from mrviz.engines.driver import FileDriver
+from mrviz.engines.localfs import TaskSpec, execute
+from mrviz.errors import InputError, JobFailed
+
+
+def _worker_main(conn, steps_blob: bytes) -> None:
+    # a worker ignores Ctrl-C; the driver decides what happens
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    steps = pickle.loads(steps_blob)
+    while True:
+        try:
+            spec = conn.recv()
+        except EOFError:
+            return
+        if spec is None:
+            return
+
+        def progress(n: int, _task=spec.task) -> None:
+            conn.send(("progress", _task, n))
+
+        try:
+            result = execute(spec, steps, progress)
+        except InputError as e:
+            conn.send(("input_error", str(e), ""))
+        except BaseException as e:  # noqa: BLE001 - reported to the driver
+            conn.send(("error", f"{type(e).__name__}: {e}", traceback.format_exc()))
+        else:
+            conn.send(("done", result))
+
+
+class _Worker:
+    def __init__(self, ctx, steps_blob: bytes):
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, args=(child, steps_blob), daemon=True)
+        self.proc.start()
+        child.close()
+        self.spec: TaskSpec | None = None
+        self.reported = 0
+
+    def stop(self) -> None:
+        try:
+            self.conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+
+    def kill(self) -> None:
+        if self.proc.is_alive():
+            self.proc.kill()
+        self.proc.join(timeout=5)
+
+
+class LocalDriver(FileDriver):
+    """Runs tasks on a pool of ``settings.workers`` processes."""
+
+    engine_name = "local"
+
+    def __init__(self, settings):
+        super().__init__(settings)
+        self._ctx = mp.get_context("forkserver")
+        self._ctx.set_forkserver_preload(["numpy", "mrviz.engines.localfs"])
+        self._workers: list[_Worker] = []
+        self._steps_id = None
+
+    def _pool(self, steps) -> list[_Worker]:
+        if self._steps_id != id(steps):
+            self.close()
+            self._blob = pickle.dumps(steps)
+            self._steps_id = id(steps)
+        while len(self._workers) < self.settings.workers:
+            self._workers.append(_Worker(self._ctx, self._blob))
+        return self._workers
+
+    def close(self) -> None:
+        for w in self._workers:
+            w.stop()
+        for w in self._workers:
+            w.proc.join(timeout=5)
+            w.kill()
+        self._workers = []
+        self._steps_id = None
+
+    def run_tasks(self, specs: list[TaskSpec], steps, phase) -> list[dict]:
+        max_attempts = self.settings.max_attempts
+        results: dict[int, dict] = {}
+        queue = deque(specs)
+        workers = self._pool(steps)
+        errors: dict[int, str] = {}
+        try:
+            while len(results) < len(specs):
+                for w in workers:
+                    if w.spec is None and queue:
+                        spec = queue.popleft()
+                        phase.attempts += 1
+                        w.spec, w.reported = spec, 0
+                        w.conn.send(spec)
+                busy = [w for w in workers if w.spec is not None]
+                ready = wait([w.conn for w in busy] + [w.proc.sentinel for w in busy])
+                for w in list(busy):
+                    if w.conn in ready:
+                        self._drain(w, results, queue, errors, max_attempts)
+                    elif w.proc.sentinel in ready and w.spec is not None:
+                        # died without a result: make sure nothing is left in the pipe
+                        if w.conn.poll():
+                            self._drain(w, results, queue, errors, max_attempts)
+                        if w.spec is not None:
+                            code = w.proc.exitcode
+                            why = (f"worker process killed by signal {-code}" if code and code < 0
+                                   else f"worker process exited with status {code}")
+                            self._failed(w.spec, why, queue, errors, max_attempts)
+                            w.spec = None
+                            w.kill()
+                            workers[workers.index(w)] = _Worker(self._ctx, self._blob)
+        except BaseException:
+            self.close()
+            raise
+        return [results[s.task] for s in specs]
+
+    def _drain(self, w: _Worker, results, queue, errors, max_attempts) -> None:
+        while w.spec is not None and w.conn.poll():
+            try:
+                msg = w.conn.recv()
+            except (EOFError, OSError):
+                return
+            kind = msg[0]
+            if kind == "progress":
+                w.reported += msg[2]
+                self.progress.advance(msg[2])
+            elif kind == "done":
+                results[w.spec.task] = msg[1]
+                self.progress.task_done(w.spec.nbytes - w.reported)
+                w.spec = None
+            elif kind == "input_error":
+                raise InputError(msg[1])
+            else:
+                self.progress.advance(-w.reported)
+                self._failed(w.spec, msg[1], queue, errors, max_attempts, msg[2])
+                w.spec = None
+
+    def _failed(self, spec: TaskSpec, why: str, queue, errors, max_attempts, tb: str = "") -> None:
+        errors[spec.task] = why
+        if os.environ.get("MRVIZ_DEBUG") and tb:
+            print(tb)
+        if spec.attempt >= max_attempts:
+            raise JobFailed(f"{spec.name} failed after {spec.attempt} attempts: {why}",
+                            task=spec.name, attempts=spec.attempt)
+        spec.attempt += 1
+        queue.append(spec)

@@ -1,0 +1,1 @@
+"""Readers and writers: triangle soup, meshes, volumes, images."""

@@ -1,0 +1,1 @@
+"""Map/reduce jobs: each module builds Steps from kernels; no engine imports."""

@@ -1,0 +1,1 @@
+"""Pure numpy/numba kernels; they import nothing else from mrviz."""
