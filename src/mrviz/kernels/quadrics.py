@@ -1,0 +1,616 @@
+"""Quadric vertex clustering kernels (OoCS / OoCSx, Lindstrom 2000, Lindstrom & Silva 2001).
+
+Everything here is plain numpy or ``@njit(cache=True)`` numba, single threaded,
+and works on many triangles or many cells per call (no Python loop per item).
+
+Quadric form
+------------
+A quadric is stored as the 10 upper-triangle coefficients of the symmetric 4x4
+matrix ``K = [[A, b], [b^T, c]]`` in row-major order::
+
+    q = [a00, a01, a02, b0, a11, a12, b1, a22, b2, c]
+
+so that the error at a point ``x`` is ``E(x) = x^T A x + 2 b^T x + c``. The plane
+quadric of a triangle with unit normal ``n`` and offset ``d`` (plane
+``n.x + d = 0``) is ``area * [n; d][n; d]^T``: ``E(x)`` is the area times the
+squared distance of ``x`` to the triangle's plane (Garland & Heckbert's
+area-weighted plane quadric, as Lindstrom uses it). Coordinates are taken
+relative to a reference point ``ref`` (the grid centre) so that ``b`` and ``c``
+do not lose precision for meshes far from the origin.
+
+Grid
+----
+A grid has an ``origin``, a cell ``step`` and ``dims = (nx, ny, nz)``. A point
+``p`` falls in cell ``i = floor((p - origin) * inv_step)`` per axis, clamped to
+``[0, dims - 1]`` (so the top face of the bounds belongs to the last cell), with
+``inv_step = 1 / step`` (0 on a flat axis); this is exactly
+``vtkQuadricClustering::HashPoint``. The cell key is the linear index
+``i + nx * (j + ny * k)`` as ``uint64`` (x varies fastest, as in VTK); the grid
+is never allocated, only occupied cells appear in hash tables and arrays.
+
+Representative vertex
+---------------------
+:func:`solve_vertices` minimises the summed quadric of each cell:
+
+1. About the cell centre ``m``, solve ``A d = -(A m + b)`` with the
+   pseudo-inverse of ``A`` from its eigen/singular decomposition (``A`` is
+   symmetric positive semi-definite, so both coincide), dropping singular values
+   below ``threshold`` (1e-3) times the largest. In flat or creased regions this
+   gives the minimiser nearest the cell centre instead of an unstable solution.
+   This step is what Lindstrom (2000) and VTK's vtkQuadricClustering
+   (``ComputeRepresentativePoint``, same 1e-3 threshold) do.
+2. If ``m + d`` lies outside the cell's box, the vertex is replaced by the
+   minimiser of the quadric over the closed box: the best of the minimisers on
+   the 6 faces (2x2 pseudo-inverse solves, kept if inside the face) and on the
+   12 edges (1-D minimisers clamped to the edge, which also covers the
+   corners). For a convex quadratic this is the exact box-constrained optimum,
+   in the spirit of Lindstrom & Silva (2001), who constrain the vertex to an
+   optimal position inside its cell. VTK instead shrinks the offset ``d`` to
+   the cell's circumscribed sphere (radius half the diagonal), which may leave
+   the vertex outside the cell and is not the constrained optimum.
+
+So every representative vertex lies in its own (closed) cell.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+EMPTY = np.uint64(0xFFFFFFFFFFFFFFFF)
+_HASH_MUL = np.uint64(0x9E3779B97F4A7C15)
+SV_THRESHOLD = 1e-3
+
+
+# --------------------------------------------------------------------------- per triangle
+
+
+@njit(cache=True)
+def _plane_quadric(x0, y0, z0, x1, y1, z1, x2, y2, z2, out):
+    """Area-weighted plane quadric of one triangle (coordinates already relative
+    to the reference point) written into ``out[0:10]``."""
+    ux = x1 - x0
+    uy = y1 - y0
+    uz = z1 - z0
+    vx = x2 - x0
+    vy = y2 - y0
+    vz = z2 - z0
+    nx = uy * vz - uz * vy
+    ny = uz * vx - ux * vz
+    nz = ux * vy - uy * vx
+    ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+    if ln == 0.0 or not np.isfinite(ln):
+        for t in range(10):
+            out[t] = 0.0
+        return
+    area = 0.5 * ln
+    nx /= ln
+    ny /= ln
+    nz /= ln
+    d = -(nx * x0 + ny * y0 + nz * z0)
+    out[0] = area * nx * nx
+    out[1] = area * nx * ny
+    out[2] = area * nx * nz
+    out[3] = area * nx * d
+    out[4] = area * ny * ny
+    out[5] = area * ny * nz
+    out[6] = area * ny * d
+    out[7] = area * nz * nz
+    out[8] = area * nz * d
+    out[9] = area * d * d
+
+
+@njit(cache=True)
+def triangle_quadrics(tris, ref):
+    """Area-weighted plane quadric of every triangle.
+
+    Parameters
+    ----------
+    tris : numpy.ndarray, shape (n, 9), float32 or float64
+        Triangle corners ``x0 y0 z0 x1 y1 z1 x2 y2 z2``.
+    ref : numpy.ndarray, shape (3,), float64
+        Reference point the quadrics are expressed about.
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, 10), float64
+        Quadrics in the 10-coefficient form (zero for degenerate triangles).
+    """
+    n = tris.shape[0]
+    out = np.empty((n, 10), np.float64)
+    for t in range(n):
+        _plane_quadric(
+            tris[t, 0] - ref[0], tris[t, 1] - ref[1], tris[t, 2] - ref[2],
+            tris[t, 3] - ref[0], tris[t, 4] - ref[1], tris[t, 5] - ref[2],
+            tris[t, 6] - ref[0], tris[t, 7] - ref[1], tris[t, 8] - ref[2],
+            out[t],
+        )
+    return out
+
+
+def quadric_error(q: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Evaluate quadrics at points: ``E(x) = x^T A x + 2 b^T x + c``.
+
+    Parameters
+    ----------
+    q : numpy.ndarray, shape (n, 10) or (10,)
+    points : numpy.ndarray, shape (n, 3) or (3,)
+        Relative to the same reference point as ``q``.
+
+    Returns
+    -------
+    numpy.ndarray, shape (n,) (or a scalar)
+    """
+    q = np.asarray(q, np.float64)
+    x, y, z = np.moveaxis(np.asarray(points, np.float64), -1, 0)
+    return (
+        q[..., 0] * x * x + 2 * q[..., 1] * x * y + 2 * q[..., 2] * x * z + 2 * q[..., 3] * x
+        + q[..., 4] * y * y + 2 * q[..., 5] * y * z + 2 * q[..., 6] * y
+        + q[..., 7] * z * z + 2 * q[..., 8] * z + q[..., 9]
+    )
+
+
+# --------------------------------------------------------------------------- cells
+
+
+@njit(cache=True, inline="always")
+def _axis_cell(v, o, inv, n):
+    f = np.floor((v - o) * inv)
+    if not f >= 0.0:  # also catches NaN
+        return 0
+    if f >= n - 1:
+        return n - 1
+    return int(f)
+
+
+@njit(cache=True, inline="always")
+def _cell_key(x, y, z, origin, inv_step, dims):
+    i = _axis_cell(x, origin[0], inv_step[0], dims[0])
+    j = _axis_cell(y, origin[1], inv_step[1], dims[1])
+    k = _axis_cell(z, origin[2], inv_step[2], dims[2])
+    return np.uint64(i) + np.uint64(dims[0]) * (np.uint64(j) + np.uint64(dims[1]) * np.uint64(k))
+
+
+@njit(cache=True)
+def cell_ids(points, origin, inv_step, dims):
+    """Linear cell key of every point.
+
+    Parameters
+    ----------
+    points : numpy.ndarray, shape (n, 3)
+    origin : numpy.ndarray, shape (3,), float64
+    inv_step : numpy.ndarray, shape (3,), float64
+        ``1 / step`` per axis (0 on a flat axis).
+    dims : numpy.ndarray, shape (3,), int64
+
+    Returns
+    -------
+    numpy.ndarray, shape (n,), uint64
+        ``i + nx * (j + ny * k)`` with ``i, j, k`` clamped to the grid.
+    """
+    n = points.shape[0]
+    out = np.empty(n, np.uint64)
+    for t in range(n):
+        out[t] = _cell_key(points[t, 0], points[t, 1], points[t, 2], origin, inv_step, dims)
+    return out
+
+
+@njit(cache=True)
+def cell_coords(keys, dims):
+    """Inverse of the linear cell key: ``(n,) uint64 -> (n, 3) int64`` of ``i, j, k``."""
+    n = keys.shape[0]
+    out = np.empty((n, 3), np.int64)
+    nx = np.uint64(dims[0])
+    ny = np.uint64(dims[1])
+    for t in range(n):
+        key = keys[t]
+        out[t, 0] = np.int64(key % nx)
+        rest = key // nx
+        out[t, 1] = np.int64(rest % ny)
+        out[t, 2] = np.int64(rest // ny)
+    return out
+
+
+# --------------------------------------------------------------------------- map side
+
+
+@njit(cache=True, inline="always")
+def _hash(key, shift):
+    # Fibonacci hashing: the top bits of the product
+    return np.int64((key * _HASH_MUL) >> shift)
+
+
+@njit(cache=True)
+def cluster_triangles(tris, ref, origin, inv_step, dims):
+    """Map kernel: quadrics summed per cell and the distinct cell triangles of a chunk.
+
+    For every triangle with finite corners: its plane quadric is added to the
+    cell of each of its three corners (twice to a cell holding two corners, as
+    VTK does); if the three cells are distinct the triangle's cell triple is
+    kept, rotated cyclically so that its smallest cell comes first (the
+    orientation is kept), once per set of three cells (the first occurrence
+    wins).
+
+    Parameters
+    ----------
+    tris : numpy.ndarray, shape (n, 9), float32 or float64
+    ref : numpy.ndarray, shape (3,), float64
+        Reference point of the quadrics.
+    origin, inv_step : numpy.ndarray, shape (3,), float64
+    dims : numpy.ndarray, shape (3,), int64
+
+    Returns
+    -------
+    cells : numpy.ndarray, shape (m,), uint64
+        Occupied cells, in order of first appearance.
+    quadrics : numpy.ndarray, shape (m, 10), float64
+        Summed quadric of each cell.
+    triples : numpy.ndarray, shape (k, 3), uint64
+        Cell triangles ``(c0, c1, c2)`` with ``c0 < c1`` and ``c0 < c2``.
+    skipped : int
+        Triangles skipped for a non-finite coordinate.
+    """
+    n = tris.shape[0]
+    cap = 16
+    bits = 4
+    while cap < 6 * n:
+        cap *= 2
+        bits += 1
+    mask = cap - 1
+    shift = np.uint64(64 - bits)
+    hkeys = np.full(cap, EMPTY, np.uint64)
+    hslot = np.empty(cap, np.int64)
+    cells = np.empty(min(3 * n, cap), np.uint64)
+    quad = np.zeros((min(3 * n, cap), 10), np.float64)
+    m = 0
+
+    tcap = 16
+    tbits = 4
+    while tcap < 2 * n:
+        tcap *= 2
+        tbits += 1
+    tmask = tcap - 1
+    tshift = np.uint64(64 - tbits)
+    tkeys = np.full((tcap, 3), EMPTY, np.uint64)
+    triples = np.empty((n, 3), np.uint64)
+    k = 0
+
+    q = np.empty(10, np.float64)
+    c = np.empty(3, np.uint64)
+    skipped = 0
+    for t in range(n):
+        ok = True
+        for a in range(9):
+            if not np.isfinite(tris[t, a]):
+                ok = False
+        if not ok:
+            skipped += 1
+            continue
+        x0 = np.float64(tris[t, 0])
+        y0 = np.float64(tris[t, 1])
+        z0 = np.float64(tris[t, 2])
+        x1 = np.float64(tris[t, 3])
+        y1 = np.float64(tris[t, 4])
+        z1 = np.float64(tris[t, 5])
+        x2 = np.float64(tris[t, 6])
+        y2 = np.float64(tris[t, 7])
+        z2 = np.float64(tris[t, 8])
+        c[0] = _cell_key(x0, y0, z0, origin, inv_step, dims)
+        c[1] = _cell_key(x1, y1, z1, origin, inv_step, dims)
+        c[2] = _cell_key(x2, y2, z2, origin, inv_step, dims)
+        _plane_quadric(
+            x0 - ref[0], y0 - ref[1], z0 - ref[2],
+            x1 - ref[0], y1 - ref[1], z1 - ref[2],
+            x2 - ref[0], y2 - ref[1], z2 - ref[2],
+            q,
+        )
+        for v in range(3):
+            key = c[v]
+            h = _hash(key, shift)
+            while hkeys[h] != key and hkeys[h] != EMPTY:
+                h = (h + 1) & mask
+            if hkeys[h] == EMPTY:
+                hkeys[h] = key
+                hslot[h] = m
+                cells[m] = key
+                m += 1
+            s = hslot[h]
+            for a in range(10):
+                quad[s, a] += q[a]
+        if c[0] != c[1] and c[0] != c[2] and c[1] != c[2]:
+            # rotate so that the smallest cell is first (keeps orientation)
+            r = 0
+            if c[1] < c[r]:
+                r = 1
+            if c[2] < c[r]:
+                r = 2
+            a0 = c[r]
+            a1 = c[(r + 1) % 3]
+            a2 = c[(r + 2) % 3]
+            lo = min(a1, a2)
+            hi = max(a1, a2)
+            hk = a0 ^ (lo * np.uint64(0xC2B2AE3D27D4EB4F)) ^ (hi * np.uint64(0x165667B19E3779F9))
+            h = _hash(hk, tshift)
+            while True:
+                if tkeys[h, 0] == EMPTY:
+                    tkeys[h, 0] = a0
+                    tkeys[h, 1] = lo
+                    tkeys[h, 2] = hi
+                    triples[k, 0] = a0
+                    triples[k, 1] = a1
+                    triples[k, 2] = a2
+                    k += 1
+                    break
+                if tkeys[h, 0] == a0 and tkeys[h, 1] == lo and tkeys[h, 2] == hi:
+                    break
+                h = (h + 1) & tmask
+    return cells[:m].copy(), quad[:m].copy(), triples[:k].copy(), skipped
+
+
+# --------------------------------------------------------------------------- combine / reduce side
+
+
+def sum_quadrics(sorted_keys: np.ndarray, quadrics: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sum quadrics per cell.
+
+    Parameters
+    ----------
+    sorted_keys : numpy.ndarray, shape (n,), uint64
+        Cell keys in ascending order.
+    quadrics : numpy.ndarray, shape (n, 10), float64
+
+    Returns
+    -------
+    cells : numpy.ndarray, shape (m,), uint64
+        The distinct keys.
+    sums : numpy.ndarray, shape (m, 10), float64
+    """
+    n = len(sorted_keys)
+    if n == 0:
+        return sorted_keys[:0].copy(), np.zeros((0, 10), np.float64)
+    starts = np.concatenate(
+        [np.zeros(1, np.int64), np.flatnonzero(sorted_keys[1:] != sorted_keys[:-1]) + 1]
+    )
+    return sorted_keys[starts], np.add.reduceat(np.asarray(quadrics, np.float64), starts, axis=0)
+
+
+def unique_triples(triples: np.ndarray) -> np.ndarray:
+    """Indices of the first occurrence of each cell triangle, in canonical order.
+
+    Two triples are the same triangle when they hold the same three cells (in
+    either orientation); the first one in input order is kept, so the
+    orientation of the first occurrence wins.
+
+    Parameters
+    ----------
+    triples : numpy.ndarray, shape (n, 3), uint64
+        Rotated so that column 0 holds the smallest cell.
+
+    Returns
+    -------
+    numpy.ndarray, shape (k,), int64
+        Indices into ``triples`` sorted by ``(c0, min(c1, c2), max(c1, c2))``.
+    """
+    if len(triples) == 0:
+        return np.empty(0, np.int64)
+    lo = np.minimum(triples[:, 1], triples[:, 2])
+    hi = np.maximum(triples[:, 1], triples[:, 2])
+    order = np.lexsort((hi, lo, triples[:, 0]))  # stable: ties keep input order
+    a, b, c = triples[order, 0], lo[order], hi[order]
+    first = np.ones(len(order), bool)
+    first[1:] = (a[1:] != a[:-1]) | (b[1:] != b[:-1]) | (c[1:] != c[:-1])
+    return order[first]
+
+
+@njit(cache=True, inline="always")
+def _jacobi3(A, V, w):
+    """Eigen-decomposition of the symmetric 3x3 ``A`` (destroyed) by cyclic Jacobi:
+    ``A = V diag(w) V^T``."""
+    for i in range(3):
+        for j in range(3):
+            V[i, j] = 1.0 if i == j else 0.0
+    for _sweep in range(32):
+        off = A[0, 1] * A[0, 1] + A[0, 2] * A[0, 2] + A[1, 2] * A[1, 2]
+        diag = A[0, 0] * A[0, 0] + A[1, 1] * A[1, 1] + A[2, 2] * A[2, 2]
+        if off <= 1e-32 * diag or off == 0.0:
+            break
+        for p in range(2):
+            for r in range(p + 1, 3):
+                apq = A[p, r]
+                if apq == 0.0:
+                    continue
+                theta = (A[r, r] - A[p, p]) / (2.0 * apq)
+                t = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                cs = 1.0 / np.sqrt(t * t + 1.0)
+                sn = t * cs
+                for k in range(3):  # A <- A J
+                    akp = A[k, p]
+                    akq = A[k, r]
+                    A[k, p] = cs * akp - sn * akq
+                    A[k, r] = sn * akp + cs * akq
+                for k in range(3):  # A <- J^T A
+                    apk = A[p, k]
+                    aqk = A[r, k]
+                    A[p, k] = cs * apk - sn * aqk
+                    A[r, k] = sn * apk + cs * aqk
+                for k in range(3):
+                    vkp = V[k, p]
+                    vkq = V[k, r]
+                    V[k, p] = cs * vkp - sn * vkq
+                    V[k, r] = sn * vkp + cs * vkq
+    for i in range(3):
+        w[i] = A[i, i]
+
+
+@njit(cache=True, inline="always")
+def _energy(A, r, d0, d1, d2):
+    """``d^T A d - 2 r^T d`` (the error relative to the cell centre, up to a constant)."""
+    ad0 = A[0, 0] * d0 + A[0, 1] * d1 + A[0, 2] * d2
+    ad1 = A[1, 0] * d0 + A[1, 1] * d1 + A[1, 2] * d2
+    ad2 = A[2, 0] * d0 + A[2, 1] * d1 + A[2, 2] * d2
+    return d0 * ad0 + d1 * ad1 + d2 * ad2 - 2.0 * (r[0] * d0 + r[1] * d1 + r[2] * d2)
+
+
+@njit(cache=True)
+def _solve_cell(q, centre, half, threshold, out, A, W, V, w, r, d):
+    """Representative vertex of one cell, offset from ``centre``, into ``out``."""
+    A[0, 0] = q[0]
+    A[0, 1] = q[1]
+    A[0, 2] = q[2]
+    A[1, 1] = q[4]
+    A[1, 2] = q[5]
+    A[2, 2] = q[7]
+    A[1, 0] = q[1]
+    A[2, 0] = q[2]
+    A[2, 1] = q[5]
+    # r = -(A m + b): the right-hand side about the centre
+    for i in range(3):
+        r[i] = -(A[i, 0] * centre[0] + A[i, 1] * centre[1] + A[i, 2] * centre[2])
+    r[0] -= q[3]
+    r[1] -= q[6]
+    r[2] -= q[8]
+    for i in range(3):
+        for j in range(3):
+            W[i, j] = A[i, j]
+    _jacobi3(W, V, w)
+    wmax = max(abs(w[0]), abs(w[1]), abs(w[2]))
+    cut = threshold * wmax
+    # d = V diag(1/w) V^T r, small singular values dropped
+    for i in range(3):
+        d[i] = 0.0
+    if wmax > 0.0:
+        for k in range(3):
+            if abs(w[k]) > cut:
+                proj = (V[0, k] * r[0] + V[1, k] * r[1] + V[2, k] * r[2]) / w[k]
+                for i in range(3):
+                    d[i] += proj * V[i, k]
+    tol = 1e-9
+    inside = True
+    for i in range(3):
+        if abs(d[i]) > half[i] * (1.0 + tol):
+            inside = False
+    if inside:
+        for i in range(3):
+            out[i] = min(max(d[i], -half[i]), half[i])
+        return
+    # Box-constrained minimum: faces (2-D pseudo-inverse solves) and edges (1-D, clamped).
+    best = np.inf
+    for fi in range(3):
+        j = (fi + 1) % 3
+        k = (fi + 2) % 3
+        for sgn in (-1.0, 1.0):
+            v = sgn * half[fi]
+            # minimise over (dj, dk) with di = v
+            a = A[j, j]
+            b = A[j, k]
+            c = A[k, k]
+            gj = r[j] - A[j, fi] * v
+            gk = r[k] - A[k, fi] * v
+            # eigen of [[a, b], [b, c]]
+            tr = 0.5 * (a + c)
+            det = np.sqrt(0.25 * (a - c) * (a - c) + b * b)
+            l1 = tr + det
+            l2 = tr - det
+            if det > 0.0:
+                if abs(a - l1) >= abs(c - l1):
+                    e1x = b
+                    e1y = l1 - a
+                else:
+                    e1x = l1 - c
+                    e1y = b
+                nrm = np.sqrt(e1x * e1x + e1y * e1y)
+                e1x /= nrm
+                e1y /= nrm
+            else:
+                e1x = 1.0
+                e1y = 0.0
+            e2x = -e1y
+            e2y = e1x
+            dj = 0.0
+            dk = 0.0
+            if abs(l1) > cut and wmax > 0.0:
+                p = (e1x * gj + e1y * gk) / l1
+                dj += p * e1x
+                dk += p * e1y
+            if abs(l2) > cut and wmax > 0.0:
+                p = (e2x * gj + e2y * gk) / l2
+                dj += p * e2x
+                dk += p * e2y
+            if abs(dj) <= half[j] * (1.0 + tol) and abs(dk) <= half[k] * (1.0 + tol):
+                dj = min(max(dj, -half[j]), half[j])
+                dk = min(max(dk, -half[k]), half[k])
+                d[fi] = v
+                d[j] = dj
+                d[k] = dk
+                e = _energy(A, r, d[0], d[1], d[2])
+                if e < best:
+                    best = e
+                    out[0] = d[0]
+                    out[1] = d[1]
+                    out[2] = d[2]
+    for fk in range(3):  # the free axis of the edge
+        i = (fk + 1) % 3
+        j = (fk + 2) % 3
+        for si in (-1.0, 1.0):
+            for sj in (-1.0, 1.0):
+                vi = si * half[i]
+                vj = sj * half[j]
+                a = A[fk, fk]
+                g = r[fk] - A[fk, i] * vi - A[fk, j] * vj
+                dk = g / a if (a > cut and wmax > 0.0) else 0.0
+                dk = min(max(dk, -half[fk]), half[fk])
+                d[i] = vi
+                d[j] = vj
+                d[fk] = dk
+                e = _energy(A, r, d[0], d[1], d[2])
+                if e < best:
+                    best = e
+                    out[0] = d[0]
+                    out[1] = d[1]
+                    out[2] = d[2]
+
+
+@njit(cache=True)
+def solve_vertices(cells, quadrics, ref, origin, step, dims, threshold=SV_THRESHOLD):
+    """Representative vertex of every cell.
+
+    Parameters
+    ----------
+    cells : numpy.ndarray, shape (m,), uint64
+        Cell keys.
+    quadrics : numpy.ndarray, shape (m, 10), float64
+        Summed quadric of each cell, about ``ref``.
+    ref, origin, step : numpy.ndarray, shape (3,), float64
+        Quadric reference point, grid origin and cell size (0 on a flat axis).
+    dims : numpy.ndarray, shape (3,), int64
+    threshold : float
+        Singular values below ``threshold`` times the largest are dropped.
+
+    Returns
+    -------
+    numpy.ndarray, shape (m, 3), float64
+        Vertices in world coordinates, each inside its cell's closed box.
+    """
+    m = cells.shape[0]
+    ijk = cell_coords(cells, dims)
+    out = np.empty((m, 3), np.float64)
+    A = np.empty((3, 3))
+    W = np.empty((3, 3))
+    V = np.empty((3, 3))
+    w = np.empty(3)
+    r = np.empty(3)
+    d = np.empty(3)
+    off = np.empty(3)
+    centre = np.empty(3)
+    half = np.empty(3)
+    for t in range(m):
+        for a in range(3):
+            lo = origin[a] + ijk[t, a] * step[a]
+            centre[a] = lo + 0.5 * step[a] - ref[a]
+            half[a] = 0.5 * step[a]
+        _solve_cell(quadrics[t], centre, half, threshold, off, A, W, V, w, r, d)
+        for a in range(3):
+            out[t, a] = centre[a] + off[a] + ref[a]
+    return out
