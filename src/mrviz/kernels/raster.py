@@ -1,0 +1,832 @@
+"""Triangle rasterisation, z-buffering and glass blending (numba, single-threaded).
+
+Conventions
+-----------
+* Image coordinates: ``x`` to the right, ``y`` down, pixel ``(x, y)`` has its
+  sample at the centre ``(x + 0.5, y + 0.5)``. Sizes here are in samples (the
+  sub-pixels when supersampling).
+* Clip space is OpenGL's: a point is in front of the near plane when
+  ``z + w >= 0``; NDC ``x, y`` in ``[-1, 1]`` map to the image with ``y`` up.
+* Vertices are snapped to 1/256 of a sample and edge functions are evaluated in
+  exact ``int64`` arithmetic with the top-left fill rule, so a sample on an edge
+  shared by two triangles is drawn by exactly one of them.
+* Triangles are clipped (in clip space) against the near plane and a guard band
+  around the image, then restricted to a window ``[wx0, wx1) x [wy0, wy1)``.
+* Depth is the eye-space distance along the view axis, interpolated
+  perspective-correctly. A fragment is ``(depth float32, color uint32)`` with
+  the colour packed ``r | g << 8 | b << 16 | a << 24``. The nearest fragment
+  wins; equal depths are broken by the smaller packed colour, so the result
+  does not depend on the order of the triangles or of the map tasks.
+* Shading: a headlight (light at the eye) with two-sided Lambert plus ambient,
+  on the face normal or, when given, interpolated per-vertex normals.
+  Colour: a base colour, or a per-vertex scalar or the depth through a lookup
+  table.
+
+Keys of emitted fragments are tile-major: with tile size ``T`` samples and
+``ntx`` tiles per row, ``key = ((ty * ntx + tx) * T + ly) * T + lx``; with
+``T = 0`` they are row-major ``y * width + x``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+#: Value of one fragment.
+FRAG_DTYPE = np.dtype([("depth", "<f4"), ("color", "<u4")])
+
+SUB = 256  # sub-sample snapping: 8 fractional bits
+HALF = 128
+
+MODE_EMIT = 0  # write fragments into flat arrays
+MODE_ZBUF = 1  # z-buffer into a dense window buffer
+
+COLOR_BASE = 0  # base colour
+COLOR_SCALAR = 1  # per-vertex scalar through the LUT
+COLOR_DEPTH = 2  # depth through the LUT
+
+NATTR = 7  # clip x, y, z, w, eye depth, intensity, scalar
+MAX_SIDE = 1 << 20  # samples per image side (keeps fixed point inside int64)
+
+
+def guard_band(width: int, height: int) -> float:
+    """Guard-band half-width in NDC units: keeps snapped coordinates below 2**29."""
+    return max(1.5, float(1 << 22) / max(width, height, 1) - 1.0)
+
+
+def pack_rgba(r, g, b, a=255):
+    """Pack 8-bit channels into the uint32 fragment colour."""
+    return (np.uint32(r) | (np.uint32(g) << 8) | (np.uint32(b) << 16)
+            | (np.uint32(a) << 24)).astype(np.uint32)
+
+
+def unpack_rgba(c: np.ndarray) -> np.ndarray:
+    """Unpack uint32 colours, shape (...) -> (..., 4) uint8."""
+    c = np.asarray(c, np.uint32)
+    return c.view(np.uint8).reshape(c.shape + (4,))
+
+
+# --------------------------------------------------------------------------- rasteriser
+
+
+@njit(cache=True)
+def _color(depth, inten, s, smode, lut, base, smin, sinv):
+    if smode == COLOR_BASE:
+        r, g, b = base[0], base[1], base[2]
+    else:
+        v = s if smode == COLOR_SCALAR else depth
+        t = (v - smin) * sinv
+        if not (t > 0.0):  # also catches NaN
+            t = 0.0
+        elif t > 1.0:
+            t = 1.0
+        i = int(t * (lut.shape[0] - 1) + 0.5)
+        r, g, b = float(lut[i, 0]), float(lut[i, 1]), float(lut[i, 2])
+    ri = min(255, int(r * inten + 0.5))
+    gi = min(255, int(g * inten + 0.5))
+    bi = min(255, int(b * inten + 0.5))
+    return np.uint32(ri | (gi << 8) | (bi << 16) | (255 << 24))
+
+
+@njit(cache=True)
+def _fill(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx, width,
+          smode, lut, base, smin, sinv):
+    """Rasterise one snapped screen triangle; returns the new fragment count.
+
+    ``sx, sy``: (3,) int64 fixed-point vertices; ``att``: (3, 4) float64
+    ``[1/w, d/w, I/w, s/w]`` per vertex.
+    """
+    i0, i1, i2 = 0, 1, 2
+    area = (sx[1] - sx[0]) * (sy[2] - sy[0]) - (sy[1] - sy[0]) * (sx[2] - sx[0])
+    if area == 0:
+        return n
+    if area < 0:
+        i1, i2 = 2, 1
+        area = -area
+    x0, y0, x1, y1, x2, y2 = sx[i0], sy[i0], sx[i1], sy[i1], sx[i2], sy[i2]
+    minx = min(x0, min(x1, x2))
+    maxx = max(x0, max(x1, x2))
+    miny = min(y0, min(y1, y2))
+    maxy = max(y0, max(y1, y2))
+    xlo = max(win[0], -((HALF - minx) // SUB))  # ceil((minx - HALF) / SUB)
+    xhi = min(win[2] - 1, (maxx - HALF) // SUB)
+    ylo = max(win[1], -((HALF - miny) // SUB))
+    yhi = min(win[3] - 1, (maxy - HALF) // SUB)
+    if xlo > xhi or ylo > yhi:
+        return n
+    # edge k is opposite vertex k: e0 = v1->v2, e1 = v2->v0, e2 = v0->v1
+    ax0, ay0, dx0, dy0 = x1, y1, x2 - x1, y2 - y1
+    ax1, ay1, dx1, dy1 = x2, y2, x0 - x2, y0 - y2
+    ax2, ay2, dx2, dy2 = x0, y0, x1 - x0, y1 - y0
+    # top-left rule: include samples exactly on left edges (dy < 0) and top edges
+    b0 = 0 if (dy0 < 0 or (dy0 == 0 and dx0 > 0)) else -1
+    b1 = 0 if (dy1 < 0 or (dy1 == 0 and dx1 > 0)) else -1
+    b2 = 0 if (dy2 < 0 or (dy2 == 0 and dx2 > 0)) else -1
+    px = xlo * SUB + HALF
+    py = ylo * SUB + HALF
+    r0 = dx0 * (py - ay0) - dy0 * (px - ax0)
+    r1 = dx1 * (py - ay1) - dy1 * (px - ax1)
+    r2 = dx2 * (py - ay2) - dy2 * (px - ax2)
+    sx0, sx1, sx2 = -dy0 * SUB, -dy1 * SUB, -dy2 * SUB
+    sy0, sy1, sy2 = dx0 * SUB, dx1 * SUB, dx2 * SUB
+    inv_area = 1.0 / float(area)
+    q0, q1, q2 = att[i0, 0], att[i1, 0], att[i2, 0]
+    d0, d1, d2 = att[i0, 1], att[i1, 1], att[i2, 1]
+    c0, c1, c2 = att[i0, 2], att[i1, 2], att[i2, 2]
+    s0, s1, s2 = att[i0, 3], att[i1, 3], att[i2, 3]
+    wx0 = win[0]
+    wy0 = win[1]
+    ww = win[2] - win[0]
+    for y in range(ylo, yhi + 1):
+        e0, e1, e2 = r0, r1, r2
+        for x in range(xlo, xhi + 1):
+            if (e0 + b0) >= 0 and (e1 + b1) >= 0 and (e2 + b2) >= 0:
+                l0 = e0 * inv_area
+                l1 = e1 * inv_area
+                l2 = e2 * inv_area
+                iq = 1.0 / (l0 * q0 + l1 * q1 + l2 * q2)
+                depth = (l0 * d0 + l1 * d1 + l2 * d2) * iq
+                inten = (l0 * c0 + l1 * c1 + l2 * c2) * iq
+                s = (l0 * s0 + l1 * s1 + l2 * s2) * iq if smode == COLOR_SCALAR else 0.0
+                c = _color(depth, inten, s, smode, lut, base, smin, sinv)
+                fd = np.float32(depth)
+                if mode == MODE_ZBUF:
+                    li = (y - wy0) * ww + (x - wx0)
+                    if fd < zb[li] or (fd == zb[li] and c < cb[li]):
+                        zb[li] = fd
+                        cb[li] = c
+                else:
+                    if tile > 0:
+                        tx = x // tile
+                        ty = y // tile
+                        k = ((ty * ntx + tx) * tile + (y - ty * tile)) * tile + (x - tx * tile)
+                    else:
+                        k = y * width + x
+                    keys[n] = np.uint64(k)
+                    dep[n] = fd
+                    col[n] = c
+                n += 1
+            e0 += sx0
+            e1 += sx1
+            e2 += sx2
+        r0 += sy0
+        r1 += sy1
+        r2 += sy2
+    return n
+
+
+@njit(cache=True)
+def _plane(p, v, g):
+    if p == 0:
+        return v[2] + v[3]
+    if p == 1:
+        return g * v[3] - v[0]
+    if p == 2:
+        return g * v[3] + v[0]
+    if p == 3:
+        return g * v[3] - v[1]
+    return g * v[3] + v[1]
+
+
+@njit(cache=True)
+def _clip(poly, m, tmp, g):
+    """Clip polygon ``poly[:m]`` (rows of NATTR) against the near plane and the
+    guard band; returns the new vertex count (result in ``poly``)."""
+    for p in range(5):
+        if m == 0:
+            return 0
+        out = 0
+        for i in range(m):
+            j = (i + 1) % m
+            dp = _plane(p, poly[i], g)
+            dq = _plane(p, poly[j], g)
+            if dp >= 0.0:
+                tmp[out, :] = poly[i, :]
+                out += 1
+            if (dp >= 0.0) != (dq >= 0.0):
+                # interpolate from the inside vertex, so the two triangles that
+                # share this edge compute the same point
+                if dp >= 0.0:
+                    t = dp / (dp - dq)
+                    for a in range(NATTR):
+                        tmp[out, a] = poly[i, a] + t * (poly[j, a] - poly[i, a])
+                else:
+                    t = dq / (dq - dp)
+                    for a in range(NATTR):
+                        tmp[out, a] = poly[j, a] + t * (poly[i, a] - poly[j, a])
+                out += 1
+        m = out
+        poly[:m, :] = tmp[:m, :]
+    return m
+
+
+@njit(cache=True)
+def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
+            ambient, base, lut, smode, smin, smax, mode, zb, cb, tile, ntx, cap):
+    cap = max(cap, 16) if mode == MODE_EMIT else 0
+    keys = np.empty(cap, np.uint64)
+    dep = np.empty(cap, np.float32)
+    col = np.empty(cap, np.uint32)
+    n = 0
+    nskip = 0
+    g = 1.5 if width <= 0 else max(1.5, float(1 << 22) / max(width, height) - 1.0)
+    sinv = 1.0 / (smax - smin) if smax > smin else 0.0
+    has_vn = vnorm.shape[0] == tris.shape[0] and tris.shape[0] > 0
+    has_s = scal.shape[0] == tris.shape[0] and tris.shape[0] > 0
+    v = np.empty((3, 3))
+    poly = np.empty((9, NATTR))
+    tmp = np.empty((9, NATTR))
+    sx = np.empty(9, np.int64)
+    sy = np.empty(9, np.int64)
+    att = np.empty((9, 4))
+    tsx = np.empty(3, np.int64)
+    tsy = np.empty(3, np.int64)
+    tat = np.empty((3, 4))
+    lx = -fwd[0]
+    ly = -fwd[1]
+    lz = -fwd[2]
+    for oi in range(order.shape[0]):
+        t = order[oi]
+        ok = True
+        for i in range(3):
+            for j in range(3):
+                v[i, j] = tris[t, i, j]
+                if not np.isfinite(v[i, j]):
+                    ok = False
+        if not ok:
+            nskip += 1
+            continue
+        ex, ey, ez = v[1, 0] - v[0, 0], v[1, 1] - v[0, 1], v[1, 2] - v[0, 2]
+        fx, fy, fz = v[2, 0] - v[0, 0], v[2, 1] - v[0, 1], v[2, 2] - v[0, 2]
+        nx = ey * fz - ez * fy
+        ny = ez * fx - ex * fz
+        nz = ex * fy - ey * fx
+        nl = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if nl == 0.0:
+            continue
+        for i in range(3):
+            row = poly[i]
+            for r in range(4):
+                row[r] = (mvp[r, 0] * v[i, 0] + mvp[r, 1] * v[i, 1] + mvp[r, 2] * v[i, 2]
+                          + mvp[r, 3])
+            row[4] = ((v[i, 0] - eye[0]) * fwd[0] + (v[i, 1] - eye[1]) * fwd[1]
+                      + (v[i, 2] - eye[2]) * fwd[2])
+            row[6] = scal[t, i] if has_s else 0.0
+        # headlight: towards the eye (perspective) or against the view axis
+        for i in range(3):
+            if not ortho:
+                lx = eye[0] - v[i, 0]
+                ly = eye[1] - v[i, 1]
+                lz = eye[2] - v[i, 2]
+                if not has_vn:  # one light direction per face: from its centroid
+                    lx = eye[0] - (v[0, 0] + v[1, 0] + v[2, 0]) / 3.0
+                    ly = eye[1] - (v[0, 1] + v[1, 1] + v[2, 1]) / 3.0
+                    lz = eye[2] - (v[0, 2] + v[1, 2] + v[2, 2]) / 3.0
+            ll = np.sqrt(lx * lx + ly * ly + lz * lz)
+            ax, ay, az, al = nx, ny, nz, nl
+            if has_vn:
+                bx, by, bz = vnorm[t, i, 0], vnorm[t, i, 1], vnorm[t, i, 2]
+                bl = np.sqrt(bx * bx + by * by + bz * bz)
+                if bl > 0.0 and np.isfinite(bl):
+                    ax, ay, az, al = bx, by, bz, bl
+            lam = abs(ax * lx + ay * ly + az * lz) / (al * ll) if ll > 0.0 else 1.0
+            poly[i, 5] = ambient + (1.0 - ambient) * lam
+        # classify against the clip planes
+        m = 3
+        need = False
+        cull = False
+        for p in range(5):
+            nout = 0
+            for i in range(3):
+                if _plane(p, poly[i], g) < 0.0:
+                    nout += 1
+            if nout == 3:
+                cull = True
+            elif nout > 0:
+                need = True
+        if cull:
+            continue
+        if need:
+            m = _clip(poly, m, tmp, g)
+            if m < 3:
+                continue
+        for i in range(m):
+            w = poly[i, 3]
+            iw = 1.0 / w
+            sx[i] = np.int64(np.rint((poly[i, 0] * iw + 1.0) * 0.5 * width * SUB))
+            sy[i] = np.int64(np.rint((1.0 - poly[i, 1] * iw) * 0.5 * height * SUB))
+            att[i, 0] = iw
+            att[i, 1] = poly[i, 4] * iw
+            att[i, 2] = poly[i, 5] * iw
+            att[i, 3] = poly[i, 6] * iw
+        for k in range(1, m - 1):
+            for j in range(3):
+                src = 0 if j == 0 else k + j - 1
+                tsx[j] = sx[src]
+                tsy[j] = sy[src]
+                tat[j, :] = att[src, :]
+            if mode == MODE_EMIT:
+                # make room for the bounding box (an upper bound of the fragments)
+                bw = (max(tsx[0], max(tsx[1], tsx[2])) - min(tsx[0], min(tsx[1], tsx[2])))
+                bh = (max(tsy[0], max(tsy[1], tsy[2])) - min(tsy[0], min(tsy[1], tsy[2])))
+                bound = (min(bw // SUB + 2, win[2] - win[0])
+                         * min(bh // SUB + 2, win[3] - win[1]))
+                if n + bound > keys.shape[0]:
+                    newcap = max(2 * keys.shape[0], n + bound)
+                    k2 = np.empty(newcap, np.uint64)
+                    d2 = np.empty(newcap, np.float32)
+                    c2 = np.empty(newcap, np.uint32)
+                    k2[:n] = keys[:n]
+                    d2[:n] = dep[:n]
+                    c2[:n] = col[:n]
+                    keys, dep, col = k2, d2, c2
+            n = _fill(tsx, tsy, tat, win, mode, zb, cb, keys, dep, col, n, tile, ntx,
+                      width, smode, lut, base, smin, sinv)
+    if mode == MODE_EMIT:
+        return keys[:n], dep[:n], col[:n], n, nskip
+    return keys, dep, col, n, nskip
+
+
+@njit(cache=True)
+def triangle_tile_ranges(tris, mvp, width, height, tile):
+    """Conservative tile range of every triangle.
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, 4), int64
+        ``tx0, ty0, tx1, ty1`` (inclusive); ``tx0 > tx1`` when the triangle is
+        off-screen, behind the near plane, or has non-finite coordinates. A
+        triangle crossing the near plane gets the whole image.
+    """
+    n = tris.shape[0]
+    out = np.empty((n, 4), np.int64)
+    ntx = (width + tile - 1) // tile
+    nty = (height + tile - 1) // tile
+    for t in range(n):
+        minx = np.inf
+        maxx = -np.inf
+        miny = np.inf
+        maxy = -np.inf
+        behind = 0
+        crossing = False
+        bad = False
+        for i in range(3):
+            x = tris[t, i, 0]
+            y = tris[t, i, 1]
+            z = tris[t, i, 2]
+            if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+                bad = True
+            cx = mvp[0, 0] * x + mvp[0, 1] * y + mvp[0, 2] * z + mvp[0, 3]
+            cy = mvp[1, 0] * x + mvp[1, 1] * y + mvp[1, 2] * z + mvp[1, 3]
+            cz = mvp[2, 0] * x + mvp[2, 1] * y + mvp[2, 2] * z + mvp[2, 3]
+            cw = mvp[3, 0] * x + mvp[3, 1] * y + mvp[3, 2] * z + mvp[3, 3]
+            if cz + cw < 0.0:
+                behind += 1
+                crossing = True
+                continue
+            sxv = (cx / cw + 1.0) * 0.5 * width
+            syv = (1.0 - cy / cw) * 0.5 * height
+            minx = min(minx, sxv)
+            maxx = max(maxx, sxv)
+            miny = min(miny, syv)
+            maxy = max(maxy, syv)
+        if bad or behind == 3:
+            out[t, 0], out[t, 1], out[t, 2], out[t, 3] = 1, 1, 0, 0
+            continue
+        if crossing:
+            out[t, 0], out[t, 1], out[t, 2], out[t, 3] = 0, 0, ntx - 1, nty - 1
+            continue
+        # samples at centres: the box [minx, maxx] holds centres ceil(minx-.5)..
+        x0 = max(0.0, np.floor(minx - 1.0))
+        x1 = min(width - 1.0, np.ceil(maxx + 1.0))
+        y0 = max(0.0, np.floor(miny - 1.0))
+        y1 = min(height - 1.0, np.ceil(maxy + 1.0))
+        if x0 > x1 or y0 > y1:
+            out[t, 0], out[t, 1], out[t, 2], out[t, 3] = 1, 1, 0, 0
+            continue
+        out[t, 0] = int(x0) // tile
+        out[t, 1] = int(y0) // tile
+        out[t, 2] = int(x1) // tile
+        out[t, 3] = int(y1) // tile
+    return out
+
+
+@njit(cache=True)
+def bin_by_window(ranges, wtiles_x, wtiles_y, nwx, nwy):
+    """Group triangle indices by the windows (blocks of ``wtiles_x x wtiles_y``
+    tiles, ``nwx x nwy`` of them) their tile ranges overlap.
+
+    Returns
+    -------
+    starts : numpy.ndarray, shape (nwx * nwy + 1,), int64
+    index : numpy.ndarray, int64
+        Triangles of window ``w`` are ``index[starts[w]:starts[w + 1]]``, in
+        input order.
+    """
+    nw = nwx * nwy
+    counts = np.zeros(nw + 1, np.int64)
+    for t in range(ranges.shape[0]):
+        if ranges[t, 0] > ranges[t, 2]:
+            continue
+        for wy in range(ranges[t, 1] // wtiles_y, ranges[t, 3] // wtiles_y + 1):
+            for wx in range(ranges[t, 0] // wtiles_x, ranges[t, 2] // wtiles_x + 1):
+                counts[wy * nwx + wx + 1] += 1
+    starts = np.cumsum(counts)
+    fill = starts[:-1].copy()
+    index = np.empty(starts[-1], np.int64)
+    for t in range(ranges.shape[0]):
+        if ranges[t, 0] > ranges[t, 2]:
+            continue
+        for wy in range(ranges[t, 1] // wtiles_y, ranges[t, 3] // wtiles_y + 1):
+            for wx in range(ranges[t, 0] // wtiles_x, ranges[t, 2] // wtiles_x + 1):
+                w = wy * nwx + wx
+                index[fill[w]] = t
+                fill[w] += 1
+    return starts, index
+
+
+@njit(cache=True)
+def emit_window(zb, cb, win, tile, ntx, width):
+    """The covered samples of a dense window z-buffer as fragments in key order.
+
+    Parameters
+    ----------
+    zb, cb : numpy.ndarray, shape ((wy1 - wy0) * (wx1 - wx0),)
+        Depth (``inf`` = empty) and colour of the window ``win``; a tiled
+        window must be aligned to tiles.
+
+    Returns
+    -------
+    keys (m,) uint64, depth (m,) float32, color (m,) uint32
+    """
+    wx0, wy0, wx1, wy1 = win[0], win[1], win[2], win[3]
+    ww = wx1 - wx0
+    m = 0
+    for i in range(zb.shape[0]):
+        if zb[i] < np.inf:
+            m += 1
+    keys = np.empty(m, np.uint64)
+    dep = np.empty(m, np.float32)
+    col = np.empty(m, np.uint32)
+    n = 0
+    if tile <= 0:
+        for y in range(wy0, wy1):
+            for x in range(wx0, wx1):
+                li = (y - wy0) * ww + (x - wx0)
+                if zb[li] < np.inf:
+                    keys[n] = np.uint64(y * width + x)
+                    dep[n] = zb[li]
+                    col[n] = cb[li]
+                    n += 1
+        return keys, dep, col
+    for ty in range(wy0 // tile, (wy1 + tile - 1) // tile):
+        for tx in range(wx0 // tile, (wx1 + tile - 1) // tile):
+            base = (ty * ntx + tx) * tile * tile
+            for ly in range(tile):
+                y = ty * tile + ly
+                if y >= wy1:
+                    break
+                for lx in range(tile):
+                    x = tx * tile + lx
+                    if x >= wx1:
+                        break
+                    li = (y - wy0) * ww + (x - wx0)
+                    if zb[li] < np.inf:
+                        keys[n] = np.uint64(base + ly * tile + lx)
+                        dep[n] = zb[li]
+                        col[n] = cb[li]
+                        n += 1
+    return keys, dep, col
+
+
+# --------------------------------------------------------------------------- Python front
+
+
+_EMPTY_N = np.empty((0, 3, 3), np.float32)
+_EMPTY_S = np.empty((0, 3), np.float32)
+_GRAY = np.zeros((1, 3), np.uint8)
+
+
+def _prep(tris, normals, scalars, lut, base):
+    tris = np.ascontiguousarray(tris, np.float32).reshape(-1, 3, 3)
+    vn = _EMPTY_N if normals is None else np.ascontiguousarray(normals, np.float32)
+    sc = _EMPTY_S if scalars is None else np.ascontiguousarray(scalars, np.float32)
+    lut = _GRAY if lut is None else np.ascontiguousarray(lut, np.uint8)
+    base = np.asarray(base, np.float64).reshape(3)
+    return tris, vn, sc, lut, base
+
+
+class Shading:
+    """Shading and colour parameters of a rasterisation (a plain picklable object).
+
+    Parameters
+    ----------
+    eye : array (3,)
+        Camera position (headlight position).
+    forward : array (3,)
+        Unit view direction (depth is measured along it).
+    ortho : bool
+        Orthographic camera: the light comes along ``forward``.
+    ambient : float
+        Ambient share of the intensity (``ambient + (1 - ambient) * |n.l|``).
+    base : array (3,)
+        Base colour, 0..255.
+    lut : numpy.ndarray, shape (L, 3), uint8, optional
+        Colormap table for ``color_mode`` :data:`COLOR_SCALAR` / :data:`COLOR_DEPTH`.
+    color_mode : int
+    vmin, vmax : float
+        Range mapped onto the table.
+    """
+
+    def __init__(self, eye, forward, ortho=False, ambient=0.25, base=(200, 200, 200),
+                 lut=None, color_mode=COLOR_BASE, vmin=0.0, vmax=1.0):
+        self.eye = np.asarray(eye, np.float64).reshape(3)
+        self.forward = np.asarray(forward, np.float64).reshape(3)
+        self.ortho = bool(ortho)
+        self.ambient = float(ambient)
+        self.base = np.asarray(base, np.float64).reshape(3)
+        self.lut = _GRAY if lut is None else np.ascontiguousarray(lut, np.uint8)
+        self.color_mode = int(color_mode)
+        self.vmin = float(vmin)
+        self.vmax = float(vmax)
+
+
+def rasterize(tris, mvp, width, height, shading: Shading, normals=None, scalars=None,
+              window=None, tile=0, order=None):
+    """Rasterise triangles into fragments.
+
+    Parameters
+    ----------
+    tris : numpy.ndarray, shape (n, 3, 3), float32
+        World coordinates.
+    mvp : numpy.ndarray, shape (4, 4)
+        World to clip space.
+    width, height : int
+        Image size in samples.
+    shading : Shading
+    normals : numpy.ndarray, shape (n, 3, 3), optional
+        Per-vertex normals.
+    scalars : numpy.ndarray, shape (n, 3), optional
+        Per-vertex scalar.
+    window : (x0, y0, x1, y1), optional
+        Only samples in this half-open window (default: the image).
+    tile : int
+        Key layout (see module doc); 0 = row-major.
+    order : numpy.ndarray of int64, optional
+        Indices of the triangles to draw (default: all).
+
+    Returns
+    -------
+    keys : numpy.ndarray, shape (m,), uint64
+    depth : numpy.ndarray, shape (m,), float32
+    color : numpy.ndarray, shape (m,), uint32
+    skipped : int
+        Triangles with non-finite coordinates.
+    """
+    tris, vn, sc, lut, base = _prep(tris, normals, scalars, shading.lut, shading.base)
+    win = np.array(window if window is not None else (0, 0, width, height), np.int64)
+    order = np.arange(len(tris), dtype=np.int64) if order is None else order.astype(np.int64)
+    ntx = -(-width // tile) if tile > 0 else 0
+    z = np.empty(0, np.float32)
+    c = np.empty(0, np.uint32)
+    keys, dep, col, _, skipped = _raster(
+        tris, vn, sc, order, np.asarray(mvp, np.float64), shading.eye, shading.forward,
+        shading.ortho, int(width), int(height), win, shading.ambient, base, lut,
+        shading.color_mode, shading.vmin, shading.vmax, MODE_EMIT, z, c, int(tile), ntx,
+        max(1024, 4 * len(order)))
+    return keys, dep, col, int(skipped)
+
+
+def zbuffer_window(tris, mvp, width, height, shading: Shading, normals=None, scalars=None,
+                   window=None, order=None, zb=None, cb=None):
+    """Rasterise triangles straight into a dense z-buffer of a window.
+
+    Parameters
+    ----------
+    (as :func:`rasterize`)
+    zb, cb : numpy.ndarray, shape (wh * ww,), float32 / uint32, optional
+        Buffers to update in place (default: new, empty ones).
+
+    Returns
+    -------
+    zb : numpy.ndarray, shape (wh * ww,), float32
+        Nearest depth per sample, ``inf`` where empty.
+    cb : numpy.ndarray, shape (wh * ww,), uint32
+        Its colour.
+    fragments : int
+        Fragments generated (before z-buffering).
+    skipped : int
+        Triangles with non-finite coordinates.
+    """
+    tris, vn, sc, lut, base = _prep(tris, normals, scalars, shading.lut, shading.base)
+    win = np.array(window if window is not None else (0, 0, width, height), np.int64)
+    npx = int((win[2] - win[0]) * (win[3] - win[1]))
+    if zb is None:
+        zb = np.full(npx, np.inf, np.float32)
+        cb = np.zeros(npx, np.uint32)
+    order = np.arange(len(tris), dtype=np.int64) if order is None else order.astype(np.int64)
+    _, _, _, nfrag, skipped = _raster(
+        tris, vn, sc, order, np.asarray(mvp, np.float64), shading.eye, shading.forward,
+        shading.ortho, int(width), int(height), win, shading.ambient, base, lut,
+        shading.color_mode, shading.vmin, shading.vmax, MODE_ZBUF, zb, cb, 0, 0, 0)
+    return zb, cb, int(nfrag), int(skipped)
+
+
+# --------------------------------------------------------------------------- combine / reduce
+
+
+@njit(cache=True)
+def _less(d1, c1, d2, c2):
+    return d1 < d2 or (d1 == d2 and c1 < c2)
+
+
+@njit(cache=True)
+def nearest_per_key(keys, depth, color):
+    """Z-buffer combine: index of the nearest fragment of every run of equal keys.
+
+    Parameters
+    ----------
+    keys : numpy.ndarray, shape (n,), uint64, sorted
+    depth : numpy.ndarray, shape (n,), float32
+    color : numpy.ndarray, shape (n,), uint32
+
+    Returns
+    -------
+    numpy.ndarray, shape (m,), int64
+        One index per distinct key, in key order (ties: smaller colour).
+    """
+    n = keys.shape[0]
+    out = np.empty(n, np.int64)
+    m = 0
+    i = 0
+    while i < n:
+        best = i
+        j = i + 1
+        while j < n and keys[j] == keys[i]:
+            if _less(depth[j], color[j], depth[best], color[best]):
+                best = j
+            j += 1
+        out[m] = best
+        m += 1
+        i = j
+    return out[:m]
+
+
+@njit(cache=True)
+def _sort_segment(idx, depth, color):
+    """Sort fragment indices ``idx`` in place by (depth, colour)."""
+    m = idx.shape[0]
+    if m > 32:
+        o = np.argsort(depth[idx], kind="mergesort")
+        idx[:] = idx[o]
+    for a in range(1, m):  # insertion sort; also fixes depth ties after argsort
+        cur = idx[a]
+        b = a - 1
+        while b >= 0 and _less(depth[cur], color[cur], depth[idx[b]], color[idx[b]]):
+            idx[b + 1] = idx[b]
+            b -= 1
+        idx[b + 1] = cur
+
+
+@njit(cache=True)
+def knearest_per_key(keys, depth, color, k):
+    """K-buffer combine: indices of the ``k`` nearest fragments of every key.
+
+    Returns
+    -------
+    numpy.ndarray, shape (m,), int64
+        In key order, and by (depth, colour) within a key.
+    """
+    n = keys.shape[0]
+    out = np.empty(n, np.int64)
+    m = 0
+    i = 0
+    while i < n:
+        j = i + 1
+        while j < n and keys[j] == keys[i]:
+            j += 1
+        seg = np.arange(i, j)
+        _sort_segment(seg, depth, color)
+        for a in range(min(k, j - i)):
+            out[m] = seg[a]
+            m += 1
+        i = j
+    return out[:m]
+
+
+@njit(cache=True)
+def zbuffer_scatter(local, depth, color, zb, cb):
+    """Z-buffer fragments at sample indices ``local`` into ``zb``/``cb`` in place."""
+    for i in range(local.shape[0]):
+        li = local[i]
+        if _less(depth[i], color[i], zb[li], cb[li]):
+            zb[li] = depth[i]
+            cb[li] = color[i]
+
+
+@njit(cache=True)
+def opaque_rgba(zb, cb):
+    """Premultiplied RGBA (0..1) of a z-buffer, shape (n,) -> (n, 4) float32;
+    empty samples are transparent."""
+    n = zb.shape[0]
+    out = np.zeros((n, 4), np.float32)
+    for i in range(n):
+        if zb[i] < np.inf:
+            c = cb[i]
+            out[i, 0] = (c & 255) / 255.0
+            out[i, 1] = ((c >> 8) & 255) / 255.0
+            out[i, 2] = ((c >> 16) & 255) / 255.0
+            out[i, 3] = 1.0
+    return out
+
+
+@njit(cache=True)
+def glass_blend(local, depth, color, npix, opacity, k):
+    """Front-to-back blending of all fragments of each sample.
+
+    Parameters
+    ----------
+    local : numpy.ndarray, shape (n,), int64, sorted
+        Sample index of each fragment (fragments of a sample are contiguous).
+    depth, color : numpy.ndarray, shape (n,)
+    npix : int
+        Samples in the output.
+    opacity : float
+        Opacity of every surface layer.
+    k : int
+        Blend only the ``k`` nearest layers (0 = all).
+
+    Returns
+    -------
+    numpy.ndarray, shape (npix, 4), float32
+        Premultiplied RGBA: ``C = sum_i a c_i (1 - a)**i``, alpha ``1 - (1 - a)**n``.
+    """
+    out = np.zeros((npix, 4), np.float32)
+    n = local.shape[0]
+    i = 0
+    while i < n:
+        j = i + 1
+        while j < n and local[j] == local[i]:
+            j += 1
+        seg = np.arange(i, j)
+        _sort_segment(seg, depth, color)
+        m = j - i if k <= 0 else min(k, j - i)
+        trans = 1.0
+        r = 0.0
+        g = 0.0
+        b = 0.0
+        for a in range(m):
+            c = color[seg[a]]
+            w = trans * opacity
+            r += w * (c & 255) / 255.0
+            g += w * ((c >> 8) & 255) / 255.0
+            b += w * ((c >> 16) & 255) / 255.0
+            trans *= 1.0 - opacity
+        li = local[i]
+        out[li, 0] = r
+        out[li, 1] = g
+        out[li, 2] = b
+        out[li, 3] = 1.0 - trans
+        i = j
+    return out
+
+
+def supersample_average(img: np.ndarray, k: int) -> np.ndarray:
+    """Average ``k x k`` blocks of samples.
+
+    Parameters
+    ----------
+    img : numpy.ndarray, shape (h * k, w * k, c), float
+        Premultiplied samples.
+
+    Returns
+    -------
+    numpy.ndarray, shape (h, w, c), float32
+    """
+    if k == 1:
+        return img.astype(np.float32, copy=False)
+    hk, wk, c = img.shape
+    return img.reshape(hk // k, k, wk // k, k, c).mean(axis=(1, 3), dtype=np.float64) \
+        .astype(np.float32)
+
+
+def to_uint8_rgba(premult: np.ndarray, background=None) -> np.ndarray:
+    """Premultiplied float RGBA (0..1) to straight-alpha uint8 RGBA.
+
+    Parameters
+    ----------
+    premult : numpy.ndarray, shape (..., 4)
+    background : (r, g, b) 0..255, optional
+        Composite over this opaque colour instead of leaving transparency.
+    """
+    p = premult.astype(np.float64)
+    a = p[..., 3:4]
+    if background is not None:
+        bg = np.asarray(background, np.float64) / 255.0
+        rgb = p[..., :3] + (1.0 - a) * bg
+        alpha = np.ones_like(a)
+    else:
+        rgb = np.divide(p[..., :3], a, out=np.zeros_like(p[..., :3]), where=a > 0)
+        alpha = a
+    out = np.concatenate([rgb, alpha], axis=-1)
+    return np.clip(np.rint(out * 255.0), 0, 255).astype(np.uint8)

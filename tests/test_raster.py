@@ -1,0 +1,290 @@
+"""Exact pixel patterns of the rasteriser, z-buffer, glass and supersampling kernels.
+
+World coordinates of most tests are pixel units: ``(x, y, depth)`` with ``y``
+down, through an orthographic matrix, so every expected pattern is worked out
+by hand from pixel centres ``(i + 0.5, j + 0.5)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mrviz.camera import Camera
+from mrviz.kernels import raster as R
+
+ZFAR = 100.0
+
+
+def pixel_mvp(w, h):
+    """Clip matrix for world = (pixel x, pixel y down, depth in [0, 100])."""
+    m = np.zeros((4, 4))
+    m[0, 0], m[0, 3] = 2.0 / w, -1.0
+    m[1, 1], m[1, 3] = -2.0 / h, 1.0
+    m[2, 2], m[2, 3] = 2.0 / ZFAR, -1.0
+    m[3, 3] = 1.0
+    return m
+
+
+def flat(ambient=0.0, base=(200, 100, 50)):
+    # light along the view axis hits z-constant triangles head-on: intensity 1
+    return R.Shading(eye=(0, 0, 0), forward=(0, 0, 1), ortho=True, ambient=ambient, base=base)
+
+
+def coverage(tris, w, h, **kw):
+    keys, _, _, _ = R.rasterize(np.asarray(tris, np.float32), pixel_mvp(w, h), w, h,
+                                flat(), **kw)
+    return np.bincount(keys.astype(np.int64), minlength=w * h).reshape(h, w)
+
+
+def quad(x0, y0, x1, y1, z=1.0, diag=0):
+    a, b, c, d = (x0, y0, z), (x1, y0, z), (x1, y1, z), (x0, y1, z)
+    return [[a, b, c], [a, c, d]] if diag == 0 else [[a, b, d], [b, c, d]]
+
+
+@pytest.mark.parametrize("diag", [0, 1])
+@pytest.mark.parametrize("flip", [False, True])
+def test_two_triangle_square_edges_through_centres(diag, flip):
+    # square from centre (2.5, 2.5) to centre (5.5, 5.5): the left and top edges
+    # are included, the right and bottom ones not -> exactly the 3x3 block
+    tris = np.array(quad(2.5, 2.5, 5.5, 5.5, diag=diag))
+    if flip:  # other winding
+        tris = tris[:, ::-1]
+    cov = coverage(tris, 8, 8)
+    want = np.zeros((8, 8), int)
+    want[2:5, 2:5] = 1
+    np.testing.assert_array_equal(cov, want)
+
+
+def test_two_triangle_square_off_centres():
+    cov = coverage(quad(2.0, 1.0, 6.0, 4.0), 8, 8)
+    want = np.zeros((8, 8), int)
+    want[1:4, 2:6] = 1
+    np.testing.assert_array_equal(cov, want)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_tessellated_quad_covers_each_pixel_once(seed):
+    # a 12x12 grid of cells over [1.5, 13.5]^2 whose vertices sit on pixel
+    # centres (the worst case for double draws), random diagonals, then the
+    # interior vertices jittered on a 1/256 lattice
+    rng = np.random.default_rng(seed)
+    n = 13
+    g = np.linspace(1.5, 13.5, n)
+    vx, vy = np.meshgrid(g, g)
+    if seed:
+        jit = rng.integers(-100, 101, size=(2, n, n)) / 256.0
+        jit[:, [0, -1], :] = 0
+        jit[:, :, [0, -1]] = 0
+        vx, vy = vx + jit[0], vy + jit[1]
+    tris = []
+    for j in range(n - 1):
+        for i in range(n - 1):
+            a = (vx[j, i], vy[j, i], 1.0)
+            b = (vx[j, i + 1], vy[j, i + 1], 1.0)
+            c = (vx[j + 1, i + 1], vy[j + 1, i + 1], 1.0)
+            d = (vx[j + 1, i], vy[j + 1, i], 1.0)
+            if rng.random() < 0.5:
+                tris += [[a, b, c], [a, c, d]]
+            else:
+                tris += [[a, b, d], [b, c, d]]
+    tris = np.array(tris)
+    rng.shuffle(tris)
+    cov = coverage(tris, 16, 16)
+    want = np.zeros((16, 16), int)
+    want[1:13, 1:13] = 1  # centres 1.5 .. 12.5 (13.5 is on the right/bottom edge)
+    np.testing.assert_array_equal(cov, want)
+
+
+def test_fan_around_a_pixel_centre_draws_it_once():
+    c = (4.5, 4.5, 1.0)
+    ang = np.linspace(0, 2 * np.pi, 9)[:-1] + 0.3
+    ring = [(4.5 + 3 * np.cos(a), 4.5 + 3 * np.sin(a), 1.0) for a in ang]
+    tris = [[c, ring[i], ring[(i + 1) % 8]] for i in range(8)]
+    cov = coverage(tris, 9, 9)
+    assert cov.max() == 1 and cov[4, 4] == 1
+
+
+def test_nearer_triangle_wins_in_either_order():
+    red = (255, 0, 0)
+    near = np.array(quad(0, 0, 6, 6, z=10.0), np.float32)
+    far = np.array(quad(2, 2, 8, 8, z=20.0), np.float32)
+    mvp = pixel_mvp(8, 8)
+    out = []
+    for tris, cols in [((near, far), (red, (0, 0, 255))), ((far, near), ((0, 0, 255), red))]:
+        zb, cb = None, None
+        for t, col in zip(tris, cols, strict=True):
+            zb, cb, _, _ = R.zbuffer_window(t, mvp, 8, 8, flat(base=col), zb=zb, cb=cb)
+        out.append((zb.reshape(8, 8).copy(), R.unpack_rgba(cb).reshape(8, 8, 4).copy()))
+    for zb, rgba in out:
+        assert (zb[0:6, 0:6] == 10).all() and (zb[6:, 6:] == 20).all()
+        assert (rgba[0:6, 0:6, 0] == 255).all() and (rgba[0:6, 0:6, 2] == 0).all()
+        assert (rgba[6:, 6:, 2] == 255).all()
+        assert np.isinf(zb[0, 7]) and np.isinf(zb[7, 0])
+
+
+def _random_scene(n, w, h, seed):
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(0, [w, h, ZFAR], size=(n, 1, 3))
+    return (c + rng.normal(scale=[w / 5, h / 5, 3], size=(n, 3, 3))).astype(np.float32)
+
+
+def test_order_independence_and_emit_matches_dense():
+    w, h = 40, 30
+    tris = _random_scene(300, w, h, 3)
+    mvp = pixel_mvp(w, h)
+    sh = R.Shading(eye=(0, 0, 0), forward=(0, 0, 1), ortho=True, ambient=0.2)
+    ref_z, ref_c, nfrag, _ = R.zbuffer_window(tris, mvp, w, h, sh)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        p = rng.permutation(len(tris))
+        z, c, nf, _ = R.zbuffer_window(tris[p], mvp, w, h, sh)
+        np.testing.assert_array_equal(z, ref_z)
+        np.testing.assert_array_equal(c, ref_c)
+        assert nf == nfrag
+        # back to front / front to back
+    for key in (1, -1):
+        order = np.argsort(key * tris[:, :, 2].mean(1))
+        z, c, _, _ = R.zbuffer_window(tris[order], mvp, w, h, sh)
+        np.testing.assert_array_equal(z, ref_z)
+        np.testing.assert_array_equal(c, ref_c)
+    keys, d, col, _ = R.rasterize(tris, mvp, w, h, sh)
+    assert len(keys) == nfrag
+    o = np.argsort(keys, kind="stable")
+    keys, d, col = keys[o], d[o], col[o]
+    win = R.nearest_per_key(keys, d, col)
+    z = np.full(w * h, np.inf, np.float32)
+    c = np.zeros(w * h, np.uint32)
+    z[keys[win].astype(np.int64)] = d[win]
+    c[keys[win].astype(np.int64)] = col[win]
+    np.testing.assert_array_equal(z, ref_z)
+    np.testing.assert_array_equal(c, ref_c)
+
+
+def test_window_and_tiled_keys():
+    w, h, t = 40, 30, 8
+    tris = _random_scene(100, w, h, 5)
+    mvp = pixel_mvp(w, h)
+    sh = flat()
+    keys, d, _, _ = R.rasterize(tris, mvp, w, h, sh)
+    kt, dt, _, _ = R.rasterize(tris, mvp, w, h, sh, tile=t)
+    ntx = -(-w // t)
+    tid, loc = kt // (t * t), kt % (t * t)
+    x = (tid % ntx) * t + loc % t
+    y = (tid // ntx) * t + loc // t
+    np.testing.assert_array_equal(np.sort(y * w + x), np.sort(keys))
+    win = (8, 16, 24, 30)
+    kw, _, _, _ = R.rasterize(tris, mvp, w, h, sh, window=win)
+    kx, ky = keys % w, keys // w
+    inside = (kx >= 8) & (kx < 24) & (ky >= 16) & (ky < 30)
+    np.testing.assert_array_equal(np.sort(kw), np.sort(keys[inside]))
+    # dense window -> tile-ordered emission is sorted and matches the nearest per key
+    zb, cb, _, _ = R.zbuffer_window(tris, mvp, w, h, sh, window=(8, 8, 40, 24))
+    ek, ed, ec = R.emit_window(zb, cb, np.array([8, 8, 40, 24]), t, ntx, w)
+    assert (np.diff(ek.astype(np.int64)) > 0).all()
+    tid, loc = ek // (t * t), ek % (t * t)
+    ex = (tid % ntx) * t + loc % t
+    ey = (tid // ntx) * t + loc // t
+    assert ex.min() >= 8 and ey.min() >= 8 and ey.max() < 24
+
+
+def test_nonfinite_triangles_are_skipped_and_counted():
+    tris = np.array(quad(0, 0, 8, 8) * 2, np.float32)
+    tris[2, 0, 0] = np.nan
+    tris[3, 1, 2] = np.inf
+    keys, _, _, skipped = R.rasterize(tris, pixel_mvp(8, 8), 8, 8, flat())
+    assert skipped == 2 and len(keys) == 64
+
+
+def test_glass_two_planes_analytic():
+    a = 0.4
+    red, blue = (255, 0, 0), (0, 0, 255)
+    mvp = pixel_mvp(4, 4)
+    k1, d1, c1, _ = R.rasterize(np.array(quad(0, 0, 4, 4, z=5.0), np.float32), mvp, 4, 4,
+                                flat(base=red))
+    k2, d2, c2, _ = R.rasterize(np.array(quad(0, 0, 4, 4, z=9.0), np.float32), mvp, 4, 4,
+                                flat(base=blue))
+    for first in (0, 1):  # emission order must not matter
+        parts = [(k2, d2, c2), (k1, d1, c1)] if first else [(k1, d1, c1), (k2, d2, c2)]
+        keys = np.concatenate([p[0] for p in parts])
+        dep = np.concatenate([p[1] for p in parts])
+        col = np.concatenate([p[2] for p in parts])
+        o = np.argsort(keys, kind="stable")
+        out = R.glass_blend(keys[o].astype(np.int64), dep[o], col[o], 16, a, 0)
+        want = [a, 0, (1 - a) * a, 1 - (1 - a) ** 2]
+        np.testing.assert_allclose(out, np.tile(want, (16, 1)), rtol=1e-6)
+    # k-buffer of 1 keeps the front plane only
+    o = np.argsort(np.concatenate([k2, k1]), kind="stable")
+    keys = np.concatenate([k2, k1])[o]
+    dep, col = np.concatenate([d2, d1])[o], np.concatenate([c2, c1])[o]
+    idx = R.knearest_per_key(keys, dep, col, 1)
+    assert (dep[idx] == 5.0).all() and len(idx) == 16
+    out = R.glass_blend(keys[idx].astype(np.int64), dep[idx], col[idx], 16, a, 0)
+    np.testing.assert_allclose(out[0], [a, 0, 0, a], rtol=1e-6)
+
+
+def test_supersample_edge_pixel_is_covered_fraction():
+    # triangle below the line x + y = 8.1 (pixels); at 4x4 supersampling the
+    # sub-pixel centres of pixel (3, 4) are (3 + (i + .5)/4, 4 + (j + .5)/4),
+    # covered when i + j <= 3: 10 of 16. Pixel (2, 4) is fully inside and
+    # (4, 4) has sums >= 8.25: empty.
+    k = 4
+    s = 8.1 * k
+    tris = np.array([[(0, 0, 1), (s, 0, 1), (0, s, 1)]], np.float32)
+    zb, cb, _, _ = R.zbuffer_window(tris, pixel_mvp(8 * k, 8 * k), 8 * k, 8 * k, flat())
+    img = R.supersample_average(R.opaque_rgba(zb, cb).reshape(8 * k, 8 * k, 4), k)
+    assert img.shape == (8, 8, 4)
+    np.testing.assert_allclose(img[4, 3, 3], 10 / 16)
+    np.testing.assert_allclose(img[4, 2, 3], 1.0)
+    np.testing.assert_allclose(img[4, 4, 3], 0.0)
+    # colour is premultiplied by coverage
+    np.testing.assert_allclose(img[4, 3, 0], 10 / 16 * 200 / 255, rtol=1e-6)
+    rgba = R.to_uint8_rgba(img)
+    assert tuple(rgba[4, 3]) == (200, 100, 50, round(255 * 10 / 16))
+
+
+def _raycast_depth(cam, tris, xs, ys):
+    """Brute force: nearest Moller-Trumbore hit of every pixel-centre ray."""
+    o, dirs = cam.ray(xs, ys)
+    v0, v1, v2 = tris[:, 0].astype(np.float64), tris[:, 1], tris[:, 2]
+    e1, e2 = v1 - v0, v2 - v0
+    out = np.full(len(xs), np.inf)
+    for i in range(len(xs)):
+        p = np.cross(dirs[i], e2)
+        det = np.einsum("ij,ij->i", e1, p)
+        ok = np.abs(det) > 1e-12
+        inv = np.where(ok, 1 / np.where(ok, det, 1), 0)
+        s = o[i] - v0
+        u = np.einsum("ij,ij->i", s, p) * inv
+        q = np.cross(s, e1)
+        v = (q @ dirs[i]) * inv
+        t = np.einsum("ij,ij->i", e2, q) * inv
+        hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+        d = t * (dirs[i] @ cam.forward)
+        hit &= d >= cam.near
+        if hit.any():
+            out[i] = d[hit].min()
+    return out
+
+
+def test_near_plane_clipping_matches_raycast():
+    # a large floor triangle passing under and behind the eye, and a wall the
+    # eye is close to: parts of both are behind the near plane
+    cam = Camera(eye=(0, 1, 0), target=(0, 0.6, -3), up=(0, 1, 0), width=24, height=16,
+                 fov=70, near=0.5, far=50)
+    tris = np.array([[(-20, 0, 10), (20, 0, 10), (0, 0, -30)],
+                     [(-1, -1, -0.3), (1, -1, -0.8), (0, 3, -0.55)]], np.float32)
+    sh = R.Shading(cam.eye, cam.forward, ambient=0.3)
+    zb, _, _, _ = R.zbuffer_window(tris, cam.matrix(), 24, 16, sh)
+    ys, xs = np.mgrid[0:16, 0:24] + 0.5
+    ref = _raycast_depth(cam, tris, xs.ravel(), ys.ravel())
+    both = np.isfinite(ref) & np.isfinite(zb)
+    assert (np.isfinite(ref) != np.isfinite(zb)).sum() <= 2  # samples on an edge
+    assert both.sum() > 200
+    # vertices are snapped to 1/256 pixel: the depth error is about the depth
+    # change over 1/512 pixel, ~1e-4 relative on this grazing floor close by and
+    # ~1e-3 near its horizon (10 depth units per pixel there)
+    np.testing.assert_allclose(zb[both], ref[both], rtol=1e-3)
+    close = both & (ref < 3)
+    assert close.sum() > 100
+    np.testing.assert_allclose(zb[close], ref[close], rtol=2e-4)
