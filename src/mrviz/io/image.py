@@ -1,0 +1,312 @@
+"""PNG images and Deep Zoom (DZI) tile pyramids.
+
+A DZI pyramid is a descriptor ``NAME.dzi`` plus ``NAME_files/LEVEL/COL_ROW.png``.
+Level ``max_level = ceil(log2(max(w, h)))`` is the full resolution; each level
+below halves the size (rounding up) down to 1 x 1 at level 0. Tiles here have
+no overlap, so a tile of level ``l - 1`` is made from (at most) the 2 x 2 tiles
+of level ``l`` below it: coarser levels are built tile by tile from finer tiles,
+never from an assembled image.
+
+Tiles are RGBA, either uint8 (straight alpha, as stored in PNG) or float in
+0..1 (premultiplied); downsampling averages premultiplied colour, so
+transparent pixels do not darken edges.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+from collections.abc import Callable
+
+import numpy as np
+
+from mrviz.io.atomic import atomic_path
+
+
+def write_png(path: str, rgba: np.ndarray) -> None:
+    """Write an image as PNG, atomically.
+
+    Parameters
+    ----------
+    rgba : numpy.ndarray, shape (h, w, 4) or (h, w, 3) or (h, w), uint8
+    """
+    from PIL import Image
+
+    a = np.ascontiguousarray(rgba)
+    if a.dtype != np.uint8:
+        raise TypeError(f"write_png needs uint8 pixels, got {a.dtype}")
+    mode = "L" if a.ndim == 2 else {3: "RGB", 4: "RGBA"}[a.shape[2]]
+    with atomic_path(path) as tmp:
+        Image.fromarray(a, mode).save(tmp, format="PNG", compress_level=1)
+
+
+def read_png(path: str) -> np.ndarray:
+    """Read a PNG as RGBA uint8, shape (h, w, 4)."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return np.asarray(im.convert("RGBA"))
+
+
+def to_premultiplied(tile: np.ndarray) -> np.ndarray:
+    """uint8 straight-alpha RGBA -> float32 premultiplied (float input is returned as is)."""
+    if tile.dtype != np.uint8:
+        return tile.astype(np.float32, copy=False)
+    t = tile.astype(np.float32) / 255.0
+    t[..., :3] *= t[..., 3:4]
+    return t
+
+
+def to_straight_uint8(premult: np.ndarray) -> np.ndarray:
+    """float32 premultiplied RGBA -> uint8 straight alpha (uint8 input is returned as is)."""
+    if premult.dtype == np.uint8:
+        return premult
+    p = premult.astype(np.float64)
+    a = p[..., 3:4]
+    rgb = np.divide(p[..., :3], a, out=np.zeros_like(p[..., :3]), where=a > 0)
+    return np.clip(np.rint(np.concatenate([rgb, a], axis=-1) * 255.0), 0, 255).astype(np.uint8)
+
+
+# --------------------------------------------------------------------------- DZI geometry
+
+
+def max_level(width: int, height: int) -> int:
+    """Full-resolution level of a DZI pyramid."""
+    return max(0, math.ceil(math.log2(max(width, height, 1))))
+
+
+def level_size(width: int, height: int, level: int) -> tuple[int, int]:
+    """Image size at ``level``."""
+    s = max_level(width, height) - level
+    return max(1, -(-width // (1 << s))), max(1, -(-height // (1 << s)))
+
+
+def tile_grid(width: int, height: int, level: int, tile: int) -> tuple[int, int]:
+    """Tiles per row and per column at ``level``."""
+    w, h = level_size(width, height, level)
+    return -(-w // tile), -(-h // tile)
+
+
+def tile_shape(width: int, height: int, level: int, tile: int, col: int, row: int
+               ) -> tuple[int, int]:
+    """(height, width) of tile ``(col, row)`` at ``level``."""
+    w, h = level_size(width, height, level)
+    return min(tile, h - row * tile), min(tile, w - col * tile)
+
+
+def files_dir(dzi_path: str) -> str:
+    """``NAME_files`` beside ``NAME.dzi``."""
+    return os.path.splitext(str(dzi_path))[0] + "_files"
+
+
+def tile_path(files: str, level: int, col: int, row: int, fmt: str = "png") -> str:
+    return os.path.join(files, str(level), f"{col}_{row}.{fmt}")
+
+
+def dzi_xml(width: int, height: int, tile: int, overlap: int = 0, fmt: str = "png") -> str:
+    return (
+        '<?xml version="1.0" encoding="UTF-8"?>\n'
+        '<Image xmlns="http://schemas.microsoft.com/deepzoom/2008" '
+        f'Format="{fmt}" Overlap="{overlap}" TileSize="{tile}">\n'
+        f'  <Size Width="{width}" Height="{height}"/>\n'
+        "</Image>\n"
+    )
+
+
+def write_dzi_descriptor(path: str, width: int, height: int, tile: int) -> None:
+    """Write the ``.dzi`` XML descriptor atomically."""
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
+        f.write(dzi_xml(width, height, tile))
+
+
+def read_dzi_descriptor(path: str) -> dict:
+    """Width, height, tile size, overlap and format of a ``.dzi`` descriptor."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(path).getroot()
+    size = next(e for e in root if e.tag.endswith("Size"))
+    return {"width": int(size.get("Width")), "height": int(size.get("Height")),
+            "tile": int(root.get("TileSize")), "overlap": int(root.get("Overlap")),
+            "format": root.get("Format")}
+
+
+# --------------------------------------------------------------------------- tiles
+
+
+class TileStore:
+    """Reads and writes the tiles of a DZI ``_files`` directory.
+
+    Parameters
+    ----------
+    files : str
+        The ``_files`` directory.
+    width, height, tile : int
+        Full-resolution size and tile size.
+    """
+
+    def __init__(self, files: str, width: int, height: int, tile: int, fmt: str = "png"):
+        self.files, self.width, self.height, self.tile, self.fmt = files, width, height, tile, fmt
+        self.top = max_level(width, height)
+        self._empty: dict[tuple[int, int], str] = {}
+
+    def path(self, level: int, col: int, row: int) -> str:
+        return tile_path(self.files, level, col, row, self.fmt)
+
+    def shape(self, level: int, col: int, row: int) -> tuple[int, int]:
+        return tile_shape(self.width, self.height, level, self.tile, col, row)
+
+    def write(self, level: int, col: int, row: int, tile: np.ndarray) -> None:
+        """Write one tile (uint8 straight or float premultiplied RGBA); its
+        shape must be :meth:`shape`."""
+        want = self.shape(level, col, row)
+        if tuple(tile.shape[:2]) != want:
+            raise ValueError(f"tile {level}/{col}_{row} has shape {tile.shape[:2]}, want {want}")
+        p = self.path(level, col, row)
+        os.makedirs(os.path.dirname(p), exist_ok=True)
+        _write_tile_file(p, to_straight_uint8(tile))
+
+    def read(self, level: int, col: int, row: int) -> np.ndarray | None:
+        """A tile as uint8 RGBA, or None when its file is missing (= transparent)."""
+        p = self.path(level, col, row)
+        if not os.path.exists(p):
+            return None
+        return read_png(p)
+
+    def write_empty(self, level: int, col: int, row: int) -> None:
+        """Write a transparent tile (a hard link to one file per tile shape)."""
+        shape = self.shape(level, col, row)
+        p = self.path(level, col, row)
+        os.makedirs(os.path.dirname(p), exist_ok=True)
+        src = self._empty.get(shape)
+        if src is None:
+            src = os.path.join(self.files, f".empty_{shape[1]}x{shape[0]}.{self.fmt}")
+            _write_tile_file(src, np.zeros(shape + (4,), np.uint8))
+            self._empty[shape] = src
+        try:
+            os.link(src, p)
+        except OSError:
+            shutil.copyfile(src, p)
+
+    def parent(self, level: int, col: int, row: int,
+               get: Callable[[int, int, int], np.ndarray | None] | None = None
+               ) -> np.ndarray | None:
+        """Tile ``(col, row)`` of ``level`` made from its children at ``level + 1``."""
+        get = get or self.read
+        ncols, nrows = tile_grid(self.width, self.height, level + 1, self.tile)
+        kids = [[None, None], [None, None]]
+        for r in range(2):
+            for c in range(2):
+                cc, rr = 2 * col + c, 2 * row + r
+                if cc < ncols and rr < nrows:
+                    kids[r][c] = get(level + 1, cc, rr)
+        if all(k is None for row_ in kids for k in row_):
+            return None
+        return _parent_from(kids, self.shape(level, col, row), self.tile,
+                            [[self._child_shape(level + 1, 2 * col + c, 2 * row + r, ncols, nrows)
+                              for c in range(2)] for r in range(2)])
+
+    def _child_shape(self, level, col, row, ncols, nrows):
+        if col >= ncols or row >= nrows:
+            return (0, 0)
+        return self.shape(level, col, row)
+
+    def build_levels(self, from_level: int, to_level: int = 0,
+                     cols: range | None = None, rows: range | None = None) -> None:
+        """Write levels ``from_level - 1`` down to ``to_level`` from the tiles of
+        ``from_level`` (optionally only the parents of the given tile columns and
+        rows of ``from_level``); missing children count as transparent."""
+        for level in range(from_level - 1, to_level - 1, -1):
+            ncols, nrows = tile_grid(self.width, self.height, level, self.tile)
+            if cols is not None:
+                cols = range(cols.start // 2, -(-cols.stop // 2))
+                rows = range(rows.start // 2, -(-rows.stop // 2))
+            for row in (rows if rows is not None else range(nrows)):
+                for col in (cols if cols is not None else range(ncols)):
+                    if col >= ncols or row >= nrows:
+                        continue
+                    t = self.parent(level, col, row)
+                    if t is None:
+                        self.write_empty(level, col, row)
+                    else:
+                        self.write(level, col, row, t)
+
+    def fill_missing(self, level: int) -> int:
+        """Write transparent tiles where ``level`` has none; returns how many."""
+        ncols, nrows = tile_grid(self.width, self.height, level, self.tile)
+        n = 0
+        for row in range(nrows):
+            for col in range(ncols):
+                if not os.path.exists(self.path(level, col, row)):
+                    self.write_empty(level, col, row)
+                    n += 1
+        return n
+
+    def cleanup(self) -> None:
+        for p in self._empty.values():
+            if os.path.exists(p):
+                os.remove(p)
+        for f in os.listdir(self.files):
+            if f.startswith(".empty_"):
+                os.remove(os.path.join(self.files, f))
+
+
+def _parent_from(kids, shape, tile, kid_shapes) -> np.ndarray:
+    """Average 2 x 2 children (some None = transparent) into a parent of ``shape``."""
+    h, w = shape
+    eh = kid_shapes[0][0][0] + kid_shapes[1][0][0]
+    ew = kid_shapes[0][0][1] + kid_shapes[0][1][1]
+    block = np.zeros((2 * h, 2 * w, 4), np.float32)
+    for r in range(2):
+        for c in range(2):
+            k = kids[r][c]
+            if k is None:
+                continue
+            p = to_premultiplied(k)
+            block[r * tile:r * tile + p.shape[0], c * tile:c * tile + p.shape[1]] = p
+    if eh < 2 * h:
+        block[eh:] = block[eh - 1:eh]
+    if ew < 2 * w:
+        block[:, ew:] = block[:, ew - 1:ew]
+    return block.reshape(h, 2, w, 2, 4).mean(axis=(1, 3), dtype=np.float32)
+
+
+def _write_tile_file(path: str, rgba: np.ndarray) -> None:
+    from PIL import Image
+
+    tmp = path + ".tmp"
+    Image.fromarray(np.ascontiguousarray(rgba), "RGBA").save(tmp, format="PNG", compress_level=1)
+    os.replace(tmp, path)
+
+
+def publish_dzi(tmp_files: str, dzi_path: str, width: int, height: int, tile: int) -> None:
+    """Move a finished ``_files`` directory into place and write the descriptor last."""
+    from mrviz.io.atomic import publish
+
+    publish(tmp_files, files_dir(dzi_path))
+    write_dzi_descriptor(dzi_path, width, height, tile)
+
+
+def build_pyramid(tmp_files: str, width: int, height: int, tile: int) -> None:
+    """Complete a pyramid whose full-resolution level exists (missing tiles are
+    transparent): fill the top level's gaps and build every coarser level."""
+    store = TileStore(tmp_files, width, height, tile)
+    store.fill_missing(store.top)
+    store.build_levels(store.top, 0)
+    store.cleanup()
+
+
+def write_dzi(dzi_path: str, image: np.ndarray, tile: int = 256) -> None:
+    """Write a whole in-memory image as a DZI pyramid (for small images and tests)."""
+    from mrviz.io.atomic import temp_name
+
+    h, w = image.shape[:2]
+    tmp = temp_name(files_dir(dzi_path))
+    store = TileStore(tmp, w, h, tile)
+    ncols, nrows = tile_grid(w, h, store.top, tile)
+    for r in range(nrows):
+        for c in range(ncols):
+            store.write(store.top, c, r, image[r * tile:(r + 1) * tile, c * tile:(c + 1) * tile])
+    store.build_levels(store.top, 0)
+    store.cleanup()
+    publish_dzi(tmp, dzi_path, w, h, tile)
