@@ -13,6 +13,13 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+#: Canonical (y-up) to world axes for each choice of up axis.
+_UP = {
+    "y": np.eye(3),
+    "z": np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),  # canonical z -> world -y, y -> z
+    "x": np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, -1]]),  # canonical y -> world x
+}
+
 
 def _unit(v: np.ndarray) -> np.ndarray:
     n = float(np.linalg.norm(v))
@@ -189,6 +196,7 @@ class Camera:
         zoom: float = 1.0,
         ortho: bool = False,
         fov: float = 30.0,
+        up: str = "y",
     ) -> Camera:
         """A camera that frames ``bounds``.
 
@@ -202,6 +210,9 @@ class Camera:
         ----------
         bounds : array, shape (2, 3)
             Min and max corner.
+        up : {"y", "z", "x"}
+            The world axis that is up. With ``"z"`` the default view looks
+            along ``+y`` (from ``-y``) and azimuth turns about ``+z``.
         """
         b = np.asarray(bounds, np.float64).reshape(2, 3)
         if not np.isfinite(b).all():
@@ -213,11 +224,15 @@ class Camera:
         if r == 0.0:
             r = max(1.0, float(np.abs(center).max()) * 1e-3)
         az, el = math.radians(azimuth), math.radians(elevation)
+        if up not in _UP:
+            raise ValueError(f"up must be one of {', '.join(_UP)}, got {up!r}")
+        axes = _UP[up]  # canonical (y-up) coordinates -> world coordinates
         back = np.array([math.sin(az) * math.cos(el), math.sin(el), math.cos(az) * math.cos(el)])
-        up = np.array([0.0, 1.0, 0.0])
+        upv = np.array([0.0, 1.0, 0.0])
         if abs(math.cos(el)) < 1e-6:
             # looking straight down/up: keep the screen up along -z (seen from above)
-            up = np.array([-math.sin(az), 0.0, -math.cos(az)]) * np.sign(math.sin(el))
+            upv = np.array([-math.sin(az), 0.0, -math.cos(az)]) * np.sign(math.sin(el))
+        back, upv = axes @ back, axes @ upv
         aspect = width / height
         half_v = math.radians(fov) / 2.0
         half_h = math.atan(math.tan(half_v) * aspect)
@@ -227,10 +242,10 @@ class Camera:
         far = dist + r * 1.1
         if ortho:
             oh = 2.0 * r * max(1.0, 1.0 / aspect) / zoom
-            return cls(tuple(eye), tuple(center), tuple(up), int(width), int(height),
+            return cls(tuple(eye), tuple(center), tuple(upv), int(width), int(height),
                        fov=fov, ortho=True, ortho_height=oh, near=near, far=far)
         zfov = math.degrees(2.0 * math.atan(math.tan(half_v) / zoom))
-        return cls(tuple(eye), tuple(center), tuple(up), int(width), int(height),
+        return cls(tuple(eye), tuple(center), tuple(upv), int(width), int(height),
                    fov=zfov, near=near, far=far)
 
     def depth_range(self, bounds: np.ndarray) -> tuple[float, float]:

@@ -143,10 +143,14 @@ class TileStore:
         The ``_files`` directory.
     width, height, tile : int
         Full-resolution size and tile size.
+    empty : (r, g, b, a)
+        Colour of the tiles :meth:`write_empty` writes (default transparent).
     """
 
-    def __init__(self, files: str, width: int, height: int, tile: int, fmt: str = "png"):
+    def __init__(self, files: str, width: int, height: int, tile: int, fmt: str = "png",
+                 empty: tuple = (0, 0, 0, 0)):
         self.files, self.width, self.height, self.tile, self.fmt = files, width, height, tile, fmt
+        self.empty = tuple(int(c) for c in empty)
         self.top = max_level(width, height)
         self._empty: dict[tuple[int, int], str] = {}
 
@@ -174,19 +178,25 @@ class TileStore:
         return read_png(p)
 
     def write_empty(self, level: int, col: int, row: int) -> None:
-        """Write a transparent tile (a hard link to one file per tile shape)."""
+        """Write an empty tile (a hard link to one file per tile shape)."""
         shape = self.shape(level, col, row)
         p = self.path(level, col, row)
         os.makedirs(os.path.dirname(p), exist_ok=True)
         src = self._empty.get(shape)
         if src is None:
             src = os.path.join(self.files, f".empty_{shape[1]}x{shape[0]}.{self.fmt}")
-            _write_tile_file(src, np.zeros(shape + (4,), np.uint8))
+            _write_tile_file(src, self.empty_tile(shape))
             self._empty[shape] = src
         try:
             os.link(src, p)
         except OSError:
             shutil.copyfile(src, p)
+
+    def empty_tile(self, shape: tuple[int, int]) -> np.ndarray:
+        """An empty tile of ``shape`` (h, w) as uint8 RGBA."""
+        t = np.empty(tuple(shape) + (4,), np.uint8)
+        t[...] = self.empty
+        return t
 
     def parent(self, level: int, col: int, row: int,
                get: Callable[[int, int, int], np.ndarray | None] | None = None
@@ -287,12 +297,17 @@ def publish_dzi(tmp_files: str, dzi_path: str, width: int, height: int, tile: in
     write_dzi_descriptor(dzi_path, width, height, tile)
 
 
-def build_pyramid(tmp_files: str, width: int, height: int, tile: int) -> None:
-    """Complete a pyramid whose full-resolution level exists (missing tiles are
-    transparent): fill the top level's gaps and build every coarser level."""
-    store = TileStore(tmp_files, width, height, tile)
-    store.fill_missing(store.top)
-    store.build_levels(store.top, 0)
+def build_pyramid(tmp_files: str, width: int, height: int, tile: int, from_level: int | None = None,
+                  empty: tuple = (0, 0, 0, 0)) -> None:
+    """Complete a pyramid whose levels ``from_level`` (default: the full
+    resolution) and above exist except for empty tiles: write the missing tiles
+    of those levels as ``empty`` and build every coarser level from
+    ``from_level``."""
+    store = TileStore(tmp_files, width, height, tile, empty=empty)
+    start = store.top if from_level is None else from_level
+    for level in range(store.top, start - 1, -1):
+        store.fill_missing(level)
+    store.build_levels(start, 0)
     store.cleanup()
 
 

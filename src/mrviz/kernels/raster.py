@@ -499,6 +499,87 @@ def emit_window(zb, cb, win, tile, ntx, width):
     return keys, dep, col
 
 
+@njit(cache=True)
+def mark_dirty(ranges, index, wt, dirty):
+    """Flag the tiles of window ``wt = (tx0, ty0, tx1, ty1)`` (tile units,
+    half-open) that triangles ``index`` may touch; ``dirty`` is
+    ``(ty1 - ty0) * (tx1 - tx0)`` uint8, row-major."""
+    nx = wt[2] - wt[0]
+    for ii in range(index.shape[0]):
+        t = index[ii]
+        if ranges[t, 0] > ranges[t, 2]:
+            continue
+        for ty in range(max(ranges[t, 1], wt[1]), min(ranges[t, 3] + 1, wt[3])):
+            for tx in range(max(ranges[t, 0], wt[0]), min(ranges[t, 2] + 1, wt[2])):
+                dirty[(ty - wt[1]) * nx + (tx - wt[0])] = 1
+
+
+@njit(cache=True)
+def emit_dirty_tiles(zb, cb, win, wt, tile, ntx, dirty):
+    """Fragments of the flagged tiles of a dense window z-buffer, in key order,
+    clearing those tiles (depth back to ``inf``) and their flags.
+
+    Parameters
+    ----------
+    zb, cb : numpy.ndarray, shape (wh * ww,)
+        Window buffers; the window ``win = (x0, y0, x1, y1)`` (samples) starts
+        on a tile corner and its rows are ``ww = x1 - x0`` samples wide.
+    wt : (tx0, ty0, tx1, ty1)
+        The window in tiles.
+    dirty : numpy.ndarray, uint8
+        Tile flags (see :func:`mark_dirty`).
+
+    Returns
+    -------
+    keys (m,) uint64, depth (m,) float32, color (m,) uint32
+    """
+    wx0, wy0, wx1, wy1 = win[0], win[1], win[2], win[3]
+    ww = wx1 - wx0
+    nx = wt[2] - wt[0]
+    m = 0
+    for ty in range(wt[1], wt[3]):
+        for tx in range(wt[0], wt[2]):
+            if dirty[(ty - wt[1]) * nx + (tx - wt[0])] == 0:
+                continue
+            for y in range(ty * tile, min((ty + 1) * tile, wy1)):
+                row = (y - wy0) * ww - wx0
+                for x in range(tx * tile, min((tx + 1) * tile, wx1)):
+                    if zb[row + x] < np.inf:
+                        m += 1
+    keys = np.empty(m, np.uint64)
+    dep = np.empty(m, np.float32)
+    col = np.empty(m, np.uint32)
+    n = 0
+    for ty in range(wt[1], wt[3]):
+        for tx in range(wt[0], wt[2]):
+            f = (ty - wt[1]) * nx + (tx - wt[0])
+            if dirty[f] == 0:
+                continue
+            dirty[f] = 0
+            base = (ty * ntx + tx) * tile * tile
+            for y in range(ty * tile, min((ty + 1) * tile, wy1)):
+                row = (y - wy0) * ww - wx0
+                kb = base + (y - ty * tile) * tile - tx * tile
+                for x in range(tx * tile, min((tx + 1) * tile, wx1)):
+                    li = row + x
+                    if zb[li] < np.inf:
+                        keys[n] = np.uint64(kb + x)
+                        dep[n] = zb[li]
+                        col[n] = cb[li]
+                        zb[li] = np.inf
+                        n += 1
+    return keys, dep, col
+
+
+@njit(cache=True)
+def strictly_increasing(keys):
+    """True when ``keys`` has no equal or descending neighbours."""
+    for i in range(1, keys.shape[0]):
+        if keys[i] <= keys[i - 1]:
+            return False
+    return True
+
+
 # --------------------------------------------------------------------------- Python front
 
 

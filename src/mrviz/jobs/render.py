@@ -1,0 +1,934 @@
+"""Surface rendering as one MapReduce step (paper section 4.1).
+
+* **map** rasterises the triangles of a split into fragments keyed by sample
+  (tile-major keys, see :mod:`mrviz.kernels.raster`). In the opaque mode it
+  z-buffers them at once into a dense buffer of an image *window* (the whole
+  image when it fits a share of the task memory, else blocks of tiles that
+  the triangles are binned into), so it emits at most one fragment per sample
+  per window pass, already in key order; in the glass modes it emits every
+  fragment.
+* **combine** is the per-task z-buffer (nearest fragment per key) or, for
+  glass with ``kbuffer=k``, the k nearest.
+* **partition**: keys go to reducers by image tile; reducers own whole blocks
+  of tiles (aligned to the supersampling, since a tile holds whole pixels).
+* **reduce** z-buffers (or sorts and blends front to back) each tile, averages
+  the supersamples and writes the tile: a raw tile for PNG output, or the
+  full-resolution DZI tile plus the coarser levels inside its block.
+* **publish** (driver) assembles the PNG, or completes the DZI pyramid from the
+  block-level tiles and moves it into place.
+
+:func:`render` is the public entry point; :class:`FragmentMapper` is the map
+over in-memory triangle arrays that other jobs (an isosurface map) can feed.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mrviz.camera import Camera
+from mrviz.errors import InputError
+from mrviz.job import Batch, ByteRangeSplit, Job, PlanInfo, Step, TaskContext
+from mrviz.kernels import raster as R
+
+EFFECTS = ("opaque", "glass", "colormap-glass")
+#: Largest image written as one PNG (w * h pixels); beyond it use .dzi.
+PNG_MAX_PIXELS = 16384 * 16384
+#: Largest image at all (pixels).
+MAX_PIXELS = 1 << 36
+MAX_SUPERSAMPLE = 8
+DEFAULT_COLOR = (222, 214, 196)
+DZI_TILE = 256
+FRAG_BYTES = 8 + R.FRAG_DTYPE.itemsize
+
+
+# --------------------------------------------------------------------------- plan
+
+
+@dataclass
+class RenderPlan:
+    """Everything map, reduce and publish need (picklable).
+
+    Attributes
+    ----------
+    width, height : int
+        Image size in pixels.
+    ss : int
+        Supersampling factor (``ss x ss`` samples per pixel).
+    tile_px : int
+        Tile size in pixels (DZI tile size for ``.dzi`` output).
+    mvp : numpy.ndarray, shape (4, 4)
+        World to clip space.
+    shading : mrviz.kernels.raster.Shading
+    effect : str
+    opacity : float
+    kbuffer : int
+        Glass: blend only the k nearest layers (0 = all).
+    kind : str
+        ``"png"`` or ``"dzi"``.
+    block : int
+        Tiles per side of a reducer's block (a power of two).
+    reducers : int
+        Reducer count used when the engine is not told one.
+    background : tuple of 3 ints, or None
+        Opaque background colour; None = transparent.
+    window_samples : int or None
+        Samples of the map's dense window buffer (default: from task memory).
+    """
+
+    width: int
+    height: int
+    ss: int
+    tile_px: int
+    mvp: np.ndarray
+    shading: R.Shading
+    effect: str = "opaque"
+    opacity: float = 0.3
+    kbuffer: int = 0
+    kind: str = "png"
+    block: int = 1
+    reducers: int = 1
+    background: tuple | None = None
+    window_samples: int | None = None
+    camera: dict = field(default_factory=dict)
+
+    @property
+    def W(self) -> int:  # noqa: N802 - samples
+        return self.width * self.ss
+
+    @property
+    def H(self) -> int:  # noqa: N802
+        return self.height * self.ss
+
+    @property
+    def T(self) -> int:  # noqa: N802 - tile side in samples
+        return self.tile_px * self.ss
+
+    @property
+    def ntx(self) -> int:
+        return -(-self.width // self.tile_px)
+
+    @property
+    def nty(self) -> int:
+        return -(-self.height // self.tile_px)
+
+    @property
+    def nblocks(self) -> int:
+        return -(-self.ntx // self.block) * -(-self.nty // self.block)
+
+    @property
+    def opaque(self) -> bool:
+        return self.effect == "opaque"
+
+
+# --------------------------------------------------------------------------- map
+
+
+@dataclass
+class ArraySplit:
+    """A split of in-memory triangles (for meshes read whole, and other sources).
+
+    Attributes
+    ----------
+    tris : numpy.ndarray, shape (n, 3, 3), float32
+    normals : numpy.ndarray, shape (n, 3, 3), float32, or None
+    scalars : numpy.ndarray, shape (n, 3), float32, or None
+    """
+
+    index: int
+    tris: np.ndarray
+    normals: np.ndarray | None = None
+    scalars: np.ndarray | None = None
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.tris.nbytes)
+
+    @property
+    def count(self) -> int:
+        return len(self.tris)
+
+    def triangles(self, ctx: TaskContext | None = None, chunk: int = 1 << 20):
+        for s in range(0, len(self.tris), chunk):
+            t = self.tris[s:s + chunk]
+            if ctx is not None:
+                ctx.advance(t.nbytes)
+            yield (t, None if self.normals is None else self.normals[s:s + chunk],
+                   None if self.scalars is None else self.scalars[s:s + chunk])
+
+
+def split_triangles(split: Any, ctx: TaskContext | None, chunk: int
+                    ) -> Iterator[tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]:
+    """``(tris, normals, scalars)`` chunks of a soup byte-range split, or of any
+    split with a ``triangles(ctx, chunk)`` method."""
+    if isinstance(split, ByteRangeSplit):
+        from mrviz.io.soup import split_records
+
+        for rec in split.chunks(ctx, chunk_bytes=chunk * split.dtype.itemsize):
+            t, s = split_records(rec)
+            yield t, None, s
+        return
+    yield from split.triangles(ctx, chunk)
+
+
+def _frag_batch(keys: np.ndarray, depth: np.ndarray, color: np.ndarray) -> Batch:
+    v = np.empty(len(keys), R.FRAG_DTYPE)
+    v["depth"] = depth
+    v["color"] = color
+    return Batch(keys, v)
+
+
+class FragmentMapper:
+    """The render map over in-memory triangles: feed chunks with :meth:`add`,
+    then :meth:`finish`; both yield fragment batches.
+
+    Parameters
+    ----------
+    plan : RenderPlan
+    memory : int
+        Task memory budget; the dense window buffer takes about a sixth.
+    """
+
+    GLASS_CHUNK = 1 << 15
+
+    def __init__(self, plan: RenderPlan, memory: int = 512 << 20):
+        self.plan = plan
+        self.generated = 0
+        self.skipped = 0
+        self.triangles = 0
+        p = plan
+        budget = p.window_samples or max(p.T * p.T, memory // 48)
+        tile_samples = p.T * p.T
+        if p.ntx * p.nty * tile_samples <= budget:
+            self.wtx, self.wty = p.ntx, p.nty
+        elif p.ntx * tile_samples <= budget:
+            self.wtx, self.wty = p.ntx, max(1, budget // (p.ntx * tile_samples))
+        else:
+            self.wtx, self.wty = max(1, budget // tile_samples), 1
+        self.nwx = -(-p.ntx // self.wtx)
+        self.nwy = -(-p.nty // self.wty)
+        self._zb: np.ndarray | None = None
+        self._cb: np.ndarray | None = None
+        self._dirty: np.ndarray | None = None
+        self._single = self.nwx * self.nwy == 1
+
+    # windows ----------------------------------------------------------------
+    def _window(self, w: int) -> tuple[np.ndarray, np.ndarray]:
+        p = self.plan
+        wx, wy = w % self.nwx, w // self.nwx
+        wt = np.array([wx * self.wtx, wy * self.wty, min(p.ntx, (wx + 1) * self.wtx),
+                       min(p.nty, (wy + 1) * self.wty)], np.int64)
+        win = np.array([wt[0] * p.T, wt[1] * p.T, min(p.W, wt[2] * p.T),
+                        min(p.H, wt[3] * p.T)], np.int64)
+        return wt, win
+
+    def _buffers(self, win: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        p = self.plan
+        if self._zb is None:
+            n = self.wtx * self.wty * p.T * p.T
+            self._zb = np.full(n, np.inf, np.float32)
+            self._cb = np.zeros(n, np.uint32)
+            self._dirty = np.zeros(self.wtx * self.wty, np.uint8)
+        n = int((win[2] - win[0]) * (win[3] - win[1]))
+        return self._zb[:n], self._cb[:n], self._dirty
+
+    # feeding ----------------------------------------------------------------
+    def add(self, tris: np.ndarray, normals: np.ndarray | None = None,
+            scalars: np.ndarray | None = None) -> Iterator[Batch]:
+        """Rasterise triangles ``(n, 3, 3)`` (optional per-vertex ``normals``
+        ``(n, 3, 3)`` and ``scalars`` ``(n, 3)``); yields fragment batches."""
+        p = self.plan
+        tris = np.ascontiguousarray(tris, np.float32).reshape(-1, 3, 3)
+        self.triangles += len(tris)
+        if len(tris) == 0:
+            return
+        if not p.opaque:
+            for s in range(0, len(tris), self.GLASS_CHUNK):
+                sl = slice(s, s + self.GLASS_CHUNK)
+                k, d, c, sk = R.rasterize(
+                    tris[sl], p.mvp, p.W, p.H, p.shading,
+                    None if normals is None else normals[sl],
+                    None if scalars is None else scalars[sl], tile=p.T)
+                self.generated += len(k)
+                self.skipped += sk
+                if len(k):
+                    yield _frag_batch(k, d, c)
+            return
+        ranges = R.triangle_tile_ranges(tris, p.mvp, p.W, p.H, p.T)
+        starts, index = R.bin_by_window(ranges, self.wtx, self.wty, self.nwx, self.nwy)
+        self.skipped += int((~np.isfinite(tris).all(axis=(1, 2))).sum())
+        for w in range(self.nwx * self.nwy):
+            idx = index[starts[w]:starts[w + 1]]
+            if len(idx) == 0:
+                continue
+            wt, win = self._window(w)
+            zb, cb, dirty = self._buffers(win)
+            R.mark_dirty(ranges, idx, wt, dirty)
+            _, _, nf, _ = R.zbuffer_window(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,
+                                           window=win, order=idx, zb=zb, cb=cb)
+            self.generated += nf
+            if not self._single:
+                yield from self._emit(w)
+
+    def _emit(self, w: int) -> Iterator[Batch]:
+        wt, win = self._window(w)
+        zb, cb, dirty = self._buffers(win)
+        k, d, c = R.emit_dirty_tiles(zb, cb, win, wt, self.plan.T, self.plan.ntx, dirty)
+        if len(k):
+            yield _frag_batch(k, d, c)
+
+    def finish(self) -> Iterator[Batch]:
+        """Yield what is still buffered (the single-window z-buffer)."""
+        if self._single and self._zb is not None:
+            yield from self._emit(0)
+
+    def count(self, ctx: TaskContext) -> None:
+        ctx.count("fragments_generated", self.generated)
+        ctx.count("triangles", self.triangles)
+        ctx.count("triangles_skipped", self.skipped)
+
+
+class RenderMap:
+    """``map(split, ctx)`` of the render step (picklable)."""
+
+    def __init__(self, plan: RenderPlan):
+        self.plan = plan
+
+    def __call__(self, split: Any, ctx: TaskContext) -> Iterator[Batch]:
+        mapper = FragmentMapper(self.plan, ctx.memory)
+        chunk = max(4096, ctx.memory // 12 // 48)
+        for tris, normals, scalars in split_triangles(split, ctx, chunk):
+            yield from mapper.add(tris, normals, scalars)
+        yield from mapper.finish()
+        mapper.count(ctx)
+
+
+def combine_nearest(batch: Batch) -> Batch:
+    """Per-task z-buffer: the nearest fragment per key (input in emission order)."""
+    if R.strictly_increasing(batch.keys):
+        return batch
+    from mrviz.kernels.sort import argsort_keys, gather
+
+    keys, order = argsort_keys(batch.keys)
+    values = gather(batch.values, order)
+    win = R.nearest_per_key(keys, values["depth"], values["color"])
+    return Batch(keys[win], values[win])
+
+
+class CombineKNearest:
+    """Glass k-buffer combine: the ``k`` nearest fragments per key (sorted input)."""
+
+    def __init__(self, k: int):
+        self.k = int(k)
+
+    def __call__(self, batch: Batch) -> Batch:
+        idx = R.knearest_per_key(batch.keys, batch.values["depth"], batch.values["color"],
+                                 self.k)
+        return batch.take(idx)
+
+
+# --------------------------------------------------------------------------- partition
+
+
+@dataclass(frozen=True)
+class TilePartitioner:
+    """Keys to reducers by block of tiles, blocks dealt round-robin.
+
+    ``tile = key // tile_samples`` (row-major over ``ntx`` tiles per row);
+    ``block = (ty // B) * nbx + tx // B``; ``partition = block % P``.
+    """
+
+    num_partitions: int
+    tile_samples: int
+    ntx: int
+    block: int
+
+    def __call__(self, keys: np.ndarray) -> np.ndarray:
+        tid = keys // np.uint64(self.tile_samples)
+        tx = tid % np.uint64(self.ntx)
+        ty = tid // np.uint64(self.ntx)
+        b = np.uint64(self.block)
+        nbx = np.uint64(-(-self.ntx // self.block))
+        blk = (ty // b) * nbx + tx // b
+        return (blk % np.uint64(self.num_partitions)).astype(np.int64)
+
+
+class TilePartitionerFactory:
+    def __init__(self, plan: RenderPlan):
+        self.plan = plan
+
+    def __call__(self, info: PlanInfo) -> TilePartitioner:
+        p = self.plan
+        n = info.reducers or p.reducers
+        n = max(1, min(int(n), p.nblocks))
+        return TilePartitioner(n, p.T * p.T, p.ntx, p.block)
+
+
+# --------------------------------------------------------------------------- reduce
+
+
+def _tile_segments(chunks: Iterable[Batch], tile_samples: int, ctx: TaskContext
+                   ) -> Iterator[tuple[int, list[Batch]]]:
+    """Group a key-sorted stream into ``(tile id, batches)``."""
+    cur = -1
+    parts: list[Batch] = []
+    ts = np.uint64(tile_samples)
+    for b in chunks:
+        if len(b) == 0:
+            continue
+        ctx.count("fragments_shuffled", len(b))
+        tid = (b.keys // ts).astype(np.int64)
+        cuts = np.flatnonzero(np.diff(tid)) + 1
+        bounds = np.concatenate([[0], cuts, [len(b)]])
+        for s, e in zip(bounds[:-1], bounds[1:], strict=True):
+            t = int(tid[s])
+            if t != cur:
+                if parts:
+                    yield cur, parts
+                cur, parts = t, []
+            parts.append(b.take(slice(s, e)))
+    if parts:
+        yield cur, parts
+
+
+def resolve_tile(plan: RenderPlan, tid: int, parts: list[Batch]) -> np.ndarray:
+    """The pixels of tile ``tid`` from its fragments.
+
+    Returns
+    -------
+    numpy.ndarray, shape (th, tw, 4), float32 premultiplied RGBA
+        ``th, tw`` the tile's size in pixels (smaller at the image edges).
+    """
+    p = plan
+    T = p.T
+    b = Batch.concat(parts, R.FRAG_DTYPE)
+    local = (b.keys - np.uint64(tid * T * T)).astype(np.int64)
+    d, c = b.values["depth"], b.values["color"]
+    if p.opaque:
+        zb = np.full(T * T, np.inf, np.float32)
+        cb = np.zeros(T * T, np.uint32)
+        R.zbuffer_scatter(local, d, c, zb, cb)
+        rgba = R.opaque_rgba(zb, cb)
+    else:
+        rgba = R.glass_blend(local, d, c, T * T, p.opacity, p.kbuffer)
+    tx, ty = tid % p.ntx, tid // p.ntx
+    th = min(p.tile_px, p.height - ty * p.tile_px)
+    tw = min(p.tile_px, p.width - tx * p.tile_px)
+    img = rgba.reshape(T, T, 4)[:th * p.ss, :tw * p.ss]
+    return R.supersample_average(img, p.ss)
+
+
+def finish_pixels(plan: RenderPlan, premult: np.ndarray) -> np.ndarray:
+    """Premultiplied float RGBA to the output's uint8 RGBA (over the background)."""
+    return R.to_uint8_rgba(premult, plan.background)
+
+
+class RenderReduce:
+    """``reduce(chunks, ctx)`` of the render step: resolve and write whole tiles."""
+
+    def __init__(self, plan: RenderPlan):
+        self.plan = plan
+
+    def __call__(self, chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
+        p = self.plan
+        writer = _DziBlockWriter(p, ctx.output_dir) if p.kind == "dzi" else None
+        tiles_dir = os.path.join(ctx.output_dir, "tiles")
+        if writer is None:
+            os.makedirs(tiles_dir, exist_ok=True)
+        n = 0
+        for tid, parts in _tile_segments(chunks, p.T * p.T, ctx):
+            tile = finish_pixels(p, resolve_tile(p, tid, parts))
+            tx, ty = tid % p.ntx, tid // p.ntx
+            if writer is not None:
+                writer.add(tx, ty, tile)
+            else:
+                path = os.path.join(tiles_dir, f"{tx}_{ty}.npy")
+                np.save(path + ".tmp.npy", tile)
+                os.replace(path + ".tmp.npy", path)
+            n += 1
+        if writer is not None:
+            writer.close()
+        ctx.count("tiles_written", n)
+        return iter(())
+
+
+class _DziBlockWriter:
+    """Writes full-resolution DZI tiles and, per finished block, the coarser
+    levels inside the block (so publish only builds the levels above)."""
+
+    def __init__(self, plan: RenderPlan, output_dir: str):
+        from mrviz.io.image import TileStore
+
+        self.plan = plan
+        bg = plan.background
+        empty = (0, 0, 0, 0) if bg is None else (*bg, 255)
+        self.store = TileStore(os.path.join(output_dir, "files"), plan.width, plan.height,
+                               plan.tile_px, empty=empty)
+        self.levels = int(round(math.log2(plan.block)))
+        self.cache: dict[tuple[int, int, int], np.ndarray] = {}
+        self.block_row = -1
+        self.blocks: set[tuple[int, int]] = set()
+
+    def add(self, tx: int, ty: int, tile: np.ndarray) -> None:
+        B = self.plan.block
+        if ty // B != self.block_row:
+            self._flush()
+            self.block_row = ty // B
+        self.store.write(self.store.top, tx, ty, tile)
+        if self.levels:
+            self.cache[(self.store.top, tx, ty)] = tile
+            self.blocks.add((tx // B, ty // B))
+
+    def _get(self, level: int, col: int, row: int) -> np.ndarray | None:
+        t = self.cache.get((level, col, row))
+        if t is None and self.plan.background is not None:
+            return self.store.empty_tile(self.store.shape(level, col, row))
+        return t
+
+    def _flush(self) -> None:
+        B = self.plan.block
+        st = self.store
+        for bx, by in sorted(self.blocks):
+            for j in range(1, self.levels + 1):
+                level = st.top - j
+                span = B >> j
+                for row in range(by * span, (by + 1) * span):
+                    for col in range(bx * span, (bx + 1) * span):
+                        ncols, nrows = _grid(st, level)
+                        if col >= ncols or row >= nrows:
+                            continue
+                        t = st.parent(level, col, row, get=self._get)
+                        if t is not None:
+                            st.write(level, col, row, t)
+                            self.cache[(level, col, row)] = t
+        self.cache.clear()
+        self.blocks.clear()
+
+    def close(self) -> None:
+        self._flush()
+
+
+def _grid(store, level: int) -> tuple[int, int]:
+    from mrviz.io.image import tile_grid
+
+    return tile_grid(store.width, store.height, level, store.tile)
+
+
+# --------------------------------------------------------------------------- publish
+
+
+class RenderPublish:
+    """``publish(tmp_dir, final, result)``: assemble the PNG or finish the DZI."""
+
+    def __init__(self, plan: RenderPlan):
+        self.plan = plan
+
+    def __call__(self, tmp_dir: str, final: str, result: Any) -> None:
+        p = self.plan
+        if p.kind == "dzi":
+            from mrviz.io.image import build_pyramid, max_level, publish_dzi
+
+            files = os.path.join(tmp_dir, "files")
+            os.makedirs(files, exist_ok=True)
+            bg = p.background
+            empty = (0, 0, 0, 0) if bg is None else (*bg, 255)
+            start = max_level(p.width, p.height) - int(round(math.log2(p.block)))
+            build_pyramid(files, p.width, p.height, p.tile_px, from_level=max(0, start),
+                          empty=empty)
+            publish_dzi(files, final, p.width, p.height, p.tile_px)
+            return
+        from mrviz.io.image import write_png
+
+        img = np.zeros((p.height, p.width, 4), np.uint8)
+        if p.background is not None:
+            img[..., :3] = p.background
+            img[..., 3] = 255
+        tiles = os.path.join(tmp_dir, "tiles")
+        for name in os.listdir(tiles) if os.path.isdir(tiles) else ():
+            if not name.endswith(".npy") or name.endswith(".tmp.npy"):
+                continue
+            tx, ty = (int(v) for v in name[:-4].split("_"))
+            t = np.load(os.path.join(tiles, name))
+            y0, x0 = ty * p.tile_px, tx * p.tile_px
+            img[y0:y0 + t.shape[0], x0:x0 + t.shape[1]] = t
+        write_png(final, img if p.background is None else img[..., :3])
+
+
+# --------------------------------------------------------------------------- planning helpers
+
+
+def _sample_triangles(source: Any, n: int = 4096) -> np.ndarray:
+    """Up to ``n`` triangles spread over the source, for estimates (cheap reads)."""
+    from mrviz.job import RecordFileSource
+
+    if isinstance(source, RecordFileSource):
+        count = source.nbytes // source.dtype.itemsize
+        if count == 0:
+            return np.empty((0, 3, 3), np.float32)
+        picks = 16
+        per = max(1, n // picks)
+        out = []
+        with open(source.path, "rb") as f:
+            for i in range(picks):
+                start = (count * i) // picks
+                f.seek(source.header + start * source.dtype.itemsize)
+                rec = np.fromfile(f, source.dtype, min(per, count - start))
+                out.append(np.ascontiguousarray(rec["v"], np.float32))
+        return np.concatenate(out)
+    items = getattr(source, "items", None)
+    if items and all(isinstance(s, ArraySplit) for s in items):
+        tris = np.concatenate([s.tris for s in items]) if len(items) > 1 else items[0].tris
+        if len(tris) > n:
+            tris = tris[np.linspace(0, len(tris) - 1, n).astype(np.int64)]
+        return tris
+    return np.empty((0, 3, 3), np.float32)
+
+
+def estimate_fragments(cam: Camera, ss: int, sample: np.ndarray, total: int) -> float:
+    """Expected fragments: mean projected area (in samples) of a sample of
+    triangles, clipped to the image, times the triangle count."""
+    if len(sample) == 0 or total == 0:
+        return 0.0
+    s = sample[np.isfinite(sample).all(axis=(1, 2))]
+    if len(s) == 0:
+        return 0.0
+    pr = cam.project(s.reshape(-1, 3), samples=ss).reshape(-1, 3, 3)
+    x, y = pr[..., 0], pr[..., 1]
+    area = 0.5 * np.abs((x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0])
+                        - (y[:, 1] - y[:, 0]) * (x[:, 2] - x[:, 0]))
+    W, H = cam.width * ss, cam.height * ss
+    inside = (x.max(1) >= 0) & (x.min(1) <= W) & (y.max(1) >= 0) & (y.min(1) <= H)
+    area = np.where(inside & np.isfinite(area), np.minimum(area, W * H), 0.0)
+    return float(area.mean() * total)
+
+
+def choose_tile_and_reducers(width: int, height: int, ss: int, kind: str, est_shuffle_bytes: float,
+                             workers: int, memory: int, tile: int | None,
+                             reducers: int | None) -> tuple[int, int, int]:
+    """Tile size (pixels), block side (tiles) and reducer count.
+
+    Reducers: enough that each one's share of the (estimated) shuffle sorts
+    within its memory budget, at least one per worker. Tiles: 256 px for DZI;
+    for PNG the largest power of two from 512 down to 16 giving at least four
+    blocks per reducer.
+    """
+    by_bytes = math.ceil(est_shuffle_bytes * 2.3 / max(1, memory))
+    r = reducers or max(workers, by_bytes, 1)
+    if tile is None:
+        if kind == "dzi":
+            tile = DZI_TILE
+        else:
+            tile = 16
+            for t in (512, 256, 128, 64, 32, 16):
+                if (-(-width // t)) * (-(-height // t)) >= 4 * r:
+                    tile = t
+                    break
+    ntiles_x, ntiles_y = -(-width // tile), -(-height // tile)
+    block = 1
+    if kind == "dzi":
+        for b in (4, 2):
+            if (-(-ntiles_x // b)) * (-(-ntiles_y // b)) >= 4 * r:
+                block = b
+                break
+    nblocks = (-(-ntiles_x // block)) * (-(-ntiles_y // block))
+    return tile, block, max(1, min(r, nblocks))
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+@dataclass
+class RenderInput:
+    """A resolved render input: the source of splits and what framing needs."""
+
+    source: Any
+    count: int
+    bounds: np.ndarray | None
+    scalar_range: tuple[float, float] | None
+    has_scalars: bool
+
+
+def open_input(input: Any, split_bytes: int | None = None, faces_per_split: int = 1 << 18
+               ) -> RenderInput:
+    """A soup or mesh path, an :class:`mrviz.io.meshes.Mesh`, or a triangle
+    array ``(n, 3, 3)`` as a render input."""
+    from mrviz.io.meshes import MESH_EXTENSIONS, Mesh, read_mesh, vertex_normals
+    from mrviz.job import ListSource
+
+    if isinstance(input, np.ndarray):
+        tris = np.ascontiguousarray(input, np.float32).reshape(-1, 3, 3)
+        splits = [ArraySplit(i, tris[s:s + faces_per_split])
+                  for i, s in enumerate(range(0, max(1, len(tris)), faces_per_split))]
+        return RenderInput(ListSource(splits), len(tris), _bounds(tris.reshape(-1, 3)), None,
+                           False)
+    if isinstance(input, (str, os.PathLike)):
+        path = os.fspath(input)
+        if not os.path.exists(path):
+            raise InputError(f"{path}: no such file")
+        if os.path.splitext(path)[1].lower() in MESH_EXTENSIONS:
+            input = read_mesh(path)
+        else:
+            from mrviz.io.soup import soup_info, soup_source
+
+            info = soup_info(path)
+            src = soup_source(path, split_bytes=split_bytes)
+            return RenderInput(src, info.count, info.bounds, info.scalar_range, info.scalar)
+    if isinstance(input, Mesh):
+        m = input
+        nf = len(m.faces)
+        normals = m.normals if m.normals is not None else (
+            vertex_normals(m.vertices, m.faces) if nf else None)
+        splits = []
+        for i, s in enumerate(range(0, max(1, nf), faces_per_split)):
+            f = m.faces[s:s + faces_per_split]
+            splits.append(ArraySplit(
+                i, m.vertices[f], None if normals is None else normals[f],
+                None if m.scalars is None else m.scalars[f]))
+        sr = None
+        if m.scalars is not None and np.isfinite(m.scalars).any():
+            sr = (float(np.nanmin(m.scalars)), float(np.nanmax(m.scalars)))
+        used = m.vertices[np.unique(m.faces)] if nf else m.vertices[:0]
+        return RenderInput(ListSource(splits), nf, _bounds(used), sr, m.scalars is not None)
+    if hasattr(input, "splits") and hasattr(input, "nbytes"):
+        return RenderInput(input, 0, None, None, False)
+    raise InputError(f"render: cannot render a {type(input).__name__}")
+
+
+def _bounds(pts: np.ndarray) -> np.ndarray | None:
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if len(pts) == 0:
+        return None
+    return np.array([pts.min(0), pts.max(0)], np.float64)
+
+
+# --------------------------------------------------------------------------- API
+
+
+def _parse_background(bg: Any) -> tuple | None:
+    if bg is None or (isinstance(bg, str) and bg.lower() in ("none", "transparent")):
+        return None
+    if isinstance(bg, str):
+        s = bg.strip().lstrip("#")
+        try:
+            if "," in s:
+                vals = tuple(int(v) for v in s.split(","))
+            elif len(s) == 6:
+                vals = tuple(int(s[i:i + 2], 16) for i in (0, 2, 4))
+            else:
+                vals = {"white": (255, 255, 255), "black": (0, 0, 0)}[s.lower()]
+        except (ValueError, KeyError):
+            raise InputError(f"--background: not a colour: {bg!r} (use R,G,B or #rrggbb)") \
+                from None
+        bg = vals
+    vals = tuple(int(v) for v in bg)
+    if len(vals) != 3 or not all(0 <= v <= 255 for v in vals):
+        raise InputError(f"--background: need three values 0..255, got {bg!r}")
+    return vals
+
+
+def build_render_job(
+    input: Any,
+    output: str,
+    size: tuple[int, int] = (1024, 768),
+    supersample: int = 1,
+    effect: str = "opaque",
+    opacity: float = 0.3,
+    colormap: str | None = None,
+    azimuth: float = 0.0,
+    elevation: float = 0.0,
+    zoom: float = 1.0,
+    ortho: bool = False,
+    *,
+    fov: float = 30.0,
+    up: str = "y",
+    camera: Camera | None = None,
+    bounds: Any = None,
+    color: tuple = DEFAULT_COLOR,
+    ambient: float = 0.25,
+    background: Any = None,
+    kbuffer: int | None = None,
+    tile: int | None = None,
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
+    split_bytes: int | None = None,
+    window_samples: int | None = None,
+) -> tuple[Job, RenderPlan]:
+    """Validate the options and build the render :class:`~mrviz.job.Job`
+    (see :func:`render` for the parameters)."""
+    from mrviz.io.atomic import check_writable_dir
+    from mrviz.kernels.colormap import NAMES, lut
+
+    try:
+        w, h = (int(v) for v in size)
+    except (TypeError, ValueError):
+        raise InputError(f"--size: need width and height, got {size!r}") from None
+    if w < 1 or h < 1:
+        raise InputError(f"--size: width and height must be positive, got {w}x{h}")
+    ss = int(supersample)
+    if not 1 <= ss <= MAX_SUPERSAMPLE:
+        raise InputError(f"--supersample: must be 1..{MAX_SUPERSAMPLE}, got {supersample}")
+    if w * h > MAX_PIXELS or max(w, h) * ss > R.MAX_SIDE:
+        raise InputError(
+            f"--size: {w}x{h} (supersample {ss}) is too large: at most {R.MAX_SIDE} samples "
+            f"per side and {MAX_PIXELS} pixels")
+    if effect not in EFFECTS:
+        raise InputError(f"--effect: unknown effect {effect!r} (choose from {', '.join(EFFECTS)})")
+    if not (0.0 < float(opacity) <= 1.0):
+        raise InputError(f"--opacity: must be in (0, 1], got {opacity}")
+    if colormap is not None and colormap not in NAMES and colormap != "grey":
+        raise InputError(f"--colormap: unknown colormap {colormap!r} (choose from "
+                         f"{', '.join(NAMES)})")
+    if not (math.isfinite(zoom) and zoom > 0):
+        raise InputError(f"--zoom: must be positive, got {zoom}")
+    if kbuffer is not None and int(kbuffer) < 1:
+        raise InputError(f"--kbuffer: must be at least 1, got {kbuffer}")
+    if tile is not None and not (8 <= int(tile) <= 4096):
+        raise InputError(f"--tile: must be 8..4096 pixels, got {tile}")
+    ext = os.path.splitext(str(output))[1].lower()
+    if ext not in (".png", ".dzi"):
+        raise InputError(f"{output}: output must end in .png or .dzi")
+    kind = ext[1:]
+    if kind == "png" and w * h > PNG_MAX_PIXELS:
+        raise InputError(f"{output}: {w}x{h} is too large for one PNG "
+                         f"(at most {PNG_MAX_PIXELS} pixels); write a .dzi pyramid instead")
+    check_writable_dir(output)
+    bg = _parse_background(background)
+
+    inp = open_input(input, split_bytes=split_bytes)
+    b = np.asarray(bounds, np.float64) if bounds is not None else inp.bounds
+    if b is None or not np.isfinite(b).all():
+        b = np.array([[-1.0, -1, -1], [1, 1, 1]])  # empty mesh: a background image
+    if camera is None:
+        if up not in ("x", "y", "z"):
+            raise InputError(f"--up: must be x, y or z, got {up!r}")
+        camera = Camera.around(b, w, h, azimuth=azimuth, elevation=elevation, zoom=zoom,
+                               ortho=ortho, fov=fov, up=up)
+    else:
+        camera = camera.resized(w, h)
+    mode, vmin, vmax, table = R.COLOR_BASE, 0.0, 1.0, None
+    cmap = colormap or ("viridis" if effect == "colormap-glass" else None)
+    if cmap is not None:
+        table = lut(cmap)
+        if inp.has_scalars and inp.scalar_range is not None:
+            mode = R.COLOR_SCALAR
+            vmin, vmax = inp.scalar_range
+        else:
+            mode = R.COLOR_DEPTH
+            vmin, vmax = camera.depth_range(b)
+    shading = R.Shading(camera.eye, camera.forward, ortho=camera.ortho, ambient=ambient,
+                        base=color, lut=table, color_mode=mode, vmin=vmin, vmax=vmax)
+
+    if workers is None:
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+    mem = int(memory or (512 << 20))
+    count = inp.count or int(getattr(inp.source, "nbytes", 0) // 36)
+    est = estimate_fragments(camera, ss, _sample_triangles(inp.source), count)
+    nmaps = max(1, -(-int(getattr(inp.source, "nbytes", 0)) // int(split_bytes or (64 << 20))))
+    if effect == "opaque":
+        est = min(est, float(w * h * ss * ss) * nmaps)
+    elif kbuffer:
+        est = min(est, float(w * h * ss * ss) * nmaps * int(kbuffer))
+    tile_px, block, nred = choose_tile_and_reducers(w, h, ss, kind, est * FRAG_BYTES, workers,
+                                                    mem, tile, reducers)
+    plan = RenderPlan(w, h, ss, tile_px, camera.matrix(), shading, effect, float(opacity),
+                      int(kbuffer or 0), kind, block, nred, bg, window_samples,
+                      camera.to_dict())
+    if effect == "opaque":
+        combine, combine_sorted = combine_nearest, False
+    elif kbuffer:
+        combine, combine_sorted = CombineKNearest(int(kbuffer)), True
+    else:
+        combine, combine_sorted = None, True
+    step = Step("render", RenderMap(plan), R.FRAG_DTYPE, TilePartitionerFactory(plan),
+                RenderReduce(plan), combine=combine, combine_sorted=combine_sorted)
+    job = Job("render", inp.source, [step], output=str(output), publish=RenderPublish(plan))
+    job.estimate = {"fragments": est, "triangles": count}  # type: ignore[attr-defined]
+    return job, plan
+
+
+def render(
+    input: Any,
+    output: str,
+    size: tuple[int, int] = (1024, 768),
+    supersample: int = 1,
+    effect: str = "opaque",
+    opacity: float = 0.3,
+    colormap: str | None = None,
+    azimuth: float = 0.0,
+    elevation: float = 0.0,
+    zoom: float = 1.0,
+    ortho: bool = False,
+    engine: str = "local",
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
+    spark_master: str | None = None,
+    max_attempts: int = 4,
+    progress: bool | None = False,
+    **options: Any,
+):
+    """Render a triangle mesh to a PNG or a DZI pyramid as a MapReduce job.
+
+    Parameters
+    ----------
+    input : str, Mesh, numpy.ndarray or Source
+        A triangle soup (``.soup`` or any name with a soup sidecar), a mesh file
+        (``.ply``, ``.obj``, ``.stl``), a :class:`mrviz.io.meshes.Mesh`, a
+        triangle array ``(n, 3, 3)``, or a Source whose splits have a
+        ``triangles(ctx, chunk)`` method (give ``bounds=`` or ``camera=``).
+    output : str
+        ``OUT.png``, or ``OUT.dzi`` for a Deep Zoom pyramid (``OUT_files/``).
+    size : (int, int)
+        Image width and height in pixels.
+    supersample : int
+        Render ``k x k`` samples per pixel and average them.
+    effect : {"opaque", "glass", "colormap-glass"}
+    opacity : float
+        Opacity of each surface layer (glass effects).
+    colormap : str, optional
+        Colour by the per-vertex scalar (or, without one, by depth) through
+        this colormap (default ``viridis`` for ``colormap-glass``).
+    azimuth, elevation : float
+        Degrees around ``+y`` and above the horizon (0, 0: looking down ``-z``).
+    zoom : float
+        Magnification of the default framing of the bounds.
+    ortho : bool
+        Orthographic projection.
+    engine, workers, reducers, memory, spark_master, max_attempts, progress
+        As for :func:`mrviz.run`.
+    **options
+        ``fov``, ``up`` (world up axis, ``"y"``, ``"z"`` or ``"x"``), ``camera``
+        (a :class:`mrviz.camera.Camera`), ``bounds``,
+        ``color`` (base RGB), ``ambient``, ``background`` (RGB, ``#rrggbb`` or
+        None for transparent), ``kbuffer`` (glass: blend the k nearest layers,
+        which also bounds the shuffle), ``tile`` (tile size in pixels),
+        ``split_bytes``, ``window_samples``.
+
+    Returns
+    -------
+    mrviz.engines.report.JobResult
+        ``counters`` include ``fragments_generated``, ``fragments_shuffled``,
+        ``triangles`` and ``triangles_skipped`` (non-finite coordinates).
+    """
+    from mrviz.engines import run
+
+    job, plan = build_render_job(
+        input, output, size, supersample, effect, opacity, colormap, azimuth, elevation, zoom,
+        ortho, workers=workers, reducers=reducers, memory=memory, **options)
+    result = run(job, engine=engine, workers=workers, reducers=reducers, memory=memory,
+                 split_bytes=options.get("split_bytes"), spark_master=spark_master,
+                 max_attempts=max_attempts, progress=progress)
+    result.report["render"] = {
+        "size": [plan.width, plan.height], "supersample": plan.ss, "tile": plan.tile_px,
+        "block": plan.block, "effect": plan.effect, "kind": plan.kind,
+        "estimated_fragments": job.estimate["fragments"],  # type: ignore[attr-defined]
+        "camera": plan.camera,
+    }
+    return result

@@ -1,0 +1,306 @@
+"""The render job: pixel truths through the whole job, engines agree, bad input."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+import mrviz
+from mrviz.camera import Camera
+from mrviz.cli import main as cli
+from mrviz.errors import InputError
+from mrviz.io.image import files_dir, level_size, max_level, read_dzi_descriptor, read_png
+from mrviz.io.meshes import Mesh, read_mesh
+from mrviz.io.soup import write_soup
+from mrviz.jobs.render import FragmentMapper, build_render_job, render
+from mrviz.kernels import raster as R
+
+
+def pixel_camera(w, h):
+    """Orthographic camera whose world x, y are pixel-centred units: world
+    (x, y) is image point (x + w/2, h/2 - y)."""
+    return Camera(eye=(0, 0, 10), target=(0, 0, 0), up=(0, 1, 0), width=w, height=h,
+                  ortho=True, ortho_height=h, near=1, far=20)
+
+
+def img_quad(x0, y0, x1, y1, z, w, h):
+    """Two triangles covering image rectangle [x0, x1] x [y0, y1] at height z."""
+    a, b = (x0 - w / 2, h / 2 - y0, z), (x1 - w / 2, h / 2 - y0, z)
+    c, d = (x1 - w / 2, h / 2 - y1, z), (x0 - w / 2, h / 2 - y1, z)
+    return [[a, b, c], [a, c, d]]
+
+
+def run_png(tmp_path, tris, w, h, name="o.png", **kw):
+    out = str(tmp_path / name)
+    kw.setdefault("engine", "inline")
+    res = render(np.asarray(tris, np.float32), out, size=(w, h),
+                 camera=kw.pop("camera", pixel_camera(w, h)), ambient=0.0, **kw)
+    return read_png(out), res
+
+
+def test_square_through_the_job_covers_exactly_its_pixels(tmp_path):
+    img, res = run_png(tmp_path, img_quad(2.5, 2.5, 5.5, 5.5, 0, 8, 8), 8, 8,
+                       color=(200, 100, 50))
+    want = np.zeros((8, 8), bool)
+    want[2:5, 2:5] = True
+    np.testing.assert_array_equal(img[..., 3] == 255, want)
+    assert (img[..., 3][~want] == 0).all()
+    assert (img[want][:, :3] == (200, 100, 50)).all()
+    assert res.counters["fragments_generated"] == 9
+    assert res.counters["fragments_shuffled"] == 9
+
+
+def test_supersampled_edge_pixel_alpha_is_covered_fraction(tmp_path):
+    # edge x = 3.3 px: pixel 3 has sub-pixel centres 3.125, 3.375, 3.625, 3.875 -> 1 of 4
+    # columns covered; edge y = 4.6 -> 2 of 4 rows in pixel row 4.
+    img, res = run_png(tmp_path, img_quad(0, 0, 3.3, 4.6, 0, 8, 8), 8, 8, supersample=4)
+    a = img[..., 3].astype(int)
+    assert (a[:4, :3] == 255).all()
+    assert a[2, 3] == round(255 * 4 / 16)
+    assert a[4, 1] == round(255 * 8 / 16)
+    assert a[4, 3] == round(255 * 2 / 16)
+    assert (a[5:] == 0).all() and (a[:, 4:] == 0).all()
+
+
+def test_glass_two_planes_analytic_through_the_job(tmp_path):
+    alpha = 0.3
+    # near plane red-ish (z = 1), far plane (z = -1) same base colour
+    tris = img_quad(0, 0, 6, 4, 1.0, 6, 4) + img_quad(0, 0, 6, 4, -1.0, 6, 4)
+    img, res = run_png(tmp_path, tris, 6, 4, effect="glass", opacity=alpha,
+                       color=(255, 128, 0))
+    # every layer has the same colour c: premultiplied C = c (1 - (1-a)^2), so the
+    # straight colour is c and alpha is 1 - (1-a)^2
+    want_a = 1 - (1 - alpha) ** 2
+    assert np.abs(img[..., 3].astype(float) - 255 * want_a).max() <= 0.5
+    assert (img[..., 0] == 255).all() and (np.abs(img[..., 1].astype(int) - 128) <= 1).all()
+    assert res.counters["fragments_shuffled"] == 2 * 24
+    # over a black background: C = a c + (1-a) a c
+    img, _ = run_png(tmp_path, tris, 6, 4, name="b.png", effect="glass", opacity=alpha,
+                     color=(255, 255, 255), background=(0, 0, 0))
+    want = 255 * (alpha + (1 - alpha) * alpha)
+    assert np.abs(img[..., 0].astype(float) - want).max() <= 0.5
+    # a 1-deep k-buffer keeps only the near layer, and the combine already cuts it
+    img, res = run_png(tmp_path, tris, 6, 4, name="k.png", effect="glass", opacity=alpha,
+                       color=(255, 255, 255), kbuffer=1)
+    assert np.abs(img[..., 3].astype(float) - 255 * alpha).max() <= 0.5
+    assert res.counters["fragments_shuffled"] == 24
+
+
+def test_nearer_surface_wins_through_the_job(tmp_path):
+    w = h = 16
+    near = np.array(img_quad(0, 0, 10, 10, 2.0, w, h), np.float32)
+    far = np.array(img_quad(4, 4, 16, 16, -2.0, w, h), np.float32)
+    s1, s2 = np.zeros((2, 3), np.float32), np.ones((2, 3), np.float32)
+    out = []
+    for order in ((near, far, s1, s2), (far, near, s2, s1)):
+        path = str(tmp_path / f"n{len(out)}.soup")
+        write_soup(path, np.concatenate(order[:2]), np.concatenate(order[2:]))
+        render(path, str(tmp_path / f"n{len(out)}.png"), size=(w, h), camera=pixel_camera(w, h),
+               colormap="gray", engine="inline", ambient=0.0)
+        out.append(read_png(str(tmp_path / f"n{len(out)}.png")))
+    np.testing.assert_array_equal(out[0], out[1])
+    assert (out[0][:10, :10, :3] == 0).all()  # the near quad's scalar 0 -> black
+    assert (out[0][12:, 12:, :3] == 255).all()  # the far quad's scalar 1 -> white
+
+
+def _scene(tmp_path):
+    rng = np.random.default_rng(7)
+    c = rng.uniform(-1, 1, size=(3000, 1, 3))
+    tris = (c + rng.normal(scale=0.12, size=(3000, 3, 3))).astype(np.float32)
+    path = str(tmp_path / "scene.soup")
+    write_soup(path, tris)
+    return path
+
+
+def test_same_bytes_on_every_engine(engine, tmp_path):
+    src = _scene(tmp_path)
+    ref = str(tmp_path / "ref.png")
+    render(src, ref, size=(96, 64), supersample=2, engine="inline", azimuth=30, elevation=20)
+    out = str(tmp_path / f"{engine}.png")
+    render(src, out, size=(96, 64), supersample=2, engine=engine, workers=2, reducers=3,
+           azimuth=30, elevation=20, split_bytes=36 * 700)
+    assert open(out, "rb").read() == open(ref, "rb").read()
+
+
+def test_same_image_for_any_split_reducer_and_window_layout(tmp_path):
+    src = _scene(tmp_path)
+    kw = dict(size=(100, 70), supersample=2, azimuth=-20, elevation=10, engine="inline")
+    ref = str(tmp_path / "ref.png")
+    render(src, ref, **kw)
+    want = open(ref, "rb").read()
+    for i, extra in enumerate([
+        dict(split_bytes=36 * 333, reducers=1, tile=16),
+        dict(split_bytes=36 * 1000, reducers=5, tile=32, window_samples=32 * 32 * 3),
+        dict(reducers=2, tile=8, window_samples=16 * 16),
+    ]):
+        out = str(tmp_path / f"v{i}.png")
+        res = render(src, out, **kw, **extra)
+        assert open(out, "rb").read() == want, extra
+        assert res.counters["fragments_shuffled"] <= res.counters["fragments_generated"]
+    # glass gives the same image for any layout too
+    g = dict(kw, effect="colormap-glass", opacity=0.2)
+    render(src, str(tmp_path / "g0.png"), **g)
+    render(src, str(tmp_path / "g1.png"), **g, split_bytes=36 * 500, reducers=3, tile=16)
+    assert open(tmp_path / "g0.png", "rb").read() == open(tmp_path / "g1.png", "rb").read()
+
+
+def test_dzi_full_resolution_equals_png_and_pyramid_is_complete(tmp_path):
+    src = _scene(tmp_path)
+    kw = dict(size=(300, 200), azimuth=10, engine="inline", tile=32, background="#203040")
+    render(src, str(tmp_path / "p.png"), **kw)
+    res = render(src, str(tmp_path / "p.dzi"), **kw, reducers=3)
+    png = read_png(str(tmp_path / "p.png"))
+    meta = read_dzi_descriptor(str(tmp_path / "p.dzi"))
+    assert (meta["width"], meta["height"], meta["tile"]) == (300, 200, 32)
+    files = files_dir(str(tmp_path / "p.dzi"))
+    top = max_level(300, 200)
+    assert sorted(map(int, os.listdir(files))) == list(range(top + 1))
+    full = np.zeros_like(png)
+    for name in os.listdir(os.path.join(files, str(top))):
+        c, r = (int(v) for v in name[:-4].split("_"))
+        t = read_png(os.path.join(files, str(top), name))
+        full[r * 32:r * 32 + t.shape[0], c * 32:c * 32 + t.shape[1]] = t
+    np.testing.assert_array_equal(full, png)
+    for level in range(top + 1):
+        lw, lh = level_size(300, 200, level)
+        n = len(os.listdir(os.path.join(files, str(level))))
+        assert n == (-(-lw // 32)) * (-(-lh // 32))
+    assert res.counters["tiles_written"] > 0
+    assert not [f for f in os.listdir(tmp_path) if f.startswith(".")]
+
+
+def _raycast_depth(cam, tris, xs, ys):
+    """Brute force Moller-Trumbore over candidate triangles of each pixel centre."""
+    o, dirs = cam.ray(xs, ys)
+    pr = cam.project(tris.reshape(-1, 3)).reshape(-1, 3, 3)
+    lo, hi = pr[..., :2].min(1) - 1, pr[..., :2].max(1) + 1
+    out = np.full(len(xs), np.inf)
+    v0 = tris[:, 0].astype(np.float64)
+    e1, e2 = tris[:, 1] - v0, tris[:, 2] - v0
+    for i in range(len(xs)):
+        cand = np.flatnonzero((lo[:, 0] <= xs[i]) & (hi[:, 0] >= xs[i])
+                              & (lo[:, 1] <= ys[i]) & (hi[:, 1] >= ys[i]))
+        if len(cand) == 0:
+            continue
+        a, b, v = e1[cand], e2[cand], v0[cand]
+        p = np.cross(dirs[i], b)
+        det = np.einsum("ij,ij->i", a, p)
+        ok = np.abs(det) > 1e-15
+        inv = 1.0 / np.where(ok, det, 1.0)
+        s = o[i] - v
+        u = np.einsum("ij,ij->i", s, p) * inv
+        q = np.cross(s, a)
+        vv = (q @ dirs[i]) * inv
+        t = np.einsum("ij,ij->i", b, q) * inv
+        hit = ok & (u >= 0) & (vv >= 0) & (u + vv <= 1) & (t > 0)
+        if hit.any():
+            out[i] = (t[hit] * (dirs[i] @ cam.forward)).min()
+    return out
+
+
+def test_bunny_depth_matches_brute_force_raycast(data_dir):
+    m = read_mesh(os.path.join(data_dir, "bunny_scan.ply"))
+    tris = m.vertices[m.faces]
+    b = np.array([m.vertices.min(0), m.vertices.max(0)])
+    w, h = 48, 40
+    cam = Camera.around(b, w, h, azimuth=30, elevation=15, zoom=1.3)
+    job, plan = build_render_job(tris, "/tmp/unused.png", size=(w, h), camera=cam)
+    mapper = FragmentMapper(plan)
+    batches = list(mapper.add(tris)) + list(mapper.finish())
+    depth = np.full(w * h, np.inf)
+    for bt in batches:  # ss = 1, single tile layout: decode keys to pixels
+        tid, loc = bt.keys // (plan.T ** 2), bt.keys % (plan.T ** 2)
+        x = (tid % plan.ntx) * plan.T + loc % plan.T
+        y = (tid // plan.ntx) * plan.T + loc // plan.T
+        depth[(y * w + x).astype(np.int64)] = bt.values["depth"]
+    ys, xs = np.mgrid[0:h, 0:w] + 0.5
+    ref = _raycast_depth(cam, tris, xs.ravel(), ys.ravel())
+    hit_r, hit_d = np.isfinite(ref), np.isfinite(depth)
+    assert hit_r.sum() > 400
+    assert (hit_r != hit_d).sum() <= 0.02 * hit_r.sum()  # silhouette samples
+    both = hit_r & hit_d
+    rel = np.abs(depth[both] - ref[both]) / ref[both]
+    assert np.quantile(rel, 0.98) < 1e-4  # a few samples hit another layer at an edge
+    assert np.median(rel) < 1e-5
+
+
+def test_nan_and_inf_triangles_are_skipped_and_counted(tmp_path):
+    good = np.array(img_quad(1, 1, 7, 7, 0, 8, 8), np.float32)
+    bad = good.copy()
+    bad[0, 1, 0] = np.nan
+    bad[1, 2, 2] = np.inf
+    a, _ = run_png(tmp_path, good, 8, 8, name="a.png")
+    b, res = run_png(tmp_path, np.concatenate([bad, good]), 8, 8, name="b.png")
+    np.testing.assert_array_equal(a, b)
+    assert res.counters["triangles_skipped"] == 2
+
+
+def test_empty_mesh_gives_background_image(tmp_path):
+    p = str(tmp_path / "empty.soup")
+    write_soup(p, np.empty((0, 3, 3), np.float32))
+    render(p, str(tmp_path / "e.png"), size=(20, 10), engine="inline", background="white")
+    img = read_png(str(tmp_path / "e.png"))
+    assert img.shape == (10, 20, 4) and (img == 255).all()
+    render(Mesh(np.empty((0, 3), np.float32), np.empty((0, 3), np.int64)),
+           str(tmp_path / "t.png"), size=(5, 5), engine="inline")
+    assert (read_png(str(tmp_path / "t.png"))[..., 3] == 0).all()
+
+
+def test_truncated_soup_is_a_clear_error(tmp_path):
+    p = str(tmp_path / "t.soup")
+    write_soup(p, np.zeros((4, 3, 3), np.float32))
+    with open(p, "r+b") as f:
+        f.truncate(4 * 36 - 10)
+    with pytest.raises(InputError, match="t.soup.*whole number"):
+        render(p, str(tmp_path / "o.png"), size=(8, 8), engine="inline")
+    assert not os.path.exists(tmp_path / "o.png")
+
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(size=(10 ** 6, 10 ** 6)), "too large"),
+    (dict(size=(40000, 40000)), "too large for one PNG"),
+    (dict(size=(0, 5)), "positive"),
+    (dict(supersample=0), "supersample"),
+    (dict(effect="chrome"), "unknown effect"),
+    (dict(opacity=1.5), "opacity"),
+    (dict(colormap="rainbowz"), "unknown colormap"),
+    (dict(zoom=-1), "zoom"),
+])
+def test_bad_options_are_input_errors(tmp_path, kw, msg):
+    p = str(tmp_path / "s.soup")
+    write_soup(p, np.zeros((1, 3, 3), np.float32))
+    with pytest.raises(InputError, match=msg):
+        render(p, str(tmp_path / "o.png"), engine="inline", **kw)
+
+
+def test_bad_output_names(tmp_path):
+    p = str(tmp_path / "s.soup")
+    write_soup(p, np.zeros((1, 3, 3), np.float32))
+    with pytest.raises(InputError, match=r"\.png or \.dzi"):
+        render(p, str(tmp_path / "o.jpg"), engine="inline")
+    with pytest.raises(InputError, match="does not exist"):
+        render(p, str(tmp_path / "nodir" / "o.png"), engine="inline")
+
+
+def test_cli_render_and_convert(tmp_path, data_dir, capsys):
+    soup = str(tmp_path / "bunny.soup")
+    assert cli(["convert", os.path.join(data_dir, "bunny_scan.ply"), "-o", soup]) == 0
+    assert "99,785 triangles" in capsys.readouterr().out
+    out = str(tmp_path / "b.png")
+    assert cli(["render", soup, "-o", out, "--size", "64x48", "--engine", "inline",
+                "--effect", "colormap-glass", "--colormap", "magma", "--azimuth", "20",
+                "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "99,785 triangles" in text and os.path.exists(str(tmp_path / "b.report.json"))
+    assert read_png(out).shape == (48, 64, 4)
+    assert cli(["render", str(tmp_path / "missing.soup"), "-o", out]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "missing.soup: no such file" in err[0]
+    assert cli(["render", soup, "-o", out, "--size", "1000000x1000000"]) == 2
+
+
+def test_public_api_name():
+    assert mrviz.render is render
+    assert R.FRAG_DTYPE.itemsize == 8
