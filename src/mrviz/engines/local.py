@@ -114,21 +114,20 @@ class LocalDriver(FileDriver):
                         w.conn.send(spec)
                 busy = [w for w in workers if w.spec is not None]
                 ready = wait([w.conn for w in busy] + [w.proc.sentinel for w in busy])
-                for w in list(busy):
-                    if w.conn in ready:
+                for w in busy:
+                    if w.conn in ready or w.proc.sentinel in ready:
                         self._drain(w, results, queue, errors, max_attempts)
-                    elif w.proc.sentinel in ready and w.spec is not None:
-                        # died without a result: make sure nothing is left in the pipe
-                        if w.conn.poll():
-                            self._drain(w, results, queue, errors, max_attempts)
-                        if w.spec is not None:
-                            code = w.proc.exitcode
-                            why = (f"worker process killed by signal {-code}" if code and code < 0
-                                   else f"worker process exited with status {code}")
-                            self._failed(w.spec, why, queue, errors, max_attempts)
-                            w.spec = None
-                            w.kill()
-                            workers[workers.index(w)] = _Worker(self._ctx, self._blob)
+                    if w.spec is not None and w.proc.sentinel in ready:
+                        # the worker died without a result (killed, out of memory)
+                        w.proc.join()
+                        code = w.proc.exitcode
+                        why = (f"worker process killed by signal {-code}" if code and code < 0
+                               else f"worker process exited with status {code}")
+                        self.progress.advance(-w.reported)
+                        self._failed(w.spec, why, queue, errors, max_attempts)
+                        w.spec = None
+                        w.kill()
+                        workers[workers.index(w)] = _Worker(self._ctx, self._blob)
         except BaseException:
             self.close()
             raise
@@ -138,7 +137,7 @@ class LocalDriver(FileDriver):
         while w.spec is not None and w.conn.poll():
             try:
                 msg = w.conn.recv()
-            except (EOFError, OSError):
+            except (EOFError, OSError):  # the worker is gone; its sentinel tells why
                 return
             kind = msg[0]
             if kind == "progress":

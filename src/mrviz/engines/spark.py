@@ -1,0 +1,417 @@
+"""The Spark engine: the same steps on PySpark's RDD API.
+
+Per step: ``mapPartitionsWithIndex`` over the splits (one split per RDD
+partition) runs the shared map task (:func:`mrviz.engines.tasks.run_map`) and
+yields one record per (map task, partition, run) holding the run's key and value
+bytes; ``partitionBy`` with the identity function sends record ``p`` to reducer
+``p``; ``mapPartitionsWithIndex`` orders a partition's runs by (map task, run)
+and runs the shared reduce task. A step's reduce output records are the next
+step's map input, so a chain of steps is one Spark job. Outputs therefore match
+the file-based engines byte for byte.
+
+Task retries are Spark's (``local[N,F]`` or ``spark.task.maxFailures``).
+Counters travel in an accumulator; progress comes from the status tracker.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import tempfile
+import threading
+import time
+import uuid
+
+import numpy as np
+
+from mrviz.engines.progress import Progress
+from mrviz.engines.report import JobResult, StepReport, build_report, new_stats
+from mrviz.engines.settings import Settings
+from mrviz.engines.tasks import FileSegment, MemorySegment, run_map, run_reduce, write_batch
+from mrviz.errors import InputError, JobFailed
+from mrviz.io.atomic import remove, temp_name
+from mrviz.job import Batch, BatchSplit, Job, PlanInfo, TaskContext
+
+_LOCK = threading.Lock()
+
+
+def spark_context(settings: Settings):
+    """The process's SparkContext for ``settings.spark_master`` (created once)."""
+    try:
+        from pyspark import SparkConf, SparkContext
+    except ImportError:
+        raise InputError(
+            "--engine spark needs pyspark: pip install 'mrviz[spark]'"
+        ) from None
+    master = settings.spark_master or f"local[{settings.workers},{settings.max_attempts}]"
+    with _LOCK:
+        sc = SparkContext._active_spark_context
+        if sc is not None and sc.master == master:
+            return sc
+        if sc is not None:
+            sc.stop()
+        os.environ.setdefault("PYSPARK_PYTHON", sys.executable)
+        os.environ.setdefault("PYSPARK_DRIVER_PYTHON", sys.executable)
+        conf = (
+            SparkConf()
+            .setMaster(master)
+            .setAppName("mrviz")
+            .set("spark.ui.enabled", "false")
+            .set("spark.ui.showConsoleProgress", "false")
+            .set("spark.python.worker.reuse", "true")
+            .set("spark.task.maxFailures", str(settings.max_attempts))
+            .set("spark.driver.host", os.environ.get("SPARK_DRIVER_HOST", "127.0.0.1"))
+            .set("spark.driver.bindAddress", os.environ.get("SPARK_DRIVER_BIND", "127.0.0.1"))
+            .set("spark.executorEnv.PYSPARK_PYTHON", sys.executable)
+            .set("spark.driver.memory", os.environ.get("MRVIZ_SPARK_DRIVER_MEMORY", "2g"))
+            .set("spark.executor.memory", os.environ.get("MRVIZ_SPARK_EXECUTOR_MEMORY", "2g"))
+        )
+        numba_cache = os.environ.get("NUMBA_CACHE_DIR")
+        if numba_cache:
+            conf.set("spark.executorEnv.NUMBA_CACHE_DIR", numba_cache)
+        sc = SparkContext(conf=conf)
+        sc.setLogLevel("ERROR")
+        return sc
+
+
+# --------------------------------------------------------------------------- accumulator
+
+
+def _merge_stats(a: dict, b: dict) -> dict:
+    for key, val in b.items():
+        if key not in a:
+            a[key] = val
+        elif key.endswith("/start"):
+            a[key] = min(a[key], val)
+        elif key.endswith("/end"):
+            a[key] = max(a[key], val)
+        else:
+            a[key] += val
+    return a
+
+
+def _accumulator_param():
+    from pyspark.accumulators import AccumulatorParam
+
+    class DictParam(AccumulatorParam):
+        def zero(self, value):
+            return {}
+
+        def addInPlace(self, a, b):
+            return _merge_stats(a, b)
+
+    return DictParam()
+
+
+def _task_record(prefix: str, stats: dict, counters: dict, start: float) -> dict:
+    out = {f"{prefix}/{k}": v for k, v in stats.items()}
+    out[f"{prefix}/tasks"] = 1
+    out[f"{prefix}/start"] = start
+    out[f"{prefix}/end"] = time.time()
+    for k, v in counters.items():
+        out[f"counter/{k}"] = v
+    return out
+
+
+# --------------------------------------------------------------------------- task functions
+
+
+def _scratch(root: str | None) -> str:
+    return tempfile.mkdtemp(prefix="mrviz-task-", dir=root)
+
+
+class _MapTask:
+    """``mapPartitionsWithIndex`` function of a step's map side."""
+
+    def __init__(self, steps, i, partitioner, settings: Settings, output_dir, acc, first):
+        self.steps, self.i, self.partitioner = steps, i, partitioner
+        self.memory, self.output_dir, self.acc, self.first = (
+            settings.memory, output_dir, acc, first)
+        self.tmp_root = settings.tmp_dir
+
+    def __call__(self, index: int, records):
+        from pyspark import TaskContext as SparkTaskContext
+
+        step = self.steps[self.i]
+        start, t0, c0 = time.time(), time.perf_counter(), time.process_time()
+        if self.first:
+            split = next(iter(records))
+            map_index = split.index
+        else:
+            prev = self.steps[self.i - 1]
+            rows = sorted((rec for _part, rec in records), key=lambda r: r[0])
+            nbytes = sum(len(r[2]) + len(r[3]) for r in rows)
+            split = BatchSplit(index, nbytes, _RecordLoader(rows, prev.out_dtype))
+            map_index = index
+        stats = new_stats()
+        scratch = _scratch(self.tmp_root)
+        tc = SparkTaskContext.get()
+        attempt = tc.attemptNumber() + 1 if tc is not None else 1
+        ctx = TaskContext(step.name, "map", map_index, attempt, self.output_dir, scratch,
+                          self.memory, {})
+        out: list = []
+
+        def sink(p: int, run: int, batch: Batch) -> None:
+            out.append((p, (map_index, run, len(batch), batch.keys.tobytes(),
+                            np.ascontiguousarray(batch.values).tobytes())))
+
+        try:
+            run_map(step, self.partitioner, split, ctx, sink, stats)
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+        if self.first:
+            stats["disk_read"] += int(getattr(split, "nbytes", 0))
+        stats["wall"] = time.perf_counter() - t0
+        stats["cpu"] = time.process_time() - c0
+        self.acc.add(_task_record(f"{self.i}/map", stats, ctx.counters, start))
+        return iter(out)
+
+
+class _RecordLoader:
+    def __init__(self, rows, dtype):
+        self.rows, self.dtype = rows, dtype
+
+    def __call__(self):
+        for _seq, n, kb, vb in self.rows:
+            yield MemorySegment(kb, vb, n).read(self.dtype)
+
+
+class _ReduceTask:
+    """``mapPartitionsWithIndex`` function of a step's reduce side."""
+
+    def __init__(self, steps, i, settings: Settings, output_dir, acc):
+        self.steps, self.i, self.memory, self.output_dir, self.acc = (
+            steps, i, settings.memory, output_dir, acc)
+        self.tmp_root = settings.tmp_dir
+
+    def __call__(self, part: int, records):
+        from pyspark import TaskContext as SparkTaskContext
+
+        step = self.steps[self.i]
+        start, t0, c0 = time.time(), time.perf_counter(), time.process_time()
+        stats = new_stats()
+        scratch = _scratch(self.tmp_root)
+        try:
+            segments = self._gather(records, step.value_dtype, scratch, stats)
+            tc = SparkTaskContext.get()
+            attempt = tc.attemptNumber() + 1 if tc is not None else 1
+            ctx = TaskContext(step.name, "reduce", part, attempt, self.output_dir, scratch,
+                              self.memory, {})
+            out: list = []
+
+            def emit(batch: Batch) -> None:
+                out.append((len(out), len(batch), batch.keys.tobytes(),
+                            np.ascontiguousarray(batch.values).tobytes()))
+
+            run_reduce(step, segments, ctx, emit, stats)
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+        stats["wall"] = time.perf_counter() - t0
+        stats["cpu"] = time.process_time() - c0
+        self.acc.add(_task_record(f"{self.i}/reduce", stats, ctx.counters, start))
+        return iter([(part, rec) for rec in out])
+
+    def _gather(self, records, dtype, scratch: str, stats: dict) -> list:
+        """The partition's runs in (map task, run) order; spilled to a scratch
+        file beyond half the task budget."""
+        t = time.perf_counter()
+        held: list = []
+        size = 0
+        f = None
+        path = os.path.join(scratch, "fetched.bin")
+        for _p, (m, run, n, kb, vb) in records:
+            if f is None and size + len(kb) + len(vb) > self.memory // 2:
+                f = open(path, "wb")
+                kept = []
+                for key, seg in held:
+                    ko, vo = write_batch(f, seg.read(dtype))
+                    stats["disk_written"] += seg.count * (8 + dtype.itemsize)
+                    kept.append((key, FileSegment(path, ko, vo, seg.count)))
+                held = kept
+            if f is not None:
+                ko, vo = f.tell(), f.tell() + len(kb)
+                f.write(kb)
+                f.write(vb)
+                stats["disk_written"] += len(kb) + len(vb)
+                held.append(((m, run), FileSegment(path, ko, vo, n)))
+            else:
+                held.append(((m, run), MemorySegment(kb, vb, n)))
+            size += len(kb) + len(vb)
+        if f is not None:
+            f.close()
+            stats["spilled_bytes"] += size
+        held.sort(key=lambda x: x[0])
+        stats["fetch_time"] += time.perf_counter() - t
+        return [seg for _, seg in held]
+
+
+def _identity(p: int) -> int:
+    return p
+
+
+# --------------------------------------------------------------------------- driver
+
+
+class SparkDriver:
+    """Runs a job on PySpark (``local[N]`` or a cluster master URL)."""
+
+    engine_name = "spark"
+
+    def __init__(self, settings: Settings):
+        self.settings = settings
+
+    def run(self, job: Job) -> JobResult:
+        s = self.settings
+        t0 = time.perf_counter()
+        sc = spark_context(s)
+        output_tmp = (temp_name(job.output) if job.output
+                      else tempfile.mkdtemp(prefix="mrviz-out-", dir=s.tmp_dir))
+        os.makedirs(output_tmp, exist_ok=True)
+        acc = sc.accumulator({}, _accumulator_param())
+        group = f"mrviz-{job.name}-{uuid.uuid4().hex[:8]}"
+        sc.setJobGroup(group, f"mrviz {job.name}")
+        progress = Progress(s.progress)
+        stop = threading.Event()
+        watcher = threading.Thread(target=self._watch, args=(sc, group, progress, stop),
+                                   daemon=True)
+        ok = False
+        reports: list[StepReport] = []
+        try:
+            watcher.start()
+            plan = PlanInfo(job.source.nbytes, s.workers, s.memory, s.reducers, s.split_bytes)
+            splits = job.source.splits(plan)
+            rdd = sc.parallelize(splits, max(1, len(splits)))
+            input_bytes = job.source.nbytes
+            maps = len(splits)
+            for i, step in enumerate(job.steps):
+                plan = PlanInfo(input_bytes, s.workers, s.memory, s.reducers, s.split_bytes)
+                partitioner = step.partitioner(plan)
+                P = partitioner.num_partitions
+                reports.append(StepReport(step.name, maps, P))
+                mapped = rdd.mapPartitionsWithIndex(
+                    _MapTask(job.steps, i, partitioner, s, output_tmp, acc, first=i == 0))
+                shuffled = mapped.partitionBy(P, _identity)
+                rdd = shuffled.mapPartitionsWithIndex(
+                    _ReduceTask(job.steps, i, s, output_tmp, acc))
+                maps = P
+                if i + 1 < len(job.steps):
+                    # the next step plans from this step's output size, as on the
+                    # file engines, so both choose the same partitioner
+                    from pyspark import StorageLevel
+
+                    rdd = rdd.persist(StorageLevel.MEMORY_AND_DISK)
+                    try:
+                        input_bytes = int(rdd.map(_record_bytes).sum())
+                    except Exception as e:
+                        raise JobFailed(_task_error(e)) from None
+            try:
+                if job.collect:
+                    rows = rdd.collect()
+                else:
+                    rdd.foreachPartition(_drain)
+                    rows = []
+            except Exception as e:  # Py4JJavaError and friends
+                raise JobFailed(_task_error(e)) from None
+            counters, outputs = self._finish(job, acc.value, reports, rows)
+            result = JobResult(outputs, counters, {}, job.output)
+            if job.output:
+                t = time.perf_counter()
+                if job.publish is not None:
+                    job.publish(output_tmp, job.output, result)
+                    remove(output_tmp)
+                else:
+                    from mrviz.io.atomic import publish
+
+                    publish(output_tmp, job.output)
+                counters["publish_time"] = time.perf_counter() - t
+            ok = True
+        finally:
+            stop.set()
+            watcher.join()
+            progress.finish() if progress.enabled else None
+            sc.setLocalProperty("spark.jobGroup.id", None)
+            if not ok or not job.output:
+                remove(output_tmp)
+        result.report = build_report(job.name, "spark", s.to_dict(), reports, counters,
+                                     time.perf_counter() - t0, None)
+        result.report["spark_master"] = sc.master
+        return result
+
+    def _finish(self, job: Job, acc: dict, reports: list[StepReport], rows):
+        counters: dict[str, float] = {}
+        for key, val in acc.items():
+            if key.startswith("counter/"):
+                counters[key[8:]] = val
+        for i, rep in enumerate(reports):
+            for phase_name in ("map", "reduce"):
+                phase = getattr(rep, phase_name)
+                prefix = f"{i}/{phase_name}/"
+                for key, val in acc.items():
+                    if key.startswith(prefix):
+                        name = key[len(prefix):]
+                        if name in phase.counters:
+                            phase.counters[name] += val
+                phase.tasks = int(acc.get(prefix + "tasks", 0))
+                phase.attempts = phase.tasks
+                if prefix + "start" in acc:
+                    phase.wall = acc[prefix + "end"] - acc[prefix + "start"]
+        outputs = []
+        if job.collect:
+            dtype = job.steps[-1].out_dtype
+            by_part: dict[int, list] = {}
+            for part, (seq, n, kb, vb) in rows:
+                by_part.setdefault(part, []).append((seq, MemorySegment(kb, vb, n).read(dtype)))
+            for p in range(reports[-1].reducers):
+                parts = [b for _, b in sorted(by_part.get(p, []), key=lambda x: x[0])]
+                outputs.append(Batch.concat(parts, dtype))
+        return counters, outputs
+
+    @staticmethod
+    def _watch(sc, group: str, progress: Progress, stop: threading.Event) -> None:
+        tracker = sc.statusTracker()
+        progress.start("spark", 1000, 0)
+        while not stop.wait(0.25):
+            try:
+                total = done = 0
+                for job_id in tracker.getJobIdsForGroup(group):
+                    info = tracker.getJobInfo(job_id)
+                    if info is None:
+                        continue
+                    for sid in info.stageIds:
+                        st = tracker.getStageInfo(sid)
+                        if st is not None:
+                            total += st.numTasks
+                            done += st.numCompletedTasks
+                if total:
+                    progress.tasks = total
+                    progress.set_fraction(done / total, done)
+            except Exception:  # noqa: BLE001 - progress must never fail a job
+                pass
+
+
+def _record_bytes(row) -> int:
+    return len(row[1][2]) + len(row[1][3])
+
+
+def _drain(it) -> None:
+    for _ in it:
+        pass
+
+
+def _task_error(e: Exception) -> str:
+    """The task's own error message out of a Py4J/Spark exception."""
+    text = str(e)
+    for line in text.splitlines():
+        line = line.strip()
+        if line.startswith(("mrviz.errors.", "ValueError", "RuntimeError", "TypeError",
+                            "OSError", "KeyError", "Exception", "ZeroDivisionError")):
+            return line
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    for ln in lines:
+        if "Error:" in ln and "py4j" not in ln.lower():
+            return ln.strip()
+    return lines[0] if lines else repr(e)
+
+
+__all__ = ["SparkDriver", "spark_context"]

@@ -1,0 +1,150 @@
+"""Small picklable jobs for the engine tests (module level so worker processes
+and Spark executors can import them)."""
+
+from __future__ import annotations
+
+import os
+import signal
+from dataclasses import dataclass
+
+import numpy as np
+
+from mrviz.job import (
+    Batch,
+    Job,
+    ListSource,
+    RangePartitioner,
+    Step,
+    choose_reducers,
+    segment_starts,
+)
+
+VAL = np.dtype([("v", "<i8"), ("src", "<i4"), ("seq", "<i4")])
+SUM = np.dtype([("v", "<i8")])
+
+
+@dataclass(frozen=True)
+class RandomSplit:
+    """A split that generates ``n`` records with keys in ``[0, key_range)``."""
+
+    index: int
+    n: int
+    key_range: int
+    fail_dir: str = ""  # marker files for fault injection
+    fail_mode: str = ""  # "", "raise", "kill", "always"
+
+    @property
+    def nbytes(self) -> int:
+        return self.n * (8 + VAL.itemsize)
+
+
+def records(split: RandomSplit) -> Batch:
+    rng = np.random.default_rng(1000 + split.index)
+    keys = rng.integers(0, split.key_range, split.n).astype(np.uint64)
+    v = np.zeros(split.n, VAL)
+    v["v"] = rng.integers(-50, 100, split.n)
+    v["src"] = split.index
+    v["seq"] = np.arange(split.n)
+    return Batch(keys, v)
+
+
+def _inject(split: RandomSplit, phase: str) -> None:
+    if not split.fail_dir:
+        return
+    with open(os.path.join(split.fail_dir, f"{phase}-attempts-{split.index}"), "a") as f:
+        f.write("x")
+    if split.fail_mode == "always":
+        raise RuntimeError(f"injected failure in split {split.index}")
+    marker = os.path.join(split.fail_dir, f"{phase}-failed-{split.index}")
+    if split.index == 1 and not os.path.exists(marker):
+        open(marker, "w").close()
+        if split.fail_mode == "raise":
+            raise RuntimeError("injected first-attempt failure")
+        if split.fail_mode == "kill":
+            os.kill(os.getpid(), signal.SIGKILL)
+
+
+def map_records(split: RandomSplit, ctx) -> object:
+    """Emit the split's records in three batches."""
+    _inject(split, "map")
+    b = records(split)
+    for part in np.array_split(np.arange(len(b)), 3):
+        yield b.take(part)
+        ctx.advance(split.nbytes // 3)
+
+
+def identity_reduce(chunks, ctx):
+    """Pass records through in the order the engine delivers them."""
+    yield from chunks
+
+
+def sum_combine(b: Batch) -> Batch:
+    st = segment_starts(b.keys)
+    out = np.zeros(len(st), VAL)
+    out["v"] = np.add.reduceat(b.values["v"], st)
+    return Batch(b.keys[st], out)
+
+
+def sum_reduce(chunks, ctx):
+    for b in chunks:
+        st = segment_starts(b.keys)
+        out = np.zeros(len(st), SUM)
+        out["v"] = np.add.reduceat(b.values["v"], st)
+        ctx.count("groups", len(st))
+        yield Batch(b.keys[st], out)
+
+
+@dataclass(frozen=True)
+class KeyRange:
+    """Partitioner factory: ``reducers`` (or the engine's choice) ranges of [0, hi)."""
+
+    hi: int
+    reducers: int | None = None
+
+    def __call__(self, plan):
+        n = self.reducers or choose_reducers(plan, 1 << 20)
+        return RangePartitioner(n, 0, self.hi)
+
+
+@dataclass(frozen=True)
+class FailingReduce:
+    """Identity reduce whose partition 0 fails its first attempt."""
+
+    fail_dir: str
+
+    def __call__(self, chunks, ctx):
+        marker = os.path.join(self.fail_dir, f"reduce-failed-{ctx.task}")
+        if ctx.task == 0 and not os.path.exists(marker):
+            open(marker, "w").close()
+            raise RuntimeError("injected reduce failure")
+        yield from chunks
+
+
+def splits(n_splits=4, n=3000, key_range=500, **kw) -> list[RandomSplit]:
+    return [RandomSplit(i, n, key_range, **kw) for i in range(n_splits)]
+
+
+def sum_job(n_splits=4, n=3000, key_range=500, reducers=3, combine=True) -> Job:
+    step = Step("sum", map_records, VAL, KeyRange(key_range, reducers), sum_reduce, SUM,
+                sum_combine if combine else None)
+    return Job("sum", ListSource(splits(n_splits, n, key_range)), [step], collect=True)
+
+
+def identity_job(split_list, reducers=3, key_range=500, reduce=identity_reduce, output=None):
+    step = Step("identity", map_records, VAL, KeyRange(key_range, reducers), reduce, VAL)
+    return Job("identity", ListSource(split_list), [step], collect=True, output=output)
+
+
+def to_sum_map(split, ctx):
+    """Second step of a chain: re-key the first step's sums by key // 10."""
+    for b in split.batches():
+        v = np.zeros(len(b), VAL)
+        v["v"] = b.values["v"]
+        yield Batch(b.keys // np.uint64(10), v)
+
+
+def chain_job(key_range=500) -> Job:
+    s1 = Step("sum", map_records, VAL, KeyRange(key_range, 3), sum_reduce, SUM, sum_combine)
+    s2 = Step("coarse", to_sum_map, VAL, KeyRange(key_range // 10, 2), sum_reduce, SUM,
+              sum_combine)
+    return Job("chain", ListSource(splits(4, 3000, key_range)), [s1, s2], collect=True)
