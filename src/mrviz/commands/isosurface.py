@@ -1,0 +1,63 @@
+"""``mrviz isosurface``: marching-cubes isosurfaces of a volume, many isovalues in one job."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import warnings
+
+from mrviz.commands._common import add_engine_args, engine_kwargs, positive_int, require_file
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "isosurface", help="extract isosurfaces of a volume (marching cubes)",
+        description="Marching cubes as a MapReduce job: map = every isovalue on a slab of "
+                    "slices, key = isovalue, reduce = write one surface per isovalue "
+                    "(triangle soup, optionally an indexed PLY welded at the grid edges).")
+    p.add_argument("volume", help="volume: .nii, .nii.gz, .npy, or raw data with a .json sidecar")
+    p.add_argument("--levels", nargs="+", required=True, metavar="L",
+                   help="isovalues, or a single integer N for N levels evenly spaced inside "
+                        "the data range (write e.g. 100.0 for the single isovalue 100)")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR",
+                   help="output directory (iso_NNN.soup + .json, iso_NNN.ply, isosurface.json)")
+    p.add_argument("--ply", action="store_true", help="also write indexed binary PLY meshes")
+    p.add_argument("--normals", action="store_true",
+                   help="per-vertex normals from the volume gradient in the PLY")
+    p.add_argument("--no-soup", action="store_true", help="do not write the triangle soups")
+    p.add_argument("--slabs", type=positive_int, default=None,
+                   help="number of slabs (default: from --memory, at least one per worker)")
+    p.add_argument("--spacing", type=float, nargs=3, default=None, metavar=("SX", "SY", "SZ"),
+                   help="override the volume's voxel spacing")
+    add_engine_args(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from mrviz.engines.report import write_report
+    from mrviz.jobs.isosurface import IsosurfaceWarning, isosurface, parse_levels
+
+    require_file(args.volume)
+    levels = parse_levels(args.levels)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", IsosurfaceWarning)
+        result = isosurface(args.volume, levels, args.output, ply=args.ply,
+                            normals=args.normals, soup=not args.no_soup, slabs=args.slabs,
+                            spacing=args.spacing, **engine_kwargs(args))
+    for w in caught:
+        if issubclass(w.category, IsosurfaceWarning):
+            print(f"mrviz: warning: {w.message}")
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    summary = result.report["isosurface"]
+    for row in summary["levels"]:
+        iso = "nan" if row["isovalue"] is None else f"{row['isovalue']:g}"
+        files = ", ".join(f for f in (row["soup"], row["ply"]) if f)
+        print(f"isovalue {iso}: {row['triangles']:,} triangles -> {files}")
+    total = int(result.counters.get("triangles", 0))
+    print(f"wrote {args.output}: {len(summary['levels'])} surfaces, {total:,} triangles, "
+          f"{result.report.get('wall', 0):.2f} s")
+    report = args.report or (os.path.normpath(args.output) + ".report.json")
+    write_report(result.report, report)
+    print(f"report: {report}")
+    return 0

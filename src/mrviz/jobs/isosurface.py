@@ -1,0 +1,541 @@
+"""Isosurface extraction as one MapReduce step (paper sections 4.2 and 5.3).
+
+* **splits**: slabs of whole slices of the volume's slowest axis, each owning a
+  range of cell layers and reading one slice beyond it (the overlap slice;
+  with normals one more on each side for the gradient). Slabs are sized for the
+  task memory budget, at least one per worker. The slab count never changes
+  the result: vertices carry the global id of their grid edge and are
+  computed from the same two values in every slab, and triangles come out in
+  global cell order.
+* **map**: marching cubes for every isovalue in one pass over the slab
+  (:mod:`mrviz.kernels.marching_cubes`), in pieces of cell layers so the
+  output held at once stays within the budget; emits isovalue index ->
+  triangle records (grid-edge ids, corners, optional normals).
+* **partition**: by isovalue index (modulo the reducer count); reducers write
+  their isovalues in parallel.
+* **reduce**: receives one isovalue's triangles from all slabs in slab order,
+  streams them into a triangle soup (``iso_NNN.soup`` + sidecar) and, on
+  request, welds them by grid-edge id into an indexed PLY (``iso_NNN.ply``).
+* **publish** (driver): writes empty surfaces for isovalues that produced no
+  triangles, a summary ``isosurface.json``, and renames the whole directory
+  into place.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import numbers
+import os
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mrviz.errors import InputError
+from mrviz.io.volume import Volume, open_volume
+from mrviz.job import Batch, Job, ModuloPartitioner, PlanInfo, Step, TaskContext
+from mrviz.kernels.marching_cubes import MAX_LEVELS, marching_cubes_chunks, record_dtype
+
+SOUP_NAME = "iso_{:03d}.soup"
+PLY_NAME = "iso_{:03d}.ply"
+SUMMARY = "isosurface.json"
+
+
+class IsosurfaceWarning(UserWarning):
+    """An isovalue produced no surface (outside the data range, constant volume)."""
+
+
+# --------------------------------------------------------------------------- levels
+
+
+def parse_levels(levels: Any, where: str = "--levels") -> int | np.ndarray:
+    """Levels as the user gave them: an int N (evenly spaced) or isovalues.
+
+    Strings are accepted (from the command line): a single integer literal
+    means a count, anything else must be numbers.
+
+    Raises
+    ------
+    InputError
+        Not numbers, non-finite, or a count outside ``1..MAX_LEVELS``.
+    """
+    if isinstance(levels, str):
+        levels = levels.replace(",", " ").split()
+    if isinstance(levels, (list, tuple)) and len(levels) == 1 and isinstance(levels[0], str):
+        text = levels[0].strip()
+        if text.isdigit():
+            levels = int(text)
+    if isinstance(levels, numbers.Integral) and not isinstance(levels, bool):
+        n = int(levels)
+        if not 1 <= n <= MAX_LEVELS:
+            raise InputError(f"{where}: the number of levels must be 1..{MAX_LEVELS}, got {n}")
+        return n
+    if isinstance(levels, numbers.Real) and not isinstance(levels, bool):
+        levels = [levels]
+    if isinstance(levels, np.ndarray):
+        levels = levels.ravel().tolist()
+    if not isinstance(levels, Sequence) or len(levels) == 0:
+        raise InputError(f"{where}: give isovalues or a count, got {levels!r}")
+    out = []
+    for v in levels:
+        if isinstance(v, bool):
+            raise InputError(f"{where}: not a number: {v!r}")
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise InputError(f"{where}: not a number: {v!r}") from None
+        if not math.isfinite(f):
+            raise InputError(f"{where}: isovalues must be finite, got {v!r}")
+        out.append(f)
+    if len(out) > MAX_LEVELS:
+        raise InputError(f"{where}: at most {MAX_LEVELS} isovalues in one job, got {len(out)}")
+    return np.asarray(out, np.float64)
+
+
+def even_levels(n: int, data_range: tuple[float, float] | None) -> np.ndarray:
+    """``n`` isovalues evenly spaced strictly inside the data range (the ends
+    themselves would give empty surfaces): ``lo + (hi - lo) * i / (n + 1)``."""
+    if data_range is None:
+        return np.full(n, np.nan)
+    lo, hi = data_range
+    return lo + (hi - lo) * np.arange(1, n + 1) / (n + 1)
+
+
+# --------------------------------------------------------------------------- splits
+
+
+@dataclass(frozen=True)
+class SlabSplit:
+    """Cell layers ``[c0, c1)`` of a volume (layer ``c`` lies between slices
+    ``c`` and ``c + 1``), reading slices ``c0 - ghost .. c1 + ghost``."""
+
+    index: int
+    volume: Volume
+    c0: int
+    c1: int
+    ghost: int = 0
+
+    @property
+    def z_range(self) -> tuple[int, int]:
+        nz = self.volume.shape[0]
+        return max(0, self.c0 - self.ghost), min(nz, self.c1 + 1 + self.ghost)
+
+    @property
+    def nbytes(self) -> int:
+        a, b = self.z_range
+        return (b - a) * self.volume.slice_bytes
+
+    def read(self) -> tuple[np.ndarray, int]:
+        """``(slab, z_offset)``: the slices this split reads."""
+        a, b = self.z_range
+        return self.volume.read_slab(a, b), a
+
+
+@dataclass
+class SlabSource:
+    """Slabs of whole slices, sized from the task memory budget.
+
+    Parameters
+    ----------
+    volume : Volume
+    slabs : int, optional
+        Force this many slabs (at most one per cell layer).
+    ghost : int
+        Extra slices read beyond each slab (1 for gradient normals).
+    """
+
+    volume: Volume
+    slabs: int | None = None
+    ghost: int = 0
+
+    @property
+    def nbytes(self) -> int:
+        return self.volume.nbytes
+
+    def count(self, plan: PlanInfo) -> int:
+        layers = max(1, self.volume.shape[0] - 1)
+        if self.slabs:
+            return max(1, min(int(self.slabs), layers))
+        target = max(self.volume.slice_bytes, plan.memory // 4)
+        return max(1, min(layers, max(plan.workers, -(-self.volume.nbytes // target))))
+
+    def splits(self, plan: PlanInfo) -> list[SlabSplit]:
+        layers = max(0, self.volume.shape[0] - 1)
+        n = self.count(plan)
+        cuts = [round(i * layers / n) for i in range(n + 1)]
+        return [SlabSplit(i, self.volume, cuts[i], cuts[i + 1], self.ghost) for i in range(n)]
+
+
+# --------------------------------------------------------------------------- map
+
+
+@dataclass(frozen=True)
+class IsoParams:
+    """What map, reduce and publish need (picklable).
+
+    Attributes
+    ----------
+    levels : numpy.ndarray, shape (L,)
+        Isovalues in the user's order (may repeat).
+    unique : numpy.ndarray, shape (U,)
+        Sorted distinct isovalues the kernel extracts.
+    owners : tuple of tuple of int
+        ``owners[u]`` = the user indices whose isovalue is ``unique[u]``.
+    """
+
+    levels: np.ndarray
+    unique: np.ndarray
+    owners: tuple[tuple[int, ...], ...]
+    normals: bool = False
+    ply: bool = False
+    soup: bool = True
+
+    @property
+    def value_dtype(self) -> np.dtype:
+        return record_dtype(self.normals)
+
+
+def make_params(levels: np.ndarray, normals: bool = False, ply: bool = False,
+                soup: bool = True) -> IsoParams:
+    levels = np.asarray(levels, np.float64)
+    finite = levels[np.isfinite(levels)]
+    unique = np.unique(finite)
+    owners = tuple(tuple(int(i) for i in np.flatnonzero(levels == u)) for u in unique)
+    return IsoParams(levels, unique, owners, bool(normals), bool(ply), bool(soup))
+
+
+def to_world(rec: np.ndarray, volume: Volume) -> np.ndarray:
+    """Reorder a chunk's coordinates from array axes (2, 1, 0) to world ``x, y, z``
+    (in place when possible), flipping the winding if that mirrors."""
+    perm, odd = volume.world_permutation()
+    if perm == [0, 1, 2] and not odd:
+        return rec
+    rec = rec.copy()
+    n = len(rec)
+    for name in ("p", "n"):
+        if name in rec.dtype.names:
+            v = rec[name].reshape(n, 3, 3)
+            v[:] = v[:, :, perm]
+            if odd:
+                v[:] = v[:, [0, 2, 1], :]
+    if odd:
+        e = rec["e"].reshape(n, 3, 2)
+        e[:] = e[:, [0, 2, 1], :]
+    return rec
+
+
+def iso_chunks(split: SlabSplit, params: IsoParams, memory: int,
+               ctx: TaskContext | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    """``(unique level index, world-space records)`` of one slab, in cell order,
+    computed in pieces of cell layers whose output stays within ``memory / 4``."""
+    if len(params.unique) == 0 or split.c1 <= split.c0:
+        if ctx is not None:
+            ctx.advance(split.nbytes)
+        return
+    vol = split.volume
+    slab, zoff = split.read()
+    rec_bytes = params.value_dtype.itemsize
+    budget = max(1 << 20, memory // 4)
+    # start with a few layers, then size pieces from the output seen so far
+    piece = max(1, min(split.c1 - split.c0, (memory // 16) // max(1, vol.slice_bytes)))
+    a, produced, done = split.c0, 0, 0
+    sp, org = vol.array_spacing(), vol.array_origin()
+    while a < split.c1:
+        b = min(split.c1, a + piece)
+        chunks = marching_cubes_chunks(
+            slab, params.unique, cells=(a - zoff, b - zoff), z_offset=zoff,
+            volume_nz=vol.shape[0], spacing=sp, origin=org, normals=params.normals,
+            chunk=max(1024, budget // 8 // rec_bytes))
+        for u, rec in chunks:
+            produced += len(rec) * rec_bytes
+            yield u, to_world(rec, vol)
+        done += b - a
+        if ctx is not None:
+            ctx.advance(int(split.nbytes * (b - a) / (split.c1 - split.c0)))
+        per_layer = produced / done
+        piece = max(1, min(4 * piece, int(budget / per_layer) if per_layer else 4 * piece))
+        a = b
+
+
+class IsoMap:
+    """``map(split, ctx)``: isovalue index -> triangle records (picklable)."""
+
+    def __init__(self, params: IsoParams):
+        self.params = params
+
+    def __call__(self, split: SlabSplit, ctx: TaskContext) -> Iterator[Batch]:
+        tris = 0
+        for u, rec in iso_chunks(split, self.params, ctx.memory, ctx):
+            tris += len(rec) * len(self.params.owners[u])
+            for i in self.params.owners[u]:
+                yield Batch(np.full(len(rec), i, np.uint64), rec)
+        ctx.count("triangles", tris)
+        ctx.count("slab_layers", split.c1 - split.c0)
+
+
+class IsoPartitioner:
+    """Isovalue index modulo the reducer count: at most one reducer per isovalue."""
+
+    def __init__(self, nlevels: int):
+        self.nlevels = nlevels
+
+    def __call__(self, plan: PlanInfo) -> ModuloPartitioner:
+        n = min(self.nlevels, plan.reducers or self.nlevels)
+        return ModuloPartitioner(max(1, n))
+
+
+# --------------------------------------------------------------------------- reduce
+
+
+class _LevelWriter:
+    """Writes one isovalue's soup (streamed) and PLY (welded at the end)."""
+
+    def __init__(self, params: IsoParams, out_dir: str, index: int):
+        from mrviz.io.soup import SoupWriter
+
+        self.params, self.out_dir, self.index = params, out_dir, index
+        self.soup = SoupWriter(os.path.join(out_dir, SOUP_NAME.format(index))) \
+            if params.soup else None
+        self.parts: list[np.ndarray] = []
+        self.count = 0
+
+    def add(self, rec: np.ndarray) -> None:
+        n = len(rec)
+        self.count += n
+        if self.soup is not None:
+            self.soup.write(rec["p"].reshape(n, 3, 3))
+        if self.params.ply:
+            self.parts.append(rec)
+
+    def close(self) -> None:
+        if self.soup is not None:
+            self.soup.close()
+        if self.params.ply:
+            write_level_ply(os.path.join(self.out_dir, PLY_NAME.format(self.index)),
+                            self.parts, self.params.normals)
+            self.parts = []
+
+    def abort(self) -> None:
+        if self.soup is not None:
+            self.soup.abort()
+
+
+def write_level_ply(path: str, parts: list[np.ndarray], normals: bool) -> tuple[int, int]:
+    """Weld triangle records by grid-edge id and write an indexed PLY.
+
+    Returns
+    -------
+    (vertices, faces) : (int, int)
+    """
+    from mrviz.io.meshes import write_ply
+    from mrviz.kernels.marching_cubes import record_edges, weld
+
+    dt = record_dtype(normals)
+    rec = np.concatenate(parts) if parts else np.empty(0, dt)
+    n = len(rec)
+    verts, faces, vn = weld(record_edges(rec), rec["p"].reshape(n, 3, 3),
+                            rec["n"].reshape(n, 3, 3) if normals else None)
+    if normals and vn is None:
+        vn = np.empty((0, 3), np.float32)
+    write_ply(path, verts, faces, vn if normals else None)
+    return len(verts), len(faces)
+
+
+class IsoReduce:
+    """``reduce(chunks, ctx)``: one file set per isovalue of the partition."""
+
+    def __init__(self, params: IsoParams):
+        self.params = params
+
+    def __call__(self, chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
+        cur: _LevelWriter | None = None
+        try:
+            for b in chunks:
+                if len(b) == 0:
+                    continue
+                keys = b.keys
+                starts = np.flatnonzero(np.diff(keys)) + 1 if keys[0] != keys[-1] else []
+                bounds = [0, *[int(s) for s in starts], len(b)]
+                for s, e in zip(bounds[:-1], bounds[1:], strict=True):
+                    k = int(keys[s])
+                    if cur is None or cur.index != k:
+                        if cur is not None:
+                            cur.close()
+                        cur = _LevelWriter(self.params, ctx.output_dir, k)
+                    cur.add(b.values[s:e])
+            if cur is not None:
+                cur.close()
+                cur = None
+        except BaseException:
+            if cur is not None:
+                cur.abort()
+            raise
+        return iter(())
+
+
+# --------------------------------------------------------------------------- publish
+
+
+class IsoPublish:
+    """``publish(tmp_dir, final, result)``: empty surfaces, summary, rename."""
+
+    def __init__(self, params: IsoParams, volume: Volume, data_range=None):
+        self.params, self.volume, self.data_range = params, volume, data_range
+
+    def __call__(self, tmp_dir: str, final: str, result: Any) -> None:
+        from mrviz.io.atomic import publish
+        from mrviz.io.soup import SoupWriter, soup_info
+
+        os.makedirs(tmp_dir, exist_ok=True)
+        p = self.params
+        rows = []
+        for i, level in enumerate(p.levels):
+            soup = os.path.join(tmp_dir, SOUP_NAME.format(i))
+            ply = os.path.join(tmp_dir, PLY_NAME.format(i))
+            if p.soup and not os.path.exists(soup):
+                SoupWriter(soup).close()
+            if p.ply and not os.path.exists(ply):
+                write_level_ply(ply, [], p.normals)
+            count = soup_info(soup, scan=False).count if p.soup else None
+            row = {"index": i, "isovalue": None if not np.isfinite(level) else float(level),
+                   "soup": SOUP_NAME.format(i) if p.soup else None,
+                   "ply": PLY_NAME.format(i) if p.ply else None, "triangles": count}
+            rows.append(row)
+        v = self.volume
+        summary = {
+            "format": "mrviz-isosurface", "version": 1, "volume": v.name,
+            "shape": list(v.shape), "axes": v.axes, "dtype": v.dtype,
+            "spacing": list(v.spacing), "origin": list(v.origin),
+            "data_range": list(self.data_range) if self.data_range else None,
+            "normals": p.normals, "levels": rows,
+        }
+        with open(os.path.join(tmp_dir, SUMMARY), "w") as f:
+            json.dump(summary, f, indent=1)
+        publish(tmp_dir, final)
+
+
+# --------------------------------------------------------------------------- API
+
+
+def build_isosurface_job(
+    volume: Volume,
+    levels: np.ndarray,
+    output: str,
+    *,
+    ply: bool = False,
+    normals: bool = False,
+    soup: bool = True,
+    slabs: int | None = None,
+    data_range: tuple[float, float] | None = None,
+) -> Job:
+    """The isosurface :class:`~mrviz.job.Job` for resolved isovalues (see
+    :func:`isosurface`)."""
+    params = make_params(levels, normals=normals, ply=ply, soup=soup)
+    source = SlabSource(volume, slabs=slabs, ghost=1 if normals else 0)
+    step = Step("isosurface", IsoMap(params), params.value_dtype,
+                IsoPartitioner(len(params.levels)), IsoReduce(params))
+    return Job("isosurface", source, [step], output=str(output),
+               publish=IsoPublish(params, volume, data_range))
+
+
+def resolve_levels(levels: Any, volume: Volume) -> tuple[np.ndarray, tuple[float, float] | None]:
+    """Isovalues from ``levels`` (a count or values) and the data range if computed."""
+    lv = parse_levels(levels)
+    if isinstance(lv, int):
+        rng = volume.data_range()
+        return even_levels(lv, rng), rng
+    return lv, None
+
+
+def isosurface(
+    volume: Any,
+    levels: Any,
+    output: str,
+    ply: bool = False,
+    normals: bool = False,
+    engine: str = "local",
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
+    spark_master: str | None = None,
+    max_attempts: int = 4,
+    progress: bool | None = False,
+    *,
+    slabs: int | None = None,
+    spacing: tuple[float, float, float] | None = None,
+    origin: tuple[float, float, float] | None = None,
+    soup: bool = True,
+):
+    """Extract isosurfaces of a volume as a MapReduce job.
+
+    Parameters
+    ----------
+    volume : str or Volume
+        ``.nii``/``.nii.gz``, ``.npy``, or raw data with a ``.json`` sidecar
+        (see :mod:`mrviz.io.volume`).
+    levels : int or sequence of float
+        A count ``N`` (evenly spaced strictly inside the data range) or the
+        isovalues. An isovalue outside the data range (or any, on a constant
+        volume) gives a warning and an empty surface.
+    output : str
+        Output directory: ``iso_NNN.soup`` (+ ``.json`` sidecar) per isovalue
+        in the order given, ``iso_NNN.ply`` with ``ply``, ``isosurface.json``.
+    ply : bool
+        Also write each surface as an indexed binary PLY, welded at grid edges.
+    normals : bool
+        Per-vertex normals from the volume gradient in the PLY (pointing to
+        lower values).
+    engine, workers, reducers, memory, spark_master, max_attempts, progress
+        As for :func:`mrviz.run`.
+    slabs : int, optional
+        Number of slabs (default: from the memory budget, at least one per
+        worker); never changes the result.
+    spacing, origin : (float, float, float), optional
+        Override the volume's (world ``x, y, z``).
+    soup : bool
+        Write the triangle soups (default True).
+
+    Returns
+    -------
+    mrviz.engines.report.JobResult
+        ``report["isosurface"]`` holds the summary written to ``isosurface.json``;
+        ``counters["triangles"]`` the total.
+    """
+    from mrviz.engines import run
+    from mrviz.io.atomic import check_writable_dir
+
+    vol = volume if isinstance(volume, Volume) else open_volume(
+        volume, spacing=spacing, origin=origin)
+    check_writable_dir(str(output))
+    if os.path.exists(output) and not os.path.isdir(output):
+        raise InputError(f"{output}: exists and is not a directory")
+    lv, rng = resolve_levels(levels, vol)
+    job = build_isosurface_job(vol, lv, output, ply=ply, normals=normals, soup=soup,
+                               slabs=slabs, data_range=rng)
+    result = run(job, engine=engine, workers=workers, reducers=reducers, memory=memory,
+                 spark_master=spark_master, max_attempts=max_attempts, progress=progress)
+    with open(os.path.join(output, SUMMARY)) as f:
+        summary = json.load(f)
+    empty = [r for r in summary["levels"] if r["triangles"] == 0]
+    if empty:
+        rng = rng or vol.data_range()
+        if summary["data_range"] is None and rng is not None:
+            summary["data_range"] = list(rng)
+        for r in empty:
+            if rng is None:
+                why = "the volume has no finite values"
+            elif rng[0] == rng[1]:
+                why = f"the volume is constant ({rng[0]:g})"
+            elif r["isovalue"] is not None and not rng[0] < r["isovalue"] <= rng[1]:
+                why = f"outside the data range [{rng[0]:g}, {rng[1]:g}]"
+            else:
+                why = "no cell crosses it"
+            r["warning"] = why
+            iso = "nan" if r["isovalue"] is None else f"{r['isovalue']:g}"
+            warnings.warn(f"{vol.name}: isovalue {iso} gives an empty surface ({why})",
+                          IsosurfaceWarning, stacklevel=2)
+    result.report["isosurface"] = summary
+    return result
