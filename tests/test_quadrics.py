@@ -248,3 +248,21 @@ def test_many_cells_vectorised_and_each_in_its_cell(ref):
     ijk = Q.cell_coords(cells, dims)
     lo = origin + ijk * step
     assert np.all(v >= lo - 1e-6) and np.all(v <= lo + step + 1e-6)
+
+
+def test_flat_cell_outside_minimum_is_the_plane_point_nearest_the_centre():
+    from scipy.optimize import minimize
+
+    rng = np.random.default_rng(6)
+    for _ in range(30):
+        n = rng.normal(size=3)
+        n /= np.linalg.norm(n)
+        corner = rng.uniform(0, 1, size=3) * 0.2  # the plane cuts the box near a corner
+        q = _plane_quadric(n, -n @ corner)
+        x = _solve_one(q, (0, 0, 0), (1, 1, 1))
+        assert abs(n @ (x - corner)) < 1e-9 and np.all(x >= 0) and np.all(x <= 1)
+        peer = minimize(lambda p: np.sum((p - 0.5) ** 2), corner, method="SLSQP",
+                        bounds=[(0, 1)] * 3,
+                        constraints=[{"type": "eq", "fun": lambda p, n=n, c=corner: n @ (p - c)}],
+                        options={"ftol": 1e-14, "maxiter": 500})
+        assert np.linalg.norm(x - 0.5) <= np.linalg.norm(peer.x - 0.5) + 1e-6

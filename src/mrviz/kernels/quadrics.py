@@ -45,7 +45,12 @@ Representative vertex
    12 edges (1-D minimisers clamped to the edge, which also covers the
    corners). For a convex quadratic this is the exact box-constrained optimum,
    in the spirit of Lindstrom & Silva (2001), who constrain the vertex to an
-   optimal position inside its cell. VTK instead shrinks the offset ``d`` to
+   optimal position inside its cell. When the optimum is not unique (a flat or
+   creased cell: every point of the plane inside the box has the same error),
+   the candidate nearest the cell centre wins among those within a relative
+   1e-9 of the least error -- the constrained counterpart of the
+   pseudo-inverse's minimum-norm choice; an arbitrary choice there flips
+   output triangles in flat regions. VTK instead shrinks the offset ``d`` to
    the cell's circumscribed sphere (radius half the diagonal), which may leave
    the vertex outside the cell and is not the constrained optimum.
 
@@ -497,6 +502,11 @@ def _solve_cell(q, centre, half, threshold, out, A, W, V, w, r, d):
         return
     # Box-constrained minimum: faces (2-D pseudo-inverse solves) and edges (1-D, clamped).
     best = np.inf
+    best_n = np.inf
+    # Energies within ``etol`` count as equal; among them the candidate nearest the
+    # centre wins, so a flat or creased cell gets the minimiser nearest its centre.
+    hh = half[0] * half[0] + half[1] * half[1] + half[2] * half[2]
+    etol = 1e-9 * (wmax * hh + np.sqrt(hh) * np.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2]))
     for fi in range(3):
         j = (fi + 1) % 3
         k = (fi + 2) % 3
@@ -545,8 +555,10 @@ def _solve_cell(q, centre, half, threshold, out, A, W, V, w, r, d):
                 d[j] = dj
                 d[k] = dk
                 e = _energy(A, r, d[0], d[1], d[2])
-                if e < best:
-                    best = e
+                nn = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+                if e < best - etol or (e <= best + etol and nn < best_n):
+                    best = min(e, best)
+                    best_n = nn
                     out[0] = d[0]
                     out[1] = d[1]
                     out[2] = d[2]
@@ -565,8 +577,10 @@ def _solve_cell(q, centre, half, threshold, out, A, W, V, w, r, d):
                 d[j] = vj
                 d[fk] = dk
                 e = _energy(A, r, d[0], d[1], d[2])
-                if e < best:
-                    best = e
+                nn = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+                if e < best - etol or (e <= best + etol and nn < best_n):
+                    best = min(e, best)
+                    best_n = nn
                     out[0] = d[0]
                     out[1] = d[1]
                     out[2] = d[2]

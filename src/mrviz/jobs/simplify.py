@@ -1,0 +1,499 @@
+"""Mesh simplification by out-of-core quadric vertex clustering (OoCSx) as one
+chained job of two MapReduce steps.
+
+A regular grid is laid over the mesh's bounds; every occupied cell gets one
+representative vertex, placed where the summed plane quadrics of the triangles
+touching the cell are least (:func:`mrviz.kernels.quadrics.solve_vertices`), and
+only triangles whose three corners fall in three different cells survive, as
+triangles between representative vertices (Lindstrom 2000; Lindstrom & Silva
+2001; paper section 4.3).
+
+Keys are linear cell indices ``i + nx * (j + ny * k)`` (``uint64``); no grid
+is ever allocated, so a 1024^3 grid costs only its occupied cells. Both steps
+use a :class:`~mrviz.job.RangePartitioner` over the cell index space, so a
+reducer owns a contiguous range of cells (z-slabs of the grid).
+
+Step 1, ``cluster``
+-------------------
+*map* (one task per byte range of the triangle soup, read in 4 MiB chunks):
+for every triangle with finite coordinates its area-weighted plane quadric and
+the cells of its corners. Per chunk, a hash table sums the quadrics per cell
+(``Q`` records: cell -> quadric), and every triangle spanning three distinct
+cells yields its cell triple, rotated so that its smallest cell comes first
+(orientation kept) and kept once per set of cells (``T`` records: smallest cell
+-> triple).
+
+*combine*: per spill of a map task, ``Q`` records of one cell are summed and
+``T`` records of one cell set are deduplicated (first occurrence wins), so the
+shuffle carries one quadric per occupied cell per task and one triple per
+distinct output triangle per task.
+
+Why not the paper's record (cell -> quadric + triangle indices, three per
+triangle)? It cannot be combined and makes the shuffle about nine times the
+input. Here the quadric and the connectivity travel separately: quadrics
+shrink to the occupied cells and the triples to the output triangles, each
+triple sent once (to its smallest cell) instead of three times. The
+triangle-to-vertex join then happens by cell id: vertices are identified by
+their cell, so an indexed output needs no coordinates inside the triangles.
+
+*reduce* (a range of cells): sum the quadrics of each cell and solve its
+representative vertex (``V`` records: cell -> vertex); deduplicate the triples
+across map tasks -- every copy of one cell set has the same smallest cell, so
+all copies meet in one reducer -- keeping the orientation of the first
+occurrence in input order (map-task order, then emission order; the same as
+VTK's ``PreventDuplicateCells``), and emit them (``T``: smallest cell -> triple).
+
+Step 2, ``assemble``
+--------------------
+*map*: ``V`` and ``T`` records pass; each ``T`` also sends a reference
+(``R``: cell -> nothing) to its second and third cell. *combine* keeps one
+``R`` per cell. *reduce* (a range of cells): a cell's vertex is output when a
+triangle references it (a ``T`` keyed by it or an ``R``), so vertices of cells
+whose triangles all collapsed are dropped; the triangles are written as cell
+triples. Each reducer writes its part (vertices sorted by cell, triangles)
+into the job's temporary output directory. *publish* (driver, once every task
+succeeded) concatenates the parts in partition order -- the vertex cells are
+then globally sorted -- turns each triangle's cells into vertex indices by
+binary search and writes the indexed PLY (or soup) atomically. The driver
+holds the output mesh only, never the input.
+
+Memory: a map task holds one chunk and its hash tables (bounded by the chunk
+size); combine and reduce work on the engine's memory-bounded buffers and
+sorted chunks; nothing grows with the input except the engine's spill files.
+
+Output triangles never repeat a vertex (their cells are distinct), appear once
+per set of three cells, and keep the input orientation. Triangles with a
+non-finite coordinate are skipped and counted (``triangles_nonfinite``).
+
+Compared with VTK's vtkQuadricClustering (AutoAdjustNumberOfDivisions off):
+the same cells (same bounds, cell size and binning arithmetic), the same kept
+and deduplicated triangles; differences are the quadric weight (VTK weights a
+triangle's plane by its area squared, here by its area), the constraint of the
+vertex (VTK clamps the offset from the cell centre to the circumscribed sphere,
+here the exact optimum inside the cell box) and the points (VTK outputs a point
+for every cell touched by a triangle, even unused, here only referenced ones).
+"""
+
+from __future__ import annotations
+
+import glob
+import math
+import os
+import shutil
+import tempfile
+from collections.abc import Iterable, Iterator
+from dataclasses import asdict, dataclass
+from functools import partial
+from typing import Any
+
+import numpy as np
+
+from mrviz.errors import InputError
+from mrviz.job import Batch, Job, PlanInfo, RangePartitioner, Step, TaskContext, choose_reducers
+
+#: Records of step 1's map and combine: a quadric (Q) or a cell triple (T, in q[:3] as uint64).
+CLUSTER_DTYPE = np.dtype([("q", "<f8", (10,)), ("kind", "u1")])
+#: Records between step 1 and step 2: a vertex (V, xyz float64 bits) or a triple (T) or a
+#: reference (R, nothing).
+ASSEMBLE_DTYPE = np.dtype([("w", "<u8", (3,)), ("kind", "u1")])
+KIND_Q, KIND_T, KIND_V, KIND_R = 0, 1, 2, 3
+
+#: Part files written by step 2's reducers.
+VERTEX_PART_DTYPE = np.dtype([("cell", "<u8"), ("xyz", "<f8", (3,))])
+FACE_PART_DTYPE = np.dtype([("cells", "<u8", (3,))])
+
+MAP_CHUNK_BYTES = 4 << 20
+MAX_CELLS = 1 << 62
+
+
+# --------------------------------------------------------------------------- the grid
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A regular grid of cells: ``origin`` + ``(i, j, k) * step``, ``dims`` cells.
+
+    Attributes
+    ----------
+    origin, step : tuple of 3 float
+        Grid corner and cell size (0 on an axis where the mesh is flat).
+    dims : tuple of 3 int
+    """
+
+    origin: tuple[float, float, float]
+    step: tuple[float, float, float]
+    dims: tuple[int, int, int]
+
+    @property
+    def ncells(self) -> int:
+        return int(self.dims[0]) * int(self.dims[1]) * int(self.dims[2])
+
+    @property
+    def diagonal(self) -> float:
+        return float(np.linalg.norm(self.step))
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``origin, step, inv_step, dims, ref`` as the kernels take them."""
+        origin = np.asarray(self.origin, np.float64)
+        step = np.asarray(self.step, np.float64)
+        safe = np.where(step > 0, step, 1.0)
+        inv = np.where(step > 0, 1.0 / safe, 0.0)
+        dims = np.asarray(self.dims, np.int64)
+        ref = origin + 0.5 * step * dims  # quadrics are taken about the grid centre
+        return origin, step, inv, dims, ref
+
+
+def make_grid(bounds: np.ndarray, grid: int | Iterable[int] | None = None,
+              cell: float | None = None) -> Grid:
+    """The grid over ``bounds``: ``grid`` cells per axis, or cubic cells of size ``cell``.
+
+    With ``grid``, the cells divide the bounds exactly (cell size
+    ``(hi - lo) / n`` per axis, as vtkQuadricClustering with
+    AutoAdjustNumberOfDivisions off). With ``cell``, cells are aligned to
+    multiples of ``cell`` in world coordinates (the grid of two meshes with the
+    same ``cell`` coincides), covering the bounds.
+
+    Parameters
+    ----------
+    bounds : numpy.ndarray, shape (2, 3)
+        Min and max corner.
+    grid : int or sequence of 3 int
+    cell : float
+
+    Raises
+    ------
+    InputError
+        Non-positive or too many cells, or both/neither of ``grid`` and ``cell``.
+    """
+    lo, hi = np.asarray(bounds, np.float64)
+    if (grid is None) == (cell is None):
+        raise InputError("give either a grid (cells per axis) or a cell size, not both")
+    if grid is not None:
+        dims = np.atleast_1d(np.asarray(grid))
+        if dims.size == 1:
+            dims = np.repeat(dims, 3)
+        if dims.size != 3 or not np.all(np.equal(np.mod(dims, 1), 0)):
+            raise InputError(f"--grid: need 1 or 3 whole numbers, got {grid!r}")
+        dims = dims.astype(np.int64)
+        if np.any(dims < 1):
+            raise InputError(f"--grid: cells per axis must be at least 1, got {grid!r}")
+        step = (hi - lo) / dims
+        origin = lo
+    else:
+        size = float(cell)
+        if not math.isfinite(size) or size <= 0:
+            raise InputError(f"--cell: the cell size must be a positive number, got {cell!r}")
+        # as vtkQuadricClustering's ComputeNumberOfDivisions with DivisionOrigin 0
+        origin = np.floor(lo / size) * size
+        n = np.ceil((hi - origin) / size)
+        dims = np.maximum(n, 1).astype(np.int64)
+        step = np.full(3, size)
+    if np.any(dims > 1 << 21) or int(np.prod(dims.astype(object))) > MAX_CELLS:
+        raise InputError(f"grid of {dims.tolist()} cells is too large (at most 2**62 cells)")
+    return Grid(tuple(map(float, origin)), tuple(map(float, step)), tuple(map(int, dims)))
+
+
+# --------------------------------------------------------------------------- step 1: cluster
+
+
+def _cluster_map(split, ctx: TaskContext, grid: Grid) -> Iterator[Batch]:
+    from mrviz.kernels.quadrics import cluster_triangles
+
+    origin, _, inv, dims, ref = grid.arrays()
+    for rec in split.chunks(ctx, chunk_bytes=MAP_CHUNK_BYTES):
+        tris = np.ascontiguousarray(rec["v"]).reshape(-1, 9)
+        cells, quads, triples, skipped = cluster_triangles(tris, ref, origin, inv, dims)
+        ctx.count("triangles_in", len(tris))
+        if skipped:
+            ctx.count("triangles_nonfinite", skipped)
+        yield _cluster_batch(cells, quads, triples)
+
+
+def _cluster_batch(cells: np.ndarray, quads: np.ndarray, triples: np.ndarray) -> Batch:
+    m, k = len(cells), len(triples)
+    values = np.zeros(m + k, CLUSTER_DTYPE)
+    values["q"][:m] = quads
+    values["q"][m:, :3] = triples.view(np.float64)
+    values["kind"][m:] = KIND_T
+    return Batch(np.concatenate([cells, triples[:, 0]]), values)
+
+
+def _merge_cluster(batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sum the Q records per cell and deduplicate the T records of a key-sorted batch.
+
+    Returns cells (m,), summed quadrics (m, 10), triples (k, 3) (sorted by cell set).
+    """
+    from mrviz.kernels.quadrics import sum_quadrics, unique_triples
+
+    is_t = batch.values["kind"] == KIND_T
+    qmask = ~is_t
+    cells, sums = sum_quadrics(batch.keys[qmask], batch.values["q"][qmask])
+    triples = np.ascontiguousarray(batch.values["q"][is_t, :3]).view(np.uint64)
+    triples = triples[unique_triples(triples)]
+    return cells, sums, triples
+
+
+def _cluster_combine(batch: Batch) -> Batch:
+    cells, sums, triples = _merge_cluster(batch)
+    out = _cluster_batch(cells, sums, triples)
+    order = np.argsort(out.keys, kind="stable")
+    return out.take(order)
+
+
+def _cluster_reduce(chunks: Iterator[Batch], ctx: TaskContext, grid: Grid) -> Iterator[Batch]:
+    from mrviz.kernels.quadrics import solve_vertices
+
+    origin, step, _, dims, ref = grid.arrays()
+    for chunk in chunks:
+        cells, sums, triples = _merge_cluster(chunk)
+        verts = solve_vertices(cells, sums, ref, origin, step, dims)
+        m, k = len(cells), len(triples)
+        values = np.zeros(m + k, ASSEMBLE_DTYPE)
+        values["w"][:m] = verts.view(np.uint64)
+        values["kind"][:m] = KIND_V
+        values["w"][m:] = triples
+        values["kind"][m:] = KIND_T
+        ctx.count("cells_occupied", m)
+        ctx.count("triangles_out", k)
+        yield Batch(np.concatenate([cells, triples[:, 0]]), values)
+
+
+def _range_partitioner(plan: PlanInfo, ncells: int, per_reducer_bytes: int | None = None
+                       ) -> RangePartitioner:
+    n = choose_reducers(plan, per_reducer_bytes)
+    return RangePartitioner(max(1, min(n, ncells)), 0, ncells)
+
+
+# --------------------------------------------------------------------------- step 2: assemble
+
+
+def _assemble_map(split, ctx: TaskContext) -> Iterator[Batch]:
+    for batch in split.batches():
+        is_t = batch.values["kind"] == KIND_T
+        tri = batch.values["w"][is_t]
+        refs = np.zeros(2 * len(tri), ASSEMBLE_DTYPE)
+        refs["kind"] = KIND_R
+        yield Batch(
+            np.concatenate([batch.keys, tri[:, 1], tri[:, 2]]),
+            np.concatenate([batch.values, refs]),
+        )
+
+
+def _assemble_combine(batch: Batch) -> Batch:
+    is_r = batch.values["kind"] == KIND_R
+    if not is_r.any():
+        return batch
+    keep = ~is_r
+    idx = np.flatnonzero(is_r)
+    rk = batch.keys[idx]
+    first = np.ones(len(idx), bool)
+    first[1:] = rk[1:] != rk[:-1]  # keys are sorted: keep one R per cell
+    keep[idx[first]] = True
+    return batch.take(keep)
+
+
+def _assemble_reduce(chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
+    base = os.path.join(ctx.output_dir, f"part-{ctx.task:05d}")
+    tmp = f".tmp-{ctx.attempt}-{os.getpid()}"
+    nv = nf = 0
+    with open(base + ".vert" + tmp, "wb") as fv, open(base + ".face" + tmp, "wb") as ff:
+        for chunk in chunks:
+            kind = chunk.values["kind"]
+            is_v = kind == KIND_V
+            referenced = np.unique(chunk.keys[~is_v])
+            vkeys = chunk.keys[is_v]
+            used = np.isin(vkeys, referenced, assume_unique=True)
+            vert = np.empty(int(used.sum()), VERTEX_PART_DTYPE)
+            vert["cell"] = vkeys[used]
+            vert["xyz"] = chunk.values["w"][is_v][used].view(np.float64)
+            vert.tofile(fv)
+            faces = np.ascontiguousarray(chunk.values["w"][kind == KIND_T])
+            faces.tofile(ff)
+            nv += len(vert)
+            nf += len(faces)
+            ctx.count("cells_unreferenced", int(len(vkeys) - len(vert)))
+    os.replace(base + ".vert" + tmp, base + ".vert")
+    os.replace(base + ".face" + tmp, base + ".face")
+    ctx.count("vertices_out", nv)
+    return iter(())
+
+
+def assemble_parts(parts_dir: str) -> tuple[np.ndarray, np.ndarray]:
+    """Read step 2's parts: the simplified mesh as vertices and index faces.
+
+    Returns
+    -------
+    vertices : numpy.ndarray, shape (n, 3), float64
+        Sorted by cell.
+    faces : numpy.ndarray, shape (m, 3), int64
+    """
+    verts = [np.fromfile(p, VERTEX_PART_DTYPE)
+             for p in sorted(glob.glob(os.path.join(parts_dir, "part-*.vert")))]
+    faces = [np.fromfile(p, FACE_PART_DTYPE)
+             for p in sorted(glob.glob(os.path.join(parts_dir, "part-*.face")))]
+    vert = np.concatenate(verts) if verts else np.empty(0, VERTEX_PART_DTYPE)
+    tri = (np.concatenate(faces)["cells"] if faces else np.empty((0, 3), np.uint64))
+    cells = vert["cell"]
+    if len(cells) > 1 and not np.all(cells[1:] > cells[:-1]):
+        order = np.argsort(cells, kind="stable")
+        vert, cells = vert[order], cells[order]
+    idx = np.searchsorted(cells, tri)
+    if len(tri) and (idx.max() >= len(cells) or np.any(cells[np.minimum(idx, len(cells) - 1)]
+                                                       != tri)):
+        raise RuntimeError("simplify: a triangle references a cell without a vertex")
+    return vert["xyz"], idx.astype(np.int64)
+
+
+def _publish(tmp_dir: str, final: str, result: Any, soup: str | None = None) -> None:
+    from mrviz.io.meshes import write_ply
+    from mrviz.io.soup import write_soup
+
+    vertices, faces = assemble_parts(tmp_dir)
+    if final.lower().endswith(".ply"):
+        write_ply(final, vertices.astype(np.float32), faces)
+    else:
+        write_soup(final, vertices.astype(np.float32)[faces].reshape(-1, 3, 3))
+    if soup:
+        write_soup(soup, vertices.astype(np.float32)[faces].reshape(-1, 3, 3))
+
+
+# --------------------------------------------------------------------------- the job
+
+
+def simplify_job(source, grid: Grid, output: str, soup: str | None = None) -> Job:
+    """The two-step simplification job over a soup ``source``.
+
+    Parameters
+    ----------
+    source : mrviz.job.RecordFileSource
+        Triangle soup records (:data:`mrviz.io.soup.SOUP_DTYPE` or the scalar variant).
+    grid : Grid
+    output : str
+        ``.ply`` for an indexed PLY, anything else for a triangle soup.
+    soup : str, optional
+        Also write the result as a triangle soup here.
+    """
+    n = grid.ncells
+    cluster = Step(
+        "cluster",
+        map=partial(_cluster_map, grid=grid),
+        value_dtype=CLUSTER_DTYPE,
+        partitioner=partial(_range_partitioner, ncells=n),
+        reduce=partial(_cluster_reduce, grid=grid),
+        out_dtype=ASSEMBLE_DTYPE,
+        combine=_cluster_combine,
+    )
+    assemble = Step(
+        "assemble",
+        map=_assemble_map,
+        value_dtype=ASSEMBLE_DTYPE,
+        partitioner=partial(_range_partitioner, ncells=n),
+        reduce=_assemble_reduce,
+        combine=_assemble_combine,
+    )
+    return Job("simplify", source, [cluster, assemble], output=output,
+               publish=partial(_publish, soup=soup))
+
+
+def _prepare_input(path: str, tmp: str) -> tuple[str, Any]:
+    """The soup to read (converting a mesh file into ``tmp``) and its info."""
+    from mrviz.io.meshes import MESH_EXTENSIONS, mesh_to_soup
+    from mrviz.io.soup import soup_info
+
+    path = str(path)
+    if not os.path.exists(path):
+        raise InputError(f"{path}: no such file")
+    if os.path.splitext(path)[1].lower() in MESH_EXTENSIONS:
+        soup_path = os.path.join(tmp, "input.soup")
+        mesh_to_soup(path, soup_path)
+    else:
+        soup_path = path
+    return soup_path, soup_info(soup_path)
+
+
+def simplify(
+    input: str,
+    output: str,
+    grid: int | Iterable[int] | None = None,
+    cell: float | None = None,
+    soup: str | None = None,
+    engine: str = "local",
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
+    split_bytes: int | None = None,
+    spark_master: str | None = None,
+    max_attempts: int = 4,
+    progress: bool | None = False,
+    report: str | None = None,
+    tmp_dir: str | None = None,
+):
+    """Simplify a mesh by quadric vertex clustering on a regular grid (OoCSx).
+
+    Parameters
+    ----------
+    input : str
+        A triangle soup (:mod:`mrviz.io.soup`) or a ``.ply``, ``.obj`` or
+        ``.stl`` mesh (converted to a temporary soup first).
+    output : str
+        ``.ply``: indexed binary PLY; anything else: a triangle soup and sidecar.
+    grid : int or sequence of 3 int, optional
+        Cells per axis over the bounds (default 64 when ``cell`` is not given).
+    cell : float, optional
+        Cubic cell size instead of ``grid``, cells aligned to multiples of it.
+    soup : str, optional
+        Also write the simplified mesh as a triangle soup here.
+    engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, progress
+        As :func:`mrviz.run`.
+    report : str, optional
+        Write the JSON job report here.
+    tmp_dir : str, optional
+        Engine scratch space (and where a mesh input is converted).
+
+    Returns
+    -------
+    mrviz.engines.report.JobResult
+        ``counters`` include ``triangles_in``, ``triangles_nonfinite``,
+        ``cells_occupied``, ``output_vertices``, ``output_triangles``;
+        ``report["simplify"]`` holds the grid.
+
+    Raises
+    ------
+    InputError
+        Missing or malformed input, no triangles, bad grid or cell size.
+    """
+    from mrviz.engines import run
+    from mrviz.io.atomic import check_writable_dir
+    from mrviz.io.soup import soup_source
+
+    if grid is None and cell is None:
+        grid = 64
+    check_writable_dir(output)
+    work = tempfile.mkdtemp(prefix="mrviz-simplify-", dir=tmp_dir)
+    try:
+        soup_path, info = _prepare_input(input, work)
+        if info.count == 0:
+            raise InputError(f"{input}: the mesh has no triangles")
+        if info.bounds is None:
+            raise InputError(f"{input}: no triangle has finite coordinates")
+        g = make_grid(info.bounds, grid, cell)
+        job = simplify_job(soup_source(soup_path, split_bytes), g, output, soup)
+        result = run(job, engine, workers=workers, reducers=reducers, memory=memory,
+                     split_bytes=split_bytes, spark_master=spark_master,
+                     max_attempts=max_attempts, progress=progress, tmp_dir=tmp_dir)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    result.report["simplify"] = {
+        "input": str(input),
+        "grid": asdict(g),
+        "cell_diagonal": g.diagonal,
+        "input_triangles": int(info.count),
+        "output_vertices": int(result.counters.get("vertices_out", 0)),
+        "output_triangles": int(result.counters.get("triangles_out", 0)),
+        "triangles_nonfinite": int(result.counters.get("triangles_nonfinite", 0)),
+    }
+    if report:
+        from mrviz.engines.report import write_report
+
+        write_report(result.report, report)
+    return result
