@@ -1,0 +1,288 @@
+"""The isosurface job: slab independence, engines, analytic and peer truths, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import warnings
+
+import numpy as np
+import pytest
+
+import mrviz
+from mrviz.cli import main
+from mrviz.errors import InputError
+from mrviz.io.meshes import read_ply
+from mrviz.io.soup import read_soup
+from mrviz.io.volume import write_raw
+from mrviz.jobs.isosurface import IsosurfaceWarning, parse_levels
+
+HEAD = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "t1_head_256.nii.gz")
+if not os.path.exists(HEAD):
+    HEAD = "/work/shared/data/t1_head_256.nii.gz"
+
+
+def smooth_field(shape=(20, 16, 18), seed=1) -> np.ndarray:
+    """A smooth random field (sum of a few random waves), float32."""
+    rng = np.random.default_rng(seed)
+    z, y, x = np.meshgrid(*(np.arange(n, dtype=np.float64) for n in shape), indexing="ij")
+    f = np.zeros(shape)
+    for _ in range(6):
+        k = rng.normal(0, 0.35, 3)
+        f += np.cos(k[0] * x + k[1] * y + k[2] * z + rng.uniform(0, 6.3))
+    return f.astype(np.float32)
+
+
+def area_volume(tris: np.ndarray) -> tuple[float, float]:
+    p = tris.astype(np.float64)
+    cr = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    return 0.5 * np.linalg.norm(cr, axis=1).sum(), np.einsum("ij,ij->", p[:, 0], cr) / 6.0
+
+
+def run_iso(path, levels, out, **kw):
+    kw.setdefault("engine", "inline")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IsosurfaceWarning)
+        return mrviz.isosurface(str(path), levels, str(out), **kw)
+
+
+def files(out) -> dict[str, bytes]:
+    return {n: open(os.path.join(out, n), "rb").read() for n in sorted(os.listdir(out))
+            if n != "isosurface.json"}
+
+
+# --------------------------------------------------------------------------- slabs and engines
+
+
+def test_slab_count_never_changes_the_result(tmp_path):
+    f = smooth_field()
+    np.save(tmp_path / "f.npy", f)
+    outs = {}
+    for slabs in (1, 3, 17):
+        out = tmp_path / f"o{slabs}"
+        r = run_iso(tmp_path / "f.npy", [-0.7, 0.5], out, ply=True, normals=True, slabs=slabs)
+        assert r.report["steps"][0]["maps"] == slabs
+        outs[slabs] = files(out)
+    assert outs[1] == outs[3] == outs[17]
+    # the welded mesh has no duplicate vertices at the seams: one vertex per position
+    m = read_ply(str(tmp_path / "o17" / "iso_001.ply"))
+    assert len(m.faces) > 500
+    assert len(np.unique(m.vertices, axis=0)) == len(m.vertices)
+    # and it is the soup, welded: the same triangles
+    tris, _ = read_soup(str(tmp_path / "o17" / "iso_001.soup"))
+    np.testing.assert_array_equal(m.vertices[m.faces], tris)
+
+
+def test_same_bytes_on_every_engine(tmp_path, engine):
+    f = smooth_field((24, 14, 15), seed=4)
+    write_raw(str(tmp_path / "f.raw"), f, spacing=(0.5, 1.0, 1.5))
+    ref = tmp_path / "ref"
+    run_iso(tmp_path / "f.raw", [-1.0, 0.0, 0.8], ref, ply=True, normals=True, slabs=5)
+    out = tmp_path / engine
+    r = run_iso(tmp_path / "f.raw", [-1.0, 0.0, 0.8], out, ply=True, normals=True, slabs=5,
+                engine=engine, workers=2)
+    assert files(out) == files(ref)
+    assert r.counters["triangles"] == sum(
+        row["triangles"] for row in r.report["isosurface"]["levels"])
+
+
+# --------------------------------------------------------------------------- analytic
+
+
+def test_sphere_through_the_job_within_1_percent(tmp_path):
+    n, h = 44, 0.06
+    g = (np.arange(n) - (n - 1) / 2) * h
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    radius = 1.1
+    f = radius - np.sqrt(x * x + y * y + z * z)
+    write_raw(str(tmp_path / "s.raw"), f, spacing=(h, h, h), origin=(g[0], g[0], g[0]))
+    run_iso(tmp_path / "s.raw", [0.0], tmp_path / "o", slabs=4)
+    tris, _ = read_soup(str(tmp_path / "o" / "iso_000.soup"))
+    a, v = area_volume(tris)
+    assert abs(a / (4 * np.pi * radius**2) - 1) < 0.01
+    assert abs(v / (4 / 3 * np.pi * radius**3) - 1) < 0.01  # positive: outward winding
+    assert np.abs(tris.reshape(-1, 3)).max() <= radius + h  # placed by spacing and origin
+    side = json.load(open(tmp_path / "o" / "iso_000.soup.json"))
+    assert side["count"] == len(tris)
+    np.testing.assert_allclose(side["bounds"], [[-radius] * 3, [radius] * 3], atol=h)
+
+
+def test_axis_order_gives_the_same_world_surface(tmp_path):
+    # A ball off-centre in a box; the Fortran-order copy is sliced along x instead
+    # of z. Marching cubes is not invariant under axis permutation (diagonals of
+    # non-planar loops), but the vertices - interpolated on the same grid edges -
+    # are the same points, and the world surface keeps its outward winding.
+    z, y, x = np.meshgrid(np.arange(12.0), np.arange(10.0), np.arange(9.0), indexing="ij")
+    f = 3.2 - np.sqrt((x - 3.7) ** 2 + (y - 4.1) ** 2 + (z - 5.3) ** 2)
+    np.save(tmp_path / "c.npy", f)
+    np.save(tmp_path / "f.npy", np.asfortranarray(f))
+    run_iso(tmp_path / "c.npy", [0.0], tmp_path / "oc")
+    run_iso(tmp_path / "f.npy", [0.0], tmp_path / "of", slabs=3)
+    tc, _ = read_soup(str(tmp_path / "oc" / "iso_000.soup"))
+    tf, _ = read_soup(str(tmp_path / "of" / "iso_000.soup"))
+    np.testing.assert_array_equal(np.unique(tc.reshape(-1, 3), axis=0),
+                                  np.unique(tf.reshape(-1, 3), axis=0))
+    (ac, vc), (af, vf) = area_volume(tc), area_volume(tf)
+    exact = 4 / 3 * np.pi * 3.2**3
+    assert abs(vc / exact - 1) < 0.1 and abs(vf / exact - 1) < 0.1  # coarse: r = 3.2 cells
+    assert abs(af / ac - 1) < 0.005 and abs(vf / vc - 1) < 0.005
+
+
+# --------------------------------------------------------------------------- topology, peer
+
+
+def edge_counts(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    und = np.sort(e, axis=1)
+    _, cnt = np.unique(und, axis=0, return_counts=True)
+    _, dcnt = np.unique(e, axis=0, return_counts=True)
+    return cnt, dcnt
+
+
+def test_head_surfaces_are_closed_off_the_boundary(tmp_path):
+    import nibabel as nib
+
+    if not os.path.exists(HEAD):
+        pytest.skip(f"real data not found: {HEAD}")
+    vol = np.asarray(nib.load(HEAD).dataobj).T[::3, ::3, ::3].copy()  # 86^3 uint8
+    np.save(tmp_path / "h.npy", vol)
+    run_iso(tmp_path / "h.npy", [35.5, 120.5], tmp_path / "o", ply=True, slabs=5)
+    nz, ny, nx = vol.shape
+    for i in range(2):
+        m = read_ply(str(tmp_path / "o" / f"iso_{i:03d}.ply"))
+        v = m.vertices
+        on_b = ((v[:, 0] <= 0) | (v[:, 0] >= nx - 1) | (v[:, 1] <= 0) | (v[:, 1] >= ny - 1)
+                | (v[:, 2] <= 0) | (v[:, 2] >= nz - 1))
+        inner = m.faces[~on_b[m.faces].any(axis=1)]  # triangles away from the boundary
+        e = np.sort(np.concatenate([m.faces[:, [0, 1]], m.faces[:, [1, 2]], m.faces[:, [2, 0]]]),
+                    axis=1)
+        keys, cnt = np.unique(e, axis=0, return_counts=True)
+        interior = ~(on_b[keys[:, 0]] & on_b[keys[:, 1]])
+        assert len(inner) > 1000
+        assert np.all(cnt[interior] == 2), np.bincount(cnt[interior])
+        # every directed edge once: consistent winding
+        d = np.concatenate([m.faces[:, [0, 1]], m.faces[:, [1, 2]], m.faces[:, [2, 0]]])
+        assert len(np.unique(d, axis=0)) == len(d)
+
+
+def test_against_scikit_image_lorensen_on_the_head(tmp_path):
+    """Peer check. Tolerance: in cells without an ambiguous face both tables cut the
+    same loops, so the triangle counts there are equal and the areas agree within
+    1 % (only the choice of diagonals of non-planar loops differs). In cells with
+    an ambiguous face the classic table and our asymptotic decider (plus the
+    centre-vertex fans that keep us crack-free) choose different topology, so the
+    totals may differ by a few percent on this noisy MRI (ambiguous cells carry a
+    fifth of the triangles at low levels): 3 % in count, 6 % in area."""
+    import nibabel as nib
+    from skimage.measure import marching_cubes as sk_mc
+
+    from mrviz.kernels import mc_tables
+
+    if not os.path.exists(HEAD):
+        pytest.skip(f"real data not found: {HEAD}")
+    vol = np.asarray(nib.load(HEAD).dataobj).T[::2, ::2, ::2].copy()  # (z, y, x) 128^3
+    np.save(tmp_path / "h.npy", vol)
+    levels = [40.5, 100.5, 150.5]  # between the integer voxel values: no ties
+    run_iso(tmp_path / "h.npy", levels, tmp_path / "o", slabs=3)
+    nz, ny, nx = vol.shape
+    for i, lv in enumerate(levels):
+        ours, _ = read_soup(str(tmp_path / "o" / f"iso_{i:03d}.soup"))
+        sv, sf, _, _ = sk_mc(vol.astype(np.float32), lv, method="lorensen")
+        peer = sv[sf][:, :, ::-1]  # skimage gives (axis0, axis1, axis2) = (z, y, x)
+        bits = (vol >= lv).astype(np.int64)
+        case = np.zeros((nz - 1, ny - 1, nx - 1), np.int64)
+        for c, (dx, dy, dz) in enumerate(mc_tables.CORNERS):
+            case |= bits[dz : dz + nz - 1, dy : dy + ny - 1, dx : dx + nx - 1] << c
+        amb = mc_tables.AMBIGUOUS_FACES[case] > 0
+
+        def split(t, amb=amb):
+            c = np.floor(t.astype(np.float64).mean(axis=1)).astype(np.int64)
+            a = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+            m = amb[c[:, 2], c[:, 1], c[:, 0]]
+            return (~m).sum(), a[~m].sum(), len(t), a.sum()
+
+        n0, a0, n, a = split(ours)
+        m0, b0, m, b = split(peer.astype(np.float32))
+        assert n0 == m0
+        assert abs(a0 / b0 - 1) < 0.01
+        assert abs(n / m - 1) < 0.03 and abs(a / b - 1) < 0.06
+
+
+# --------------------------------------------------------------------------- levels and bad input
+
+
+def test_out_of_range_and_constant_volumes_warn_and_write_empty_surfaces(tmp_path):
+    f = smooth_field((8, 8, 8))
+    np.save(tmp_path / "f.npy", f)
+    with pytest.warns(IsosurfaceWarning, match="outside the data range"):
+        r = mrviz.isosurface(str(tmp_path / "f.npy"), [0.0, 50.0], str(tmp_path / "o"),
+                             ply=True, engine="inline")
+    rows = r.report["isosurface"]["levels"]
+    assert rows[0]["triangles"] > 0 and rows[1]["triangles"] == 0
+    assert os.path.getsize(tmp_path / "o" / "iso_001.soup") == 0
+    assert read_ply(str(tmp_path / "o" / "iso_001.ply")).faces.shape == (0, 3)
+    np.save(tmp_path / "c.npy", np.full((5, 5, 5), 7, np.uint8))
+    with pytest.warns(IsosurfaceWarning, match="constant"):
+        r = mrviz.isosurface(str(tmp_path / "c.npy"), 3, str(tmp_path / "oc"), engine="inline")
+    assert [row["triangles"] for row in r.report["isosurface"]["levels"]] == [0, 0, 0]
+
+
+def test_levels_count_is_evenly_spaced_inside_the_range(tmp_path):
+    f = np.linspace(0, 10, 6 * 6 * 6).reshape(6, 6, 6)
+    np.save(tmp_path / "f.npy", f)
+    r = run_iso(tmp_path / "f.npy", 4, tmp_path / "o")
+    assert [row["isovalue"] for row in r.report["isosurface"]["levels"]] == [2.0, 4.0, 6.0, 8.0]
+
+
+def test_nan_region_produces_no_triangles(tmp_path):
+    f = smooth_field((10, 10, 10))
+    f[:, :, 5:] = np.nan
+    np.save(tmp_path / "f.npy", f)
+    run_iso(tmp_path / "f.npy", [0.0], tmp_path / "o", slabs=2)
+    tris, _ = read_soup(str(tmp_path / "o" / "iso_000.soup"))
+    assert len(tris) > 0 and tris[:, :, 0].max() <= 4.0  # no cell touching x >= 5
+
+
+def test_parse_levels():
+    assert parse_levels(["5"]) == 5
+    np.testing.assert_array_equal(parse_levels(["5.0"]), [5.0])
+    np.testing.assert_array_equal(parse_levels(["1", "2.5", "-3e1"]), [1, 2.5, -30])
+    for bad, msg in ((["a"], "not a number"), (["1", "x"], "not a number"),
+                     (["nan"], "finite"), (0, "1..254"), ([], "give isovalues"),
+                     ([True], "not a number")):
+        with pytest.raises(InputError, match=msg):
+            parse_levels(bad)
+
+
+def test_bad_inputs_through_the_api(tmp_path):
+    p = tmp_path / "v.raw"
+    np.zeros((4, 4, 4), np.int16).tofile(p)
+    (tmp_path / "v.raw.json").write_text(json.dumps({"shape": [4, 4, 3], "dtype": "int16"}))
+    with pytest.raises(InputError, match="needs 96 bytes but the file has 128"):
+        mrviz.isosurface(str(p), [1.0], str(tmp_path / "o"), engine="inline")
+    np.save(tmp_path / "i.npy", np.zeros((3, 3, 3), np.int32))
+    with pytest.raises(InputError, match="unsupported voxel dtype int32"):
+        mrviz.isosurface(str(tmp_path / "i.npy"), [1.0], str(tmp_path / "o"), engine="inline")
+    np.save(tmp_path / "g.npy", np.zeros((3, 3, 3)))
+    with pytest.raises(InputError, match="not a number"):
+        mrviz.isosurface(str(tmp_path / "g.npy"), ["high"], str(tmp_path / "o"),
+                         engine="inline")
+    assert not os.path.exists(tmp_path / "o")
+
+
+def test_command_line(tmp_path, capsys):
+    f = smooth_field((9, 9, 9))
+    np.save(tmp_path / "f.npy", f)
+    out = tmp_path / "o"
+    assert main(["isosurface", str(tmp_path / "f.npy"), "--levels", "0.1", "9",
+                 "-o", str(out), "--ply", "--engine", "inline", "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "warning" in text and "outside the data range" in text and "isovalue 0.1" in text
+    summary = json.load(open(out / "isosurface.json"))
+    assert [r["isovalue"] for r in summary["levels"]] == [0.1, 9.0]
+    assert os.path.exists(str(out) + ".report.json")
+    assert main(["isosurface", str(tmp_path / "f.npy"), "--levels", "x",
+                 "-o", str(out), "--engine", "inline"]) == 2
+    assert "--levels: not a number" in capsys.readouterr().err
+    assert main(["isosurface", str(tmp_path / "missing.npy"), "--levels", "1.0",
+                 "-o", str(out), "--engine", "inline"]) == 2
