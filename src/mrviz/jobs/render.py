@@ -259,6 +259,16 @@ class FragmentMapper:
                 if len(k):
                     yield _frag_batch(k, d, c)
             return
+        if self._single:
+            # one window: no binning; every tile is emitted (once) by finish()
+            wt, win = self._window(0)
+            zb, cb, dirty = self._buffers(win)
+            dirty[:] = 1
+            _, _, nf, sk = R.zbuffer_window(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,
+                                            window=win, zb=zb, cb=cb)
+            self.generated += nf
+            self.skipped += sk
+            return
         ranges = R.triangle_tile_ranges(tris, p.mvp, p.W, p.H, p.T)
         starts, index = R.bin_by_window(ranges, self.wtx, self.wty, self.nwx, self.nwy)
         self.skipped += int((~np.isfinite(tris).all(axis=(1, 2))).sum())

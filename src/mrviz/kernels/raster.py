@@ -35,8 +35,9 @@ from numba import njit
 #: Value of one fragment.
 FRAG_DTYPE = np.dtype([("depth", "<f4"), ("color", "<u4")])
 
-SUB = 256  # sub-sample snapping: 8 fractional bits
-HALF = 128
+SUB_BITS = 8  # sub-sample snapping: 8 fractional bits
+SUB = 1 << SUB_BITS
+HALF = SUB // 2
 
 MODE_EMIT = 0  # write fragments into flat arrays
 MODE_ZBUF = 1  # z-buffer into a dense window buffer
@@ -69,7 +70,7 @@ def unpack_rgba(c: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- rasteriser
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _color(depth, inten, s, smode, lut, base, smin, sinv):
     if smode == COLOR_BASE:
         r, g, b = base[0], base[1], base[2]
@@ -88,7 +89,7 @@ def _color(depth, inten, s, smode, lut, base, smin, sinv):
     return np.uint32(ri | (gi << 8) | (bi << 16) | (255 << 24))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _fill(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx, width,
           smode, lut, base, smin, sinv):
     """Rasterise one snapped screen triangle; returns the new fragment count.
@@ -108,10 +109,10 @@ def _fill(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx, width,
     maxx = max(x0, max(x1, x2))
     miny = min(y0, min(y1, y2))
     maxy = max(y0, max(y1, y2))
-    xlo = max(win[0], -((HALF - minx) // SUB))  # ceil((minx - HALF) / SUB)
-    xhi = min(win[2] - 1, (maxx - HALF) // SUB)
-    ylo = max(win[1], -((HALF - miny) // SUB))
-    yhi = min(win[3] - 1, (maxy - HALF) // SUB)
+    xlo = max(win[0], -((HALF - minx) >> SUB_BITS))  # ceil((minx - HALF) / SUB)
+    xhi = min(win[2] - 1, (maxx - HALF) >> SUB_BITS)
+    ylo = max(win[1], -((HALF - miny) >> SUB_BITS))
+    yhi = min(win[3] - 1, (maxy - HALF) >> SUB_BITS)
     if xlo > xhi or ylo > yhi:
         return n
     # edge k is opposite vertex k: e0 = v1->v2, e1 = v2->v0, e2 = v0->v1
@@ -220,6 +221,76 @@ def _clip(poly, m, tmp, g):
     return m
 
 
+@njit(cache=True, inline="always")
+def _covers(sx, sy, x, y):
+    """Whether snapped triangle ``sx, sy`` covers the centre of sample (x, y)
+    (same arithmetic and fill rule as :func:`_fill`)."""
+    area = (sx[1] - sx[0]) * (sy[2] - sy[0]) - (sy[1] - sy[0]) * (sx[2] - sx[0])
+    if area == 0:
+        return False
+    i1, i2 = (2, 1) if area < 0 else (1, 2)
+    px = x * SUB + HALF
+    py = y * SUB + HALF
+    vx = (sx[0], sx[i1], sx[i2])
+    vy = (sy[0], sy[i1], sy[i2])
+    for k in range(3):
+        ax, ay = vx[(k + 1) % 3], vy[(k + 1) % 3]
+        dx, dy = vx[(k + 2) % 3] - ax, vy[(k + 2) % 3] - ay
+        e = dx * (py - ay) - dy * (px - ax)
+        if e < 0 or (e == 0 and not (dy < 0 or (dy == 0 and dx > 0))):
+            return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def _reserve(tsx, tsy, win, keys, dep, col, n):
+    """Grow the fragment arrays to hold the triangle's bounding box."""
+    bw = max(tsx[0], max(tsx[1], tsx[2])) - min(tsx[0], min(tsx[1], tsx[2]))
+    bh = max(tsy[0], max(tsy[1], tsy[2])) - min(tsy[0], min(tsy[1], tsy[2]))
+    bound = min(bw // SUB + 2, win[2] - win[0]) * min(bh // SUB + 2, win[3] - win[1])
+    if n + bound <= keys.shape[0]:
+        return keys, dep, col
+    newcap = max(2 * keys.shape[0], n + bound)
+    k2 = np.empty(newcap, np.uint64)
+    d2 = np.empty(newcap, np.float32)
+    c2 = np.empty(newcap, np.uint32)
+    k2[:n] = keys[:n]
+    d2[:n] = dep[:n]
+    c2[:n] = col[:n]
+    return k2, d2, c2
+
+
+@njit(cache=True, inline="always")
+def _shade(v, t, vnorm, has_vn, nx, ny, nz, nl, eye, fwd, ortho, ambient, out):
+    """Headlight intensity of the three vertices of triangle ``t`` into ``out[i, 5]``."""
+    lx, ly, lz = -fwd[0], -fwd[1], -fwd[2]
+    if not ortho and not has_vn:  # one light direction per face: from its centroid
+        lx = eye[0] - (v[0, 0] + v[1, 0] + v[2, 0]) / 3.0
+        ly = eye[1] - (v[0, 1] + v[1, 1] + v[2, 1]) / 3.0
+        lz = eye[2] - (v[0, 2] + v[1, 2] + v[2, 2]) / 3.0
+    if not has_vn:
+        ll = np.sqrt(lx * lx + ly * ly + lz * lz)
+        lam = abs(nx * lx + ny * ly + nz * lz) / (nl * ll) if ll > 0.0 else 1.0
+        inten = ambient + (1.0 - ambient) * lam
+        out[0, 5] = inten
+        out[1, 5] = inten
+        out[2, 5] = inten
+        return
+    for i in range(3):
+        if not ortho:
+            lx = eye[0] - v[i, 0]
+            ly = eye[1] - v[i, 1]
+            lz = eye[2] - v[i, 2]
+        ll = np.sqrt(lx * lx + ly * ly + lz * lz)
+        ax, ay, az, al = nx, ny, nz, nl
+        bx, by, bz = vnorm[t, i, 0], vnorm[t, i, 1], vnorm[t, i, 2]
+        bl = np.sqrt(bx * bx + by * by + bz * bz)
+        if bl > 0.0 and np.isfinite(bl):
+            ax, ay, az, al = bx, by, bz, bl
+        lam = abs(ax * lx + ay * ly + az * lz) / (al * ll) if ll > 0.0 else 1.0
+        out[i, 5] = ambient + (1.0 - ambient) * lam
+
+
 @njit(cache=True)
 def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
             ambient, base, lut, smode, smin, smax, mode, zb, cb, tile, ntx, cap):
@@ -229,7 +300,7 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
     col = np.empty(cap, np.uint32)
     n = 0
     nskip = 0
-    g = 1.5 if width <= 0 else max(1.5, float(1 << 22) / max(width, height) - 1.0)
+    g = max(1.5, float(1 << 22) / max(width, height, 1) - 1.0)
     sinv = 1.0 / (smax - smin) if smax > smin else 0.0
     has_vn = vnorm.shape[0] == tris.shape[0] and tris.shape[0] > 0
     has_s = scal.shape[0] == tris.shape[0] and tris.shape[0] > 0
@@ -242,20 +313,71 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
     tsx = np.empty(3, np.int64)
     tsy = np.empty(3, np.int64)
     tat = np.empty((3, 4))
-    lx = -fwd[0]
-    ly = -fwd[1]
-    lz = -fwd[2]
+    hw = 0.5 * width * SUB
+    hh = 0.5 * height * SUB
+    wx0, wy0, wx1, wy1 = win[0], win[1], win[2], win[3]
     for oi in range(order.shape[0]):
         t = order[oi]
         ok = True
         for i in range(3):
             for j in range(3):
                 v[i, j] = tris[t, i, j]
-                if not np.isfinite(v[i, j]):
-                    ok = False
+            if not (np.isfinite(v[i, 0]) and np.isfinite(v[i, 1]) and np.isfinite(v[i, 2])):
+                ok = False
         if not ok:
             nskip += 1
             continue
+        # clip coordinates and outcodes (near plane, guard band)
+        inside_all = True
+        and_code = 31
+        for i in range(3):
+            row = poly[i]
+            for r in range(4):
+                row[r] = (mvp[r, 0] * v[i, 0] + mvp[r, 1] * v[i, 1] + mvp[r, 2] * v[i, 2]
+                          + mvp[r, 3])
+            x, y, z, w = row[0], row[1], row[2], row[3]
+            code = 0
+            if z + w < 0.0:
+                code |= 1
+            if g * w - x < 0.0:
+                code |= 2
+            if g * w + x < 0.0:
+                code |= 4
+            if g * w - y < 0.0:
+                code |= 8
+            if g * w + y < 0.0:
+                code |= 16
+            if code != 0:
+                inside_all = False
+            and_code &= code
+        if and_code != 0:
+            continue  # wholly outside one plane
+        if inside_all:
+            # fast rejection of triangles that cover no sample centre of the window
+            minx = np.inf
+            maxx = -np.inf
+            miny = np.inf
+            maxy = -np.inf
+            for i in range(3):
+                iw = 1.0 / poly[i, 3]
+                px = np.rint((poly[i, 0] * iw + 1.0) * hw)
+                py = np.rint((1.0 - poly[i, 1] * iw) * hh)
+                sx[i] = np.int64(px)
+                sy[i] = np.int64(py)
+                minx = min(minx, px)
+                maxx = max(maxx, px)
+                miny = min(miny, py)
+                maxy = max(maxy, py)
+            xlo = max(wx0, -((HALF - np.int64(minx)) >> SUB_BITS))
+            xhi = min(wx1 - 1, (np.int64(maxx) - HALF) >> SUB_BITS)
+            if xlo > xhi:
+                continue
+            ylo = max(wy0, -((HALF - np.int64(miny)) >> SUB_BITS))
+            yhi = min(wy1 - 1, (np.int64(maxy) - HALF) >> SUB_BITS)
+            if ylo > yhi:
+                continue
+            if xlo == xhi and ylo == yhi and not _covers(sx, sy, xlo, ylo):
+                continue  # the one candidate sample is outside (common for tiny triangles)
         ex, ey, ez = v[1, 0] - v[0, 0], v[1, 1] - v[0, 1], v[1, 2] - v[0, 2]
         fx, fy, fz = v[2, 0] - v[0, 0], v[2, 1] - v[0, 1], v[2, 2] - v[0, 2]
         nx = ey * fz - ez * fy
@@ -265,60 +387,31 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
         if nl == 0.0:
             continue
         for i in range(3):
-            row = poly[i]
-            for r in range(4):
-                row[r] = (mvp[r, 0] * v[i, 0] + mvp[r, 1] * v[i, 1] + mvp[r, 2] * v[i, 2]
-                          + mvp[r, 3])
-            row[4] = ((v[i, 0] - eye[0]) * fwd[0] + (v[i, 1] - eye[1]) * fwd[1]
-                      + (v[i, 2] - eye[2]) * fwd[2])
-            row[6] = scal[t, i] if has_s else 0.0
-        # headlight: towards the eye (perspective) or against the view axis
-        for i in range(3):
-            if not ortho:
-                lx = eye[0] - v[i, 0]
-                ly = eye[1] - v[i, 1]
-                lz = eye[2] - v[i, 2]
-                if not has_vn:  # one light direction per face: from its centroid
-                    lx = eye[0] - (v[0, 0] + v[1, 0] + v[2, 0]) / 3.0
-                    ly = eye[1] - (v[0, 1] + v[1, 1] + v[2, 1]) / 3.0
-                    lz = eye[2] - (v[0, 2] + v[1, 2] + v[2, 2]) / 3.0
-            ll = np.sqrt(lx * lx + ly * ly + lz * lz)
-            ax, ay, az, al = nx, ny, nz, nl
-            if has_vn:
-                bx, by, bz = vnorm[t, i, 0], vnorm[t, i, 1], vnorm[t, i, 2]
-                bl = np.sqrt(bx * bx + by * by + bz * bz)
-                if bl > 0.0 and np.isfinite(bl):
-                    ax, ay, az, al = bx, by, bz, bl
-            lam = abs(ax * lx + ay * ly + az * lz) / (al * ll) if ll > 0.0 else 1.0
-            poly[i, 5] = ambient + (1.0 - ambient) * lam
-        # classify against the clip planes
+            poly[i, 4] = ((v[i, 0] - eye[0]) * fwd[0] + (v[i, 1] - eye[1]) * fwd[1]
+                          + (v[i, 2] - eye[2]) * fwd[2])
+            poly[i, 6] = scal[t, i] if has_s else 0.0
+        _shade(v, t, vnorm, has_vn, nx, ny, nz, nl, eye, fwd, ortho, ambient, poly)
         m = 3
-        need = False
-        cull = False
-        for p in range(5):
-            nout = 0
-            for i in range(3):
-                if _plane(p, poly[i], g) < 0.0:
-                    nout += 1
-            if nout == 3:
-                cull = True
-            elif nout > 0:
-                need = True
-        if cull:
-            continue
-        if need:
+        if not inside_all:
             m = _clip(poly, m, tmp, g)
             if m < 3:
                 continue
+            for i in range(m):
+                iw = 1.0 / poly[i, 3]
+                sx[i] = np.int64(np.rint((poly[i, 0] * iw + 1.0) * hw))
+                sy[i] = np.int64(np.rint((1.0 - poly[i, 1] * iw) * hh))
         for i in range(m):
-            w = poly[i, 3]
-            iw = 1.0 / w
-            sx[i] = np.int64(np.rint((poly[i, 0] * iw + 1.0) * 0.5 * width * SUB))
-            sy[i] = np.int64(np.rint((1.0 - poly[i, 1] * iw) * 0.5 * height * SUB))
+            iw = 1.0 / poly[i, 3]
             att[i, 0] = iw
             att[i, 1] = poly[i, 4] * iw
             att[i, 2] = poly[i, 5] * iw
             att[i, 3] = poly[i, 6] * iw
+        if m == 3:
+            if mode == MODE_EMIT:
+                keys, dep, col = _reserve(sx, sy, win, keys, dep, col, n)
+            n = _fill(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx,
+                      width, smode, lut, base, smin, sinv)
+            continue
         for k in range(1, m - 1):
             for j in range(3):
                 src = 0 if j == 0 else k + j - 1
@@ -326,20 +419,7 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
                 tsy[j] = sy[src]
                 tat[j, :] = att[src, :]
             if mode == MODE_EMIT:
-                # make room for the bounding box (an upper bound of the fragments)
-                bw = (max(tsx[0], max(tsx[1], tsx[2])) - min(tsx[0], min(tsx[1], tsx[2])))
-                bh = (max(tsy[0], max(tsy[1], tsy[2])) - min(tsy[0], min(tsy[1], tsy[2])))
-                bound = (min(bw // SUB + 2, win[2] - win[0])
-                         * min(bh // SUB + 2, win[3] - win[1]))
-                if n + bound > keys.shape[0]:
-                    newcap = max(2 * keys.shape[0], n + bound)
-                    k2 = np.empty(newcap, np.uint64)
-                    d2 = np.empty(newcap, np.float32)
-                    c2 = np.empty(newcap, np.uint32)
-                    k2[:n] = keys[:n]
-                    d2[:n] = dep[:n]
-                    c2[:n] = col[:n]
-                    keys, dep, col = k2, d2, c2
+                keys, dep, col = _reserve(tsx, tsy, win, keys, dep, col, n)
             n = _fill(tsx, tsy, tat, win, mode, zb, cb, keys, dep, col, n, tile, ntx,
                       width, smode, lut, base, smin, sinv)
     if mode == MODE_EMIT:
