@@ -148,3 +148,17 @@ def chain_job(key_range=500) -> Job:
     s2 = Step("coarse", to_sum_map, VAL, KeyRange(key_range // 10, 2), sum_reduce, SUM,
               sum_combine)
     return Job("chain", ListSource(splits(4, 3000, key_range)), [s1, s2], collect=True)
+
+
+BIG = np.dtype([("v", ">i8"), ("src", ">i4"), ("seq", ">u4")])
+
+
+def map_big_endian(split: RandomSplit, ctx):
+    """Like map_records, with big-endian value fields (bytes must survive)."""
+    for b in map_records(split, ctx):
+        yield Batch(b.keys, b.values.astype(BIG))
+
+
+def big_endian_job(split_list, reducers=2, key_range=500):
+    step = Step("be", map_big_endian, BIG, KeyRange(key_range, reducers), identity_reduce, BIG)
+    return Job("be", ListSource(split_list), [step], collect=True)

@@ -198,3 +198,16 @@ def test_range_partitioner_covers_the_whole_key_space():
     ids = p(keys)
     assert ids.tolist() == [0, 0, 3, 6, 2]
     assert os.environ.get("SPARK_LOCAL_IP") == "127.0.0.1"
+
+
+def test_big_endian_values_keep_their_bytes(engine):
+    """Several batches per map task are concatenated; numpy's concatenate would
+    turn big-endian fields native and change the bytes."""
+    r = mrviz.run(J.big_endian_job(J.splits()), engine=engine, workers=2)
+    out = Batch.concat(r.outputs, J.BIG)
+    assert out.values.dtype == J.BIG
+    ref = Batch.concat(mrviz.run(J.identity_job(J.splits(), reducers=2), engine="inline").outputs,
+                       J.VAL)
+    np.testing.assert_array_equal(out.keys, ref.keys)
+    np.testing.assert_array_equal(out.values["v"].astype("<i8"), ref.values["v"])
+    np.testing.assert_array_equal(out.values["seq"].astype("<i8"), ref.values["seq"])

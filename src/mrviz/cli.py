@@ -10,10 +10,17 @@ import sys
 from mrviz.errors import InputError, JobFailed
 
 
+class _Parser(argparse.ArgumentParser):
+    """Option errors as one line (``mrviz CMD: error: ...``) and exit status 2."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     import mrviz.commands as commands
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="mrviz",
         description="Parallel visualization of out-of-core data as MapReduce jobs.",
     )

@@ -82,10 +82,17 @@ class Batch:
             return Batch.empty(value_dtype)
         if len(batches) == 1:
             return batches[0]
-        return Batch(
-            np.concatenate([b.keys for b in batches]),
-            np.concatenate([b.values for b in batches]),
-        )
+        # not np.concatenate: it silently turns big-endian fields of a
+        # structured dtype into native ones, changing the bytes
+        n = sum(len(b) for b in batches)
+        keys = np.empty(n, KEY_DTYPE)
+        values = np.empty(n, batches[0].values.dtype)
+        pos = 0
+        for b in batches:
+            keys[pos:pos + len(b)] = b.keys
+            values[pos:pos + len(b)] = b.values
+            pos += len(b)
+        return Batch(keys, values)
 
 
 def segment_starts(sorted_keys: np.ndarray) -> np.ndarray:

@@ -44,7 +44,8 @@ def spark_context(settings: Settings):
         raise InputError(
             "--engine spark needs pyspark: pip install 'mrviz[spark]'"
         ) from None
-    master = settings.spark_master or f"local[{settings.workers},{settings.max_attempts}]"
+    master = (settings.spark_master or os.environ.get("MRVIZ_SPARK_MASTER")
+              or f"local[{settings.workers},{settings.max_attempts}]")
     with _LOCK:
         sc = SparkContext._active_spark_context
         if sc is not None and sc.master == master:
@@ -263,8 +264,9 @@ class SparkDriver:
 
     def run(self, job: Job) -> JobResult:
         s = self.settings
-        t0 = time.perf_counter()
+        t_ctx = time.perf_counter()
         sc = spark_context(s)
+        t0 = time.perf_counter()
         output_tmp = (temp_name(job.output) if job.output
                       else tempfile.mkdtemp(prefix="mrviz-out-", dir=s.tmp_dir))
         os.makedirs(output_tmp, exist_ok=True)
@@ -336,6 +338,7 @@ class SparkDriver:
         result.report = build_report(job.name, "spark", s.to_dict(), reports, counters,
                                      time.perf_counter() - t0, None)
         result.report["spark_master"] = sc.master
+        result.report["spark_startup"] = round(t0 - t_ctx, 6)
         return result
 
     def _finish(self, job: Job, acc: dict, reports: list[StepReport], rows):
@@ -354,6 +357,8 @@ class SparkDriver:
                             phase.counters[name] += val
                 phase.tasks = int(acc.get(prefix + "tasks", 0))
                 phase.attempts = phase.tasks
+                if phase.tasks:
+                    phase.task_wall = [phase.counters["wall"] / phase.tasks] * phase.tasks
                 if prefix + "start" in acc:
                     phase.wall = acc[prefix + "end"] - acc[prefix + "start"]
         outputs = []

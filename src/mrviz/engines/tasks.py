@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mrviz.job import KEY_DTYPE, Batch, Step, TaskContext
-from mrviz.kernels.sort import argsort_keys, gather
+from mrviz.kernels.sort import argsort_keys, gather, partition_scatter
 
 #: Share of the task budget used to buffer map output before a spill.
 MAP_BUFFER_FRACTION = 0.35
@@ -53,29 +53,6 @@ def _check_batch(step: Step, batch: Batch) -> None:
         )
 
 
-def partition_order(pid: np.ndarray, num_partitions: int) -> tuple[np.ndarray, np.ndarray]:
-    """Stable order of records by partition and the partition boundaries.
-
-    Returns
-    -------
-    order : numpy.ndarray, shape (n,), int64
-    bounds : numpy.ndarray, shape (P + 1,), int64
-        Records of partition ``p`` are ``order[bounds[p]:bounds[p+1]]``.
-    """
-    counts = np.bincount(pid, minlength=num_partitions)
-    if len(counts) > num_partitions or (len(pid) and pid.min() < 0):
-        raise ValueError(f"partitioner returned ids outside [0, {num_partitions})")
-    bounds = np.zeros(num_partitions + 1, np.int64)
-    np.cumsum(counts, out=bounds[1:])
-    if num_partitions == 1:
-        order = np.arange(len(pid), dtype=np.int64)
-    elif num_partitions <= 1 << 16:
-        order = np.argsort(pid.astype(np.uint16), kind="stable")
-    else:
-        order = np.argsort(pid, kind="stable")
-    return order, bounds
-
-
 def _flush(step: Step, partitioner, buffered: list[Batch], run_index: int, sink: RunSink,
            stats: dict) -> None:
     batch = Batch.concat(buffered, step.value_dtype)
@@ -85,14 +62,17 @@ def _flush(step: Step, partitioner, buffered: list[Batch], run_index: int, sink:
     if step.combine is not None and step.combine_sorted:
         keys, korder = argsort_keys(keys)
         values = gather(values, korder)
+    nparts = partitioner.num_partitions
     pid = np.asarray(partitioner(keys), dtype=np.int64)
     if pid.shape != keys.shape:
         raise ValueError(f"step {step.name!r}: partitioner returned shape {pid.shape}")
-    order, bounds = partition_order(pid, partitioner.num_partitions)
-    if partitioner.num_partitions > 1:
-        keys = keys[order]
-        values = gather(values, order)
-    for p in range(partitioner.num_partitions):
+    if len(pid) and (pid.min() < 0 or pid.max() >= nparts):
+        raise ValueError(f"step {step.name!r}: partitioner returned ids outside [0, {nparts})")
+    if nparts > 1:
+        keys, values, bounds = partition_scatter(pid, nparts, keys, np.ascontiguousarray(values))
+    else:
+        bounds = np.array([0, len(keys)], np.int64)
+    for p in range(nparts):
         lo, hi = bounds[p], bounds[p + 1]
         if hi == lo:
             continue

@@ -79,8 +79,11 @@ def argsort_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 @numba.njit(cache=True, nogil=True)
 def _gather_rows(src: np.ndarray, order: np.ndarray, dst: np.ndarray) -> None:
+    w = src.shape[1]
     for i in range(order.shape[0]):
-        dst[i, :] = src[order[i], :]
+        k = order[i]
+        for j in range(w):
+            dst[i, j] = src[k, j]
 
 
 def gather(values: np.ndarray, order: np.ndarray) -> np.ndarray:
@@ -109,3 +112,62 @@ def gather(values: np.ndarray, order: np.ndarray) -> np.ndarray:
     out = np.empty(len(order), values.dtype)
     _gather_rows(src, np.asarray(order, np.int64), out.view(word).reshape(len(order), width))
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _scatter_rows(pid: np.ndarray, nparts: int, keys: np.ndarray, src: np.ndarray,
+                  keys_out: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    n = pid.shape[0]
+    w = src.shape[1]
+    bounds = np.zeros(nparts + 1, np.int64)
+    for i in range(n):
+        bounds[pid[i] + 1] += 1
+    for p in range(nparts):
+        bounds[p + 1] += bounds[p]
+    pos = bounds[:-1].copy()
+    for i in range(n):
+        p = pid[i]
+        j = pos[p]
+        pos[p] = j + 1
+        keys_out[j] = keys[i]
+        for c in range(w):
+            dst[j, c] = src[i, c]
+    return bounds
+
+
+def _rows(values: np.ndarray) -> np.ndarray:
+    item = values.dtype.itemsize
+    for word in (np.uint64, np.uint32, np.uint8):
+        size = np.dtype(word).itemsize
+        if item % size == 0:
+            return values.view(word).reshape(len(values), item // size)
+    raise AssertionError  # pragma: no cover
+
+
+def partition_scatter(pid: np.ndarray, nparts: int, keys: np.ndarray,
+                      values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Group records by partition id, stably, in one counting-sort pass.
+
+    Parameters
+    ----------
+    pid : numpy.ndarray, shape (n,), int64
+        Partition of each record, in ``[0, nparts)``.
+    keys : numpy.ndarray, shape (n,), uint64
+    values : numpy.ndarray, shape (n,), structured
+
+    Returns
+    -------
+    keys_out, values_out : numpy.ndarray, shape (n,)
+        Records of partition ``p`` at ``bounds[p]:bounds[p+1]``, in input order.
+    bounds : numpy.ndarray, shape (nparts + 1,), int64
+    """
+    keys_out = np.empty_like(keys)
+    values_out = np.empty(len(values), values.dtype)
+    if values.dtype.itemsize == 0 or not values.flags.c_contiguous:
+        order = np.argsort(pid, kind="stable")
+        bounds = np.zeros(nparts + 1, np.int64)
+        np.cumsum(np.bincount(pid, minlength=nparts), out=bounds[1:])
+        return keys[order], values[order], bounds
+    bounds = _scatter_rows(np.asarray(pid, np.int64), nparts, keys, _rows(values), keys_out,
+                           _rows(values_out))
+    return keys_out, values_out, bounds
