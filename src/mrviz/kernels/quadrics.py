@@ -225,6 +225,29 @@ def _hash(key, shift):
     return np.int64((key * _HASH_MUL) >> shift)
 
 
+@njit(cache=True, inline="always")
+def _slot(key, pk0, pk1, pk2, ps0, ps1, ps2, hkeys, hslot, cells, quad, m, shift, mask):
+    """Accumulator row of cell ``key`` (inserted, zeroed, if new); the previous
+    triangle's cells are checked first, as neighbours in a mesh share most cells."""
+    if key == pk0:
+        return ps0, m
+    if key == pk1:
+        return ps1, m
+    if key == pk2:
+        return ps2, m
+    h = _hash(key, shift)
+    while hkeys[h] != key and hkeys[h] != EMPTY:
+        h = (h + 1) & mask
+    if hkeys[h] == EMPTY:
+        hkeys[h] = key
+        hslot[h] = m
+        cells[m] = key
+        for a in range(10):
+            quad[m, a] = 0.0
+        return m, m + 1
+    return hslot[h], m
+
+
 @njit(cache=True)
 def cluster_triangles(tris, ref, origin, inv_step, dims):
     """Map kernel: quadrics summed per cell and the distinct cell triangles of a chunk.
@@ -258,15 +281,15 @@ def cluster_triangles(tris, ref, origin, inv_step, dims):
     n = tris.shape[0]
     cap = 16
     bits = 4
-    while cap < 6 * n:
+    while cap < 4 * n:  # 3n cells at most: load factor <= 0.75
         cap *= 2
         bits += 1
     mask = cap - 1
     shift = np.uint64(64 - bits)
     hkeys = np.full(cap, EMPTY, np.uint64)
     hslot = np.empty(cap, np.int64)
-    cells = np.empty(min(3 * n, cap), np.uint64)
-    quad = np.zeros((min(3 * n, cap), 10), np.float64)
+    cells = np.empty(3 * n, np.uint64)
+    quad = np.empty((3 * n, 10), np.float64)  # rows zeroed when a cell is first seen
     m = 0
 
     tcap = 16
@@ -281,16 +304,10 @@ def cluster_triangles(tris, ref, origin, inv_step, dims):
     k = 0
 
     q = np.empty(10, np.float64)
-    c = np.empty(3, np.uint64)
+    pk0 = pk1 = pk2 = EMPTY  # cells of the previous triangle and their slots
+    ps0 = ps1 = ps2 = 0
     skipped = 0
     for t in range(n):
-        ok = True
-        for a in range(9):
-            if not np.isfinite(tris[t, a]):
-                ok = False
-        if not ok:
-            skipped += 1
-            continue
         x0 = np.float64(tris[t, 0])
         y0 = np.float64(tris[t, 1])
         z0 = np.float64(tris[t, 2])
@@ -300,38 +317,36 @@ def cluster_triangles(tris, ref, origin, inv_step, dims):
         x2 = np.float64(tris[t, 6])
         y2 = np.float64(tris[t, 7])
         z2 = np.float64(tris[t, 8])
-        c[0] = _cell_key(x0, y0, z0, origin, inv_step, dims)
-        c[1] = _cell_key(x1, y1, z1, origin, inv_step, dims)
-        c[2] = _cell_key(x2, y2, z2, origin, inv_step, dims)
+        # a NaN or infinity anywhere makes the sum non-finite (9 float32 cannot overflow it)
+        if not np.isfinite(x0 + y0 + z0 + x1 + y1 + z1 + x2 + y2 + z2):
+            skipped += 1
+            continue
+        c0 = _cell_key(x0, y0, z0, origin, inv_step, dims)
+        c1 = _cell_key(x1, y1, z1, origin, inv_step, dims)
+        c2 = _cell_key(x2, y2, z2, origin, inv_step, dims)
         _plane_quadric(
             x0 - ref[0], y0 - ref[1], z0 - ref[2],
             x1 - ref[0], y1 - ref[1], z1 - ref[2],
             x2 - ref[0], y2 - ref[1], z2 - ref[2],
             q,
         )
-        for v in range(3):
-            key = c[v]
-            h = _hash(key, shift)
-            while hkeys[h] != key and hkeys[h] != EMPTY:
-                h = (h + 1) & mask
-            if hkeys[h] == EMPTY:
-                hkeys[h] = key
-                hslot[h] = m
-                cells[m] = key
-                m += 1
-            s = hslot[h]
-            for a in range(10):
-                quad[s, a] += q[a]
-        if c[0] != c[1] and c[0] != c[2] and c[1] != c[2]:
+        s0, m = _slot(c0, pk0, pk1, pk2, ps0, ps1, ps2, hkeys, hslot, cells, quad, m, shift, mask)
+        s1, m = _slot(c1, pk0, pk1, pk2, ps0, ps1, ps2, hkeys, hslot, cells, quad, m, shift, mask)
+        s2, m = _slot(c2, pk0, pk1, pk2, ps0, ps1, ps2, hkeys, hslot, cells, quad, m, shift, mask)
+        for a in range(10):
+            qa = q[a]
+            quad[s0, a] += qa
+            quad[s1, a] += qa
+            quad[s2, a] += qa
+        pk0, pk1, pk2, ps0, ps1, ps2 = c0, c1, c2, s0, s1, s2
+        if c0 != c1 and c0 != c2 and c1 != c2:
             # rotate so that the smallest cell is first (keeps orientation)
-            r = 0
-            if c[1] < c[r]:
-                r = 1
-            if c[2] < c[r]:
-                r = 2
-            a0 = c[r]
-            a1 = c[(r + 1) % 3]
-            a2 = c[(r + 2) % 3]
+            if c0 < c1 and c0 < c2:
+                a0, a1, a2 = c0, c1, c2
+            elif c1 < c2:
+                a0, a1, a2 = c1, c2, c0
+            else:
+                a0, a1, a2 = c2, c0, c1
             lo = min(a1, a2)
             hi = max(a1, a2)
             hk = a0 ^ (lo * np.uint64(0xC2B2AE3D27D4EB4F)) ^ (hi * np.uint64(0x165667B19E3779F9))
