@@ -60,6 +60,19 @@ _NTRI = np.ascontiguousarray(NTRI)
 _EMASK = np.ascontiguousarray(EDGE_MASK.astype(np.int64))
 _AMB = np.ascontiguousarray(AMBIGUOUS_FACES)
 _CMASK = np.ascontiguousarray(CENTRE_MASK.astype(np.int64))
+
+
+def _edge_lists() -> np.ndarray:
+    """``[case, bits, :n]`` the crossed grid edges (0..11) used, ``[case, bits, 12] = n``."""
+    used = (EDGE_MASK[:, :, None].astype(np.int64) >> np.arange(12)) & 1  # (256, 64, 12)
+    order = np.argsort(1 - used, axis=2, kind="stable")  # used edges first, ascending
+    out = np.zeros((256, 64, 13), np.int8)
+    out[:, :, :12] = order
+    out[:, :, 12] = used.sum(axis=2)
+    return out
+
+
+_ELIST = _edge_lists()
 #: Ids of cell-centre vertices (see :mod:`mrviz.kernels.mc_tables`) have this bit set,
 #: then the cell's linear index ``(z * ny + y) * nx + x``; edge ids never do.
 CENTRE_ID_BIT = np.uint64(1 << 63)
@@ -97,17 +110,26 @@ class Triangles(NamedTuple):
 
 @njit(cache=True, nogil=True)
 def _classify(sl, levels, out):
-    """``out[y, x]`` = number of levels <= ``sl[y, x]`` (255 for NaN)."""
+    """``out[y, x]`` = number of levels <= ``sl[y, x]`` (255 for NaN).
+
+    Loops run along contiguous rows without branches so that LLVM vectorises
+    them; more than 16 levels use a binary search per voxel instead.
+    """
     ny, nx = sl.shape
     nl = levels.shape[0]
     if nl <= 16:
         for y in range(ny):
+            row = sl[y]
+            o = out[y]
             for x in range(nx):
-                v = sl[y, x]
-                k = 0
-                for l in range(nl):
-                    k += v >= levels[l]
-                out[y, x] = _K_NAN if v != v else k
+                o[x] = 0
+            for l in range(nl):
+                lv = levels[l]
+                for x in range(nx):
+                    o[x] += row[x] >= lv
+            for x in range(nx):
+                v = row[x]
+                o[x] = _K_NAN if v != v else o[x]
     else:
         for y in range(ny):
             for x in range(nx):
@@ -172,7 +194,7 @@ def _grad(slab, x, y, z, zg, nz_total, spacing, out):
 
 @njit(cache=True, nogil=True)
 def _mc_slab(slab, c0, c1, zoff, nz_total, levels, spacing, origin, with_normals, chunk,
-             einfo, faces, tri, ntri, emask, cmask, amb):
+             einfo, faces, tri, ntri, emask, cmask, amb, elist):
     m, ny, nx = slab.shape
     nl = levels.shape[0]
     ka = np.empty((ny, nx), np.uint8)
@@ -206,9 +228,20 @@ def _mc_slab(slab, c0, c1, zoff, nz_total, levels, spacing, origin, with_normals
         _face_minmax(kb, fminb, fmaxb)
         zg = zoff + zl
         for y in range(ny - 1):
+            # a branch-free (vectorised) pass finds the rows with no crossed cell,
+            # which in most volumes are most rows
+            ra = fmina[y]
+            rb = fminb[y]
+            qa = fmaxa[y]
+            qb = fmaxb[y]
+            any_active = 0
             for x in range(nx - 1):
-                kmax = max(fmaxa[y, x], fmaxb[y, x])
-                kmin = min(fmina[y, x], fminb[y, x])
+                any_active |= min(ra[x], rb[x]) != max(qa[x], qb[x])
+            if any_active == 0:
+                continue
+            for x in range(nx - 1):
+                kmax = max(qa[x], qb[x])
+                kmin = min(ra[x], rb[x])
                 if kmin >= kmax or kmax == _K_NAN:
                     continue
                 kc[0] = ka[y, x]
@@ -252,9 +285,8 @@ def _mc_slab(slab, c0, c1, zoff, nz_total, levels, spacing, origin, with_normals
                     if nt == 0:
                         continue
                     em = emask[case, fb]
-                    for e in range(12):
-                        if not (em >> e) & 1:
-                            continue
+                    for q in range(elist[case, fb, 12]):
+                        e = elist[case, fb, q]
                         ax = einfo[e, 3]
                         xa = x + einfo[e, 0]
                         ya = y + einfo[e, 1]
@@ -264,15 +296,11 @@ def _mc_slab(slab, c0, c1, zoff, nz_total, levels, spacing, origin, with_normals
                         t = (iso - va) / (vb - va)
                         zga = zoff + za
                         vid[e] = np.uint64((((zga * ny) + ya) * nx + xa) * 3 + ax)
-                        px = float(xa)
-                        py = float(ya)
-                        pz = float(zga)
-                        if ax == 0:
-                            px += t
-                        elif ax == 1:
-                            py += t
-                        else:
-                            pz += t
+                        # branch-free (edges come in no predictable order); adding
+                        # t * 0.0 leaves the other coordinates exact
+                        px = float(xa) + t * (ax == 0)
+                        py = float(ya) + t * (ax == 1)
+                        pz = float(zga) + t * (ax == 2)
                         vp[e, 0] = origin[0] + spacing[0] * px
                         vp[e, 1] = origin[1] + spacing[1] * py
                         vp[e, 2] = origin[2] + spacing[2] * pz
@@ -463,7 +491,7 @@ def marching_cubes_chunks(
     org = np.asarray(origin, np.float64)
     chunks, lev, cnt = _mc_slab(slab, c0, c1, int(z_offset), int(nz), levels, sp, org,
                                 bool(normals), int(chunk), _EDGE_INFO, _FACES, _TRI, _NTRI,
-                                _EMASK, _CMASK, _AMB)
+                                _EMASK, _CMASK, _AMB, _ELIST)
     dt = record_dtype(normals)
     return [(int(lev[i]), chunks[i][: cnt[i]].view(dt).reshape(-1)) for i in range(len(chunks))]
 
