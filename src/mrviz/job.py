@@ -415,10 +415,11 @@ ReduceFn = Callable[[Iterator[Batch], TaskContext], Iterable[Batch]]
 
 def choose_reducers(plan: PlanInfo, per_reducer_bytes: int | None = None) -> int:
     """Default reducer count: the user's, else enough that each reducer's share
-    of the input fits its memory budget, and at least one per worker."""
+    of the input sorts in memory within its budget (a third of it: the sort
+    needs the data about 2.3 times), and at least one per worker."""
     if plan.reducers:
         return plan.reducers
-    per = per_reducer_bytes or max(1, plan.memory)
+    per = per_reducer_bytes or max(1, plan.memory // 3)
     return max(plan.workers, -(-plan.input_bytes // per), 1)
 
 

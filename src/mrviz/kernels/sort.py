@@ -1,9 +1,12 @@
 """Stable sorting of uint64 keys and gathering of structured records.
 
 numpy's stable sort of uint64 is a timsort (about 1.4 s for 8 M random keys
-here); the engine sorts every shuffled record, so it uses an LSD radix sort
-instead: 11-bit digits, one histogram pass for all digits, and digits on which
-all keys agree skipped (keys of one range partition share their high bits).
+here), but its default ``np.sort`` of a plain uint64 array is a vectorised
+quicksort (x86-simd-sort on AVX-512) more than ten times faster. The engine
+sorts every shuffled record stably, so :func:`argsort_keys` packs each key's
+leading bits (relative to the smallest key) with the record's index into one
+uint64 and sorts that: the index makes the order stable, and the rare records
+whose truncated keys tie are put in full-key order afterwards.
 """
 
 from __future__ import annotations
@@ -11,51 +14,41 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-_BITS = 11
-_RADIX = 1 << _BITS
-_PASSES = 6  # 6 * 11 = 66 >= 64 bits
-
 
 @numba.njit(cache=True, nogil=True)
-def _radix_argsort(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    n = keys.shape[0]
-    mask = np.uint64(_RADIX - 1)
-    hist = np.zeros((_PASSES, _RADIX), np.int64)
+def _unpack(packed: np.ndarray, idx_bits: int, keys: np.ndarray, order: np.ndarray,
+            sorted_keys: np.ndarray) -> int:
+    """Indices out of the packed sort; fix runs of equal truncated keys by a
+    stable insertion sort on the full keys. Returns the number of runs fixed."""
+    n = packed.shape[0]
+    mask = (np.uint64(1) << np.uint64(idx_bits)) - np.uint64(1)
     for i in range(n):
-        k = keys[i]
-        for p in range(_PASSES):
-            hist[p, (k >> np.uint64(p * _BITS)) & mask] += 1
-    kcur = keys.copy()
-    icur = np.arange(n).astype(np.int64)
-    ktmp = np.empty_like(kcur)
-    itmp = np.empty_like(icur)
-    offs = np.empty(_RADIX, np.int64)
-    for p in range(_PASSES):
-        h = hist[p]
-        trivial = False
-        for d in range(_RADIX):
-            if h[d] == n:
-                trivial = True
-                break
-            if h[d] != 0:
-                break
-        if trivial:
+        j = np.int64(packed[i] & mask)
+        order[i] = j
+        sorted_keys[i] = keys[j]
+    fixed = 0
+    i = 0
+    sh = np.uint64(idx_bits)
+    while i < n - 1:
+        if (packed[i] >> sh) != (packed[i + 1] >> sh):
+            i += 1
             continue
-        total = 0
-        for d in range(_RADIX):
-            offs[d] = total
-            total += h[d]
-        shift = np.uint64(p * _BITS)
-        for i in range(n):
-            k = kcur[i]
-            d = (k >> shift) & mask
-            pos = offs[d]
-            offs[d] = pos + 1
-            ktmp[pos] = k
-            itmp[pos] = icur[i]
-        kcur, ktmp = ktmp, kcur
-        icur, itmp = itmp, icur
-    return kcur, icur
+        lo = i
+        while i < n - 1 and (packed[i] >> sh) == (packed[i + 1] >> sh):
+            i += 1
+        hi = i + 1
+        fixed += 1
+        for a in range(lo + 1, hi):  # insertion sort: stable, runs are tiny
+            k, o = sorted_keys[a], order[a]
+            b = a - 1
+            while b >= lo and sorted_keys[b] > k:
+                sorted_keys[b + 1] = sorted_keys[b]
+                order[b + 1] = order[b]
+                b -= 1
+            sorted_keys[b + 1] = k
+            order[b + 1] = o
+        i = hi
+    return fixed
 
 
 def argsort_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -71,10 +64,24 @@ def argsort_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     order : numpy.ndarray, shape (n,), int64
         ``keys[order] == sorted_keys``; equal keys keep their input order.
     """
-    if len(keys) < 2048:
-        order = np.argsort(keys, kind="stable")
-        return keys[order], order
-    return _radix_argsort(np.ascontiguousarray(keys, dtype=np.uint64))
+    keys = np.ascontiguousarray(keys, dtype=np.uint64)
+    n = len(keys)
+    if n < 2:
+        return keys.copy(), np.arange(n, dtype=np.int64)
+    idx_bits = int(n - 1).bit_length()
+    kmin = keys.min()
+    span_bits = int(keys.max() - kmin).bit_length()
+    shift = max(0, span_bits - (64 - idx_bits))
+    packed = keys - kmin
+    if shift:
+        packed >>= np.uint64(shift)
+    packed <<= np.uint64(idx_bits)
+    packed |= np.arange(n, dtype=np.uint64)
+    packed.sort()
+    order = np.empty(n, np.int64)
+    sorted_keys = np.empty(n, np.uint64)
+    _unpack(packed, idx_bits, keys, order, sorted_keys)
+    return sorted_keys, order
 
 
 @numba.njit(cache=True, nogil=True)

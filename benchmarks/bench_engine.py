@@ -1,0 +1,210 @@
+"""Engine benchmark: the baseline job against this machine's physical limits and
+a hand-written PySpark identity job, in one run, on the same input.
+
+For each size (default 1 GiB and 4 GiB) it measures and prints side by side:
+
+* raw sequential write (with fsync) and read of the input size, and an
+  in-memory sort of the keys (numpy, and mrviz's radix sort);
+* plain PySpark: numpy blocks per map task, ``partitionBy`` with one blob per
+  (map task, partition), a numpy sort per partition, files written — the
+  plain-Spark peer (its context start-up is not timed);
+* the baseline job on the local engine with 1 and 2 workers, and on the Spark
+  engine (``local[2]``).
+
+and the ratios the engine issue sets as targets. Usage::
+
+    python benchmarks/bench_engine.py                  # 1G and 4G
+    python benchmarks/bench_engine.py --sizes 256M     # quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+import mrviz
+from mrviz.commands._common import parse_size
+from mrviz.jobs import baseline as B
+
+
+def raw_write_read(path: str, size: int, chunk: int = 64 << 20) -> tuple[float, float]:
+    """Sequential write with fsync and sequential read of ``size`` bytes (MB/s)."""
+    buf = np.random.default_rng(1).integers(0, 255, chunk, dtype=np.uint8)
+    t = time.perf_counter()
+    with open(path, "wb") as f:
+        for _ in range(size // chunk):
+            f.write(buf)
+        f.flush()
+        os.fsync(f.fileno())
+    w = size / (time.perf_counter() - t) / 1e6
+    _drop_caches()
+    t = time.perf_counter()
+    with open(path, "rb", buffering=0) as f:
+        while f.readinto(memoryview(buf)):
+            pass
+    r = size / (time.perf_counter() - t) / 1e6
+    os.remove(path)
+    return w, r
+
+
+def _drop_caches() -> bool:
+    try:
+        os.sync()
+        with open("/proc/sys/vm/drop_caches", "w") as f:
+            f.write("3\n")
+        return True
+    except OSError:
+        return False
+
+
+def sort_keys(path: str) -> tuple[float, float]:
+    """Seconds to sort the input's 8-byte keys in memory: numpy, radix."""
+    from mrviz.kernels.sort import argsort_keys
+
+    keys = np.fromfile(path, B.RECORD)["key_hi"].astype(np.uint64)
+    t = time.perf_counter()
+    np.sort(keys)
+    t_np = time.perf_counter() - t
+    argsort_keys(keys[:5000])
+    t = time.perf_counter()
+    argsort_keys(keys)
+    return t_np, time.perf_counter() - t
+
+
+# --------------------------------------------------------------------------- plain PySpark peer
+
+
+def _peer_map(path, split, nred):
+    def f(_index, it):
+        for i in it:
+            off, length = split[i]
+            rec = np.fromfile(path, B.RECORD, length // 64, offset=off)
+            keys = rec["key_hi"].astype(np.uint64)
+            pid = (keys // np.uint64(-(-(1 << 64) // nred))).astype(np.int64)
+            order = np.argsort(pid, kind="stable")
+            rec, pid = rec[order], pid[order]
+            bounds = np.searchsorted(pid, np.arange(nred + 1))
+            for p in range(nred):
+                if bounds[p + 1] > bounds[p]:
+                    yield p, (i, rec[bounds[p]:bounds[p + 1]].tobytes())
+    return f
+
+
+def _peer_reduce(out_dir):
+    def f(p, it):
+        blobs = [b for _, (_, b) in sorted(it, key=lambda x: x[1][0])]
+        rec = np.frombuffer(b"".join(blobs), B.RECORD)
+        rec = rec[np.lexsort((rec["key_lo"], rec["key_hi"]))]
+        rec.tofile(os.path.join(out_dir, f"part-{p:05d}.bin"))
+        yield len(rec)
+    return f
+
+
+def plain_spark(path: str, out_dir: str, workers: int, nred: int,
+                split_bytes: int = 64 << 20) -> float:
+    """Wall seconds of the hand-written PySpark identity job (context warm)."""
+    from mrviz.engines.settings import resolve
+    from mrviz.engines.spark import spark_context
+
+    sc = spark_context(resolve("spark", workers))
+    size = os.path.getsize(path)
+    split = [(o, min(split_bytes, size - o)) for o in range(0, size, split_bytes)]
+    os.makedirs(out_dir, exist_ok=True)
+    t = time.perf_counter()
+    n = (sc.parallelize(range(len(split)), len(split))
+         .mapPartitionsWithIndex(_peer_map(path, split, nred))
+         .partitionBy(nred, lambda p: p)
+         .mapPartitionsWithIndex(_peer_reduce(out_dir))
+         .sum())
+    wall = time.perf_counter() - t
+    assert n == size // 64, (n, size // 64)
+    return wall
+
+
+# --------------------------------------------------------------------------- main
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", nargs="+", type=parse_size, default=[1 << 30, 4 << 30])
+    ap.add_argument("--tmp", default=os.environ.get("MRVIZ_TMPDIR", tempfile.gettempdir()))
+    ap.add_argument("--memory", type=parse_size, default=None, help="task budget (512M)")
+    ap.add_argument("--no-spark", action="store_true")
+    ap.add_argument("--json", help="write the results here")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("SPARK_LOCAL_IP", "127.0.0.1")
+    rows = []
+    for size in args.sizes:
+        work = tempfile.mkdtemp(prefix="mrviz-bench-", dir=args.tmp)
+        inp = os.path.join(work, "input.bin")
+        B.generate(inp, size)
+        row = {"size": size}
+        row["raw_write_MBs"], row["raw_read_MBs"] = raw_write_read(
+            os.path.join(work, "raw.bin"), size)
+        row["sort_numpy_s"], row["sort_radix_s"] = sort_keys(inp)
+        nred = max(2, size // (170 << 20))
+        runs = [("local1", "local", 1), ("local2", "local", 2)]
+        if not args.no_spark:
+            runs.append(("spark", "spark", 2))
+        for name, engine, workers in runs:
+            out = os.path.join(work, f"out-{name}")
+            job = B.baseline_job(inp, out)
+            r = mrviz.run(job, engine=engine, workers=workers, reducers=nred,
+                          memory=args.memory)
+            fig = B.figure4_row(r, size)
+            row[f"{name}_s"] = r.wall
+            row[f"{name}_MBs"] = size / r.wall / 1e6
+            row[f"{name}_io_MBs"] = fig["io_rate"] / 1e6
+            row[f"{name}_peak_rss"] = r.report.get("peak_rss")
+            ok = B.verify(inp, out)["ok"]
+            row[f"{name}_ok"] = ok
+            shutil.rmtree(out)
+            print(f"  {name}: {r.wall:.2f} s, {size / r.wall / 1e6:.0f} MB/s, ok={ok}",
+                  flush=True)
+        if not args.no_spark:
+            out = os.path.join(work, "out-peer")
+            wall = min(plain_spark(inp, out, 2, nred) for _ in range(1))
+            row["plain_spark_s"] = wall
+            row["plain_spark_MBs"] = size / wall / 1e6
+        shutil.rmtree(work)
+        rows.append(row)
+        _print_row(row)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=2)
+    return 0
+
+
+def _print_row(r: dict) -> None:
+    gib = r["size"] / (1 << 30)
+    print(f"\n== {gib:g} GiB ==")
+    print(f"raw sequential write+fsync {r['raw_write_MBs']:8.0f} MB/s   "
+          f"read {r['raw_read_MBs']:8.0f} MB/s")
+    print(f"in-memory key sort: numpy {r['sort_numpy_s']:.2f} s, radix {r['sort_radix_s']:.2f} s")
+    for name in ("local1", "local2", "spark", "plain_spark"):
+        if f"{name}_s" in r:
+            extra = (f"  peak RSS {r[name + '_peak_rss'] / 2**20:.0f} MiB"
+                     if r.get(name + "_peak_rss") else "")
+            print(f"{name:<12} {r[name + '_s']:7.2f} s  {r[name + '_MBs']:7.0f} MB/s{extra}")
+    print("ratios:")
+    print(f"  local2 / raw write          {r['local2_MBs'] / r['raw_write_MBs']:.2f}  "
+          "(target >= 0.33)")
+    print(f"  local2 / local1             {r['local2_MBs'] / r['local1_MBs']:.2f}  "
+          "(target >= 1.7)")
+    if "plain_spark_MBs" in r:
+        print(f"  local2 / plain spark        {r['local2_MBs'] / r['plain_spark_MBs']:.2f}  "
+              "(target >= 2.5)")
+        print(f"  spark engine / plain spark  {r['spark_MBs'] / r['plain_spark_MBs']:.2f}  "
+              "(target >= 0.9)")
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
