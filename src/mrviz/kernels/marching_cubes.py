@@ -220,7 +220,7 @@ def _mc_slab(slab, c0, c1, zoff, nz_total, levels, spacing, origin, with_normals
     ga = np.empty(3, np.float64)
     gb = np.empty(3, np.float64)
     if c1 <= c0 or ny < 2 or nx < 2:
-        return chunks, chunk_level, chunk_count
+        return chunks, _to_array(chunk_level), _to_array(chunk_count)
     _classify(slab[c0], levels, ka)
     _face_minmax(ka, fmina, fmaxa)
     for zl in range(c0, c1):
@@ -387,7 +387,22 @@ def _mc_slab(slab, c0, c1, zoff, nz_total, levels, spacing, origin, with_normals
     for l in range(nl):
         if cur[l] >= 0:
             chunk_count[cur[l]] = fill[l]
-    return chunks, chunk_level, chunk_count
+    return chunks, _to_array(chunk_level), _to_array(chunk_count)
+
+
+@njit(cache=True, nogil=True)
+def _to_array(lst):
+    out = np.empty(len(lst), np.int64)
+    for i in range(len(lst)):
+        out[i] = lst[i]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _chunk(chunks, i, n):
+    """``chunks[i][:n]``: typed-list access from Python would compile a fresh
+    (uncached) accessor in every process, which costs a few tenths of a second."""
+    return chunks[i][:n]
 
 
 _SUPPORTED = (np.uint8, np.int16, np.uint16, np.float32, np.float64)
@@ -493,7 +508,7 @@ def marching_cubes_chunks(
                                 bool(normals), int(chunk), _EDGE_INFO, _FACES, _TRI, _NTRI,
                                 _EMASK, _CMASK, _AMB, _ELIST)
     dt = record_dtype(normals)
-    return [(int(lev[i]), chunks[i][: cnt[i]].view(dt).reshape(-1)) for i in range(len(chunks))]
+    return [(int(lev[i]), _chunk(chunks, i, cnt[i]).view(dt).reshape(-1)) for i in range(len(lev))]
 
 
 def marching_cubes_slab(slab: np.ndarray, levels: np.ndarray, **kw) -> Triangles:
