@@ -6,9 +6,11 @@ subdivision; the surface is unchanged, so every size simplifies to the same
 mesh): n = 7, 11, 19 give about 4.2M, 10.3M and 30.6M triangles. For each soup and
 grid (64^3, 256^3, 1024^3) it runs
 
-* mrviz on the local engine with 1 and 2 workers (wall time, triangles/s, peak
-  RSS of the whole process tree, time of step 1 "cluster" = the paper's job 1
-  and step 2 "assemble" = job 2),
+* mrviz on the local engine with 1 and 2 workers, as the ``mrviz simplify``
+  command in a child process (rates from the job report's wall time, which
+  covers the whole job: worker start, both steps and writing the PLY; peak RSS
+  of the run's process tree; time of step 1 "cluster" = the paper's job 1 and
+  step 2 "assemble" = job 2),
 * VTK's vtkQuadricClustering (AutoAdjustNumberOfDivisions off, same divisions;
   single threaded; timed around ``Update()`` only) in a child process, skipped
   when its dense grid (88 bytes a cell) would not fit in half the available
@@ -177,18 +179,26 @@ def run_peer(name: str, path: str, divisions: int) -> dict:
 
 
 def run_mrviz(path: str, grid: int, workers: int, out_dir: str, engine: str = "local") -> dict:
-    import mrviz
-
+    """Run ``mrviz simplify`` as a command in a child process (clean peak RSS: the
+    process tree of that run only) and read its job report."""
     out = os.path.join(out_dir, f"simplified-{grid}.ply")
+    rep = os.path.join(out_dir, f"simplified-{grid}.report.json")
+    cmd = [sys.executable, "-m", "mrviz.cli", "simplify", path, "--grid", str(grid), "-o", out,
+           "--engine", engine, "--workers", str(workers), "--report", rep, "--no-progress"]
     t = time.perf_counter()
-    r = mrviz.simplify(path, out, grid=grid, engine=engine, workers=workers)
-    wall = time.perf_counter() - t
-    steps = {s["name"]: s["map"]["wall"] + s["reduce"]["wall"] for s in r.report["steps"]}
-    info = r.report["simplify"]
-    return {"wall": wall, "engine_wall": r.report["wall"], "job1": steps["cluster"],
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    process_wall = time.perf_counter() - t
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr}")
+    with open(rep) as f:
+        r = json.load(f)
+    steps = {s["name"]: s["map"]["wall"] + s["reduce"]["wall"] for s in r["steps"]}
+    info = r["simplify"]
+    return {"wall": r["wall"], "process_wall": process_wall, "job1": steps["cluster"],
             "job2": steps["assemble"], "triangles": info["input_triangles"],
+            "maps": r["steps"][0]["maps"], "reducers": r["steps"][0]["reducers"],
             "out_vertices": info["output_vertices"], "out_triangles": info["output_triangles"],
-            "out_bytes": os.path.getsize(out), "peak_rss": r.report.get("peak_rss") or 0,
+            "out_bytes": os.path.getsize(out), "peak_rss": r.get("peak_rss") or 0,
             "output": out}
 
 
@@ -238,9 +248,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"soup {os.path.basename(path)}: {count:,} triangles "
                   f"({time.perf_counter() - t:.1f} s to write)", flush=True)
             soups.append((path, count))
-        import mrviz  # noqa: F401  (compile the kernels once before timing)
-
-        run_mrviz(soups[0][0], 8, 1, work)
+        run_mrviz(soups[0][0], 8, 1, work)  # fill numba's cache before timing
         print("\n| triangles | grid | mrviz 1w | mrviz 2w | 2w/1w | peak RSS 1w | VTK | "
               "mrviz/VTK per core | Open3D | out triangles (mrviz / VTK) |")
         print("|---|---|---|---|---|---|---|---|---|---|")
@@ -282,6 +290,8 @@ def figures(soup: tuple[str, int], grids: list[int], out_dir: str, work: str,
 
     path, count = soup
     print(f"\nFigure 8 on {count:,} triangles (local engine, 2 workers)\n")
+    print("(job 1 / job 2: the report's map + reduce 'wall' of steps cluster / assemble; "
+          "total: the job's wall time)\n")
     print("| grid | job 1 (cluster) | job 2 (assemble) | total | output triangles | "
           "output size |")
     print("|---|---|---|---|---|---|")
@@ -296,7 +306,7 @@ def figures(soup: tuple[str, int], grids: list[int], out_dir: str, work: str,
     for r in fig:
         png = os.path.join(out_dir, f"figure9-{r['grid']}.png")
         mrviz.render(r["output"], png, size=(512, 512), engine="local", workers=2,
-                     azimuth=20, elevation=10, background="#ffffff")
+                     azimuth=-40, elevation=15, up="z", background="#ffffff")
         print(f"  {png}")
 
 

@@ -240,6 +240,12 @@ def test_mesh_input_soup_output_and_report(tmp_path):
         ["sphere.ply", "out.ply", "out.soup", "out.soup.json", "rep.json"])
 
 
+def test_one_cell_collapses_everything(tmp_path):
+    mesh, result = run_simplify(tmp_path, box_mesh([0, 0, 0], [1, 1, 1], 3), grid=1)
+    assert len(mesh.faces) == 0 and len(mesh.vertices) == 0
+    assert result.counters["cells_occupied"] == 1
+
+
 @pytest.mark.parametrize("grid", [0, -3, (4, 0, 4), 2.5])
 def test_bad_grid(tmp_path, grid):
     with pytest.raises(InputError, match="grid"):

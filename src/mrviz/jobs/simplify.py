@@ -82,7 +82,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Iterable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from functools import partial
 from typing import Any
 
@@ -359,14 +359,45 @@ def _publish(tmp_dir: str, final: str, result: Any, soup: str | None = None) -> 
 
 # --------------------------------------------------------------------------- the job
 
+#: Without an explicit split size, aim at this many map tasks per worker (so that
+#: the workers stay busy to the end), but never splits below MIN_SPLIT_BYTES.
+SPLITS_PER_WORKER = 4
+MIN_SPLIT_BYTES = 4 << 20
+
+
+@dataclass
+class BalancedSource:
+    """A record file source whose default split size gives every worker several tasks.
+
+    Parameters
+    ----------
+    source : mrviz.job.RecordFileSource
+        With ``split_bytes`` set, its splits are used as they are.
+    """
+
+    source: Any
+
+    @property
+    def nbytes(self) -> int:
+        return self.source.nbytes
+
+    def splits(self, plan: PlanInfo) -> list:
+        if self.source.split_bytes:
+            return self.source.splits(plan)
+        want = -(-self.source.nbytes // max(1, SPLITS_PER_WORKER * plan.workers))
+        target = max(MIN_SPLIT_BYTES, min(plan.split_bytes, want))
+        return self.source.splits(replace(plan, split_bytes=target))
+
+
 
 def simplify_job(source, grid: Grid, output: str, soup: str | None = None) -> Job:
     """The two-step simplification job over a soup ``source``.
 
     Parameters
     ----------
-    source : mrviz.job.RecordFileSource
-        Triangle soup records (:data:`mrviz.io.soup.SOUP_DTYPE` or the scalar variant).
+    source : mrviz.job.Source
+        Splits of triangle soup records (:data:`mrviz.io.soup.SOUP_DTYPE` or the
+        scalar variant), e.g. :class:`BalancedSource`.
     grid : Grid
     output : str
         ``.ply`` for an indexed PLY, anything else for a triangle soup.
@@ -469,6 +500,8 @@ def simplify(
     if grid is None and cell is None:
         grid = 64
     check_writable_dir(output)
+    if soup:
+        check_writable_dir(soup)
     work = tempfile.mkdtemp(prefix="mrviz-simplify-", dir=tmp_dir)
     try:
         soup_path, info = _prepare_input(input, work)
@@ -477,7 +510,7 @@ def simplify(
         if info.bounds is None:
             raise InputError(f"{input}: no triangle has finite coordinates")
         g = make_grid(info.bounds, grid, cell)
-        job = simplify_job(soup_source(soup_path, split_bytes), g, output, soup)
+        job = simplify_job(BalancedSource(soup_source(soup_path, split_bytes)), g, output, soup)
         result = run(job, engine, workers=workers, reducers=reducers, memory=memory,
                      split_bytes=split_bytes, spark_master=spark_master,
                      max_attempts=max_attempts, progress=progress, tmp_dir=tmp_dir)
