@@ -138,9 +138,9 @@ def verify(input_path: str, output_dir: str, chunk: int = 64 << 20) -> dict[str,
     per = max(1, chunk // RECORD.itemsize)
 
     def scan(path: str, state: dict) -> None:
-        mm = np.memmap(path, RECORD, "r") if os.path.getsize(path) else np.empty(0, RECORD)
-        for start in range(0, len(mm), per):
-            c = np.array(mm[start:start + per])
+        total = os.path.getsize(path) // RECORD.itemsize
+        for start in range(0, total, per):
+            c = np.fromfile(path, RECORD, min(per, total - start), offset=start * RECORD.itemsize)
             state["n"] += len(c)
             state["sum"] = (state["sum"] + checksum(c)) % (1 << 64)
             if state.get("check_order") and len(c):
@@ -153,7 +153,6 @@ def verify(input_path: str, output_dir: str, chunk: int = 64 << 20) -> dict[str,
                 if bad.any():
                     state["sorted"] = False
                 state["last"] = (int(hi[-1]), int(lo[-1]))
-        del mm
 
     inp = {"n": 0, "sum": 0}
     scan(input_path, inp)
