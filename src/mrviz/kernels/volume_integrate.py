@@ -1,0 +1,458 @@
+"""Emission-absorption integration (numba, single-threaded).
+
+The optical model: along a ray, the emission colour ``c(t)`` and the
+extinction ``sigma(t)`` (per unit length) come from a piecewise-linear
+transfer function of a scalar ``s(t)``; the premultiplied colour is
+``C = int c sigma T dt`` with transmittance ``T(t) = exp(-int_0^t sigma)`` and
+alpha ``1 - T(end)``.
+
+Segments
+--------
+:func:`segment` integrates one segment along which ``s`` varies linearly (a
+ray's stretch inside one tetrahedron, or between two samples of a grid). It
+splits the segment at the transfer function's breakpoints, so on each piece
+``c`` and ``sigma`` are linear in ``t``. On a piece of length ``l``:
+
+* the transmittance is exact: ``T = exp(-(sigma_a + sigma_b) l / 2)``;
+* the colour is ``c_a (1 - T) + (c_b - c_a) (int_0^l T(t) dt / l - T)`` (an
+  integration by parts, exact), where the remaining integral of
+  ``exp(-quadratic)`` is computed by composite 5-point Gauss-Legendre with
+  pieces of optical depth at most 1/2 (relative error below 1e-9), truncated
+  where the optical depth passes 40 (``T < 5e-18``).
+
+Front to back, a ray stops when its transmittance falls below ``tmin``.
+
+Keys and samples
+----------------
+Reduce kernels take ``local``: the sample index of each fragment inside a tile
+(sorted, so a sample's fragments are contiguous) and return premultiplied
+RGBA per sample. The ray of sample ``(x, y)`` goes through the sample centre
+``(x + 0.5, y + 0.5)``; ``depth`` is the eye-space distance along the view
+axis, so a depth difference ``dd`` is a ray length ``dd / cos(theta)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+#: Rays stop when the transmittance drops below this (error <= TMIN in alpha).
+TMIN = 1e-4
+
+_GL_X = np.array([-0.9061798459386640, -0.5384693101056831, 0.0,
+                  0.5384693101056831, 0.9061798459386640])
+_GL_W = np.array([0.2369268850561891, 0.4786286704993665, 0.5688888888888889,
+                  0.4786286704993665, 0.2369268850561891])
+
+#: Value of a partial image record (brick ray casting): entry distance + RGBA.
+PARTIAL_DTYPE = np.dtype([("depth", "<f4"), ("rgba", "<f4", (4,))])
+
+
+@njit(cache=True, inline="always")
+def _tf_piece(xs, s):
+    """Index ``i`` with ``xs[i] <= s < xs[i+1]`` (-1 below, n-1 above)."""
+    lo = 0
+    hi = xs.shape[0]
+    while lo < hi:  # first index with xs > s
+        mid = (lo + hi) // 2
+        if xs[mid] <= s:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo - 1
+
+
+@njit(cache=True, inline="always")
+def _tf_at(xs, rgb, sig, s, out):
+    """Colour and sigma at scalar ``s`` into ``out[0:4]`` (constant beyond the ends)."""
+    n = xs.shape[0]
+    if s <= xs[0] or n == 1:
+        out[0], out[1], out[2], out[3] = rgb[0, 0], rgb[0, 1], rgb[0, 2], sig[0]
+        return
+    if s >= xs[n - 1]:
+        out[0], out[1], out[2], out[3] = rgb[n - 1, 0], rgb[n - 1, 1], rgb[n - 1, 2], sig[n - 1]
+        return
+    i = _tf_piece(xs, s)
+    w = (s - xs[i]) / (xs[i + 1] - xs[i])
+    for c in range(3):
+        out[c] = rgb[i, c] + w * (rgb[i + 1, c] - rgb[i, c])
+    out[3] = sig[i] + w * (sig[i + 1] - sig[i])
+
+
+@njit(cache=True)
+def _int_transmittance(sa, sb, ell):
+    """``int_0^ell exp(-(sa t + (sb - sa) t^2 / (2 ell))) dt``."""
+    a = sa
+    b = (sb - sa) / (2.0 * ell)
+    tau = (sa + sb) * 0.5 * ell
+    end = ell
+    if tau > 40.0:
+        disc = a * a + 160.0 * b
+        if disc > 0.0:
+            end = min(ell, 80.0 / (a + math.sqrt(disc)))
+    qend = a * end + b * end * end
+    if qend < 1e-12:
+        return end
+    npieces = 1 + int(qend * 2.0)
+    h = end / npieces
+    total = 0.0
+    for p in range(npieces):
+        mid = (p + 0.5) * h
+        for g in range(5):
+            t = mid + 0.5 * h * _GL_X[g]
+            total += _GL_W[g] * math.exp(-(a * t + b * t * t))
+    return total * 0.5 * h
+
+
+@njit(cache=True)
+def _piece(ca, cb, sa, sb, ell, acc):
+    """Integrate one piece with linear colour ``ca -> cb`` (3,) and sigma into ``acc``."""
+    tau = (sa + sb) * 0.5 * ell
+    if tau <= 0.0:
+        return
+    one_minus_t = -math.expm1(-tau)
+    tr = 1.0 - one_minus_t
+    lin = 0.0
+    if ca[0] != cb[0] or ca[1] != cb[1] or ca[2] != cb[2]:
+        lin = _int_transmittance(sa, sb, ell) / ell - tr
+    w = acc[3]
+    for c in range(3):
+        acc[c] += w * (ca[c] * one_minus_t + (cb[c] - ca[c]) * lin)
+    acc[3] = w * tr
+
+
+@njit(cache=True)
+def segment(s0, s1, length, xs, rgb, sig, acc):
+    """Integrate a segment of ``length`` along which the scalar goes linearly
+    from ``s0`` to ``s1``; front-to-back into ``acc``.
+
+    Parameters
+    ----------
+    acc : numpy.ndarray, shape (4,), float64
+        ``r, g, b`` premultiplied colour so far and the transmittance ``T``
+        (start with ``(0, 0, 0, 1)``).
+    """
+    if not (length > 0.0) or acc[3] <= 0.0:
+        return
+    a = np.empty(4)
+    b = np.empty(4)
+    _tf_at(xs, rgb, sig, s0, a)
+    n = xs.shape[0]
+    if s0 == s1 or n == 1:
+        _piece(a[:3], a[:3], a[3], a[3], length, acc)
+        return
+    lo = min(s0, s1)
+    hi = max(s0, s1)
+    inv = 1.0 / (s1 - s0)
+    # breakpoints strictly inside (lo, hi), in ray order
+    i_lo = _tf_piece(xs, lo) + 1
+    i_hi = _tf_piece(xs, hi)
+    if i_hi >= 0 and xs[i_hi] == hi:
+        i_hi -= 1
+    t_prev = 0.0
+    cnt = i_hi - i_lo + 1
+    for q in range(cnt + 1):
+        if q < cnt:
+            k = i_lo + q if s1 > s0 else i_hi - q
+            sk = xs[k]
+            if sk <= lo or sk >= hi:
+                continue
+            t = (sk - s0) * inv
+            _tf_at(xs, rgb, sig, sk, b)
+        else:
+            t = 1.0
+            _tf_at(xs, rgb, sig, s1, b)
+        ell = (t - t_prev) * length
+        if ell > 0.0:
+            _piece(a[:3], b[:3], a[3], b[3], ell, acc)
+        a[:] = b[:]
+        t_prev = t
+
+
+@njit(cache=True, inline="always")
+def sample_cosine(x, y, width, height, tan_v, aspect, ortho):
+    """Cosine between the ray of sample ``(x, y)`` and the view axis."""
+    if ortho:
+        return 1.0
+    dx = (2.0 * (x + 0.5) / width - 1.0) * tan_v * aspect
+    dy = (1.0 - 2.0 * (y + 0.5) / height) * tan_v
+    return 1.0 / math.sqrt(1.0 + dx * dx + dy * dy)
+
+
+@njit(cache=True)
+def _stable_sort_by(idx, depth):
+    m = idx.shape[0]
+    if m > 24:
+        o = np.argsort(depth[idx], kind="mergesort")
+        idx[:] = idx[o]
+        return
+    for a in range(1, m):
+        cur = idx[a]
+        b = a - 1
+        while b >= 0 and depth[idx[b]] > depth[cur]:
+            idx[b + 1] = idx[b]
+            b -= 1
+        idx[b + 1] = cur
+
+
+@njit(cache=True)
+def composite_fragments(local, depth, scalar, cell, tile, x0, y0, width, height, tan_v, aspect,
+                        ortho, xs, rgb, sig, tmin):
+    """Volume-render the fragments of one tile (faces method).
+
+    Each fragment is a crossing of a cell face by a sample's ray; ``cell`` is
+    the cell behind the face (the one the ray enters), ``-1`` when the ray
+    leaves the mesh there. The stretch between consecutive fragments (by
+    depth, stable) lies inside ``cell`` of the first, where the scalar is
+    linear: it is integrated with :func:`segment`. Gaps add nothing.
+
+    Parameters
+    ----------
+    local : numpy.ndarray, shape (n,), int64, sorted
+        Sample index ``ly * tile + lx`` inside the tile.
+    depth, scalar : numpy.ndarray, shape (n,), float32
+    cell : numpy.ndarray, shape (n,), int64
+    tile : int
+        Tile side in samples; the tile's first sample is ``(x0, y0)``.
+    width, height : int
+        Image size in samples (for the ray directions).
+    xs, rgb, sig : transfer function (see :class:`mrviz.kernels.transfer.ResolvedTF`)
+
+    Returns
+    -------
+    numpy.ndarray, shape (tile * tile, 4), float32
+        Premultiplied RGBA.
+    """
+    out = np.zeros((tile * tile, 4), np.float32)
+    acc = np.empty(4)
+    n = local.shape[0]
+    i = 0
+    while i < n:
+        j = i + 1
+        while j < n and local[j] == local[i]:
+            j += 1
+        li = local[i]
+        idx = np.arange(i, j)
+        _stable_sort_by(idx, depth)
+        cosv = sample_cosine(x0 + li % tile, y0 + li // tile, width, height, tan_v, aspect,
+                             ortho)
+        acc[0] = 0.0
+        acc[1] = 0.0
+        acc[2] = 0.0
+        acc[3] = 1.0
+        for q in range(j - i - 1):
+            f = idx[q]
+            if cell[f] < 0:
+                continue
+            g = idx[q + 1]
+            length = (float(depth[g]) - float(depth[f])) / cosv
+            segment(float(scalar[f]), float(scalar[g]), length, xs, rgb, sig, acc)
+            if acc[3] < tmin:
+                break
+        out[li, 0] = acc[0]
+        out[li, 1] = acc[1]
+        out[li, 2] = acc[2]
+        out[li, 3] = 1.0 - acc[3]
+        i = j
+    return out
+
+
+@njit(cache=True)
+def composite_over(local, depth, rgba, npix, tmin):
+    """Sort-last compositing: the partial images of each sample in depth
+    order with the "over" operator (stable on ties).
+
+    Parameters
+    ----------
+    local : numpy.ndarray, shape (n,), int64, sorted
+    depth : numpy.ndarray, shape (n,), float32
+    rgba : numpy.ndarray, shape (n, 4), float32
+        Premultiplied partials.
+
+    Returns
+    -------
+    numpy.ndarray, shape (npix, 4), float32
+    """
+    out = np.zeros((npix, 4), np.float32)
+    n = local.shape[0]
+    i = 0
+    while i < n:
+        j = i + 1
+        while j < n and local[j] == local[i]:
+            j += 1
+        idx = np.arange(i, j)
+        _stable_sort_by(idx, depth)
+        r = 0.0
+        g = 0.0
+        b = 0.0
+        tr = 1.0
+        for q in range(j - i):
+            f = idx[q]
+            r += tr * rgba[f, 0]
+            g += tr * rgba[f, 1]
+            b += tr * rgba[f, 2]
+            tr *= 1.0 - rgba[f, 3]
+            if tr < tmin:
+                break
+        li = local[i]
+        out[li, 0] = r
+        out[li, 1] = g
+        out[li, 2] = b
+        out[li, 3] = 1.0 - tr
+        i = j
+    return out
+
+
+# --------------------------------------------------------------------------- brick ray caster
+
+
+@njit(cache=True, inline="always")
+def _trilinear(data, px, py, pz):
+    """Trilinear value of ``data[z, y, x]`` at local index position (clamped)."""
+    nz, ny, nx = data.shape
+    px = min(max(px, 0.0), nx - 1.0)
+    py = min(max(py, 0.0), ny - 1.0)
+    pz = min(max(pz, 0.0), nz - 1.0)
+    i = min(int(px), nx - 2) if nx > 1 else 0
+    j = min(int(py), ny - 2) if ny > 1 else 0
+    k = min(int(pz), nz - 2) if nz > 1 else 0
+    fx = px - i
+    fy = py - j
+    fz = pz - k
+    i1 = i + 1 if nx > 1 else i
+    j1 = j + 1 if ny > 1 else j
+    k1 = k + 1 if nz > 1 else k
+    c00 = data[k, j, i] * (1.0 - fx) + data[k, j, i1] * fx
+    c01 = data[k, j1, i] * (1.0 - fx) + data[k, j1, i1] * fx
+    c10 = data[k1, j, i] * (1.0 - fx) + data[k1, j, i1] * fx
+    c11 = data[k1, j1, i] * (1.0 - fx) + data[k1, j1, i1] * fx
+    c0 = c00 * (1.0 - fy) + c01 * fy
+    c1 = c10 * (1.0 - fy) + c11 * fy
+    return c0 * (1.0 - fz) + c1 * fz
+
+
+@njit(cache=True)
+def cast_brick(data, lo, box_lo, box_hi, cam, axis_world, inv_sp, org, rect, width, height,
+               tile, ntx, dt, xs, rgb, sig, tmin):
+    """Ray-cast one brick of a grid into a partial image (front to back).
+
+    Parameters
+    ----------
+    data : numpy.ndarray, shape (nz, ny, nx), float32
+        The brick's samples (voxel centres), including its boundary samples.
+    lo : numpy.ndarray, shape (3,), float64
+        Global index ``(x, y, z)`` of ``data[0, 0, 0]``.
+    box_lo, box_hi : numpy.ndarray, shape (3,), float64
+        The brick's box in global index coordinates (neighbouring bricks share
+        faces, so a ray's pieces tile its path).
+    cam : numpy.ndarray, shape (16,), float64
+        ``eye (3), s (3), u (3), f (3), ortho, tan_v, aspect, ortho_height``.
+    axis_world, inv_sp, org : numpy.ndarray, shape (3,)
+        Kernel axis ``c`` (x, y, z index axes) is world axis ``axis_world[c]``;
+        index = ``(world - org[c]) * inv_sp[c]``.
+    rect : numpy.ndarray, shape (4,), int64
+        Samples ``[x0, x1) x [y0, y1)`` that may see the brick.
+    width, height, tile, ntx : int
+        Image size in samples; key layout (tile-major, see :mod:`mrviz.kernels.raster`).
+    dt : float
+        Sampling step in world units; samples sit at ``t = k dt`` along every
+        ray (shared by all bricks) plus the brick's entry and exit.
+
+    Returns
+    -------
+    keys : numpy.ndarray, shape (m,), uint64
+    depth : numpy.ndarray, shape (m,), float32
+        Entry distance along the ray.
+    rgba : numpy.ndarray, shape (m, 4), float32
+        Premultiplied partial colour and alpha (records with alpha 0 are not emitted).
+    """
+    nx_s = max(0, rect[1] - rect[0])
+    ny_s = max(0, rect[3] - rect[2])
+    cap = nx_s * ny_s
+    keys = np.empty(cap, np.uint64)
+    dep = np.empty(cap, np.float32)
+    out = np.empty((cap, 4), np.float32)
+    acc = np.empty(4)
+    o = np.empty(3)
+    d = np.empty(3)
+    oi = np.empty(3)
+    di = np.empty(3)
+    ortho = cam[12] != 0.0
+    tan_v = cam[13]
+    aspect = cam[14]
+    oh = cam[15]
+    m = 0
+    for y in range(rect[2], rect[3]):
+        ny_ = 1.0 - 2.0 * (y + 0.5) / height
+        for x in range(rect[0], rect[1]):
+            nx_ = 2.0 * (x + 0.5) / width - 1.0
+            if ortho:
+                for c in range(3):
+                    o[c] = (cam[c] + nx_ * oh * aspect * 0.5 * cam[3 + c]
+                            + ny_ * oh * 0.5 * cam[6 + c])
+                    d[c] = cam[9 + c]
+            else:
+                for c in range(3):
+                    o[c] = cam[c]
+                    d[c] = cam[9 + c] + nx_ * tan_v * aspect * cam[3 + c] + ny_ * tan_v * cam[6 + c]
+                dn = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+                for c in range(3):
+                    d[c] /= dn
+            t0 = 0.0
+            t1 = np.inf
+            for c in range(3):
+                w = axis_world[c]
+                oi[c] = (o[w] - org[c]) * inv_sp[c]
+                di[c] = d[w] * inv_sp[c]
+                if di[c] == 0.0:
+                    if oi[c] < box_lo[c] or oi[c] > box_hi[c]:
+                        t1 = -1.0
+                    continue
+                ta = (box_lo[c] - oi[c]) / di[c]
+                tb = (box_hi[c] - oi[c]) / di[c]
+                if ta > tb:
+                    ta, tb = tb, ta
+                t0 = max(t0, ta)
+                t1 = min(t1, tb)
+            if not (t1 > t0):
+                continue
+            acc[0] = 0.0
+            acc[1] = 0.0
+            acc[2] = 0.0
+            acc[3] = 1.0
+            tp = t0
+            sp = _trilinear(data, oi[0] + tp * di[0] - lo[0], oi[1] + tp * di[1] - lo[1],
+                            oi[2] + tp * di[2] - lo[2])
+            k = math.floor(t0 / dt) + 1.0
+            while True:
+                tn = k * dt
+                last = tn >= t1
+                if last:
+                    tn = t1
+                sn = _trilinear(data, oi[0] + tn * di[0] - lo[0], oi[1] + tn * di[1] - lo[1],
+                                oi[2] + tn * di[2] - lo[2])
+                segment(sp, sn, tn - tp, xs, rgb, sig, acc)
+                if last or acc[3] < tmin:
+                    break
+                tp = tn
+                sp = sn
+                k += 1.0
+            alpha = 1.0 - acc[3]
+            if alpha <= 0.0:
+                continue
+            if tile > 0:
+                tx = x // tile
+                ty = y // tile
+                key = ((ty * ntx + tx) * tile + (y - ty * tile)) * tile + (x - tx * tile)
+            else:
+                key = y * width + x
+            keys[m] = np.uint64(key)
+            dep[m] = np.float32(t0)
+            out[m, 0] = acc[0]
+            out[m, 1] = acc[1]
+            out[m, 2] = acc[2]
+            out[m, 3] = alpha
+            m += 1
+    return keys[:m], dep[:m], out[:m]
