@@ -286,3 +286,44 @@ def test_command_line(tmp_path, capsys):
     assert "--levels: not a number" in capsys.readouterr().err
     assert main(["isosurface", str(tmp_path / "missing.npy"), "--levels", "1.0",
                  "-o", str(out), "--engine", "inline"]) == 2
+
+
+# --------------------------------------------------------------------------- render chaining
+
+
+def test_render_chained_equals_rendering_the_written_surface(tmp_path):
+    from PIL import Image
+
+    from mrviz.io.volume import open_volume
+    from mrviz.jobs.isosurface import render_isosurface, volume_bounds
+
+    z, y, x = np.meshgrid(np.arange(20.0), np.arange(18.0), np.arange(16.0), indexing="ij")
+    f = 6.5 - np.sqrt((x - 7.2) ** 2 + (y - 8.1) ** 2 + (z - 9.6) ** 2) + 0.4 * np.sin(x)
+    np.save(tmp_path / "b.npy", f)
+    view = {"size": (96, 80), "azimuth": 30.0, "elevation": 20.0,
+            "bounds": volume_bounds(open_volume(str(tmp_path / "b.npy")))}
+    render_isosurface(str(tmp_path / "b.npy"), [0.0], str(tmp_path / "chained.png"),
+                      normals=False, engine="inline", slabs=3, **view)
+    run_iso(tmp_path / "b.npy", [0.0], tmp_path / "o")
+    mrviz.render(str(tmp_path / "o" / "iso_000.soup"), str(tmp_path / "direct.png"),
+                 engine="inline", **view)
+    a = np.asarray(Image.open(tmp_path / "chained.png").convert("RGBA")).astype(int)
+    b = np.asarray(Image.open(tmp_path / "direct.png").convert("RGBA")).astype(int)
+    assert (b[..., 3] > 0).sum() > 500
+    np.testing.assert_array_equal(a[..., 3], b[..., 3])  # same coverage
+    assert (np.abs(a - b).max(axis=2) <= 1).mean() > 0.999
+
+
+def test_command_line_render(tmp_path, capsys):
+    from PIL import Image
+
+    np.save(tmp_path / "f.npy", smooth_field((12, 12, 12)))
+    png = tmp_path / "r.png"
+    assert main(["isosurface", str(tmp_path / "f.npy"), "--levels", "3", "--render", str(png),
+                 "--size", "64x48", "--effect", "glass", "--engine", "inline",
+                 "--no-progress"]) == 0
+    im = np.asarray(Image.open(png).convert("RGBA"))
+    assert im.shape == (48, 64, 4) and (im[..., 3] > 0).sum() > 100
+    # distinct colours for the three surfaces
+    assert len(np.unique(im[im[..., 3] > 0][:, :3] // 32, axis=0)) >= 3
+    assert "isosurface triangles rendered" in capsys.readouterr().out

@@ -7,6 +7,8 @@ import os
 import warnings
 
 from mrviz.commands._common import add_engine_args, engine_kwargs, positive_int, require_file
+from mrviz.commands.render import add_view_args, view_kwargs
+from mrviz.errors import InputError
 
 
 def register(subparsers) -> None:
@@ -19,8 +21,9 @@ def register(subparsers) -> None:
     p.add_argument("--levels", nargs="+", required=True, metavar="L",
                    help="isovalues, or a single integer N for N levels evenly spaced inside "
                         "the data range (write e.g. 100.0 for the single isovalue 100)")
-    p.add_argument("-o", "--output", required=True, metavar="OUTDIR",
-                   help="output directory (iso_NNN.soup + .json, iso_NNN.ply, isosurface.json)")
+    p.add_argument("-o", "--output", default=None, metavar="OUTDIR",
+                   help="output directory (iso_NNN.soup + .json, iso_NNN.ply, isosurface.json); "
+                        "required unless --render is given")
     p.add_argument("--ply", action="store_true", help="also write indexed binary PLY meshes")
     p.add_argument("--normals", action="store_true",
                    help="per-vertex normals from the volume gradient in the PLY")
@@ -29,16 +32,42 @@ def register(subparsers) -> None:
                    help="number of slabs (default: from --memory, at least one per worker)")
     p.add_argument("--spacing", type=float, nargs=3, default=None, metavar=("SX", "SY", "SZ"),
                    help="override the volume's voxel spacing")
+    p.add_argument("--render", default=None, metavar="OUT.png",
+                   help="render the isosurfaces into OUT.png (or OUT.dzi) in the same job, "
+                        "without writing them (several isovalues get distinct colours; "
+                        "--effect glass for see-through surfaces)")
+    add_view_args(p)
     add_engine_args(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from mrviz.engines.report import write_report
-    from mrviz.jobs.isosurface import IsosurfaceWarning, isosurface, parse_levels
+    from mrviz.jobs.isosurface import parse_levels
 
     require_file(args.volume)
     levels = parse_levels(args.levels)
+    if args.output is None and args.render is None:
+        raise InputError("isosurface: give -o OUTDIR for the surfaces, --render OUT.png, or both")
+    if args.output is not None:
+        _extract(args, levels)
+    if args.render is not None:
+        _render(args, levels)
+    return 0
+
+
+def _report(args: argparse.Namespace, result, output: str) -> None:
+    from mrviz.engines.report import write_report
+
+    stem = os.path.splitext(os.path.normpath(output))[0] if output.endswith((".png", ".dzi")) \
+        else os.path.normpath(output)
+    report = args.report or (stem + ".report.json")
+    write_report(result.report, report)
+    print(f"report: {report}")
+
+
+def _extract(args: argparse.Namespace, levels) -> None:
+    from mrviz.jobs.isosurface import IsosurfaceWarning, isosurface
+
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", IsosurfaceWarning)
         result = isosurface(args.volume, levels, args.output, ply=args.ply,
@@ -57,7 +86,18 @@ def run(args: argparse.Namespace) -> int:
     total = int(result.counters.get("triangles", 0))
     print(f"wrote {args.output}: {len(summary['levels'])} surfaces, {total:,} triangles, "
           f"{result.report.get('wall', 0):.2f} s")
-    report = args.report or (os.path.normpath(args.output) + ".report.json")
-    write_report(result.report, report)
-    print(f"report: {report}")
-    return 0
+    _report(args, result, args.output)
+
+
+def _render(args: argparse.Namespace, levels) -> None:
+    from mrviz.jobs.isosurface import render_isosurface
+
+    view = view_kwargs(args)
+    view = {k: v for k, v in view.items() if v is not None}
+    result = render_isosurface(args.volume, levels, args.render, slabs=args.slabs,
+                               spacing=args.spacing, **view, **engine_kwargs(args))
+    c = result.counters
+    print(f"wrote {args.render}: {int(c.get('isosurface_triangles', 0)):,} isosurface triangles "
+          f"rendered, {int(c.get('fragments_generated', 0)):,} fragments, "
+          f"{result.report.get('wall', 0):.2f} s")
+    _report(args, result, args.render)

@@ -539,3 +539,143 @@ def isosurface(
                           IsosurfaceWarning, stacklevel=2)
     result.report["isosurface"] = summary
     return result
+
+
+# --------------------------------------------------------------------------- render chaining
+
+
+@dataclass(frozen=True)
+class IsoTriangleSplit:
+    """A slab whose isosurface triangles feed another job's map directly
+    (paper section 5.3: the isosurface map chained into the surface renderer).
+
+    ``triangles(ctx, chunk)`` yields ``(tris, normals, scalars)`` like the render
+    job's own splits; the per-vertex scalar is the isovalue, so a colormap gives
+    every surface its own colour.
+    """
+
+    slab: SlabSplit
+    params: IsoParams
+
+    @property
+    def index(self) -> int:
+        return self.slab.index
+
+    @property
+    def nbytes(self) -> int:
+        return self.slab.nbytes
+
+    def triangles(self, ctx: TaskContext | None = None, chunk: int = 1 << 20):
+        memory = ctx.memory if ctx is not None else 512 << 20
+        n_tri = 0
+        for u, rec in iso_chunks(self.slab, self.params, memory, ctx):
+            n = len(rec)
+            n_tri += n
+            tris = np.ascontiguousarray(rec["p"]).reshape(n, 3, 3)
+            nrm = np.ascontiguousarray(rec["n"]).reshape(n, 3, 3) if self.params.normals \
+                else None
+            yield tris, nrm, np.full((n, 3), self.params.unique[u], np.float32)
+        if ctx is not None:
+            ctx.count("isosurface_triangles", n_tri)
+
+
+@dataclass
+class IsoTriangleSource:
+    """Slabs of a volume as :class:`IsoTriangleSplit` (a render job's source)."""
+
+    slabs: SlabSource
+    params: IsoParams
+
+    @property
+    def nbytes(self) -> int:
+        return self.slabs.nbytes
+
+    def splits(self, plan: PlanInfo) -> list[IsoTriangleSplit]:
+        return [IsoTriangleSplit(s, self.params) for s in self.slabs.splits(plan)]
+
+
+def volume_bounds(volume: Volume) -> np.ndarray:
+    """World bounds ``(2, 3)`` of the grid points."""
+    names = "xyz"
+    n = [volume.shape[volume.axes.index(w)] for w in names]
+    lo = np.asarray(volume.origin, np.float64)
+    hi = lo + np.asarray(volume.spacing) * (np.asarray(n) - 1)
+    return np.array([np.minimum(lo, hi), np.maximum(lo, hi)])
+
+
+def render_isosurface(
+    volume: Any,
+    levels: Any,
+    image: str,
+    normals: bool = True,
+    engine: str = "local",
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
+    spark_master: str | None = None,
+    max_attempts: int = 4,
+    progress: bool | None = False,
+    *,
+    slabs: int | None = None,
+    spacing: tuple[float, float, float] | None = None,
+    origin: tuple[float, float, float] | None = None,
+    **view: Any,
+):
+    """Render isosurfaces straight from the volume, without writing them.
+
+    The render job's map rasterises the triangles the isosurface map produces
+    for its slab (one job: map = marching cubes + rasterise, combine and reduce
+    = the render job's z-buffer or glass blending).
+
+    Parameters
+    ----------
+    volume, levels, slabs, spacing, origin
+        As for :func:`isosurface`.
+    image : str
+        ``OUT.png`` or ``OUT.dzi``.
+    normals : bool
+        Shade with the volume-gradient normals (default) instead of flat faces.
+    engine, workers, reducers, memory, spark_master, max_attempts, progress
+        As for :func:`mrviz.run`.
+    **view
+        Options of :func:`mrviz.jobs.render.render` (``size``, ``effect``,
+        ``opacity``, ``colormap``, ``azimuth``, ``elevation``, ``zoom``, ...).
+        With several isovalues every surface gets its own colour from the
+        colormap (``viridis`` unless given), low to high isovalue.
+
+    Returns
+    -------
+    mrviz.engines.report.JobResult
+    """
+    from mrviz.engines import run
+    from mrviz.jobs.render import build_render_job
+    from mrviz.kernels import raster as R
+    from mrviz.kernels.colormap import lut
+
+    vol = volume if isinstance(volume, Volume) else open_volume(
+        volume, spacing=spacing, origin=origin)
+    lv, _ = resolve_levels(levels, vol)
+    params = make_params(lv, normals=normals, soup=False)
+    source = IsoTriangleSource(SlabSource(vol, slabs=slabs, ghost=1 if normals else 0), params)
+    view = dict(view)
+    view.setdefault("bounds", volume_bounds(vol))
+    several = len(params.unique) > 1
+    cmap = view.get("colormap") or ("viridis" if several else None)
+    job, plan = build_render_job(source, image, workers=workers, reducers=reducers,
+                                 memory=memory, **view)
+    if cmap is not None and len(params.unique):
+        # colour each surface by its isovalue (the render job cannot know the
+        # scalar range of a source it has not read)
+        sh = plan.shading
+        lo, hi = float(params.unique[0]), float(params.unique[-1])
+        if hi <= lo:
+            hi = lo + 1.0
+        plan.shading = R.Shading(sh.eye, sh.forward, ortho=sh.ortho, ambient=sh.ambient,
+                                 base=sh.base, lut=lut(cmap), color_mode=R.COLOR_SCALAR,
+                                 vmin=lo, vmax=hi)
+    result = run(job, engine=engine, workers=workers, reducers=reducers, memory=memory,
+                 split_bytes=view.get("split_bytes"), spark_master=spark_master,
+                 max_attempts=max_attempts, progress=progress)
+    result.report["isosurface"] = {"levels": [float(v) for v in params.levels],
+                                   "volume": vol.name, "rendered": str(image)}
+    return result
