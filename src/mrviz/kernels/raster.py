@@ -91,11 +91,13 @@ def _color(depth, inten, s, smode, lut, base, smin, sinv):
 
 @njit(cache=True, inline="always")
 def _fill(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx, width,
-          smode, lut, base, smin, sinv):
+          smode, lut, base, smin, sinv, flat, cflat):
     """Rasterise one snapped screen triangle; returns the new fragment count.
 
     ``sx, sy``: (3,) int64 fixed-point vertices; ``att``: (3, 4) float64
-    ``[1/w, d/w, I/w, s/w]`` per vertex.
+    ``[1/w, d/w, I/w, s/w]`` per vertex. With ``flat`` every fragment has the
+    colour ``cflat``. Attributes are interpolated perspective-correctly from
+    the exact integer edge values: ``a = sum(e_i a_i / w_i) / sum(e_i / w_i)``.
     """
     i0, i1, i2 = 0, 1, 2
     area = (sx[1] - sx[0]) * (sy[2] - sy[0]) - (sy[1] - sy[0]) * (sx[2] - sx[0])
@@ -130,7 +132,6 @@ def _fill(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx, width,
     r2 = dx2 * (py - ay2) - dy2 * (px - ax2)
     sx0, sx1, sx2 = -dy0 * SUB, -dy1 * SUB, -dy2 * SUB
     sy0, sy1, sy2 = dx0 * SUB, dx1 * SUB, dx2 * SUB
-    inv_area = 1.0 / float(area)
     q0, q1, q2 = att[i0, 0], att[i1, 0], att[i2, 0]
     d0, d1, d2 = att[i0, 1], att[i1, 1], att[i2, 1]
     c0, c1, c2 = att[i0, 2], att[i1, 2], att[i2, 2]
@@ -141,16 +142,20 @@ def _fill(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx, width,
     for y in range(ylo, yhi + 1):
         e0, e1, e2 = r0, r1, r2
         for x in range(xlo, xhi + 1):
-            if (e0 + b0) >= 0 and (e1 + b1) >= 0 and (e2 + b2) >= 0:
-                l0 = e0 * inv_area
-                l1 = e1 * inv_area
-                l2 = e2 * inv_area
-                iq = 1.0 / (l0 * q0 + l1 * q1 + l2 * q2)
-                depth = (l0 * d0 + l1 * d1 + l2 * d2) * iq
-                inten = (l0 * c0 + l1 * c1 + l2 * c2) * iq
-                s = (l0 * s0 + l1 * s1 + l2 * s2) * iq if smode == COLOR_SCALAR else 0.0
-                c = _color(depth, inten, s, smode, lut, base, smin, sinv)
-                fd = np.float32(depth)
+            if ((e0 + b0) | (e1 + b1) | (e2 + b2)) >= 0:
+                l0 = float(e0)
+                l1 = float(e1)
+                l2 = float(e2)
+                if flat:
+                    fd = np.float32((l0 * d0 + l1 * d1 + l2 * d2) / (l0 * q0 + l1 * q1 + l2 * q2))
+                    c = cflat
+                else:
+                    iq = 1.0 / (l0 * q0 + l1 * q1 + l2 * q2)
+                    depth = (l0 * d0 + l1 * d1 + l2 * d2) * iq
+                    inten = (l0 * c0 + l1 * c1 + l2 * c2) * iq
+                    s = (l0 * s0 + l1 * s1 + l2 * s2) * iq if smode == COLOR_SCALAR else 0.0
+                    c = _color(depth, inten, s, smode, lut, base, smin, sinv)
+                    fd = np.float32(depth)
                 if mode == MODE_ZBUF:
                     li = (y - wy0) * ww + (x - wx0)
                     if fd < zb[li] or (fd == zb[li] and c < cb[li]):
@@ -261,7 +266,7 @@ def _reserve(tsx, tsy, win, keys, dep, col, n):
 
 
 @njit(cache=True, inline="always")
-def _shade(v, t, vnorm, has_vn, nx, ny, nz, nl, eye, fwd, ortho, ambient, out):
+def _shade(v, t, vnorm, has_vn, nx, ny, nz, nn, eye, fwd, ortho, ambient, out):
     """Headlight intensity of the three vertices of triangle ``t`` into ``out[i, 5]``."""
     lx, ly, lz = -fwd[0], -fwd[1], -fwd[2]
     if not ortho and not has_vn:  # one light direction per face: from its centroid
@@ -269,13 +274,14 @@ def _shade(v, t, vnorm, has_vn, nx, ny, nz, nl, eye, fwd, ortho, ambient, out):
         ly = eye[1] - (v[0, 1] + v[1, 1] + v[2, 1]) / 3.0
         lz = eye[2] - (v[0, 2] + v[1, 2] + v[2, 2]) / 3.0
     if not has_vn:
-        ll = np.sqrt(lx * lx + ly * ly + lz * lz)
-        lam = abs(nx * lx + ny * ly + nz * lz) / (nl * ll) if ll > 0.0 else 1.0
+        ll2 = lx * lx + ly * ly + lz * lz
+        lam = abs(nx * lx + ny * ly + nz * lz) / np.sqrt(nn * ll2) if ll2 > 0.0 else 1.0
         inten = ambient + (1.0 - ambient) * lam
         out[0, 5] = inten
         out[1, 5] = inten
         out[2, 5] = inten
         return
+    nl = np.sqrt(nn)
     for i in range(3):
         if not ortho:
             lx = eye[0] - v[i, 0]
@@ -313,6 +319,12 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
     tsx = np.empty(3, np.int64)
     tsy = np.empty(3, np.int64)
     tat = np.empty((3, 4))
+    stage = 2048
+    st_x = np.empty((stage, 3), np.int64)
+    st_y = np.empty((stage, 3), np.int64)
+    st_a = np.zeros((stage, 3, 4))
+    st_c = np.empty(stage, np.uint32)
+    ns = 0
     hw = 0.5 * width * SUB
     hh = 0.5 * height * SUB
     wx0, wy0, wx1, wy1 = win[0], win[1], win[2], win[3]
@@ -360,6 +372,7 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
             maxy = -np.inf
             for i in range(3):
                 iw = 1.0 / poly[i, 3]
+                att[i, 0] = iw
                 px = np.rint((poly[i, 0] * iw + 1.0) * hw)
                 py = np.rint((1.0 - poly[i, 1] * iw) * hh)
                 sx[i] = np.int64(px)
@@ -383,14 +396,16 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
         nx = ey * fz - ez * fy
         ny = ez * fx - ex * fz
         nz = ex * fy - ey * fx
-        nl = np.sqrt(nx * nx + ny * ny + nz * nz)
-        if nl == 0.0:
+        nn = nx * nx + ny * ny + nz * nz
+        if nn == 0.0:
             continue
         for i in range(3):
             poly[i, 4] = ((v[i, 0] - eye[0]) * fwd[0] + (v[i, 1] - eye[1]) * fwd[1]
                           + (v[i, 2] - eye[2]) * fwd[2])
             poly[i, 6] = scal[t, i] if has_s else 0.0
-        _shade(v, t, vnorm, has_vn, nx, ny, nz, nl, eye, fwd, ortho, ambient, poly)
+        _shade(v, t, vnorm, has_vn, nx, ny, nz, nn, eye, fwd, ortho, ambient, poly)
+        flat = smode == COLOR_BASE and not has_vn
+        cflat = _color(0.0, poly[0, 5], 0.0, COLOR_BASE, lut, base, smin, sinv)
         m = 3
         if not inside_all:
             m = _clip(poly, m, tmp, g)
@@ -398,19 +413,32 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
                 continue
             for i in range(m):
                 iw = 1.0 / poly[i, 3]
+                att[i, 0] = iw
                 sx[i] = np.int64(np.rint((poly[i, 0] * iw + 1.0) * hw))
                 sy[i] = np.int64(np.rint((1.0 - poly[i, 1] * iw) * hh))
         for i in range(m):
-            iw = 1.0 / poly[i, 3]
-            att[i, 0] = iw
+            iw = att[i, 0]
             att[i, 1] = poly[i, 4] * iw
             att[i, 2] = poly[i, 5] * iw
             att[i, 3] = poly[i, 6] * iw
+        if m == 3 and flat and mode == MODE_ZBUF:
+            # stage it: a tight loop over staged triangles rasterises much faster
+            for i in range(3):
+                st_x[ns, i] = sx[i]
+                st_y[ns, i] = sy[i]
+                st_a[ns, i, 0] = att[i, 0]
+                st_a[ns, i, 1] = att[i, 1]
+            st_c[ns] = cflat
+            ns += 1
+            if ns == st_c.shape[0]:
+                n = _fill_staged(st_x, st_y, st_a, st_c, ns, win, zb, cb, n, lut, base)
+                ns = 0
+            continue
         if m == 3:
             if mode == MODE_EMIT:
                 keys, dep, col = _reserve(sx, sy, win, keys, dep, col, n)
             n = _fill(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx,
-                      width, smode, lut, base, smin, sinv)
+                      width, smode, lut, base, smin, sinv, flat, cflat)
             continue
         for k in range(1, m - 1):
             for j in range(3):
@@ -421,10 +449,24 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
             if mode == MODE_EMIT:
                 keys, dep, col = _reserve(tsx, tsy, win, keys, dep, col, n)
             n = _fill(tsx, tsy, tat, win, mode, zb, cb, keys, dep, col, n, tile, ntx,
-                      width, smode, lut, base, smin, sinv)
+                      width, smode, lut, base, smin, sinv, flat, cflat)
+    if ns:
+        n = _fill_staged(st_x, st_y, st_a, st_c, ns, win, zb, cb, n, lut, base)
     if mode == MODE_EMIT:
         return keys[:n], dep[:n], col[:n], n, nskip
     return keys, dep, col, n, nskip
+
+
+@njit(cache=True)
+def _fill_staged(st_x, st_y, st_a, st_c, ns, win, zb, cb, n, lut, base):
+    """Z-buffer ``ns`` staged flat-coloured triangles."""
+    empty_k = np.empty(0, np.uint64)
+    empty_d = np.empty(0, np.float32)
+    empty_c = np.empty(0, np.uint32)
+    for t in range(ns):
+        n = _fill(st_x[t], st_y[t], st_a[t], win, MODE_ZBUF, zb, cb, empty_k, empty_d,
+                  empty_c, n, 0, 0, 0, COLOR_BASE, lut, base, 0.0, 0.0, True, st_c[t])
+    return n
 
 
 @njit(cache=True)

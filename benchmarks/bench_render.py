@@ -1,0 +1,256 @@
+"""Surface rendering: mrviz (local engine, 1 and 2 workers) against datashader's
+``Canvas.trimesh`` (min of depth; numpy and dask) and VTK's offscreen OpenGL
+render, on the same triangle soup, camera and image sizes.
+
+The mesh is the Stanford bunny range scan (``../shared/data/bunny_scan.ply``)
+tiled ``k x k x k`` times until it has at least ``--triangles`` triangles (a
+generated torus knot when the data folder is absent), written once as a soup
+in ``--workdir``.
+
+Usage::
+
+    python benchmarks/bench_render.py --quick            # ~1 M triangles, small images
+    python benchmarks/bench_render.py                    # 10 M triangles, 1024^2 .. 16384^2
+
+Times are wall clock of the whole call (mrviz: the full job with process
+start-up, shuffle, reduce and PNG/DZI output; datashader: ``trimesh`` with the
+projection and mesh precomputed, i.e. only its rasterisation; VTK: the second
+``Render()`` of an already uploaded mesh, i.e. only its rasterisation).
+Ratios are mrviz throughput over the peer's; the datashader ratio is per core
+(mrviz 1 worker vs datashader numpy), the VTK one is mrviz 2 workers vs VTK
+(llvmpipe uses both cores). The paper's renderer: 933 M triangles to 1 GP in
+100 s on 480 cores, about 19,400 triangles per core-second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+DATA = os.environ.get("MRVIZ_DATA", os.path.join(HERE, "..", "..", "shared", "data"))
+PAPER_TRI_PER_CORE_S = 933e6 / (100 * 480)
+
+
+def make_soup(path: str, triangles: int) -> int:
+    """Tile the bunny scan into a soup of at least ``triangles`` triangles."""
+    from mrviz.io.meshes import read_mesh
+    from mrviz.io.soup import SoupWriter, soup_info
+
+    if os.path.exists(path) and os.path.exists(path + ".json"):
+        n = soup_info(path, scan=False).count
+        if n >= triangles:
+            return n
+    src = os.path.join(DATA, "bunny_scan.ply")
+    if os.path.exists(src):
+        m = read_mesh(src)
+        v, f = m.vertices, m.faces
+    else:
+        from mrviz.commands.demo import torus_knot
+
+        v, f = torus_knot(n=2000, m=50)
+    tris = v[f]
+    k = max(1, int(np.ceil((triangles / len(tris)) ** (1 / 3))))
+    ext = (v.max(0) - v.min(0)) * 1.05
+    with SoupWriter(path) as w:
+        for i in range(k):
+            for j in range(k):
+                for z in range(k):
+                    w.write(tris + np.array([i, j, z], np.float32) * ext)
+    return w.count
+
+
+def camera_for(path: str, size: int):
+    from mrviz.jobs.render import build_render_job
+
+    _, plan = build_render_job(path, os.path.join(tempfile.gettempdir(), "x.png"),
+                               size=(size, size), azimuth=30, elevation=20)
+    from mrviz.camera import Camera
+
+    return Camera.from_dict(plan.camera)
+
+
+def bench_mrviz(path: str, size: int, workers: int, out_dir: str) -> dict:
+    from mrviz.io.image import read_png
+    from mrviz.jobs.render import render
+
+    ext = ".png" if size <= 8192 else ".dzi"
+    out = os.path.join(out_dir, f"mrviz_{size}_{workers}{ext}")
+    t = time.perf_counter()
+    res = render(path, out, size=(size, size), azimuth=30, elevation=20, engine="local",
+                 workers=workers)
+    wall = time.perf_counter() - t
+    covered = int((read_png(out)[..., 3] > 0).sum()) if ext == ".png" else -1
+    st = res.report["steps"][0]
+    return {"wall": wall, "fragments": res.counters["fragments_generated"],
+            "shuffled": res.counters["fragments_shuffled"], "covered": covered,
+            "cpu": st["map"]["cpu"] + st["reduce"]["cpu"], "peak_rss": res.report.get("peak_rss")}
+
+
+def load_projected(path: str, cam, limit: int | None = None):
+    from mrviz.io.soup import read_soup
+
+    tris, _ = read_soup(path)
+    if limit:
+        tris = tris[:limit]
+    pr = cam.project(tris.reshape(-1, 3))
+    return tris, pr
+
+
+def bench_datashader(pr: np.ndarray, size: int, use_dask: bool) -> dict:
+    import datashader as ds
+    import datashader.utils as du
+    import pandas as pd
+
+    n = len(pr) // 3
+    verts = pd.DataFrame({"x": pr[:, 0], "y": size - pr[:, 1], "z": pr[:, 2]})
+    simp = pd.DataFrame({"v0": np.arange(0, 3 * n, 3), "v1": np.arange(1, 3 * n, 3),
+                         "v2": np.arange(2, 3 * n, 3)})
+    mesh = du.mesh(verts, simp)
+    cvs = ds.Canvas(plot_width=size, plot_height=size, x_range=(0, size), y_range=(0, size))
+    if use_dask:
+        import dask
+        import dask.dataframe as dd
+
+        mesh = dd.from_pandas(mesh, npartitions=2)
+        ctx = dask.config.set(scheduler="threads", num_workers=2)
+    else:
+        import contextlib
+
+        ctx = contextlib.nullcontext()
+    with ctx:
+        cvs.trimesh(verts, simp, mesh=mesh.head(3000) if not use_dask else mesh,
+                    agg=ds.min("z"))  # compile
+        t = time.perf_counter()
+        agg = cvs.trimesh(verts, simp, mesh=mesh, agg=ds.min("z"))
+        if use_dask:
+            agg = agg.compute() if hasattr(agg, "compute") else agg
+        wall = time.perf_counter() - t
+    return {"wall": wall, "covered": int(np.isfinite(np.asarray(agg.values)).sum())}
+
+
+def bench_vtk(tris: np.ndarray, cam, size: int) -> dict:
+    import vtk
+    from vtk.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray, vtk_to_numpy
+
+    n = len(tris)
+    pts = vtk.vtkPoints()
+    pts.SetData(numpy_to_vtk(np.ascontiguousarray(tris.reshape(-1, 3)), deep=True))
+    cells = vtk.vtkCellArray()
+    cells.SetData(numpy_to_vtkIdTypeArray(np.arange(0, 3 * n + 1, 3, dtype=np.int64), deep=True),
+                  numpy_to_vtkIdTypeArray(np.arange(3 * n, dtype=np.int64), deep=True))
+    poly = vtk.vtkPolyData()
+    poly.SetPoints(pts)
+    poly.SetPolys(cells)
+    mapper = vtk.vtkPolyDataMapper()
+    mapper.SetInputData(poly)
+    actor = vtk.vtkActor()
+    actor.SetMapper(mapper)
+    ren = vtk.vtkRenderer()
+    ren.AddActor(actor)
+    win = vtk.vtkRenderWindow()
+    win.SetOffScreenRendering(1)
+    win.AddRenderer(ren)
+    win.SetSize(size, size)
+    c = ren.GetActiveCamera()
+    c.SetPosition(*cam.eye)
+    c.SetFocalPoint(*cam.target)
+    c.SetViewUp(*cam.up)
+    c.SetViewAngle(cam.fov)
+    c.SetClippingRange(cam.near, cam.far)
+    win.Render()  # upload
+    t = time.perf_counter()
+    win.Render()
+    wall = time.perf_counter() - t
+    z = vtk.vtkFloatArray()
+    win.GetZbufferData(0, 0, size - 1, size - 1, z)
+    covered = int((vtk_to_numpy(z) < 1.0).sum())
+    win.Finalize()
+    return {"wall": wall, "covered": covered}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="1 M triangles, sizes 512..2048")
+    ap.add_argument("--triangles", type=int, default=None)
+    ap.add_argument("--sizes", default=None, help="comma-separated image sides")
+    ap.add_argument("--workers", default="1,2")
+    ap.add_argument("--workdir", default=os.path.join(tempfile.gettempdir(), "mrviz-bench"))
+    ap.add_argument("--no-datashader", action="store_true")
+    ap.add_argument("--no-dask", action="store_true")
+    ap.add_argument("--no-vtk", action="store_true")
+    args = ap.parse_args(argv)
+    tri_target = args.triangles or (1_000_000 if args.quick else 10_000_000)
+    sizes = [int(s) for s in (args.sizes or ("512,1024,2048" if args.quick
+                                             else "1024,4096,8192,16384")).split(",")]
+    workers = [int(w) for w in args.workers.split(",")]
+    os.makedirs(args.workdir, exist_ok=True)
+    soup = os.path.join(args.workdir, f"bunny_tiled_{tri_target}.soup")
+    n = make_soup(soup, tri_target)
+    print(f"mesh: {soup}: {n:,} triangles (bunny scan tiled)")
+    print(f"paper: {PAPER_TRI_PER_CORE_S:,.0f} triangles per core-second")
+    rows = []
+    for size in sizes:
+        cam = camera_for(soup, size)
+        row = {"size": size}
+        for w in workers:
+            row[f"mrviz{w}"] = bench_mrviz(soup, size, w, args.workdir)
+        need_tris = not (args.no_datashader and args.no_vtk)
+        tris, pr = load_projected(soup, cam) if need_tris else (None, None)
+        if not args.no_datashader:
+            try:
+                row["ds"] = bench_datashader(pr, size, use_dask=False)
+                if not args.no_dask:
+                    row["ds_dask"] = bench_datashader(pr, size, use_dask=True)
+            except (ImportError, MemoryError) as e:
+                print(f"datashader at {size}: {type(e).__name__}: {e}")
+        if not args.no_vtk:
+            try:
+                row["vtk"] = bench_vtk(tris, cam, size)
+            except ImportError as e:
+                print(f"vtk: {e}")
+        del tris, pr
+        rows.append(row)
+        _print_row(row, n, workers)
+    return 0
+
+
+def _print_row(row: dict, n: int, workers: list[int]) -> None:
+    size = row["size"]
+    print(f"\n== {size} x {size} ({n:,} triangles)")
+    for name in [f"mrviz{w}" for w in workers] + ["ds", "ds_dask", "vtk"]:
+        r = row.get(name)
+        if r is None:
+            continue
+        extra = ""
+        if "fragments" in r:
+            extra = (f"  {r['fragments'] / r['wall'] / 1e6:6.1f} M fragments/s, "
+                     f"{r['shuffled']:,} shuffled, cpu {r['cpu']:.2f} s, "
+                     f"peak RSS {(r['peak_rss'] or 0) / 2**20:.0f} MiB")
+        print(f"  {name:8s} {r['wall']:8.3f} s  {n / r['wall'] / 1e6:7.2f} M triangles/s  "
+              f"covered {r['covered']:,}{extra}")
+    m1, m2 = row.get(f"mrviz{workers[0]}"), row.get(f"mrviz{workers[-1]}")
+    if m1 and m2 and m1 is not m2:
+        print(f"  scaling {workers[0]} -> {workers[-1]} workers: {m1['wall'] / m2['wall']:.2f}x")
+    if m1 and "ds" in row:
+        print(f"  mrviz {workers[0]} worker / datashader numpy: "
+              f"{row['ds']['wall'] / m1['wall']:.2f}x")
+    if m2 and "ds_dask" in row:
+        print(f"  mrviz {workers[-1]} workers / datashader dask: "
+              f"{row['ds_dask']['wall'] / m2['wall']:.2f}x")
+    if m2 and "vtk" in row:
+        print(f"  mrviz {workers[-1]} workers / VTK offscreen: "
+              f"{row['vtk']['wall'] / m2['wall']:.2f}x")
+    if m1:
+        per_core = n / m1["wall"]
+        print(f"  mrviz per core: {per_core:,.0f} triangles/s = "
+              f"{per_core / PAPER_TRI_PER_CORE_S:,.0f}x the paper's per-core rate")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
