@@ -192,19 +192,24 @@ class IsoParams:
     normals: bool = False
     ply: bool = False
     soup: bool = True
+    ids: bool = False
 
     @property
     def value_dtype(self) -> np.dtype:
-        return record_dtype(self.normals)
+        return record_dtype(self.normals, self.ids)
 
 
 def make_params(levels: np.ndarray, normals: bool = False, ply: bool = False,
-                soup: bool = True) -> IsoParams:
+                soup: bool = True, ids: bool | None = None) -> IsoParams:
+    """Parameters of the map: records carry grid-edge ids only when something
+    welds them (``ids`` defaults to ``ply``), so a soup-only job shuffles plain
+    36-byte soup records."""
     levels = np.asarray(levels, np.float64)
     finite = levels[np.isfinite(levels)]
     unique = np.unique(finite)
     owners = tuple(tuple(int(i) for i in np.flatnonzero(levels == u)) for u in unique)
-    return IsoParams(levels, unique, owners, bool(normals), bool(ply), bool(soup))
+    return IsoParams(levels, unique, owners, bool(normals), bool(ply), bool(soup),
+                     bool(ply if ids is None else ids))
 
 
 def to_world(rec: np.ndarray, volume: Volume) -> np.ndarray:
@@ -221,7 +226,7 @@ def to_world(rec: np.ndarray, volume: Volume) -> np.ndarray:
             v[:] = v[:, :, perm]
             if odd:
                 v[:] = v[:, [0, 2, 1], :]
-    if odd:
+    if odd and "e" in rec.dtype.names:
         e = rec["e"].reshape(n, 3, 2)
         e[:] = e[:, [0, 2, 1], :]
     return rec
@@ -248,7 +253,7 @@ def iso_chunks(split: SlabSplit, params: IsoParams, memory: int,
         chunks = marching_cubes_chunks(
             slab, params.unique, cells=(a - zoff, b - zoff), z_offset=zoff,
             volume_nz=vol.shape[0], spacing=sp, origin=org, normals=params.normals,
-            chunk=max(1024, budget // 8 // rec_bytes))
+            ids=params.ids, chunk=max(1024, budget // 8 // rec_bytes))
         for u, rec in chunks:
             produced += len(rec) * rec_bytes
             yield u, to_world(rec, vol)
@@ -333,7 +338,7 @@ def write_level_ply(path: str, parts: list[np.ndarray], normals: bool) -> tuple[
     from mrviz.io.meshes import write_ply
     from mrviz.kernels.marching_cubes import record_edges, weld
 
-    dt = record_dtype(normals)
+    dt = record_dtype(normals, ids=True)
     rec = np.concatenate(parts) if parts else np.empty(0, dt)
     n = len(rec)
     verts, faces, vn = weld(record_edges(rec), rec["p"].reshape(n, 3, 3),
@@ -433,6 +438,7 @@ def build_isosurface_job(
 ) -> Job:
     """The isosurface :class:`~mrviz.job.Job` for resolved isovalues (see
     :func:`isosurface`)."""
+    normals = bool(normals and ply)  # normals only go into the PLY
     params = make_params(levels, normals=normals, ply=ply, soup=soup)
     source = SlabSource(volume, slabs=slabs, ghost=1 if normals else 0)
     step = Step("isosurface", IsoMap(params), params.value_dtype,
@@ -655,7 +661,7 @@ def render_isosurface(
     vol = volume if isinstance(volume, Volume) else open_volume(
         volume, spacing=spacing, origin=origin)
     lv, _ = resolve_levels(levels, vol)
-    params = make_params(lv, normals=normals, soup=False)
+    params = make_params(lv, normals=normals, soup=False, ids=False)
     source = IsoTriangleSource(SlabSource(vol, slabs=slabs, ghost=1 if normals else 0), params)
     view = dict(view)
     view.setdefault("bounds", volume_bounds(vol))

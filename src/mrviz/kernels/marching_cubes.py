@@ -193,7 +193,7 @@ def _grad(slab, x, y, z, zg, nz_total, spacing, out):
 
 
 @njit(cache=True, nogil=True)
-def _mc_slab(slab, c0, c1, zoff, nz_total, levels, spacing, origin, with_normals, chunk,
+def _mc_slab(slab, c0, c1, zoff, nz_total, levels, spacing, origin, with_normals, with_ids, chunk,
              einfo, faces, tri, ntri, emask, cmask, amb, elist):
     m, ny, nx = slab.shape
     nl = levels.shape[0]
@@ -203,7 +203,9 @@ def _mc_slab(slab, c0, c1, zoff, nz_total, levels, spacing, origin, with_normals
     fmaxa = np.empty_like(fmina)
     fminb = np.empty_like(fmina)
     fmaxb = np.empty_like(fmina)
-    width = 24 if with_normals else 15
+    po = 6 if with_ids else 0  # first word of the coordinates
+    pn = po + 9  # first word of the normals
+    width = pn + 9 if with_normals else pn
     chunks = List.empty_list(_CHUNK_T)
     chunk_level = List.empty_list(types.int64)
     chunk_count = List.empty_list(types.int64)
@@ -369,16 +371,17 @@ def _mc_slab(slab, c0, c1, zoff, nz_total, levels, spacing, origin, with_normals
                     for i in range(nt):
                         for j in range(3):
                             e = tri[case, fb, 3 * i + j]
-                            w = vid[e]
-                            rec[r, 2 * j] = np.uint32(w & np.uint64(0xFFFFFFFF))
-                            rec[r, 2 * j + 1] = np.uint32(w >> np.uint64(32))
-                            recf[r, 6 + 3 * j] = vp[e, 0]
-                            recf[r, 7 + 3 * j] = vp[e, 1]
-                            recf[r, 8 + 3 * j] = vp[e, 2]
+                            if with_ids:
+                                w = vid[e]
+                                rec[r, 2 * j] = np.uint32(w & np.uint64(0xFFFFFFFF))
+                                rec[r, 2 * j + 1] = np.uint32(w >> np.uint64(32))
+                            recf[r, po + 3 * j] = vp[e, 0]
+                            recf[r, po + 1 + 3 * j] = vp[e, 1]
+                            recf[r, po + 2 + 3 * j] = vp[e, 2]
                             if with_normals:
-                                recf[r, 15 + 3 * j] = vn[e, 0]
-                                recf[r, 16 + 3 * j] = vn[e, 1]
-                                recf[r, 17 + 3 * j] = vn[e, 2]
+                                recf[r, pn + 3 * j] = vn[e, 0]
+                                recf[r, pn + 1 + 3 * j] = vn[e, 1]
+                                recf[r, pn + 2 + 3 * j] = vn[e, 2]
                         r += 1
                     fill[l] = r
         ka, kb = kb, ka
@@ -408,17 +411,18 @@ def _chunk(chunks, i, n):
 _SUPPORTED = (np.uint8, np.int16, np.uint16, np.float32, np.float64)
 
 
-def record_dtype(normals: bool = False) -> np.dtype:
+def record_dtype(normals: bool = False, ids: bool = True) -> np.dtype:
     """The packed record of one triangle as the kernel writes it.
 
     Fields ``e`` (6,) uint32, the little-endian halves of the three uint64
     grid-edge ids (:func:`record_edges` joins them), ``p`` (9,) float32 corner
     coordinates ``x0 y0 z0 x1 ...`` and, with ``normals``, ``n`` (9,) float32
-    unit normals: 60 or 96 bytes. (Flat 4-byte subarrays: numpy copies,
+    unit normals: 60 or 96 bytes; without ``ids`` 24 bytes less (36 bytes: exactly
+    a triangle-soup record). (Flat 4-byte subarrays: numpy copies,
     concatenates and indexes these records several times faster than records
     with unaligned uint64 or 2-D subarray fields.)
     """
-    fields = [("e", "<u4", (6,)), ("p", "<f4", (9,))]
+    fields = [("e", "<u4", (6,)), ("p", "<f4", (9,))] if ids else [("p", "<f4", (9,))]
     if normals:
         fields.append(("n", "<f4", (9,)))
     return np.dtype(fields)
@@ -461,6 +465,7 @@ def marching_cubes_chunks(
     spacing: tuple[float, float, float] = (1.0, 1.0, 1.0),
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0),
     normals: bool = False,
+    ids: bool = True,
     chunk: int = 1 << 17,
 ) -> list[tuple[int, np.ndarray]]:
     """Marching cubes of every level on one slab, as record chunks.
@@ -487,6 +492,9 @@ def marching_cubes_chunks(
         Also compute unit normals from the gradient (for slab-independent
         results, give one slice of context beyond ``cells`` wherever the volume
         continues).
+    ids : bool
+        Write the grid-edge ids (needed for welding; without them the records
+        are plain soup records).
     chunk : int
         Triangles per output chunk.
 
@@ -505,15 +513,16 @@ def marching_cubes_chunks(
     sp = np.asarray(spacing, np.float64)
     org = np.asarray(origin, np.float64)
     chunks, lev, cnt = _mc_slab(slab, c0, c1, int(z_offset), int(nz), levels, sp, org,
-                                bool(normals), int(chunk), _EDGE_INFO, _FACES, _TRI, _NTRI,
-                                _EMASK, _CMASK, _AMB, _ELIST)
-    dt = record_dtype(normals)
+                                bool(normals), bool(ids), int(chunk), _EDGE_INFO, _FACES, _TRI,
+                                _NTRI, _EMASK, _CMASK, _AMB, _ELIST)
+    dt = record_dtype(normals, ids)
     return [(int(lev[i]), _chunk(chunks, i, cnt[i]).view(dt).reshape(-1)) for i in range(len(lev))]
 
 
 def marching_cubes_slab(slab: np.ndarray, levels: np.ndarray, **kw) -> Triangles:
     """:func:`marching_cubes_chunks` gathered into :class:`Triangles` (same arguments)."""
     normals = bool(kw.get("normals", False))
+    kw["ids"] = True
     nl = len(np.atleast_1d(levels))
     parts = marching_cubes_chunks(slab, levels, **kw)
     per: list[list[np.ndarray]] = [[] for _ in range(nl)]
