@@ -266,3 +266,26 @@ def test_flat_cell_outside_minimum_is_the_plane_point_nearest_the_centre():
                         constraints=[{"type": "eq", "fun": lambda p, n=n, c=corner: n @ (p - c)}],
                         options={"ftol": 1e-14, "maxiter": 500})
         assert np.linalg.norm(x - 0.5) <= np.linalg.norm(peer.x - 0.5) + 1e-6
+
+
+def test_merge_sorted_records_matches_numpy_reductions():
+    rng = np.random.default_rng(7)
+    n = 3000
+    keys = np.sort(rng.integers(0, 200, n).astype(np.uint64))
+    keys[1000:1100] = keys[1000]  # one key with a large group (the merge-sort path)
+    is_t = rng.random(n) < 0.4
+    quads = rng.normal(size=(n, 10))
+    bits = rng.integers(200, 230, size=(n, 3)).astype(np.uint64)  # few sets: many duplicates
+    bits[:, 0] = keys
+    is_t[1000:1090] = True
+    cells, sums, triples = Q.merge_sorted_records(keys, quads, bits, is_t)
+    ref_cells, ref_sums = Q.sum_quadrics(keys[~is_t], quads[~is_t])
+    np.testing.assert_array_equal(cells, ref_cells)
+    np.testing.assert_allclose(sums, ref_sums, rtol=1e-12)
+    tb = bits[is_t]
+    np.testing.assert_array_equal(triples, tb[Q.unique_triples(tb)])
+    # referenced vertices: keys that also carry a non-vertex record
+    is_v = ~is_t
+    mask = Q.referenced_mask(keys, is_v)
+    ref = np.isin(keys, keys[~is_v]) & is_v
+    np.testing.assert_array_equal(mask, ref)

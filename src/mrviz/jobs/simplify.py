@@ -209,13 +209,27 @@ def _cluster_map(split, ctx: TaskContext, grid: Grid) -> Iterator[Batch]:
         yield _cluster_batch(cells, quads, triples)
 
 
-def _cluster_batch(cells: np.ndarray, quads: np.ndarray, triples: np.ndarray) -> Batch:
+def _cluster_batch(cells: np.ndarray, quads: np.ndarray, triples: np.ndarray,
+                   sort: bool = False) -> Batch:
+    """Q records for ``cells`` and T records for ``triples``; with ``sort`` (both
+    inputs sorted by key) interleaved in key order, each key's Q record first."""
     m, k = len(cells), len(triples)
+    tkeys = triples[:, 0]
+    if sort:
+        qpos = np.arange(m) + np.searchsorted(tkeys, cells, side="left")
+        tpos = np.arange(k) + np.searchsorted(cells, tkeys, side="right")
+    else:
+        qpos, tpos = slice(0, m), slice(m, m + k)
+    keys = np.empty(m + k, np.uint64)
+    keys[qpos] = cells
+    keys[tpos] = tkeys
     values = np.zeros(m + k, CLUSTER_DTYPE)
-    values["q"][:m] = quads
-    values["q"][m:, :3] = triples.view(np.float64)
-    values["kind"][m:] = KIND_T
-    return Batch(np.concatenate([cells, triples[:, 0]]), values)
+    values["q"][qpos] = quads
+    qt = np.zeros((k, 10), np.float64)
+    qt[:, :3] = triples.view(np.float64)
+    values["q"][tpos] = qt
+    values["kind"][tpos] = KIND_T
+    return Batch(keys, values)
 
 
 def _merge_cluster(batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -223,21 +237,16 @@ def _merge_cluster(batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
     Returns cells (m,), summed quadrics (m, 10), triples (k, 3) (sorted by cell set).
     """
-    from mrviz.kernels.quadrics import sum_quadrics, unique_triples
+    from mrviz.kernels.quadrics import merge_sorted_records
 
-    is_t = batch.values["kind"] == KIND_T
-    qmask = ~is_t
-    cells, sums = sum_quadrics(batch.keys[qmask], batch.values["q"][qmask])
-    triples = np.ascontiguousarray(batch.values["q"][is_t, :3]).view(np.uint64)
-    triples = triples[unique_triples(triples)]
-    return cells, sums, triples
+    q = batch.values["q"]
+    return merge_sorted_records(batch.keys, q, q[:, :3].view(np.uint64),
+                                batch.values["kind"] == KIND_T)
 
 
 def _cluster_combine(batch: Batch) -> Batch:
     cells, sums, triples = _merge_cluster(batch)
-    out = _cluster_batch(cells, sums, triples)
-    order = np.argsort(out.keys, kind="stable")
-    return out.take(order)
+    return _cluster_batch(cells, sums, triples, sort=True)
 
 
 def _cluster_reduce(chunks: Iterator[Batch], ctx: TaskContext, grid: Grid) -> Iterator[Batch]:
@@ -293,6 +302,8 @@ def _assemble_combine(batch: Batch) -> Batch:
 
 
 def _assemble_reduce(chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
+    from mrviz.kernels.quadrics import referenced_mask
+
     base = os.path.join(ctx.output_dir, f"part-{ctx.task:05d}")
     tmp = f".tmp-{ctx.attempt}-{os.getpid()}"
     nv = nf = 0
@@ -300,18 +311,16 @@ def _assemble_reduce(chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batc
         for chunk in chunks:
             kind = chunk.values["kind"]
             is_v = kind == KIND_V
-            referenced = np.unique(chunk.keys[~is_v])
-            vkeys = chunk.keys[is_v]
-            used = np.isin(vkeys, referenced, assume_unique=True)
+            used = referenced_mask(chunk.keys, is_v)
             vert = np.empty(int(used.sum()), VERTEX_PART_DTYPE)
-            vert["cell"] = vkeys[used]
-            vert["xyz"] = chunk.values["w"][is_v][used].view(np.float64)
+            vert["cell"] = chunk.keys[used]
+            vert["xyz"] = chunk.values["w"][used].view(np.float64)
             vert.tofile(fv)
             faces = np.ascontiguousarray(chunk.values["w"][kind == KIND_T])
             faces.tofile(ff)
             nv += len(vert)
             nf += len(faces)
-            ctx.count("cells_unreferenced", int(len(vkeys) - len(vert)))
+            ctx.count("cells_unreferenced", int(is_v.sum()) - len(vert))
     os.replace(base + ".vert" + tmp, base + ".vert")
     os.replace(base + ".face" + tmp, base + ".face")
     ctx.count("vertices_out", nv)

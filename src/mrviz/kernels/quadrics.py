@@ -423,6 +423,126 @@ def unique_triples(triples: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, inline="always")
+def _triple_less(a0, a1, b0, b1, ia, ib):
+    """Order of (lo, hi, index) triples."""
+    if a0 != b0:
+        return a0 < b0
+    if a1 != b1:
+        return a1 < b1
+    return ia < ib
+
+
+@njit(cache=True)
+def merge_sorted_records(keys, quadrics, cellbits, is_triple):
+    """Combine/reduce kernel: sum quadrics per cell and deduplicate cell triangles.
+
+    One pass over a key-sorted batch of mixed records: quadric records of one
+    key are summed; triangle records (their three cells in ``cellbits``, the
+    first being the key) are kept once per set of three cells, the first in
+    batch order winning (so its orientation is kept).
+
+    Parameters
+    ----------
+    keys : numpy.ndarray, shape (n,), uint64
+        Ascending.
+    quadrics : numpy.ndarray, shape (n, 10), float64
+        The quadric of each quadric record (ignored for triangle records).
+    cellbits : numpy.ndarray, shape (n, 3), uint64
+        The cells of each triangle record (ignored for quadric records).
+    is_triple : numpy.ndarray, shape (n,), bool
+
+    Returns
+    -------
+    cells : numpy.ndarray, shape (m,), uint64
+    sums : numpy.ndarray, shape (m, 10), float64
+    triples : numpy.ndarray, shape (k, 3), uint64
+        Sorted by ``(c0, min(c1, c2), max(c1, c2))``.
+    """
+    n = keys.shape[0]
+    cells = np.empty(n, np.uint64)
+    sums = np.empty((n, 10), np.float64)
+    triples = np.empty((n, 3), np.uint64)
+    m = 0
+    k = 0
+    glo = np.empty(n, np.uint64)
+    ghi = np.empty(n, np.uint64)
+    gidx = np.empty(n, np.int64)
+    i = 0
+    while i < n:
+        key = keys[i]
+        j = i
+        g = 0
+        have_q = False
+        while j < n and keys[j] == key:
+            if is_triple[j]:
+                a1 = cellbits[j, 1]
+                a2 = cellbits[j, 2]
+                glo[g] = min(a1, a2)
+                ghi[g] = max(a1, a2)
+                gidx[g] = j
+                g += 1
+            else:
+                if not have_q:
+                    cells[m] = key
+                    for a in range(10):
+                        sums[m, a] = 0.0
+                    have_q = True
+                for a in range(10):
+                    sums[m, a] += quadrics[j, a]
+            j += 1
+        if have_q:
+            m += 1
+        if g > 0:
+            # sort the group by (lo, hi, position): insertion sort, or two stable passes
+            if g <= 32:
+                for u in range(1, g):
+                    lo, hi, ix = glo[u], ghi[u], gidx[u]
+                    v = u - 1
+                    while v >= 0 and _triple_less(lo, hi, glo[v], ghi[v], ix, gidx[v]):
+                        glo[v + 1], ghi[v + 1], gidx[v + 1] = glo[v], ghi[v], gidx[v]
+                        v -= 1
+                    glo[v + 1], ghi[v + 1], gidx[v + 1] = lo, hi, ix
+            else:
+                o = np.argsort(ghi[:g], kind="mergesort")
+                o = o[np.argsort(glo[:g][o], kind="mergesort")]
+                glo[:g] = glo[:g][o].copy()
+                ghi[:g] = ghi[:g][o].copy()
+                gidx[:g] = gidx[:g][o].copy()
+            for u in range(g):
+                if u > 0 and glo[u] == glo[u - 1] and ghi[u] == ghi[u - 1]:
+                    continue
+                r = gidx[u]
+                triples[k, 0] = key
+                triples[k, 1] = cellbits[r, 1]
+                triples[k, 2] = cellbits[r, 2]
+                k += 1
+        i = j
+    return cells[:m].copy(), sums[:m].copy(), triples[:k].copy()
+
+
+@njit(cache=True)
+def referenced_mask(keys, is_vertex):
+    """For a key-sorted batch, whether each vertex record's key also has a
+    non-vertex record (a triangle or a reference): ``(n,) bool``."""
+    n = keys.shape[0]
+    out = np.zeros(n, np.bool_)
+    i = 0
+    while i < n:
+        j = i
+        ref = False
+        while j < n and keys[j] == keys[i]:
+            if not is_vertex[j]:
+                ref = True
+            j += 1
+        if ref:
+            for r in range(i, j):
+                if is_vertex[r]:
+                    out[r] = True
+        i = j
+    return out
+
+
+@njit(cache=True, inline="always")
 def _jacobi3(A, V, w):
     """Eigen-decomposition of the symmetric 3x3 ``A`` (destroyed) by cyclic Jacobi:
     ``A = V diag(w) V^T``."""
