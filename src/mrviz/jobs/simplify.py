@@ -29,12 +29,13 @@ shuffle carries one quadric per occupied cell per task and one triple per
 distinct output triangle per task.
 
 Why not the paper's record (cell -> quadric + triangle indices, three per
-triangle)? It cannot be combined and makes the shuffle about nine times the
-input. Here the quadric and the connectivity travel separately: quadrics
-shrink to the occupied cells and the triples to the output triangles, each
-triple sent once (to its smallest cell) instead of three times. The
-triangle-to-vertex join then happens by cell id: vertices are identified by
-their cell, so an indexed output needs no coordinates inside the triangles.
+triangle)? It cannot be combined and, with float64 quadrics, makes the
+shuffle about nine times the input. Here the quadric and the connectivity
+travel separately: quadrics shrink to the occupied cells and the triples to
+the output triangles, each triple sent once (to its smallest cell) instead of
+three times. The triangle-to-vertex join then happens by cell id: vertices are
+identified by their cell, so an indexed output needs no coordinates inside the
+triangles.
 
 *reduce* (a range of cells): sum the quadrics of each cell and solve its
 representative vertex (``V`` records: cell -> vertex); deduplicate the triples
@@ -66,12 +67,18 @@ per set of three cells, and keep the input orientation. Triangles with a
 non-finite coordinate are skipped and counted (``triangles_nonfinite``).
 
 Compared with VTK's vtkQuadricClustering (AutoAdjustNumberOfDivisions off):
-the same cells (same bounds, cell size and binning arithmetic), the same kept
-and deduplicated triangles; differences are the quadric weight (VTK weights a
-triangle's plane by its area squared, here by its area), the constraint of the
-vertex (VTK clamps the offset from the cell centre to the circumscribed sphere,
-here the exact optimum inside the cell box) and the points (VTK outputs a point
-for every cell touched by a triangle, even unused, here only referenced ones).
+the same cells (same bounds, cell size and binning arithmetic) and the same
+kept, deduplicated triangles -- up to 128^3; above that VTK's duplicate key
+``min + N*mid + N*N*max`` (N cells) overflows 64 bits, so VTK drops a few
+hundred distinct triangles as false duplicates (292 of 444,195 on a 1.36M
+triangle bunny at 256^3). The other differences: the quadric weight (VTK's
+``vtkTriangle::ComputeQuadric`` uses the unnormalised normal, i.e. weights a
+plane by its area squared; here by its area), the constraint of the vertex
+(VTK clamps the offset from the cell centre to the circumscribed sphere, which
+may leave the cell; here the optimum inside the cell box) and the points (VTK
+makes a point for every cell touched by a triangle, even if no output triangle
+uses it; here only referenced ones). VTK also allocates its grid densely (88
+bytes a cell), which fails at 1024^3.
 """
 
 from __future__ import annotations
