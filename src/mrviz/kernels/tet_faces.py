@@ -1,0 +1,321 @@
+"""Cell faces to volume fragments (numba, single-threaded).
+
+A face is a triangle of point indices with the two cells it separates:
+``cells[f] = (plus, minus)``, the cell on the side its normal
+``(b - a) x (c - a)`` points to and the one on the other side (``-1`` for
+none). Every face is given once (an interior face is shared by two cells), so
+every crossing of a ray with a face is one fragment. A fragment carries the
+eye-space depth, the scalar interpolated perspective-correctly (exact for a
+linear field) and the cell *behind* the face, the one the ray enters: the
+cell on the side away from the eye.
+
+The rasterisation follows :mod:`mrviz.kernels.raster` exactly (its clipping
+routine, fixed-point snapping and top-left fill rule), so the faces of a cell
+tile its projection without gaps or double hits and a ray through the
+interior of a convex cell meets its boundary in exactly two fragments.
+
+:func:`voxel_faces` builds the faces of the voxels of a grid slab (each
+square split into two triangles) for the "voxels as faces" method.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from mrviz.kernels.raster import HALF, NATTR, SUB, SUB_BITS, _clip
+
+#: Value of one volume fragment.
+FRAG_DTYPE = np.dtype([("depth", "<f4"), ("scalar", "<f4"), ("cell", "<i8")])
+
+
+@njit(cache=True, inline="always")
+def _fill(sx, sy, att, win, keys, dep, sca, cel, n, tile, ntx, width, cell):
+    """Rasterise one snapped triangle (``att`` rows ``[1/w, d/w, s/w]``)."""
+    i0, i1, i2 = 0, 1, 2
+    area = (sx[1] - sx[0]) * (sy[2] - sy[0]) - (sy[1] - sy[0]) * (sx[2] - sx[0])
+    if area == 0:
+        return n
+    if area < 0:
+        i1, i2 = 2, 1
+        area = -area
+    x0, y0, x1, y1, x2, y2 = sx[i0], sy[i0], sx[i1], sy[i1], sx[i2], sy[i2]
+    minx = min(x0, min(x1, x2))
+    maxx = max(x0, max(x1, x2))
+    miny = min(y0, min(y1, y2))
+    maxy = max(y0, max(y1, y2))
+    xlo = max(win[0], -((HALF - minx) >> SUB_BITS))
+    xhi = min(win[2] - 1, (maxx - HALF) >> SUB_BITS)
+    ylo = max(win[1], -((HALF - miny) >> SUB_BITS))
+    yhi = min(win[3] - 1, (maxy - HALF) >> SUB_BITS)
+    if xlo > xhi or ylo > yhi:
+        return n
+    ax0, ay0, dx0, dy0 = x1, y1, x2 - x1, y2 - y1
+    ax1, ay1, dx1, dy1 = x2, y2, x0 - x2, y0 - y2
+    ax2, ay2, dx2, dy2 = x0, y0, x1 - x0, y1 - y0
+    b0 = 0 if (dy0 < 0 or (dy0 == 0 and dx0 > 0)) else -1
+    b1 = 0 if (dy1 < 0 or (dy1 == 0 and dx1 > 0)) else -1
+    b2 = 0 if (dy2 < 0 or (dy2 == 0 and dx2 > 0)) else -1
+    px = xlo * SUB + HALF
+    py = ylo * SUB + HALF
+    r0 = dx0 * (py - ay0) - dy0 * (px - ax0)
+    r1 = dx1 * (py - ay1) - dy1 * (px - ax1)
+    r2 = dx2 * (py - ay2) - dy2 * (px - ax2)
+    sx0, sx1, sx2 = -dy0 * SUB, -dy1 * SUB, -dy2 * SUB
+    sy0, sy1, sy2 = dx0 * SUB, dx1 * SUB, dx2 * SUB
+    inv_area = 1.0 / float(area)
+    q0, q1, q2 = att[i0, 0], att[i1, 0], att[i2, 0]
+    d0, d1, d2 = att[i0, 1], att[i1, 1], att[i2, 1]
+    s0, s1, s2 = att[i0, 2], att[i1, 2], att[i2, 2]
+    for y in range(ylo, yhi + 1):
+        e0, e1, e2 = r0, r1, r2
+        for x in range(xlo, xhi + 1):
+            if (e0 + b0) >= 0 and (e1 + b1) >= 0 and (e2 + b2) >= 0:
+                l0 = e0 * inv_area
+                l1 = e1 * inv_area
+                l2 = e2 * inv_area
+                iq = 1.0 / (l0 * q0 + l1 * q1 + l2 * q2)
+                if tile > 0:
+                    tx = x // tile
+                    ty = y // tile
+                    k = ((ty * ntx + tx) * tile + (y - ty * tile)) * tile + (x - tx * tile)
+                else:
+                    k = y * width + x
+                keys[n] = np.uint64(k)
+                dep[n] = np.float32((l0 * d0 + l1 * d1 + l2 * d2) * iq)
+                sca[n] = np.float32((l0 * s0 + l1 * s1 + l2 * s2) * iq)
+                cel[n] = cell
+                n += 1
+            e0 += sx0
+            e1 += sx1
+            e2 += sx2
+        r0 += sy0
+        r1 += sy1
+        r2 += sy2
+    return n
+
+
+@njit(cache=True)
+def _grow(keys, dep, sca, cel, n, need):
+    if n + need <= keys.shape[0]:
+        return keys, dep, sca, cel
+    cap = max(2 * keys.shape[0], n + need)
+    k2 = np.empty(cap, np.uint64)
+    d2 = np.empty(cap, np.float32)
+    s2 = np.empty(cap, np.float32)
+    c2 = np.empty(cap, np.int64)
+    k2[:n] = keys[:n]
+    d2[:n] = dep[:n]
+    s2[:n] = sca[:n]
+    c2[:n] = cel[:n]
+    return k2, d2, s2, c2
+
+
+@njit(cache=True)
+def raster_faces(points, pscal, faces, cells, mvp, eye, fwd, ortho, width, height, win, tile,
+                 ntx, cap):
+    """Rasterise cell faces into volume fragments.
+
+    Parameters
+    ----------
+    points : numpy.ndarray, shape (N, 3), float64
+        World positions.
+    pscal : numpy.ndarray, shape (N,), float64
+        Point scalar.
+    faces : numpy.ndarray, shape (F, 3), int64
+        Point indices.
+    cells : numpy.ndarray, shape (F, 2), int64
+        ``(plus, minus)`` cells of each face (``-1`` none).
+    mvp : numpy.ndarray, shape (4, 4)
+    eye, fwd : numpy.ndarray, shape (3,)
+        Camera position and unit view direction (depth is along ``fwd``).
+    ortho : bool
+    width, height : int
+        Image size in samples.
+    win : numpy.ndarray, shape (4,), int64
+        Half-open sample window ``x0, y0, x1, y1``.
+    tile, ntx : int
+        Key layout (tile-major; ``tile = 0`` row-major).
+    cap : int
+        Initial capacity of the output arrays.
+
+    Returns
+    -------
+    keys (m,) uint64, depth (m,) float32, scalar (m,) float32, cell (m,) int64,
+    edge_on : int
+        Faces seen exactly edge-on (no fragments, by design).
+    """
+    cap = max(cap, 16)
+    keys = np.empty(cap, np.uint64)
+    dep = np.empty(cap, np.float32)
+    sca = np.empty(cap, np.float32)
+    cel = np.empty(cap, np.int64)
+    n = 0
+    edge_on = 0
+    g = max(1.5, float(1 << 22) / max(width, height, 1) - 1.0)
+    poly = np.empty((9, NATTR))
+    tmp = np.empty((9, NATTR))
+    sx = np.empty(9, np.int64)
+    sy = np.empty(9, np.int64)
+    att = np.empty((9, 3))
+    tsx = np.empty(3, np.int64)
+    tsy = np.empty(3, np.int64)
+    tat = np.empty((3, 3))
+    hw = 0.5 * width * SUB
+    hh = 0.5 * height * SUB
+    for f in range(faces.shape[0]):
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        ex = points[b, 0] - points[a, 0]
+        ey = points[b, 1] - points[a, 1]
+        ez = points[b, 2] - points[a, 2]
+        fx = points[c, 0] - points[a, 0]
+        fy = points[c, 1] - points[a, 1]
+        fz = points[c, 2] - points[a, 2]
+        nx = ey * fz - ez * fy
+        ny = ez * fx - ex * fz
+        nz = ex * fy - ey * fx
+        if ortho:
+            side = -(nx * fwd[0] + ny * fwd[1] + nz * fwd[2])
+        else:
+            side = (nx * (eye[0] - points[a, 0]) + ny * (eye[1] - points[a, 1])
+                    + nz * (eye[2] - points[a, 2]))
+        if side == 0.0:
+            edge_on += 1
+            continue
+        behind = cells[f, 1] if side > 0.0 else cells[f, 0]
+        inside_all = True
+        and_code = 31
+        for i in range(3):
+            p = faces[f, i]
+            row = poly[i]
+            for r in range(4):
+                row[r] = (mvp[r, 0] * points[p, 0] + mvp[r, 1] * points[p, 1]
+                          + mvp[r, 2] * points[p, 2] + mvp[r, 3])
+            x, y, z, w = row[0], row[1], row[2], row[3]
+            code = 0
+            if z + w < 0.0:
+                code |= 1
+            if g * w - x < 0.0:
+                code |= 2
+            if g * w + x < 0.0:
+                code |= 4
+            if g * w - y < 0.0:
+                code |= 8
+            if g * w + y < 0.0:
+                code |= 16
+            if code != 0:
+                inside_all = False
+            and_code &= code
+            row[4] = ((points[p, 0] - eye[0]) * fwd[0] + (points[p, 1] - eye[1]) * fwd[1]
+                      + (points[p, 2] - eye[2]) * fwd[2])
+            row[5] = 0.0
+            row[6] = pscal[p]
+        if and_code != 0:
+            continue
+        m = 3
+        if not inside_all:
+            m = _clip(poly, m, tmp, g)
+            if m < 3:
+                continue
+        for i in range(m):
+            iw = 1.0 / poly[i, 3]
+            sx[i] = np.int64(np.rint((poly[i, 0] * iw + 1.0) * hw))
+            sy[i] = np.int64(np.rint((1.0 - poly[i, 1] * iw) * hh))
+            att[i, 0] = iw
+            att[i, 1] = poly[i, 4] * iw
+            att[i, 2] = poly[i, 6] * iw
+        for k in range(1, m - 1):
+            for j in range(3):
+                src = 0 if j == 0 else k + j - 1
+                tsx[j] = sx[src]
+                tsy[j] = sy[src]
+                tat[j, :] = att[src, :]
+            bw = max(tsx[0], max(tsx[1], tsx[2])) - min(tsx[0], min(tsx[1], tsx[2]))
+            bh = max(tsy[0], max(tsy[1], tsy[2])) - min(tsy[0], min(tsy[1], tsy[2]))
+            need = min(bw // SUB + 2, win[2] - win[0]) * min(bh // SUB + 2, win[3] - win[1])
+            keys, dep, sca, cel = _grow(keys, dep, sca, cel, n, need)
+            n = _fill(tsx, tsy, tat, win, keys, dep, sca, cel, n, tile, ntx, width, behind)
+    return keys[:n], dep[:n], sca[:n], cel[:n], edge_on
+
+
+@njit(cache=True)
+def voxel_faces(nx, ny, nz, k0, k1, plane0, positive):
+    """Faces of the voxels of a grid slab, each square split into two triangles.
+
+    The grid has ``nx * ny * nz`` samples (voxel corners); voxel ``(i, j, k)``
+    spans samples ``i..i+1, j..j+1, k..k+1`` and has id
+    ``(k * (ny - 1) + j) * (nx - 1) + i``. The slab owns the voxel layers
+    ``k0 <= k < k1`` (``k1 <= nz - 1``; their x- and y-normal faces) and the
+    planes ``k0 <= k < k1`` of z-normal faces (the last slab, ``k1 == nz - 1``,
+    also the plane ``nz - 1``), so consecutive slabs give every face exactly
+    once. The caller's points must hold sample planes ``k0 .. k1``.
+
+    Parameters
+    ----------
+    plane0 : int
+        First sample plane held by the caller's point array: point index of
+        sample ``(i, j, k)`` is ``((k - plane0) * ny + j) * nx + i``.
+    positive : numpy.ndarray, shape (3,), bool
+        Whether the triangle normal of a face built along index axes (x, y, z)
+        points towards ``+index`` in the world (false when the index to world
+        map flips handedness).
+
+    Returns
+    -------
+    faces : numpy.ndarray, shape (F, 3), int64
+    cells : numpy.ndarray, shape (F, 2), int64
+        ``(plus, minus)`` per face, as :func:`raster_faces` takes them.
+    """
+    vx, vy = nx - 1, ny - 1
+    nlay = max(0, k1 - k0)
+    zplanes = nlay + (1 if k1 == nz - 1 else 0)
+    nf = 2 * (nlay * (nx * vy + ny * vx) + zplanes * vx * vy)
+    faces = np.empty((nf, 3), np.int64)
+    cells = np.empty((nf, 2), np.int64)
+    f = 0
+
+    def pid(i, j, k):
+        return ((k - plane0) * ny + j) * nx + i
+
+    def vid(i, j, k):
+        return (k * vy + j) * vx + i
+
+    for k in range(k0, k1):
+        for j in range(vy):
+            for i in range(nx):  # x-normal faces at plane i
+                up = vid(i, j, k) if i < vx else -1
+                dn = vid(i - 1, j, k) if i > 0 else -1
+                a, b, c, d = pid(i, j, k), pid(i, j + 1, k), pid(i, j + 1, k + 1), pid(i, j, k + 1)
+                # (a, b, c): (+y) x (+z) = +x
+                plus, minus = (up, dn) if positive[0] else (dn, up)
+                faces[f, 0], faces[f, 1], faces[f, 2] = a, b, c
+                cells[f, 0], cells[f, 1] = plus, minus
+                faces[f + 1, 0], faces[f + 1, 1], faces[f + 1, 2] = a, c, d
+                cells[f + 1, 0], cells[f + 1, 1] = plus, minus
+                f += 2
+        for j in range(ny):  # y-normal faces at plane j
+            for i in range(vx):
+                up = vid(i, j, k) if j < vy else -1
+                dn = vid(i, j - 1, k) if j > 0 else -1
+                a, b, c, d = pid(i, j, k), pid(i, j, k + 1), pid(i + 1, j, k + 1), pid(i + 1, j, k)
+                # (a, b, c): (+z) x (+x) = +y
+                plus, minus = (up, dn) if positive[1] else (dn, up)
+                faces[f, 0], faces[f, 1], faces[f, 2] = a, b, c
+                cells[f, 0], cells[f, 1] = plus, minus
+                faces[f + 1, 0], faces[f + 1, 1], faces[f + 1, 2] = a, c, d
+                cells[f + 1, 0], cells[f + 1, 1] = plus, minus
+                f += 2
+    for k in range(k0, k0 + zplanes):
+        for j in range(vy):
+            for i in range(vx):
+                up = vid(i, j, k) if k < nz - 1 else -1
+                dn = vid(i, j, k - 1) if k > 0 else -1
+                a, b, c, d = pid(i, j, k), pid(i + 1, j, k), pid(i + 1, j + 1, k), pid(i, j + 1, k)
+                # (a, b, c): (+x) x (+y) = +z
+                plus, minus = (up, dn) if positive[2] else (dn, up)
+                faces[f, 0], faces[f, 1], faces[f, 2] = a, b, c
+                cells[f, 0], cells[f, 1] = plus, minus
+                faces[f + 1, 0], faces[f + 1, 1], faces[f + 1, 2] = a, c, d
+                cells[f + 1, 0], cells[f + 1, 1] = plus, minus
+                f += 2
+    return faces[:f], cells[:f]
