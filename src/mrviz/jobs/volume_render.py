@@ -1,0 +1,656 @@
+"""Volume rendering as one MapReduce step (paper section 5.2, Figure 6).
+
+Two methods, one optical model (emission-absorption through a piecewise-linear
+transfer function, :mod:`mrviz.kernels.volume_integrate`):
+
+``faces`` (tetrahedral meshes; grids with voxels as faces, the paper's way)
+    **map** rasterises every cell face once (an interior face is shared by two
+    cells) into fragments keyed by sample: eye depth, interpolated scalar and
+    the cell behind the face. **reduce** sorts each sample's fragments by depth
+    and integrates every stretch between two consecutive fragments that lies
+    inside a cell, the scalar varying linearly along it; stretches outside the
+    mesh add nothing; front to back with early termination.
+``bricks`` (grids; sort-last)
+    **map** ray-casts its own bricks of the volume (trilinear, samples at
+    ``t = k * step`` along each ray, shared by all bricks) into partial RGBA
+    images with the brick's entry distance, keyed by sample. **reduce**
+    composites each sample's partials in depth order with "over".
+
+Both share the surface renderer's camera framing, tile partitioner, tile
+files, supersampling, PNG / DZI publishing (:mod:`mrviz.jobs.render`).
+The same input gives the same bytes on every engine and for any number of
+map or reduce tasks (splits are ranges of faces or groups of a fixed brick
+decomposition; a sample's records reach the reducer in a fixed order).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mrviz.camera import Camera
+from mrviz.errors import InputError
+from mrviz.job import Batch, Job, ListSource, Step, TaskContext
+from mrviz.jobs import render as RJ
+from mrviz.kernels import raster as R
+from mrviz.kernels import tet_faces as TFK
+from mrviz.kernels import transfer as TFN
+from mrviz.kernels import volume_integrate as VI
+
+METHODS = ("faces", "bricks")
+DEFAULT_BRICK = 32
+FACE_CHUNK = 1 << 15
+
+
+# --------------------------------------------------------------------------- grids
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A structured volume to render: where its samples are and how they sit in the world.
+
+    Kernel axes are array axes ``(2, 1, 0)`` named ``x, y, z``; sample
+    ``[k, j, i]`` is at kernel position ``origin + spacing * (i, j, k)`` and
+    world axis ``w`` is kernel axis ``perm[w]``.
+
+    Attributes
+    ----------
+    shape : (n0, n1, n2)
+    spacing, origin : (3,) kernel order
+    perm : (3,) world axis -> kernel axis
+    volume : mrviz.io.volume.Volume or None
+    array : numpy.ndarray or None
+        In-memory samples (when there is no file).
+    """
+
+    shape: tuple
+    spacing: tuple
+    origin: tuple
+    perm: tuple
+    volume: Any = None
+    array: Any = None
+
+    def read_planes(self, k0: int, k1: int) -> np.ndarray:
+        """Sample planes ``k0 .. k1 - 1`` of axis 0 as float64, shape (k1 - k0, n1, n2)."""
+        if self.array is not None:
+            return np.asarray(self.array[k0:k1], np.float64)
+        return self.volume.read_slab(k0, k1).astype(np.float64)
+
+    @property
+    def axis_world(self) -> np.ndarray:
+        """World axis of kernel axis c, shape (3,) int64."""
+        out = np.empty(3, np.int64)
+        for w, c in enumerate(self.perm):
+            out[c] = w
+        return out
+
+    @property
+    def odd(self) -> bool:
+        p = list(self.perm)
+        return bool(sum(1 for i in range(3) for j in range(i + 1, 3) if p[i] > p[j]) % 2)
+
+    def world(self, kernel_pos: np.ndarray) -> np.ndarray:
+        """Kernel positions ``(..., 3)`` to world."""
+        return kernel_pos[..., list(self.perm)]
+
+    def plane_points(self, k0: int, k1: int) -> np.ndarray:
+        """World positions of sample planes ``k0 .. k1 - 1``, shape (m * n1 * n2, 3)."""
+        n0, n1, n2 = self.shape
+        k, j, i = np.meshgrid(np.arange(k0, k1), np.arange(n1), np.arange(n2), indexing="ij")
+        kp = np.c_[i.ravel(), j.ravel(), k.ravel()] * np.asarray(self.spacing) \
+            + np.asarray(self.origin)
+        return np.ascontiguousarray(self.world(kp))
+
+    @property
+    def bounds(self) -> np.ndarray:
+        n0, n1, n2 = self.shape
+        lo = np.asarray(self.origin, np.float64)
+        hi = lo + np.asarray(self.spacing) * np.array([n2 - 1, n1 - 1, n0 - 1])
+        box = np.array([self.world(lo), self.world(hi)])
+        return np.array([box.min(0), box.max(0)])
+
+    def scan_range(self, where: str) -> tuple[float, float]:
+        """Scalar range; :class:`InputError` on NaN or infinite samples."""
+        n0, n1, n2 = self.shape
+        step = max(1, (32 << 20) // max(1, 8 * n1 * n2))
+        lo, hi = np.inf, -np.inf
+        for z in range(0, n0, step):
+            s = self.read_planes(z, min(n0, z + step))
+            if not np.isfinite(s).all():
+                raise InputError(f"{where}: the volume has {int((~np.isfinite(s)).sum())} NaN "
+                                 f"or infinite samples (in slices {z}..{min(n0, z + step) - 1})")
+            lo, hi = min(lo, float(s.min())), max(hi, float(s.max()))
+        return lo, hi
+
+
+def open_grid(input: Any, spacing=None, origin=None) -> Grid:
+    """A :class:`Grid` from a volume path, a :class:`~mrviz.io.volume.Volume` or
+    a 3-D array ``a[z, y, x]``."""
+    from mrviz.io.volume import Volume, open_volume
+
+    if isinstance(input, np.ndarray):
+        if input.ndim != 3:
+            raise InputError(f"volume_render: a volume array must be 3-D, got shape "
+                             f"{list(input.shape)}")
+        sp = tuple(float(v) for v in (spacing or (1.0, 1.0, 1.0)))
+        org = tuple(float(v) for v in (origin or (0.0, 0.0, 0.0)))
+        return Grid(tuple(input.shape), sp, org, (0, 1, 2), array=input)
+    vol = input if isinstance(input, Volume) else open_volume(os.fspath(input), spacing=spacing,
+                                                              origin=origin)
+    perm, _ = vol.world_permutation()
+    return Grid(tuple(vol.shape), vol.array_spacing(), vol.array_origin(), tuple(perm),
+                volume=vol)
+
+
+# --------------------------------------------------------------------------- plan and splits
+
+
+@dataclass
+class VolumePlan:
+    """What map, reduce and publish need (picklable).
+
+    Attributes
+    ----------
+    render : mrviz.jobs.render.RenderPlan
+        Image, tiles, supersampling, output kind, background.
+    method : str
+    xs, rgb, sigma : numpy.ndarray
+        The resolved transfer function.
+    cam : numpy.ndarray, shape (16,)
+        ``eye, s, u, f, ortho, tan_v, aspect, ortho_height``.
+    step : float
+        Bricks: sampling step in world units.
+    tmin : float
+        Early-termination transmittance.
+    """
+
+    render: RJ.RenderPlan
+    method: str
+    xs: np.ndarray
+    rgb: np.ndarray
+    sigma: np.ndarray
+    cam: np.ndarray
+    step: float = 0.0
+    tmin: float = VI.TMIN
+
+    @property
+    def value_dtype(self) -> np.dtype:
+        return TFK.FRAG_DTYPE if self.method == "faces" else VI.PARTIAL_DTYPE
+
+    @property
+    def camera(self) -> Camera:
+        return Camera.from_dict(self.render.camera)
+
+
+@dataclass
+class FaceSplit:
+    """A range of mesh faces (with the whole point set, shared by all splits)."""
+
+    index: int
+    points: np.ndarray
+    scalar: np.ndarray
+    faces: np.ndarray
+    cells: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.faces.nbytes + self.cells.nbytes)
+
+
+@dataclass
+class SlabSplit:
+    """Voxel layers ``k0 <= k < k1`` of a grid (``k1 <= n0 - 1``)."""
+
+    index: int
+    grid: Grid
+    k0: int
+    k1: int
+    brick: int = DEFAULT_BRICK
+
+    @property
+    def nbytes(self) -> int:
+        n0, n1, n2 = self.grid.shape
+        return int((self.k1 - self.k0 + 1) * n1 * n2 * 4)
+
+
+# --------------------------------------------------------------------------- map
+
+
+def _frag_batches(plan: VolumePlan, points, scalar, faces, cells, ctx: TaskContext
+                  ) -> Iterator[Batch]:
+    rp = plan.render
+    cam = plan.cam
+    win = np.array([0, 0, rp.W, rp.H], np.int64)
+    mvp = np.asarray(rp.mvp, np.float64)
+    for s in range(0, len(faces), FACE_CHUNK):
+        f = faces[s:s + FACE_CHUNK]
+        k, d, sc, ce, edge = TFK.raster_faces(
+            points, scalar, f, cells[s:s + FACE_CHUNK], mvp, cam[0:3], cam[9:12],
+            bool(cam[12]), rp.W, rp.H, win, rp.T, rp.ntx, 4 * len(f))
+        ctx.count("faces", len(f))
+        ctx.count("faces_edge_on", int(edge))
+        ctx.count("fragments_generated", len(k))
+        if len(k):
+            v = np.empty(len(k), TFK.FRAG_DTYPE)
+            v["depth"], v["scalar"], v["cell"] = d, sc, ce
+            yield Batch(k, v)
+
+
+class VolumeMap:
+    """``map(split, ctx)`` of the volume render step (picklable)."""
+
+    def __init__(self, plan: VolumePlan):
+        self.plan = plan
+
+    def __call__(self, split: Any, ctx: TaskContext) -> Iterator[Batch]:
+        if isinstance(split, FaceSplit):
+            ctx.advance(split.nbytes)
+            yield from _frag_batches(self.plan, split.points, split.scalar, split.faces,
+                                     split.cells, ctx)
+        elif self.plan.method == "faces":
+            yield from self._voxel_faces(split, ctx)
+        else:
+            yield from self._bricks(split, ctx)
+
+    def _voxel_faces(self, split: SlabSplit, ctx: TaskContext) -> Iterator[Batch]:
+        g = split.grid
+        n0, n1, n2 = g.shape
+        positive = np.full(3, not g.odd)
+        for k in range(split.k0, split.k1):
+            vals = g.read_planes(k, k + 2)
+            ctx.advance(vals.size * 4)
+            pts = g.plane_points(k, k + 2)
+            faces, cells = TFK.voxel_faces(n2, n1, n0, k, k + 1, k, positive)
+            ctx.count("voxels", (n1 - 1) * (n2 - 1))
+            yield from _frag_batches(self.plan, pts, np.ascontiguousarray(vals.ravel()),
+                                     faces, cells, ctx)
+
+    def _bricks(self, split: SlabSplit, ctx: TaskContext) -> Iterator[Batch]:
+        p = self.plan
+        rp = p.render
+        g = split.grid
+        n0, n1, n2 = g.shape
+        B = split.brick
+        cam = p.camera
+        data = g.read_planes(split.k0, split.k1 + 1).astype(np.float32)
+        ctx.advance(data.nbytes)
+        axis_world = g.axis_world
+        inv_sp = 1.0 / np.asarray(g.spacing, np.float64)
+        org = np.asarray(g.origin, np.float64)
+        for kb in range(split.k0, split.k1, B):
+            ke = min(kb + B, split.k1)
+            for jb in range(0, n1 - 1, B):
+                je = min(jb + B, n1 - 1)
+                for ib in range(0, n2 - 1, B):
+                    ie = min(ib + B, n2 - 1)
+                    box_lo = np.array([ib, jb, kb], np.float64)
+                    box_hi = np.array([ie, je, ke], np.float64)
+                    rect = _screen_rect(cam, g, box_lo, box_hi, rp)
+                    ctx.count("bricks", 1)
+                    if rect[0] >= rect[1] or rect[2] >= rect[3]:
+                        continue
+                    sub = np.ascontiguousarray(
+                        data[kb - split.k0:ke - split.k0 + 1, jb:je + 1, ib:ie + 1])
+                    keys, dep, rgba = VI.cast_brick(
+                        sub, box_lo, box_lo, box_hi, p.cam, axis_world, inv_sp, org, rect,
+                        rp.W, rp.H, rp.T, rp.ntx, p.step, p.xs, p.rgb, p.sigma, p.tmin)
+                    ctx.count("rays", int((rect[1] - rect[0]) * (rect[3] - rect[2])))
+                    ctx.count("partials", len(keys))
+                    if len(keys):
+                        v = np.empty(len(keys), VI.PARTIAL_DTYPE)
+                        v["depth"] = dep
+                        v["rgba"] = rgba
+                        yield Batch(keys, v)
+
+
+def _screen_rect(cam: Camera, g: Grid, box_lo: np.ndarray, box_hi: np.ndarray,
+                 rp: RJ.RenderPlan) -> np.ndarray:
+    """Samples ``[x0, x1) x [y0, y1)`` whose rays may meet an index-space box."""
+    corners = np.array([[box_lo[0] if a == 0 else box_hi[0], box_lo[1] if b == 0 else box_hi[1],
+                         box_lo[2] if c == 0 else box_hi[2]]
+                        for a in (0, 1) for b in (0, 1) for c in (0, 1)])
+    kp = corners * np.asarray(g.spacing) + np.asarray(g.origin)
+    pr = cam.project(g.world(kp), samples=rp.ss)
+    if (pr[:, 2] <= 0).any() and not cam.ortho:
+        return np.array([0, rp.W, 0, rp.H], np.int64)
+    x0 = int(max(0, math.floor(pr[:, 0].min() - 1)))
+    x1 = int(min(rp.W, math.ceil(pr[:, 0].max() + 1)))
+    y0 = int(max(0, math.floor(pr[:, 1].min() - 1)))
+    y1 = int(min(rp.H, math.ceil(pr[:, 1].max() + 1)))
+    return np.array([x0, x1, y0, y1], np.int64)
+
+
+# --------------------------------------------------------------------------- reduce
+
+
+class VolumeReduce:
+    """``reduce(chunks, ctx)``: integrate or composite each tile and write it
+    where :class:`mrviz.jobs.render.RenderPublish` expects it."""
+
+    def __init__(self, plan: VolumePlan):
+        self.plan = plan
+
+    def resolve(self, tid: int, parts: list[Batch]) -> np.ndarray:
+        """Premultiplied RGBA of tile ``tid``, shape (th, tw, 4) float32 (pixels)."""
+        p = self.plan
+        rp = p.render
+        T = rp.T
+        b = Batch.concat(parts, p.value_dtype)
+        local = (b.keys - np.uint64(tid * T * T)).astype(np.int64)
+        tx, ty = tid % rp.ntx, tid // rp.ntx
+        if p.method == "faces":
+            v = b.values
+            cam = p.cam
+            rgba = VI.composite_fragments(
+                local, np.ascontiguousarray(v["depth"]), np.ascontiguousarray(v["scalar"]),
+                np.ascontiguousarray(v["cell"]), T, tx * T, ty * T, rp.W, rp.H, cam[13],
+                cam[14], bool(cam[12]), p.xs, p.rgb, p.sigma, p.tmin)
+        else:
+            rgba = VI.composite_over(local, np.ascontiguousarray(b.values["depth"]),
+                                     np.ascontiguousarray(b.values["rgba"]), T * T, p.tmin)
+        th = min(rp.tile_px, rp.height - ty * rp.tile_px)
+        tw = min(rp.tile_px, rp.width - tx * rp.tile_px)
+        img = rgba.reshape(T, T, 4)[:th * rp.ss, :tw * rp.ss]
+        return R.supersample_average(img, rp.ss)
+
+    def __call__(self, chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
+        rp = self.plan.render
+        writer = RJ._DziBlockWriter(rp, ctx.output_dir) if rp.kind == "dzi" else None
+        tiles_dir = os.path.join(ctx.output_dir, "tiles")
+        if writer is None:
+            os.makedirs(tiles_dir, exist_ok=True)
+        n = 0
+        for tid, parts in RJ._tile_segments(chunks, rp.T * rp.T, ctx):
+            tile = RJ.finish_pixels(rp, self.resolve(tid, parts))
+            tx, ty = tid % rp.ntx, tid // rp.ntx
+            if writer is not None:
+                writer.add(tx, ty, tile)
+            else:
+                path = os.path.join(tiles_dir, f"{tx}_{ty}.npy")
+                np.save(path + ".tmp.npy", tile)
+                os.replace(path + ".tmp.npy", path)
+            n += 1
+        if writer is not None:
+            writer.close()
+        ctx.count("tiles_written", n)
+        return iter(())
+
+
+# --------------------------------------------------------------------------- building
+
+
+@dataclass
+class _Input:
+    kind: str  # "tets" or "grid"
+    mesh: Any = None
+    grid: Grid | None = None
+    bounds: np.ndarray | None = None
+    scalar_range: tuple | None = None
+    name: str = ""
+
+
+def _open(input: Any, scalar: str | None, spacing, origin) -> _Input:
+    from mrviz.io.tetmesh import EXTENSIONS, TetMesh, read_tetmesh
+    from mrviz.io.volume import Volume
+
+    if isinstance(input, TetMesh):
+        mesh = input
+    elif isinstance(input, (str, os.PathLike)) and \
+            os.fspath(input).lower().endswith(EXTENSIONS):
+        mesh = read_tetmesh(os.fspath(input), scalar)
+    elif isinstance(input, (str, os.PathLike, np.ndarray, Volume)):
+        g = open_grid(input, spacing, origin)
+        name = getattr(input, "name", None) or (os.fspath(input) if not isinstance(
+            input, np.ndarray) else "volume array")
+        if min(g.shape) < 2:
+            raise InputError(f"{name}: a volume needs at least 2 samples along every axis, "
+                             f"got shape {list(g.shape)}")
+        return _Input("grid", grid=g, bounds=g.bounds, scalar_range=g.scan_range(name),
+                      name=name)
+    else:
+        raise InputError(f"volume_render: cannot render a {type(input).__name__}")
+    name = mesh.source or "tetrahedral mesh"
+    if len(mesh.tets) == 0:
+        raise InputError(f"{name}: the mesh has no tetrahedra")
+    if not np.isfinite(mesh.scalar).all():
+        raise InputError(f"{name}: point scalar {mesh.scalar_name!r} has "
+                         f"{int((~np.isfinite(mesh.scalar)).sum())} NaN or infinite values")
+    return _Input("tets", mesh=mesh, bounds=mesh.bounds,
+                  scalar_range=(float(mesh.scalar.min()), float(mesh.scalar.max())), name=name)
+
+
+def _camera_array(cam: Camera) -> np.ndarray:
+    v = cam.view_matrix()
+    out = np.zeros(16)
+    out[0:3] = cam.eye
+    out[3:6] = v[0, :3]
+    out[6:9] = v[1, :3]
+    out[9:12] = -v[2, :3]
+    out[12] = 1.0 if cam.ortho else 0.0
+    out[13] = math.tan(math.radians(cam.fov) / 2.0)
+    out[14] = cam.aspect
+    out[15] = cam.ortho_height
+    return out
+
+
+def _grid_splits(g: Grid, brick: int, layers_per_split: int) -> list[SlabSplit]:
+    nl = g.shape[0] - 1
+    per = max(1, layers_per_split)
+    return [SlabSplit(i, g, k, min(nl, k + per), brick)
+            for i, k in enumerate(range(0, nl, per))]
+
+
+def build_volume_job(
+    input: Any,
+    output: str,
+    scalar: str | None = None,
+    tf: Any = "viridis",
+    method: str | None = None,
+    size: tuple[int, int] = (512, 512),
+    supersample: int = 1,
+    azimuth: float = 0.0,
+    elevation: float = 0.0,
+    zoom: float = 1.0,
+    ortho: bool = False,
+    *,
+    fov: float = 30.0,
+    up: str = "y",
+    camera: Camera | None = None,
+    background: Any = None,
+    tile: int | None = None,
+    step: float | None = None,
+    brick: int = DEFAULT_BRICK,
+    faces_per_split: int | None = None,
+    layers_per_split: int | None = None,
+    spacing: Any = None,
+    origin: Any = None,
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
+) -> tuple[Job, VolumePlan]:
+    """Validate the options and build the volume render job (parameters as
+    :func:`volume_render`)."""
+    from mrviz.io.atomic import check_writable_dir
+
+    try:
+        w, h = (int(v) for v in size)
+    except (TypeError, ValueError):
+        raise InputError(f"--size: need width and height, got {size!r}") from None
+    if w < 1 or h < 1:
+        raise InputError(f"--size: width and height must be positive, got {w}x{h}")
+    ss = int(supersample)
+    if not 1 <= ss <= RJ.MAX_SUPERSAMPLE:
+        raise InputError(f"--supersample: must be 1..{RJ.MAX_SUPERSAMPLE}, got {supersample}")
+    if w * h > RJ.MAX_PIXELS or max(w, h) * ss > R.MAX_SIDE:
+        raise InputError(f"--size: {w}x{h} (supersample {ss}) is too large")
+    if not (math.isfinite(zoom) and zoom > 0):
+        raise InputError(f"--zoom: must be positive, got {zoom}")
+    if method is not None and method not in METHODS:
+        raise InputError(f"--method: unknown method {method!r} (choose from "
+                         f"{', '.join(METHODS)})")
+    if tile is not None and not (8 <= int(tile) <= 4096):
+        raise InputError(f"--tile: must be 8..4096 pixels, got {tile}")
+    if int(brick) < 1:
+        raise InputError(f"--brick: must be at least 1 voxel, got {brick}")
+    if step is not None and not (math.isfinite(step) and step > 0):
+        raise InputError(f"--step: must be positive, got {step}")
+    ext = os.path.splitext(str(output))[1].lower()
+    if ext not in (".png", ".dzi"):
+        raise InputError(f"{output}: output must end in .png or .dzi")
+    kind = ext[1:]
+    if kind == "png" and w * h > RJ.PNG_MAX_PIXELS:
+        raise InputError(f"{output}: {w}x{h} is too large for one PNG; write a .dzi instead")
+    check_writable_dir(output)
+    bg = RJ._parse_background(background)
+    try:
+        tfun = TFN.get(tf)
+    except ValueError as e:
+        raise InputError(f"--tf: {e}") from None
+
+    inp = _open(input, scalar, spacing, origin)
+    if method is None:
+        method = "faces" if inp.kind == "tets" else "bricks"
+    if method == "bricks" and inp.kind == "tets":
+        raise InputError(f"{inp.name}: the bricks method needs a structured volume; "
+                         "tetrahedral meshes use --method faces")
+    b = inp.bounds
+    diag = float(np.linalg.norm(b[1] - b[0]))
+    res = tfun.resolve(inp.scalar_range, diag)
+    if camera is None:
+        if up not in ("x", "y", "z"):
+            raise InputError(f"--up: must be x, y or z, got {up!r}")
+        camera = Camera.around(b, w, h, azimuth=azimuth, elevation=elevation, zoom=zoom,
+                               ortho=ortho, fov=fov, up=up)
+    else:
+        camera = camera.resized(w, h)
+
+    if workers is None:
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+    mem = int(memory or (512 << 20))
+    estimate: dict[str, float] = {}
+    if inp.kind == "tets":
+        faces, cells, degenerate = inp.mesh.faces()
+        pts = np.ascontiguousarray(inp.mesh.points, np.float64)
+        sca = np.ascontiguousarray(inp.mesh.scalar, np.float64)
+        per = int(faces_per_split or max(4096, min(1 << 20, -(-len(faces) // (2 * workers)))))
+        splits = [FaceSplit(i, pts, sca, faces[s:s + per], cells[s:s + per])
+                  for i, s in enumerate(range(0, len(faces), per))]
+        pick = faces[np.linspace(0, len(faces) - 1, min(len(faces), 4096)).astype(np.int64)]
+        est = RJ.estimate_fragments(camera, ss, pts[pick].astype(np.float32), len(faces))
+        est_bytes = est * (8 + TFK.FRAG_DTYPE.itemsize)
+        estimate.update(fragments=est, faces=len(faces), cells=len(inp.mesh.tets),
+                        degenerate_cells=degenerate)
+    else:
+        g = inp.grid
+        nl = g.shape[0] - 1
+        if method == "bricks":
+            B = int(brick)
+            slabs = -(-nl // B)
+            group = layers_per_split or B * max(1, -(-slabs // (2 * workers)))
+            group = max(B, (int(group) // B) * B)  # whole bricks: splits never change bricks
+            splits = _grid_splits(g, B, group)
+            nb = slabs * -(-(g.shape[1] - 1) // B) * -(-(g.shape[2] - 1) // B)
+            est = float(w * h * ss * ss) * max(1.0, nb ** (1.0 / 3.0))
+            est_bytes = est * (8 + VI.PARTIAL_DTYPE.itemsize)
+            estimate.update(partials=est, bricks=nb)
+        else:
+            splits = _grid_splits(g, int(brick), int(layers_per_split or
+                                                     max(1, -(-nl // (4 * workers)))))
+            nv = float(np.prod(np.asarray(g.shape, np.float64) - 1))
+            est = 3.0 * nv ** (1.0 / 3.0) * w * h * ss * ss
+            est_bytes = est * (8 + TFK.FRAG_DTYPE.itemsize)
+            estimate.update(fragments=est, voxels=nv)
+    if step is None:
+        step = 0.5 * float(min(inp.grid.spacing)) if inp.kind == "grid" else 0.0
+    tile_px, block, nred = RJ.choose_tile_and_reducers(w, h, ss, kind, est_bytes, workers, mem,
+                                                       tile, reducers)
+    shading = R.Shading(camera.eye, camera.forward, ortho=camera.ortho)
+    rp = RJ.RenderPlan(w, h, ss, tile_px, camera.matrix(), shading, "volume", 0.0, 0, kind,
+                       block, nred, bg, None, camera.to_dict())
+    plan = VolumePlan(rp, method, res.xs, res.rgb, res.sigma, _camera_array(camera),
+                      float(step))
+    st = Step("volume-render", VolumeMap(plan), plan.value_dtype,
+              RJ.TilePartitionerFactory(rp), VolumeReduce(plan))
+    job = Job("volume-render", ListSource(splits), [st], output=str(output),
+              publish=RJ.RenderPublish(rp))
+    job.estimate = estimate  # type: ignore[attr-defined]
+    return job, plan
+
+
+def volume_render(
+    input: Any,
+    output: str,
+    scalar: str | None = None,
+    tf: Any = "viridis",
+    method: str | None = None,
+    size: tuple[int, int] = (512, 512),
+    supersample: int = 1,
+    azimuth: float = 0.0,
+    elevation: float = 0.0,
+    zoom: float = 1.0,
+    ortho: bool = False,
+    engine: str = "local",
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
+    spark_master: str | None = None,
+    max_attempts: int = 4,
+    progress: bool | None = False,
+    **options: Any,
+):
+    """Volume-render a tetrahedral mesh or a structured volume to PNG or DZI.
+
+    Parameters
+    ----------
+    input : str, TetMesh, Volume or numpy.ndarray
+        A ``.vtu``/``.vtk``/``.msh`` volume mesh (hexahedra, wedges and
+        pyramids are split into tetrahedra), a
+        :class:`mrviz.io.tetmesh.TetMesh`, a volume file (``.nii``,
+        ``.nii.gz``, ``.npy``, raw + ``.json``), a
+        :class:`mrviz.io.volume.Volume`, or a 3-D array ``a[z, y, x]``.
+    output : str
+        ``OUT.png`` or ``OUT.dzi``.
+    scalar : str, optional
+        Point scalar of a mesh (may be omitted when it has just one).
+    tf : str or TransferFunction
+        A preset (:data:`mrviz.kernels.transfer.PRESETS`) or a JSON file.
+    method : {"faces", "bricks"}, optional
+        Default: ``faces`` for meshes, ``bricks`` for grids.
+    size, supersample, azimuth, elevation, zoom, ortho
+        As for :func:`mrviz.render`.
+    engine, workers, reducers, memory, spark_master, max_attempts, progress
+        As for :func:`mrviz.run`.
+    **options
+        ``fov``, ``up``, ``camera``, ``background``, ``tile`` (as for
+        :func:`mrviz.render`); ``step`` (bricks: sampling step in world units,
+        default half the smallest spacing); ``brick`` (brick side in voxels,
+        default 32); ``faces_per_split``, ``layers_per_split`` (map task
+        sizes); ``spacing``, ``origin`` (of a volume array or file).
+
+    Returns
+    -------
+    mrviz.engines.report.JobResult
+        Counters include ``faces``, ``fragments_generated``,
+        ``fragments_shuffled`` (faces) or ``bricks``, ``rays``, ``partials``
+        (bricks).
+    """
+    from mrviz.engines import run
+
+    job, plan = build_volume_job(input, output, scalar, tf, method, size, supersample, azimuth,
+                                 elevation, zoom, ortho, workers=workers, reducers=reducers,
+                                 memory=memory, **options)
+    result = run(job, engine=engine, workers=workers, reducers=reducers, memory=memory,
+                 spark_master=spark_master, max_attempts=max_attempts, progress=progress)
+    rp = plan.render
+    result.report["volume_render"] = {
+        "size": [rp.width, rp.height], "supersample": rp.ss, "tile": rp.tile_px,
+        "method": plan.method, "kind": rp.kind, "camera": rp.camera,
+        "estimate": job.estimate,  # type: ignore[attr-defined]
+    }
+    return result

@@ -1,0 +1,259 @@
+"""The volume render job: analytic pixels, brute-force references, method
+agreement, engines and task counts, bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import meshio
+import numpy as np
+import pytest
+from volume_reference import render_grid, render_tets
+
+from mrviz.camera import Camera
+from mrviz.cli import main as cli
+from mrviz.errors import InputError
+from mrviz.io.image import files_dir, read_dzi_descriptor, read_png
+from mrviz.io.tetmesh import grid_to_tets, read_tetmesh
+from mrviz.jobs.volume_render import build_volume_job, volume_render
+from mrviz.kernels import transfer as TF
+
+KINDS = ["tets", "bricks", "voxel-faces"]
+
+
+def face_on(w=16, h=16, ortho=True):
+    """Looks down -z at the cube [0, 2]^3: pixel x covers world x in [x/4, (x+1)/4]."""
+    return Camera(eye=(1, 1, 10), target=(1, 1, 0), up=(0, 1, 0), width=w, height=h,
+                  ortho=ortho, ortho_height=4, fov=24, near=1, far=20)
+
+
+def render(kind, values, tmp_path, name="o.png", **kw):
+    out = str(tmp_path / name)
+    kw.setdefault("engine", "inline")
+    if kind == "tets":
+        inp, method = grid_to_tets(values), None
+    else:
+        inp, method = values, ("bricks" if kind == "bricks" else "faces")
+    res = volume_render(inp, out, method=method, **kw)
+    return read_png(out), res
+
+
+def box_lengths(camera, lo, hi):
+    """Chord lengths of the pixel-centre rays through the box (independent ray-box test)."""
+    ys, xs = np.mgrid[0:camera.height, 0:camera.width]
+    o, d = camera.ray(xs.ravel() + 0.5, ys.ravel() + 0.5)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ta = (np.asarray(lo) - o) / d
+        tb = (np.asarray(hi) - o) / d
+    t0 = np.nanmax(np.minimum(ta, tb), axis=1)
+    t1 = np.nanmin(np.maximum(ta, tb), axis=1)
+    return np.maximum(0.0, t1 - t0).reshape(camera.height, camera.width)
+
+
+# --------------------------------------------------------------------------- analytic
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_constant_cube_face_on_alpha_is_one_minus_exp_tau_l(kind, tmp_path):
+    sigma, color = 0.4, (1.0, 0.6, 0.2)
+    img, res = render(kind, np.full((3, 3, 3), 0.5), tmp_path, tf=TF.constant(color, sigma),
+                      size=(16, 16), camera=face_on())
+    inside = np.zeros((16, 16), bool)
+    inside[4:12, 4:12] = True  # world [0, 2] -> pixels 4..11
+    want = round(255 * (1 - math.exp(-sigma * 2.0)))
+    assert (img[..., 3][inside] == want).all()
+    assert (img[..., 3][~inside] == 0).all()
+    assert (np.abs(img[inside][:, :3].astype(int) - [255, 153, 51]) <= 1).all()
+
+
+@pytest.mark.parametrize("kind", ["tets", "bricks"])
+def test_constant_cube_in_perspective_follows_each_rays_chord(kind, tmp_path):
+    sigma = 0.7
+    cam = face_on(24, 24, ortho=False)
+    img, _ = render(kind, np.full((3, 3, 3), 1.0), tmp_path, tf=TF.constant((1, 1, 1), sigma),
+                    size=(24, 24), camera=cam)
+    length = box_lengths(cam, (0, 0, 0), (2, 2, 2))
+    want = np.rint(255 * (1 - np.exp(-sigma * length)))
+    hit = length > 0
+    assert hit.sum() > 100
+    assert (np.abs(img[..., 3].astype(int) - want) <= 1)[hit].all()
+    assert (img[..., 3][~hit] == 0).all()
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_linear_ramp_along_the_ray_gives_the_linear_closed_form(kind, tmp_path):
+    # s = z: the ray enters at z = 2 (s = 2, white) and leaves at z = 0 (s = 0, black);
+    # with constant sigma: C = (1 - T) - ((1 - T) / (sigma L) - T), alpha = 1 - T
+    z = np.arange(3.0)[:, None, None] * np.ones((3, 3, 3))
+    sigma, length = 0.9, 2.0
+    tf = TF.from_points([[0, 0, 0, 0, sigma], [2, 1, 1, 1, sigma]])
+    img, _ = render(kind, z, tmp_path, tf=tf, size=(16, 16), camera=face_on())
+    tr = math.exp(-sigma * length)
+    premult = (1 - tr) - ((1 - tr) / (sigma * length) - tr)
+    px = img[4:12, 4:12].reshape(-1, 4).astype(int)
+    assert (px[:, 3] == round(255 * (1 - tr))).all()
+    assert (np.abs(px[:, :3] - 255 * premult / (1 - tr)) <= 1).all()
+
+
+# --------------------------------------------------------------------------- references
+
+
+def _tf_res(tf, data_range, bounds):
+    return tf.resolve(data_range, float(np.linalg.norm(bounds[1] - bounds[0])))
+
+
+def test_reactor_matches_a_brute_force_ray_march(data_dir, tmp_path):
+    """Tolerance: 3/255 per channel at any pixel, 0.5/255 on average (the
+    reference's midpoint rule at ~0.01 world-unit steps differs from the
+    exact integration by about 1/255 at most here)."""
+    m = read_tetmesh(os.path.join(data_dir, "reactor_tets.vtu"), "Temp")
+    tf = TF.preset("viridis")
+    out = str(tmp_path / "reactor.png")
+    opts = dict(tf=tf, size=(20, 16), azimuth=30, elevation=25, background="black")
+    volume_render(m, out, engine="inline", **opts)
+    _, plan = build_volume_job(m, out, **opts)
+    res = _tf_res(tf, (m.scalar.min(), m.scalar.max()), m.bounds)
+    ref = render_tets(plan.camera, m.points, m.tets, m.scalar, res, m.bounds, n=2000)
+    diff = np.abs(read_png(out)[..., :3] / 255.0 - np.clip(ref[..., :3], 0, 1)) * 255
+    assert ref[..., 3].max() > 0.5  # a real test: parts of the image are far from empty
+    assert diff.max() <= 3.0 and diff.mean() <= 0.5
+
+
+def smooth_field():
+    z, y, x = np.mgrid[0:8, 0:9, 0:10].astype(float)
+    return np.sin(x / 3.0) * np.cos(y / 4.0) + z / 8.0
+
+
+SMOOTH_TF = TF.from_points([[-1, 0.1, 0.2, 0.9, 0.05], [0, 0.9, 0.9, 0.2, 0.4],
+                            [1, 1, 0.2, 0.1, 0.8], [2, 1, 1, 1, 0.1]])
+
+
+@pytest.mark.parametrize("method", ["bricks", "faces"])
+def test_grid_matches_a_trilinear_ray_march(method, tmp_path):
+    """Tolerance 3/255 per channel, 0.5/255 on average (bricks: trilinear at
+    half-voxel steps; faces: the scalar taken linear between a voxel's faces)."""
+    v = smooth_field()
+    out = str(tmp_path / "g.png")
+    opts = dict(tf=SMOOTH_TF, size=(20, 16), azimuth=30, elevation=25, background="black")
+    volume_render(v, out, method=method, brick=4, engine="inline", **opts)
+    _, plan = build_volume_job(v, out, **opts)
+    b = np.array([[0, 0, 0], [9, 8, 7]], float)
+    ref = render_grid(plan.camera, v, SMOOTH_TF.resolve(None, 1.0), b, n=2000)
+    diff = np.abs(read_png(out)[..., :3] / 255.0 - np.clip(ref[..., :3], 0, 1)) * 255
+    assert ref[..., 3].max() > 0.5
+    assert diff.max() <= 3.0 and diff.mean() <= 0.5
+
+
+def test_tets_of_voxels_and_the_structured_renderers_agree(tmp_path):
+    # a linear field: all three are exact, so they agree to rounding
+    z, y, x = np.mgrid[0:5, 0:6, 0:7].astype(float)
+    lin = 0.3 * x - 0.2 * y + 0.25 * z
+    tf = TF.from_points([[-1, 0, 0, 1, 0.1], [0.5, 0, 1, 0, 0.6], [2.5, 1, 0, 0, 0.3]])
+    opts = dict(size=(24, 18), azimuth=40, elevation=30)
+    imgs = {k: render(k, lin, tmp_path, f"{k}.png", tf=tf, brick=3, **opts)[0].astype(int)
+            for k in KINDS}
+    assert imgs["tets"][..., 3].max() > 100
+    for k in ("bricks", "voxel-faces"):
+        assert np.abs(imgs[k] - imgs["tets"]).max() <= 1
+    # a smooth field: linear-in-tets vs trilinear differ a little
+    v = smooth_field()
+    a = render("tets", v, tmp_path, "t2.png", tf=SMOOTH_TF, **opts)[0].astype(int)
+    b = render("bricks", v, tmp_path, "b2.png", tf=SMOOTH_TF, brick=4, **opts)[0].astype(int)
+    assert np.abs(a - b).max() <= 4 and np.abs(a - b).mean() <= 0.5
+
+
+# --------------------------------------------------------------------------- engines, tasks
+
+
+def test_same_bytes_on_every_engine(engine, data_dir, tmp_path):
+    m = read_tetmesh(os.path.join(data_dir, "reactor_tets.vtu"), "Temp")
+    grid = smooth_field()
+    for name, inp, kw in [("tets", m, {"faces_per_split": 20000}),
+                          ("grid", grid, {"brick": 4, "layers_per_split": 4})]:
+        ref = str(tmp_path / f"{name}_inline.png")
+        out = str(tmp_path / f"{name}_{engine}.png")
+        opts = dict(size=(24, 16), azimuth=20, elevation=15, reducers=2, **kw)
+        volume_render(inp, ref, engine="inline", **opts)
+        volume_render(inp, out, engine=engine, workers=2, **opts)
+        with open(ref, "rb") as f1, open(out, "rb") as f2:
+            assert f1.read() == f2.read(), name
+
+
+def test_same_image_for_one_and_many_tasks(data_dir, tmp_path):
+    m = read_tetmesh(os.path.join(data_dir, "reactor_tets.vtu"), "Temp")
+    opts = dict(size=(24, 16), azimuth=-30, elevation=10, engine="inline")
+    a, ra = str(tmp_path / "a.png"), str(tmp_path / "b.png")
+    volume_render(m, a, faces_per_split=1 << 20, reducers=1, **opts)
+    volume_render(m, ra, faces_per_split=3000, reducers=4, tile=8, **opts)
+    assert (read_png(a) == read_png(ra)).all()
+    v = smooth_field()
+    b1, b2, b3 = (str(tmp_path / f"g{i}.png") for i in range(3))
+    volume_render(v, b1, brick=2, layers_per_split=100, reducers=1, **opts)
+    volume_render(v, b2, brick=2, layers_per_split=2, reducers=3, tile=8, **opts)
+    assert (read_png(b1) == read_png(b2)).all()
+    # another brick size is another decomposition: same image up to rounding
+    volume_render(v, b3, brick=5, **opts)
+    assert np.abs(read_png(b1).astype(int) - read_png(b3).astype(int)).max() <= 1
+
+
+def test_dzi_output_holds_the_same_pixels_as_png(tmp_path):
+    v = smooth_field()
+    png, dzi = str(tmp_path / "v.png"), str(tmp_path / "v.dzi")
+    opts = dict(tf=SMOOTH_TF, size=(300, 200), brick=4, engine="inline", background="white")
+    volume_render(v, png, **opts)
+    volume_render(v, dzi, **opts)
+    d = read_dzi_descriptor(dzi)
+    assert (d["width"], d["height"]) == (300, 200)
+    top = os.path.join(files_dir(dzi), "9")  # ceil(log2(300))
+    tile = read_png(os.path.join(top, "0_0.png"))
+    assert (tile[..., :3] == read_png(png)[:256, :256, :3]).all()
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_bad_input_is_one_clear_input_error(data_dir, tmp_path):
+    reactor = os.path.join(data_dir, "reactor_tets.vtu")
+    out = str(tmp_path / "o.png")
+    with pytest.raises(InputError, match="no point scalar named 'Tmp'.*Pres, Temp, V"):
+        volume_render(reactor, out, scalar="Tmp", engine="inline")
+    tri = str(tmp_path / "tri.vtu")
+    meshio.write(tri, meshio.Mesh(np.eye(3), [("triangle", np.array([[0, 1, 2]]))],
+                                  point_data={"s": np.zeros(3)}))
+    with pytest.raises(InputError, match="no tetrahedra"):
+        volume_render(tri, out, scalar="s", engine="inline")
+    bad_tf = tmp_path / "tf.json"
+    bad_tf.write_text(json.dumps({"points": [[1, 0, 0, 0, 1], [0, 0, 0, 0, 1]]}))
+    with pytest.raises(InputError, match=r"--tf: .*tf.json: scalar positions must be ascending"):
+        volume_render(reactor, out, scalar="Temp", tf=str(bad_tf), engine="inline")
+    with pytest.raises(InputError, match="unknown transfer function preset"):
+        volume_render(reactor, out, scalar="Temp", tf="rainbow", engine="inline")
+    nan = smooth_field()
+    nan[3, 4, 5] = np.nan
+    with pytest.raises(InputError, match="1 NaN"):
+        volume_render(nan, out, engine="inline")
+    with pytest.raises(InputError, match="bricks method needs a structured volume"):
+        volume_render(reactor, out, scalar="Temp", method="bricks", engine="inline")
+    with pytest.raises(InputError, match="must end in .png or .dzi"):
+        volume_render(reactor, str(tmp_path / "o.jpg"), scalar="Temp", engine="inline")
+    with pytest.raises(InputError, match="at least 2 samples"):
+        volume_render(np.zeros((1, 4, 4)), out, engine="inline")
+
+
+def test_cli_renders_and_reports_user_errors(data_dir, tmp_path, capsys):
+    reactor = os.path.join(data_dir, "reactor_tets.vtu")
+    out = str(tmp_path / "r.png")
+    assert cli(["volume-render", reactor, "--scalar", "Temp", "--tf", "magma", "-o", out,
+                "--size", "16x12", "--engine", "inline", "--no-progress"]) == 0
+    assert read_png(out).shape == (12, 16, 4)
+    assert "wrote" in capsys.readouterr().out
+    assert cli(["volume-render", reactor, "--scalar", "Nope", "-o", out, "--engine",
+                "inline"]) == 2
+    err = capsys.readouterr().err
+    assert "no point scalar named 'Nope'" in err and "Temp" in err and "Traceback" not in err
+    npy = str(tmp_path / "v.npy")
+    np.save(npy, smooth_field().astype(np.float32))
+    assert cli(["volume-render", npy, "-o", out, "--size", "16x12", "--engine", "inline",
+                "--method", "faces", "--no-progress"]) == 0
