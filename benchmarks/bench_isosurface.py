@@ -10,7 +10,8 @@ Inputs (made deterministically, cached in ``--work``):
 * the real head MRI ``../shared/data/t1_head_256.nii.gz`` (uint8).
 
 For each input and for 1 and 8 isovalues it prints voxels x isovalues per
-second and the ratios to the peers. No peer shares work between isovalues, so
+second and the ratios to the peers (single-threaded runs in CPU time, parallel
+runs in wall time; best of ``--repeat``). No peer shares work between isovalues, so
 they run once per isovalue (VTK's ``SetNumberOfContours(8)`` loops internally).
 Then the job's time and bytes written against 1, 2, 4, 8, 16 isovalues (paper
 Figure 7) as a table and a PNG plot.
@@ -118,12 +119,19 @@ def levels_for(name: str, k: int) -> list[float]:
 # --------------------------------------------------------------------------- runners
 
 
-def best_of(fn, repeat: int) -> tuple[float, object]:
+#: Single-threaded runs (the kernel, scikit-image, sequential VTK) are timed in
+#: process CPU time, a fair per-core figure on a shared machine; parallel runs
+#: (jobs, VTK on two threads) in wall time.
+CLOCK = {"cpu": time.process_time, "wall": time.perf_counter}
+
+
+def best_of(fn, repeat: int, clock: str = "wall") -> tuple[float, object]:
     best, out = np.inf, None
+    now = CLOCK[clock]
     for _ in range(repeat):
-        t = time.perf_counter()
+        t = now()
         out = fn()
-        best = min(best, time.perf_counter() - t)
+        best = min(best, now() - t)
     return best, out
 
 
@@ -133,7 +141,7 @@ def run_kernel(vol, levels, repeat):
     data = vol.read_slab(0, vol.shape[0])
     lv = np.sort(np.asarray(levels, np.float64))
     marching_cubes_chunks(data[:3], lv)  # load the compiled kernel
-    t, chunks = best_of(lambda: marching_cubes_chunks(data, lv), repeat)
+    t, chunks = best_of(lambda: marching_cubes_chunks(data, lv), repeat, "cpu")
     return t, sum(len(r) for _, r in chunks)
 
 
@@ -147,7 +155,7 @@ def run_skimage(vol, levels, repeat):
     def go():
         return sum(len(marching_cubes(data, lv)[1]) for lv in levels)
 
-    return best_of(go, repeat)
+    return best_of(go, repeat, "cpu")
 
 
 def run_vtk(vol, levels, repeat, backend="Sequential", threads=1):
@@ -177,7 +185,7 @@ def run_vtk(vol, levels, repeat, backend="Sequential", threads=1):
         fe.Update()
         return fe.GetOutput().GetNumberOfCells()
 
-    out = best_of(go, repeat)
+    out = best_of(go, repeat, "cpu" if backend == "Sequential" else "wall")
     smp.SetBackend("Sequential")
     return out
 
@@ -211,13 +219,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="small inputs, one repeat")
     ap.add_argument("--work", default=None, help="directory for inputs and outputs")
     ap.add_argument("--repeat", type=int, default=None, help="best of N runs (default 3; 1 quick)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=None,
+                    help="sides of the synthetic fields (default 256 512; 64 128 with --quick)")
     ap.add_argument("--no-figure7", action="store_true")
     ap.add_argument("--json", default=None, help="write the results here")
     args = ap.parse_args(argv)
-    repeat = args.repeat or (1 if args.quick else 3)
+    repeat = args.repeat or (2 if args.quick else 3)
     work = args.work or os.path.join(tempfile.gettempdir(), "mrviz-bench-iso")
     os.makedirs(work, exist_ok=True)
-    sizes = (64, 128) if args.quick else (256, 512)
+    sizes = args.sizes or ((64, 128) if args.quick else (256, 512))
 
     from mrviz.io.volume import open_volume
 
@@ -266,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
 
     fig7 = []
     if not args.no_figure7:
-        name, path = inputs[-2] if len(inputs) > 2 else inputs[-1]  # the largest synthetic
+        name, path = [i for i in inputs if i[0].startswith("mix")][-1]  # the largest synthetic
         print(f"\nFigure 7 shape ({name}, local engine, 2 workers)")
         print(f"{'isovalues':>9} {'seconds':>8} {'triangles':>12} {'shuffle MB':>10} "
               f"{'output MB':>9}")
