@@ -22,8 +22,6 @@ DATA = os.path.abspath(
 @pytest.fixture(params=ENGINES)
 def engine(request) -> str:
     """Every engine by name; a job test using it must give the same output on each."""
-    if request.param == "spark":
-        pytest.importorskip("pyspark", reason="the spark extra is not installed")
     return request.param
 
 

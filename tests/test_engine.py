@@ -100,7 +100,6 @@ def test_external_sort_with_small_memory_gives_the_same_bytes():
 
 
 def test_spark_gather_spill_gives_the_same_bytes():
-    pytest.importorskip("pyspark")
     big = J.splits(n_splits=4, n=300_000, key_range=1 << 40)
     r = mrviz.run(J.identity_job(big, reducers=2, key_range=1 << 40), engine="spark",
                   workers=2, memory=16 << 20)
@@ -134,8 +133,6 @@ def test_failed_reduce_does_not_recompute_maps(tmp_path):
 
 @pytest.mark.parametrize("engine_name", ["local", "spark"])
 def test_last_failed_attempt_fails_the_job_and_publishes_nothing(tmp_path, engine_name):
-    if engine_name == "spark":
-        pytest.importorskip("pyspark")
     out = tmp_path / "result"
     sp = J.splits(fail_dir=str(tmp_path / "f"), fail_mode="always")
     (tmp_path / "f").mkdir()
@@ -156,9 +153,9 @@ def test_inline_raises_the_task_error_where_it_happens(tmp_path):
         mrviz.run(J.identity_job(sp), engine="inline")
 
 
-def test_spark_retries_a_task_that_fails_its_first_attempt(tmp_path):
-    pytest.importorskip("pyspark")
-    sp = J.splits(fail_dir=str(tmp_path), fail_mode="raise")
+@pytest.mark.parametrize("mode", ["raise", "kill"])
+def test_spark_retries_a_task_that_fails_its_first_attempt(tmp_path, mode):
+    sp = J.splits(fail_dir=str(tmp_path), fail_mode=mode)
     r = mrviz.run(J.identity_job(sp), engine="spark", workers=2, max_attempts=4)
     ref = mrviz.run(J.identity_job(J.splits()), engine="inline")
     assert _same(ref.outputs, r.outputs)

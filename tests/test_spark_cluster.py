@@ -8,10 +8,6 @@ import socket
 import subprocess
 import sys
 
-import pytest
-
-pytest.importorskip("pyspark")
-
 
 def _free_port() -> int:
     with socket.socket() as s:
