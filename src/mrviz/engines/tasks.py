@@ -32,6 +32,8 @@ from mrviz.kernels.sort import argsort_keys, gather, partition_scatter
 MAP_BUFFER_FRACTION = 0.35
 #: In-memory sort needs the data about 2.2 times (input, sorted copy, order).
 SORT_OVERHEAD = 2.3
+#: The k-way merge holds about five times its run buffers.
+MERGE_OVERHEAD = 5.0
 #: Records per chunk handed to ``reduce`` (cut at key boundaries).
 REDUCE_CHUNK_BYTES = 64 << 20
 
@@ -245,7 +247,9 @@ def _merge_runs(runs: list[FileSegment], value_dtype: np.dtype, budget: int,
     concatenates them in run order and sorts them stably.
     """
     per_record = 8 + value_dtype.itemsize
-    chunk = max(1024, int(budget / SORT_OVERHEAD / per_record / max(1, len(runs))))
+    # live at once: the run buffers, stale views of the previous buffers, the
+    # round's concatenation, its sorted copy and sort indices: about 5 buffers' worth
+    chunk = max(1024, int(budget / MERGE_OVERHEAD / per_record / max(1, len(runs))))
     readers = [_RunReader(r, value_dtype, chunk, stats) for r in runs]
     while True:
         t = time.perf_counter()
