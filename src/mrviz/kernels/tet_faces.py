@@ -26,7 +26,10 @@ from numba import njit
 from mrviz.kernels.raster import HALF, NATTR, SUB, SUB_BITS, _clip
 
 #: Value of one volume fragment.
-FRAG_DTYPE = np.dtype([("depth", "<f4"), ("scalar", "<f4"), ("cell", "<i8")])
+FRAG_DTYPE = np.dtype([("depth", "<f4"), ("scalar", "<f4"), ("cell", "<i4")])
+#: Cell ids beyond int32 are stored as this (any id >= 0 means "inside a cell",
+#: which is all the integration needs).
+CELL_SAT = (1 << 31) - 1
 
 
 @njit(cache=True, inline="always")
@@ -103,7 +106,7 @@ def _grow(keys, dep, sca, cel, n, need):
     k2 = np.empty(cap, np.uint64)
     d2 = np.empty(cap, np.float32)
     s2 = np.empty(cap, np.float32)
-    c2 = np.empty(cap, np.int64)
+    c2 = np.empty(cap, np.int32)
     k2[:n] = keys[:n]
     d2[:n] = dep[:n]
     s2[:n] = sca[:n]
@@ -141,7 +144,8 @@ def raster_faces(points, pscal, faces, cells, mvp, eye, fwd, ortho, width, heigh
 
     Returns
     -------
-    keys (m,) uint64, depth (m,) float32, scalar (m,) float32, cell (m,) int64,
+    keys (m,) uint64, depth (m,) float32, scalar (m,) float32, cell (m,) int32
+        (the cell behind; ids from 2**31 - 1 on saturate),
     edge_on : int
         Faces seen exactly edge-on (no fragments, by design).
     """
@@ -149,7 +153,7 @@ def raster_faces(points, pscal, faces, cells, mvp, eye, fwd, ortho, width, heigh
     keys = np.empty(cap, np.uint64)
     dep = np.empty(cap, np.float32)
     sca = np.empty(cap, np.float32)
-    cel = np.empty(cap, np.int64)
+    cel = np.empty(cap, np.int32)
     n = 0
     edge_on = 0
     g = max(1.5, float(1 << 22) / max(width, height, 1) - 1.0)
@@ -182,7 +186,7 @@ def raster_faces(points, pscal, faces, cells, mvp, eye, fwd, ortho, width, heigh
         if side == 0.0:
             edge_on += 1
             continue
-        behind = cells[f, 1] if side > 0.0 else cells[f, 0]
+        behind = np.int32(min(cells[f, 1] if side > 0.0 else cells[f, 0], CELL_SAT))
         inside_all = True
         and_code = 31
         for i in range(3):

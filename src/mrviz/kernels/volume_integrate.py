@@ -65,20 +65,19 @@ def _tf_piece(xs, s):
 
 
 @njit(cache=True, inline="always")
-def _tf_at(xs, rgb, sig, s, out):
-    """Colour and sigma at scalar ``s`` into ``out[0:4]`` (constant beyond the ends)."""
+def _tf_at(xs, rgb, sig, s):
+    """Colour and sigma ``(r, g, b, sigma)`` at scalar ``s`` (constant beyond the ends)."""
     n = xs.shape[0]
     if s <= xs[0] or n == 1:
-        out[0], out[1], out[2], out[3] = rgb[0, 0], rgb[0, 1], rgb[0, 2], sig[0]
-        return
+        return rgb[0, 0], rgb[0, 1], rgb[0, 2], sig[0]
     if s >= xs[n - 1]:
-        out[0], out[1], out[2], out[3] = rgb[n - 1, 0], rgb[n - 1, 1], rgb[n - 1, 2], sig[n - 1]
-        return
+        return rgb[n - 1, 0], rgb[n - 1, 1], rgb[n - 1, 2], sig[n - 1]
     i = _tf_piece(xs, s)
     w = (s - xs[i]) / (xs[i + 1] - xs[i])
-    for c in range(3):
-        out[c] = rgb[i, c] + w * (rgb[i + 1, c] - rgb[i, c])
-    out[3] = sig[i] + w * (sig[i + 1] - sig[i])
+    return (rgb[i, 0] + w * (rgb[i + 1, 0] - rgb[i, 0]),
+            rgb[i, 1] + w * (rgb[i + 1, 1] - rgb[i, 1]),
+            rgb[i, 2] + w * (rgb[i + 1, 2] - rgb[i, 2]),
+            sig[i] + w * (sig[i + 1] - sig[i]))
 
 
 @njit(cache=True)
@@ -106,20 +105,21 @@ def _int_transmittance(sa, sb, ell):
     return total * 0.5 * h
 
 
-@njit(cache=True)
-def _piece(ca, cb, sa, sb, ell, acc):
-    """Integrate one piece with linear colour ``ca -> cb`` (3,) and sigma into ``acc``."""
+@njit(cache=True, inline="always")
+def _piece(r0, g0, b0, sa, r1, g1, b1, sb, ell, acc):
+    """Integrate one piece with linear colour and sigma into ``acc``."""
     tau = (sa + sb) * 0.5 * ell
     if tau <= 0.0:
         return
     one_minus_t = -math.expm1(-tau)
     tr = 1.0 - one_minus_t
     lin = 0.0
-    if ca[0] != cb[0] or ca[1] != cb[1] or ca[2] != cb[2]:
+    if r0 != r1 or g0 != g1 or b0 != b1:
         lin = _int_transmittance(sa, sb, ell) / ell - tr
     w = acc[3]
-    for c in range(3):
-        acc[c] += w * (ca[c] * one_minus_t + (cb[c] - ca[c]) * lin)
+    acc[0] += w * (r0 * one_minus_t + (r1 - r0) * lin)
+    acc[1] += w * (g0 * one_minus_t + (g1 - g0) * lin)
+    acc[2] += w * (b0 * one_minus_t + (b1 - b0) * lin)
     acc[3] = w * tr
 
 
@@ -134,14 +134,18 @@ def segment(s0, s1, length, xs, rgb, sig, acc):
         ``r, g, b`` premultiplied colour so far and the transmittance ``T``
         (start with ``(0, 0, 0, 1)``).
     """
+    _segment(s0, s1, length, xs, rgb, sig, acc)
+
+
+@njit(cache=True)
+def _segment(s0, s1, length, xs, rgb, sig, acc):
     if not (length > 0.0) or acc[3] <= 0.0:
         return
-    a = np.empty(4)
-    b = np.empty(4)
-    _tf_at(xs, rgb, sig, s0, a)
+    ra, ga, ba, sa = _tf_at(xs, rgb, sig, s0)
     n = xs.shape[0]
-    if s0 == s1 or n == 1:
-        _piece(a[:3], a[:3], a[3], a[3], length, acc)
+    if s0 == s1 or n == 1 or (s0 <= xs[0] and s1 <= xs[0]) or \
+            (s0 >= xs[n - 1] and s1 >= xs[n - 1]):
+        _piece(ra, ga, ba, sa, ra, ga, ba, sa, length, acc)
         return
     lo = min(s0, s1)
     hi = max(s0, s1)
@@ -160,14 +164,14 @@ def segment(s0, s1, length, xs, rgb, sig, acc):
             if sk <= lo or sk >= hi:
                 continue
             t = (sk - s0) * inv
-            _tf_at(xs, rgb, sig, sk, b)
+            rb, gb, bb, sb = rgb[k, 0], rgb[k, 1], rgb[k, 2], sig[k]
         else:
             t = 1.0
-            _tf_at(xs, rgb, sig, s1, b)
+            rb, gb, bb, sb = _tf_at(xs, rgb, sig, s1)
         ell = (t - t_prev) * length
         if ell > 0.0:
-            _piece(a[:3], b[:3], a[3], b[3], ell, acc)
-        a[:] = b[:]
+            _piece(ra, ga, ba, sa, rb, gb, bb, sb, ell, acc)
+        ra, ga, ba, sa = rb, gb, bb, sb
         t_prev = t
 
 
@@ -184,7 +188,7 @@ def sample_cosine(x, y, width, height, tan_v, aspect, ortho):
 @njit(cache=True)
 def _stable_sort_by(idx, depth):
     m = idx.shape[0]
-    if m > 24:
+    if m > 48:
         o = np.argsort(depth[idx], kind="mergesort")
         idx[:] = idx[o]
         return
@@ -213,7 +217,7 @@ def composite_fragments(local, depth, scalar, cell, tile, x0, y0, width, height,
     local : numpy.ndarray, shape (n,), int64, sorted
         Sample index ``ly * tile + lx`` inside the tile.
     depth, scalar : numpy.ndarray, shape (n,), float32
-    cell : numpy.ndarray, shape (n,), int64
+    cell : numpy.ndarray, shape (n,), int32 (or int64)
     tile : int
         Tile side in samples; the tile's first sample is ``(x0, y0)``.
     width, height : int
@@ -228,13 +232,18 @@ def composite_fragments(local, depth, scalar, cell, tile, x0, y0, width, height,
     out = np.zeros((tile * tile, 4), np.float32)
     acc = np.empty(4)
     n = local.shape[0]
+    buf = np.empty(64, np.int64)
     i = 0
     while i < n:
         j = i + 1
         while j < n and local[j] == local[i]:
             j += 1
         li = local[i]
-        idx = np.arange(i, j)
+        if j - i > buf.shape[0]:
+            buf = np.empty(2 * (j - i), np.int64)
+        idx = buf[:j - i]
+        for q in range(j - i):
+            idx[q] = i + q
         _stable_sort_by(idx, depth)
         cosv = sample_cosine(x0 + li % tile, y0 + li // tile, width, height, tan_v, aspect,
                              ortho)
@@ -248,7 +257,7 @@ def composite_fragments(local, depth, scalar, cell, tile, x0, y0, width, height,
                 continue
             g = idx[q + 1]
             length = (float(depth[g]) - float(depth[f])) / cosv
-            segment(float(scalar[f]), float(scalar[g]), length, xs, rgb, sig, acc)
+            _segment(float(scalar[f]), float(scalar[g]), length, xs, rgb, sig, acc)
             if acc[3] < tmin:
                 break
         out[li, 0] = acc[0]
@@ -277,12 +286,17 @@ def composite_over(local, depth, rgba, npix, tmin):
     """
     out = np.zeros((npix, 4), np.float32)
     n = local.shape[0]
+    buf = np.empty(64, np.int64)
     i = 0
     while i < n:
         j = i + 1
         while j < n and local[j] == local[i]:
             j += 1
-        idx = np.arange(i, j)
+        if j - i > buf.shape[0]:
+            buf = np.empty(2 * (j - i), np.int64)
+        idx = buf[:j - i]
+        for q in range(j - i):
+            idx[q] = i + q
         _stable_sort_by(idx, depth)
         r = 0.0
         g = 0.0
@@ -433,7 +447,7 @@ def cast_brick(data, lo, box_lo, box_hi, cam, axis_world, inv_sp, org, rect, wid
                     tn = t1
                 sn = _trilinear(data, oi[0] + tn * di[0] - lo[0], oi[1] + tn * di[1] - lo[1],
                                 oi[2] + tn * di[2] - lo[2])
-                segment(sp, sn, tn - tp, xs, rgb, sig, acc)
+                _segment(sp, sn, tn - tp, xs, rgb, sig, acc)
                 if last or acc[3] < tmin:
                     break
                 tp = tn
