@@ -232,6 +232,10 @@ def test_levels_count_is_evenly_spaced_inside_the_range(tmp_path):
     np.save(tmp_path / "f.npy", f)
     r = run_iso(tmp_path / "f.npy", 4, tmp_path / "o")
     assert [row["isovalue"] for row in r.report["isosurface"]["levels"]] == [2.0, 4.0, 6.0, 8.0]
+    # integer voxels: half-integers, so that no voxel sits exactly on an isovalue
+    np.save(tmp_path / "u.npy", np.arange(6 * 6 * 6, dtype=np.uint8).reshape(6, 6, 6))
+    r = run_iso(tmp_path / "u.npy", 3, tmp_path / "ou")
+    assert [row["isovalue"] for row in r.report["isosurface"]["levels"]] == [53.5, 107.5, 161.5]
 
 
 def test_nan_region_produces_no_triangles(tmp_path):

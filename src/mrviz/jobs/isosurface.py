@@ -95,13 +95,22 @@ def parse_levels(levels: Any, where: str = "--levels") -> int | np.ndarray:
     return np.asarray(out, np.float64)
 
 
-def even_levels(n: int, data_range: tuple[float, float] | None) -> np.ndarray:
+def even_levels(n: int, data_range: tuple[float, float] | None,
+                integer: bool = False) -> np.ndarray:
     """``n`` isovalues evenly spaced strictly inside the data range (the ends
-    themselves would give empty surfaces): ``lo + (hi - lo) * i / (n + 1)``."""
+    themselves would give empty surfaces): ``lo + (hi - lo) * i / (n + 1)``.
+
+    For integer volumes (``integer``) each is moved to the nearest half-integer
+    inside the range, so no voxel equals an isovalue (a voxel exactly at the
+    isovalue puts vertices on grid points and makes zero-area triangles).
+    """
     if data_range is None:
         return np.full(n, np.nan)
     lo, hi = data_range
-    return lo + (hi - lo) * np.arange(1, n + 1) / (n + 1)
+    lv = lo + (hi - lo) * np.arange(1, n + 1) / (n + 1)
+    if integer and hi - lo >= 1:
+        lv = np.clip(np.floor(lv) + 0.5, lo + 0.5, hi - 0.5)
+    return lv
 
 
 # --------------------------------------------------------------------------- splits
@@ -452,7 +461,7 @@ def resolve_levels(levels: Any, volume: Volume) -> tuple[np.ndarray, tuple[float
     lv = parse_levels(levels)
     if isinstance(lv, int):
         rng = volume.data_range()
-        return even_levels(lv, rng), rng
+        return even_levels(lv, rng, volume.value_dtype.kind in "iu"), rng
     return lv, None
 
 
