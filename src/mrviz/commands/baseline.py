@@ -117,13 +117,12 @@ def _weak_scaling(args: argparse.Namespace, kw: dict) -> int:
     size = args.min_size
     split = 64 << 20
     while size <= args.max_size:
-        maps = max(1, size // split)
-        # the paper's ratio of 16 maps per reducer, but never fewer reducers than workers
-        reducers = kw["reducers"] or max(settings.workers, maps // 16)
+        # maps double with the data (64 MiB splits, the paper's block size); reducers
+        # too, chosen so each partition sorts in memory (the paper's fixed 16:1
+        # ratio would make every reducer an external sort here), unless --reducers
         run_dir = os.path.join(args.output, f"run-{size >> 20}M")
         out = mrviz.baseline(None, run_dir, size=size, seed=args.seed,
-                             verify_output=not args.no_verify,
-                             **dict(kw, reducers=reducers), split_bytes=split)
+                             verify_output=not args.no_verify, **kw, split_bytes=split)
         row, checks = out["row"], out["verify"]
         row["ok"] = None if checks is None else checks["ok"]
         rows.append(row)
