@@ -168,8 +168,11 @@ class SlabSource:
         layers = max(1, self.volume.shape[0] - 1)
         if self.slabs:
             return max(1, min(int(self.slabs), layers))
-        target = max(self.volume.slice_bytes, plan.memory // 4)
-        return max(1, min(layers, max(plan.workers, -(-self.volume.nbytes // target))))
+        v = self.volume
+        # a slab in memory holds slices of the value dtype (scaled NIfTI: float32)
+        mem_slice = v.shape[1] * v.shape[2] * max(v.itemsize, v.value_dtype.itemsize)
+        target = max(mem_slice, plan.memory // 4)
+        return max(1, min(layers, max(plan.workers, -(-v.shape[0] * mem_slice // target))))
 
     def splits(self, plan: PlanInfo) -> list[SlabSplit]:
         layers = max(0, self.volume.shape[0] - 1)
@@ -253,8 +256,9 @@ def iso_chunks(split: SlabSplit, params: IsoParams, memory: int,
     slab, zoff = split.read()
     rec_bytes = params.value_dtype.itemsize
     budget = max(1 << 20, memory // 4)
-    # start with a few layers, then size pieces from the output seen so far
-    piece = max(1, min(split.c1 - split.c0, (memory // 16) // max(1, vol.slice_bytes)))
+    # start with a few layers (the output of a layer can be tens of times its
+    # input), then size the pieces from the output seen so far
+    piece = max(1, min(split.c1 - split.c0, (memory // 256) // max(1, vol.slice_bytes)))
     a, produced, done = split.c0, 0, 0
     sp, org = vol.array_spacing(), vol.array_origin()
     while a < split.c1:
