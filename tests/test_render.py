@@ -134,6 +134,7 @@ def test_same_image_for_any_split_reducer_and_window_layout(tmp_path):
         dict(split_bytes=36 * 333, reducers=1, tile=16),
         dict(split_bytes=36 * 1000, reducers=5, tile=32, window_samples=32 * 32 * 3),
         dict(reducers=2, tile=8, window_samples=16 * 16),
+        dict(tile=16, memory=16 << 20),  # small budget: emission in slices of tile rows
     ]):
         out = str(tmp_path / f"v{i}.png")
         res = render(src, out, **kw, **extra)

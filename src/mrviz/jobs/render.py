@@ -202,7 +202,9 @@ class FragmentMapper:
         self.skipped = 0
         self.triangles = 0
         p = plan
-        budget = p.window_samples or max(p.T * p.T, memory // 48)
+        budget = p.window_samples or max(p.T * p.T, memory // 64)
+        # emit at most ~memory/32 bytes of fragments (24 bytes each while built) at a time
+        self.emit_samples = max(p.T * p.T, memory // 32 // 24)
         tile_samples = p.T * p.T
         if p.ntx * p.nty * tile_samples <= budget:
             self.wtx, self.wty = p.ntx, p.nty
@@ -288,9 +290,12 @@ class FragmentMapper:
     def _emit(self, w: int) -> Iterator[Batch]:
         wt, win = self._window(w)
         zb, cb, dirty = self._buffers(win)
-        k, d, c = R.emit_dirty_tiles(zb, cb, win, wt, self.plan.T, self.plan.ntx, dirty)
-        if len(k):
-            yield _frag_batch(k, d, c)
+        p = self.plan
+        rows = max(1, self.emit_samples // (p.T * p.T * int(wt[2] - wt[0])))
+        for ty in range(int(wt[1]), int(wt[3]), rows):
+            k, d, c = R.emit_dirty_tiles(zb, cb, win, wt, p.T, p.ntx, dirty, ty, ty + rows)
+            if len(k):
+                yield _frag_batch(k, d, c)
 
     def finish(self) -> Iterator[Batch]:
         """Yield what is still buffered (the single-window z-buffer)."""
@@ -311,7 +316,7 @@ class RenderMap:
 
     def __call__(self, split: Any, ctx: TaskContext) -> Iterator[Batch]:
         mapper = FragmentMapper(self.plan, ctx.memory)
-        chunk = max(4096, ctx.memory // 12 // 48)
+        chunk = max(4096, ctx.memory // 16 // 48)
         for tris, normals, scalars in split_triangles(split, ctx, chunk):
             yield from mapper.add(tris, normals, scalars)
         yield from mapper.finish()

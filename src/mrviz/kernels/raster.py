@@ -182,6 +182,14 @@ def _fill(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx, width,
 
 
 @njit(cache=True)
+def _fill_call(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx, width,
+               smode, lut, base, smin, sinv, flat, cflat):
+    """:func:`_fill` as a real call (keeps :func:`_raster` small and quick to load)."""
+    return _fill(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx, width,
+                 smode, lut, base, smin, sinv, flat, cflat)
+
+
+@njit(cache=True)
 def _plane(p, v, g):
     if p == 0:
         return v[2] + v[3]
@@ -437,8 +445,8 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
         if m == 3:
             if mode == MODE_EMIT:
                 keys, dep, col = _reserve(sx, sy, win, keys, dep, col, n)
-            n = _fill(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx,
-                      width, smode, lut, base, smin, sinv, flat, cflat)
+            n = _fill_call(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx,
+                           width, smode, lut, base, smin, sinv, flat, cflat)
             continue
         for k in range(1, m - 1):
             for j in range(3):
@@ -448,8 +456,8 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
                 tat[j, :] = att[src, :]
             if mode == MODE_EMIT:
                 keys, dep, col = _reserve(tsx, tsy, win, keys, dep, col, n)
-            n = _fill(tsx, tsy, tat, win, mode, zb, cb, keys, dep, col, n, tile, ntx,
-                      width, smode, lut, base, smin, sinv, flat, cflat)
+            n = _fill_call(tsx, tsy, tat, win, mode, zb, cb, keys, dep, col, n, tile, ntx,
+                           width, smode, lut, base, smin, sinv, flat, cflat)
     if ns:
         n = _fill_staged(st_x, st_y, st_a, st_c, ns, win, zb, cb, n, lut, base)
     if mode == MODE_EMIT:
@@ -637,7 +645,7 @@ def mark_dirty(ranges, index, wt, dirty):
 
 
 @njit(cache=True)
-def emit_dirty_tiles(zb, cb, win, wt, tile, ntx, dirty):
+def emit_dirty_tiles(zb, cb, win, wt, tile, ntx, dirty, ty_lo=-1, ty_hi=-1):
     """Fragments of the flagged tiles of a dense window z-buffer, in key order,
     clearing those tiles (depth back to ``inf``) and their flags.
 
@@ -650,6 +658,8 @@ def emit_dirty_tiles(zb, cb, win, wt, tile, ntx, dirty):
         The window in tiles.
     dirty : numpy.ndarray, uint8
         Tile flags (see :func:`mark_dirty`).
+    ty_lo, ty_hi : int
+        Only tile rows ``ty_lo .. ty_hi - 1`` (default: the whole window).
 
     Returns
     -------
@@ -658,8 +668,10 @@ def emit_dirty_tiles(zb, cb, win, wt, tile, ntx, dirty):
     wx0, wy0, wx1, wy1 = win[0], win[1], win[2], win[3]
     ww = wx1 - wx0
     nx = wt[2] - wt[0]
+    r0 = wt[1] if ty_lo < 0 else max(ty_lo, wt[1])
+    r1 = wt[3] if ty_hi < 0 else min(ty_hi, wt[3])
     m = 0
-    for ty in range(wt[1], wt[3]):
+    for ty in range(r0, r1):
         for tx in range(wt[0], wt[2]):
             if dirty[(ty - wt[1]) * nx + (tx - wt[0])] == 0:
                 continue
@@ -672,7 +684,7 @@ def emit_dirty_tiles(zb, cb, win, wt, tile, ntx, dirty):
     dep = np.empty(m, np.float32)
     col = np.empty(m, np.uint32)
     n = 0
-    for ty in range(wt[1], wt[3]):
+    for ty in range(r0, r1):
         for tx in range(wt[0], wt[2]):
             f = (ty - wt[1]) * nx + (tx - wt[0])
             if dirty[f] == 0:
