@@ -341,7 +341,7 @@ def assemble_parts(parts_dir: str) -> tuple[np.ndarray, np.ndarray]:
     -------
     vertices : numpy.ndarray, shape (n, 3), float64
         Sorted by cell.
-    faces : numpy.ndarray, shape (m, 3), int64
+    faces : numpy.ndarray, shape (m, 3), int32 (int64 beyond 2**31 vertices)
     """
     verts = [np.fromfile(p, VERTEX_PART_DTYPE)
              for p in sorted(glob.glob(os.path.join(parts_dir, "part-*.vert")))]
@@ -357,7 +357,7 @@ def assemble_parts(parts_dir: str) -> tuple[np.ndarray, np.ndarray]:
     if len(tri) and (idx.max() >= len(cells) or np.any(cells[np.minimum(idx, len(cells) - 1)]
                                                        != tri)):
         raise RuntimeError("simplify: a triangle references a cell without a vertex")
-    return vert["xyz"], idx.astype(np.int64)
+    return vert["xyz"], idx.astype(np.int32 if len(cells) < 2**31 else np.int64)
 
 
 def _publish(tmp_dir: str, final: str, result: Any, soup: str | None = None) -> None:
