@@ -463,7 +463,7 @@ def simplify(
     output: str,
     grid: int | Iterable[int] | None = None,
     cell: float | None = None,
-    soup: str | None = None,
+    soup: str | bool | None = None,
     engine: str = "local",
     workers: int | None = None,
     reducers: int | None = None,
@@ -488,8 +488,9 @@ def simplify(
         Cells per axis over the bounds (default 64 when ``cell`` is not given).
     cell : float, optional
         Cubic cell size instead of ``grid``, cells aligned to multiples of it.
-    soup : str, optional
-        Also write the simplified mesh as a triangle soup here.
+    soup : str or bool, optional
+        Also write the simplified mesh as a triangle soup here (``True``: next
+        to ``output``, with the extension ``.soup``).
     engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, progress
         As :func:`mrviz.run`.
     report : str, optional
@@ -515,6 +516,8 @@ def simplify(
 
     if grid is None and cell is None:
         grid = 64
+    if soup is True:
+        soup = os.path.splitext(output)[0] + ".soup"
     check_writable_dir(output)
     if soup:
         check_writable_dir(soup)
