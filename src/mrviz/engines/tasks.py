@@ -121,6 +121,20 @@ class FileSegment:
     value_offset: int
     count: int
 
+    def read_into(self, value_dtype: np.dtype, keys: np.ndarray, values: np.ndarray) -> None:
+        """Read the whole run straight into ``keys`` and ``values`` (views of
+        the reducer's buffers: no intermediate copy)."""
+        with open(self.path, "rb", buffering=0) as f:
+            for arr, off in ((keys, self.key_offset), (values, self.value_offset)):
+                f.seek(off)
+                view = memoryview(arr.view(np.uint8))
+                got = 0
+                while got < len(view):
+                    n = f.readinto(view[got:])
+                    if not n:
+                        raise OSError(f"{self.path}: map output is truncated")
+                    got += n
+
     def read(self, value_dtype: np.dtype, start: int = 0, count: int | None = None) -> Batch:
         if count is None:
             count = self.count - start
@@ -202,9 +216,12 @@ def _read_all(segments: list, value_dtype: np.dtype, stats: dict,
     values = np.empty(total, value_dtype)
     pos = 0
     for s in segments:
-        b = s.read(value_dtype)
-        keys[pos:pos + s.count] = b.keys
-        values[pos:pos + s.count] = b.values
+        if isinstance(s, FileSegment):
+            s.read_into(value_dtype, keys[pos:pos + s.count], values[pos:pos + s.count])
+        else:
+            b = s.read(value_dtype)
+            keys[pos:pos + s.count] = b.keys
+            values[pos:pos + s.count] = b.values
         pos += s.count
         nb = segment_nbytes(s, value_dtype)
         if isinstance(s, FileSegment):
