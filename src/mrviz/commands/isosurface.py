@@ -49,6 +49,9 @@ def run(args: argparse.Namespace) -> int:
     if args.output is None and args.render is None:
         raise InputError("isosurface: give -o OUTDIR for the surfaces, --render OUT.png, or both")
     if args.output is not None:
+        if args.normals and not args.ply:
+            print("mrviz: note: --normals only affects the PLY meshes (give --ply); the soups "
+                  "hold coordinates only")
         _extract(args, levels)
     if args.render is not None:
         _render(args, levels)
