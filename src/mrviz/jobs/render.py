@@ -816,6 +816,10 @@ def build_render_job(
     bg = _parse_background(background)
 
     inp = open_input(input, split_bytes=split_bytes)
+    if inp.count == 0 and inp.bounds is None and bounds is None and camera is None \
+            and not isinstance(input, (str, os.PathLike, np.ndarray)) \
+            and hasattr(input, "splits"):
+        raise InputError("render: a Source input needs bounds= or camera= to frame the view")
     b = np.asarray(bounds, np.float64) if bounds is not None else inp.bounds
     if b is None or not np.isfinite(b).all():
         b = np.array([[-1.0, -1, -1], [1, 1, 1]])  # empty mesh: a background image
