@@ -172,11 +172,9 @@ def write_batch(f, batch: Batch) -> tuple[int, int]:
     """Append keys then values of ``batch`` to the open file ``f``;
     returns (key_offset, value_offset)."""
     ko = f.tell()
-    batch.keys.tofile(f) if hasattr(f, "fileno") else f.write(batch.keys.tobytes())
+    batch.keys.tofile(f)
     vo = f.tell()
-    np.ascontiguousarray(batch.values).tofile(f) if hasattr(f, "fileno") else f.write(
-        batch.values.tobytes()
-    )
+    np.ascontiguousarray(batch.values).tofile(f)
     return ko, vo
 
 
