@@ -18,8 +18,8 @@ triangulated differently by the two cells sharing them, which opens cracks), the
 surface of every case is built face by face:
 
 1. On each of the six cube faces, the iso-contour is a set of segments joining
-   the crossings on that face's edges. A face with one or two above corners next
-   to each other has one segment, which is unique. A face whose two above corners
+   the crossings on that face's edges. A face with one, two adjacent or three
+   above corners has one segment, which is unique. A face whose two above corners
    are diagonal ("ambiguous face") has two segments and two possible pairings.
 2. The pairing of an ambiguous face is decided by the **asymptotic decider**
    (Nielson & Hamann 1991): the above corners are connected across the face iff
