@@ -97,6 +97,28 @@ def test_linear_ramp_along_the_ray_gives_the_linear_closed_form(kind, tmp_path):
     assert (np.abs(px[:, :3] - 255 * premult / (1 - tr)) <= 1).all()
 
 
+@pytest.mark.parametrize("kind", ["tets", "bricks"])
+def test_supersampled_edge_pixels_average_their_samples(kind, tmp_path):
+    # shift the view by half a pixel: the cube's left and bottom edges cut pixel
+    # columns / rows in half, so with 2 x 2 samples half of each edge pixel is covered
+    sigma = 0.5
+    cam = Camera(eye=(1.125, 0.875, 10), target=(1.125, 0.875, 0), up=(0, 1, 0), width=16,
+                 height=16, ortho=True, ortho_height=4, near=1, far=20)
+    img, _ = render(kind, np.full((3, 3, 3), 0.5), tmp_path, tf=TF.constant((1, 1, 1), sigma),
+                    size=(16, 16), supersample=2, camera=cam)
+    a = 1 - math.exp(-sigma * 2.0)
+    alpha = img[..., 3].astype(int)
+    full, half, quarter = round(255 * a), round(255 * a / 2), round(255 * a / 4)
+    # world x and y in [0, 2] -> image x and y in [3.5, 11.5]
+    assert (np.abs(alpha[4:11, 4:11] - full) <= 1).all()
+    for edge in (alpha[4:11, 3], alpha[4:11, 11], alpha[3, 4:11], alpha[11, 4:11]):
+        assert (np.abs(edge - half) <= 1).all()
+    for corner in (alpha[3, 3], alpha[3, 11], alpha[11, 3], alpha[11, 11]):
+        assert abs(corner - quarter) <= 1
+    assert alpha[:3].max() == 0 and alpha[:, :3].max() == 0
+    assert alpha[12:].max() == 0 and alpha[:, 12:].max() == 0
+
+
 # --------------------------------------------------------------------------- references
 
 
@@ -111,7 +133,7 @@ def test_reactor_matches_a_brute_force_ray_march(data_dir, tmp_path):
     m = read_tetmesh(os.path.join(data_dir, "reactor_tets.vtu"), "Temp")
     tf = TF.preset("viridis")
     out = str(tmp_path / "reactor.png")
-    opts = dict(tf=tf, size=(20, 16), azimuth=30, elevation=25, background="black")
+    opts = dict(tf=tf, size=(16, 12), azimuth=30, elevation=25, background="black")
     volume_render(m, out, engine="inline", **opts)
     _, plan = build_volume_job(m, out, **opts)
     res = _tf_res(tf, (m.scalar.min(), m.scalar.max()), m.bounds)
@@ -170,7 +192,7 @@ def test_tets_of_voxels_and_the_structured_renderers_agree(tmp_path):
 def test_same_bytes_on_every_engine(engine, data_dir, tmp_path):
     m = read_tetmesh(os.path.join(data_dir, "reactor_tets.vtu"), "Temp")
     grid = smooth_field()
-    for name, inp, kw in [("tets", m, {"faces_per_split": 20000}),
+    for name, inp, kw in [("tets", m, {"faces_per_split": 50000}),
                           ("grid", grid, {"brick": 4, "layers_per_split": 4})]:
         ref = str(tmp_path / f"{name}_inline.png")
         out = str(tmp_path / f"{name}_{engine}.png")

@@ -1,0 +1,325 @@
+"""Benchmark of ``mrviz.volume_render`` (issue 6) against VTK's volume mappers.
+
+Inputs
+
+* the reactor mesh ``../shared/data/reactor_tets.vtu`` (44,832 tets, scalar Temp);
+* a synthetic tetrahedral mesh: the voxels of an ``n^3``-sample grid split
+  into 6 tets each (``n = 97``: 5.3M tets), with a smooth field;
+* a synthetic ``512^3`` float32 grid (the same kind of field) written as ``.npy``.
+
+Runs, in one process (VTK renders offscreen through EGL on Mesa's llvmpipe):
+
+* tets at 1024^2 and 4096^2: mrviz ``faces`` on the local engine with 1 and 2
+  workers; VTK ``vtkProjectedTetrahedraMapper`` and
+  ``vtkUnstructuredGridVolumeRayCastMapper`` (timed around ``Render()``, after
+  one warm-up render, so their setup is not counted);
+* the grid at 1024^2: mrviz ``bricks`` and ``faces`` (voxels as faces, the
+  paper's method) with 1 and 2 workers; VTK ``vtkFixedPointVolumeRayCastMapper``
+  and ``vtkSmartVolumeMapper``;
+
+and prints cells/s, fragments/s (faces), rays/s (bricks), the ratios (mrviz 1
+worker against the fastest VTK mapper, bricks against faces, 2 workers against
+1) and, as a second independent check, the mean absolute RGB difference
+(0..255) between mrviz's image and each VTK mapper's on the same camera and
+transfer function (VTK's opacity per unit distance ``1 - exp(-sigma)`` for
+our extinction ``sigma``; its ray casters sample, PT approximates, so a few
+levels of difference are expected). mrviz times are the whole job's wall time
+(worker start, face extraction, map, shuffle, reduce, PNG).
+
+Full scale (hours on 2 cores; the 4096^2 faces runs shuffle ~5 GB, the
+512^3 voxel-faces run far more: it is the paper's slow path)::
+
+    python benchmarks/bench_volume_render.py --out bench_volume_results.json
+
+Quick check of the whole pipeline at a reduced size (17^3-sample synthetic
+mesh, 64^3 grid, 128^2 / 256^2 images)::
+
+    python benchmarks/bench_volume_render.py --quick
+
+Peers: ``pip install vtk`` (skipped with a note when missing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REACTOR = os.path.join(HERE, "..", "..", "shared", "data", "reactor_tets.vtu")
+
+
+def field(n: int) -> np.ndarray:
+    """A smooth test field on an ``n^3`` grid, values about -1.5 .. 1.5, float32."""
+    t = np.linspace(0.0, 1.0, n, dtype=np.float32)
+    z, y, x = t[:, None, None], t[None, :, None], t[None, None, :]
+    return (np.sin(6 * x) * np.cos(5 * y) + 0.5 * np.sin(7 * z + 2 * x)).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- mrviz
+
+
+def run_mrviz(inp, out, size, workers, **kw) -> dict:
+    from mrviz.jobs.volume_render import volume_render
+
+    t = time.perf_counter()
+    res = volume_render(inp, out, size=size, engine="local", workers=workers,
+                        background="black", **kw)
+    wall = time.perf_counter() - t
+    c = res.counters
+    return {"wall": wall, "job_wall": res.report.get("wall"),
+            "fragments": int(c.get("fragments_generated", 0)),
+            "rays": int(c.get("rays", 0)), "partials": int(c.get("partials", 0)),
+            "faces": int(c.get("faces", 0)), "peak_rss": res.report.get("peak_rss")}
+
+
+# --------------------------------------------------------------------------- VTK
+
+
+def vtk_available() -> bool:
+    try:
+        import vtk  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _vtk_props(res, unit: float = 1.0):
+    import vtk
+
+    ctf = vtk.vtkColorTransferFunction()
+    otf = vtk.vtkPiecewiseFunction()
+    for x, c, s in zip(res.xs, res.rgb, res.sigma, strict=True):
+        ctf.AddRGBPoint(float(x), *map(float, c))
+        otf.AddPoint(float(x), float(1.0 - math.exp(-s * unit)))
+    prop = vtk.vtkVolumeProperty()
+    prop.SetColor(ctf)
+    prop.SetScalarOpacity(otf)
+    prop.SetScalarOpacityUnitDistance(unit)
+    prop.SetInterpolationTypeToLinear()
+    prop.ShadeOff()
+    return prop
+
+
+def run_vtk(data, mapper_name: str, cam, res, repeat: int = 2) -> tuple[float, np.ndarray]:
+    """Seconds per ``Render()`` and the (h, w, 3) uint8 image."""
+    import vtk
+    from vtk.util import numpy_support as ns
+
+    mapper = getattr(vtk, mapper_name)()
+    mapper.SetInputData(data)
+    vol = vtk.vtkVolume()
+    vol.SetMapper(mapper)
+    vol.SetProperty(_vtk_props(res))
+    ren = vtk.vtkRenderer()
+    ren.SetBackground(0, 0, 0)
+    ren.AddVolume(vol)
+    win = vtk.vtkRenderWindow()
+    win.SetOffScreenRendering(1)
+    win.AddRenderer(ren)
+    win.SetSize(cam.width, cam.height)
+    c = ren.GetActiveCamera()
+    c.SetPosition(*cam.eye)
+    c.SetFocalPoint(*cam.target)
+    c.SetViewUp(*cam.up)
+    c.SetViewAngle(cam.fov)
+    if cam.ortho:
+        c.ParallelProjectionOn()
+        c.SetParallelScale(cam.ortho_height / 2)
+    ren.ResetCameraClippingRange()
+    win.Render()  # warm-up: uploads, sorting structures
+    t = time.perf_counter()
+    for _ in range(repeat):
+        win.Render()
+    sec = (time.perf_counter() - t) / repeat
+    w2i = vtk.vtkWindowToImageFilter()
+    w2i.SetInput(win)
+    w2i.ReadFrontBufferOff()
+    w2i.Update()
+    img = ns.vtk_to_numpy(w2i.GetOutput().GetPointData().GetScalars())
+    img = img.reshape(cam.height, cam.width, -1)[::-1, :, :3]  # VTK rows go up
+    win.Finalize()
+    return sec, img
+
+
+def vtk_ugrid(mesh):
+    import vtk
+    from vtk.util import numpy_support as ns
+
+    ug = vtk.vtkUnstructuredGrid()
+    pts = vtk.vtkPoints()
+    pts.SetData(ns.numpy_to_vtk(np.ascontiguousarray(mesh.points, np.float64), deep=1))
+    ug.SetPoints(pts)
+    t = np.ascontiguousarray(mesh.tets, np.int64)
+    cells = vtk.vtkCellArray()
+    offsets = np.arange(0, 4 * len(t) + 1, 4, dtype=np.int64)
+    cells.SetData(ns.numpy_to_vtkIdTypeArray(offsets, deep=1),
+                  ns.numpy_to_vtkIdTypeArray(t.ravel(), deep=1))
+    ug.SetCells(vtk.VTK_TETRA, cells)
+    s = ns.numpy_to_vtk(np.ascontiguousarray(mesh.scalar, np.float32), deep=1)
+    s.SetName("s")
+    ug.GetPointData().SetScalars(s)
+    return ug
+
+
+def vtk_image(values):
+    import vtk
+    from vtk.util import numpy_support as ns
+
+    nz, ny, nx = values.shape
+    img = vtk.vtkImageData()
+    img.SetDimensions(nx, ny, nz)
+    s = ns.numpy_to_vtk(np.ascontiguousarray(values, np.float32).ravel(), deep=1)
+    s.SetName("s")
+    img.GetPointData().SetScalars(s)
+    return img
+
+
+# --------------------------------------------------------------------------- driver
+
+
+def _diff(png: str, ref: np.ndarray) -> float:
+    from mrviz.io.image import read_png
+
+    return float(np.abs(read_png(png)[..., :3].astype(int) - ref.astype(int)).mean())
+
+
+def bench_tets(name, mesh, sizes, tmp, rows, use_vtk, tf):
+    from mrviz.jobs.volume_render import build_volume_job
+
+    ug = vtk_ugrid(mesh) if use_vtk else None
+    for size in sizes:
+        out = os.path.join(tmp, f"{name}_{size[0]}.png")
+        r1 = run_mrviz(mesh, out, size, 1, tf=tf)
+        r2 = run_mrviz(mesh, out, size, 2, tf=tf)
+        row = {"input": name, "method": "faces", "cells": len(mesh.tets), "size": list(size),
+               "mrviz_w1": r1, "mrviz_w2": r2,
+               "cells_per_s_w1": len(mesh.tets) / r1["wall"],
+               "fragments_per_s_w1": r1["fragments"] / r1["wall"],
+               "w2_over_w1": r1["wall"] / r2["wall"]}
+        if use_vtk:
+            _, plan = build_volume_job(mesh, out, size=size, tf=tf)
+            res = _resolved(tf, mesh)
+            for mp in ("vtkProjectedTetrahedraMapper", "vtkUnstructuredGridVolumeRayCastMapper"):
+                try:
+                    sec, img = run_vtk(ug, mp, plan.camera, res)
+                    row[mp] = {"seconds": sec, "mean_abs_rgb_diff": _diff(out, img)}
+                except Exception as e:  # a peer failing is reported, not fatal
+                    row[mp] = {"error": str(e)[:200]}
+            best = min((v["seconds"] for k, v in row.items() if k.startswith("vtk")
+                        and "seconds" in v), default=None)
+            row["vtk_best_over_mrviz_w1"] = best and best / r1["wall"]
+        rows.append(row)
+        _print_row(row)
+
+
+def bench_grid(npy, values, size, tmp, rows, use_vtk, tf, faces_too=True):
+    from mrviz.jobs.volume_render import build_volume_job
+
+    n = values.shape[0]
+    walls = {}
+    for method in ("bricks", "faces") if faces_too else ("bricks",):
+        out = os.path.join(tmp, f"grid_{method}.png")
+        r1 = run_mrviz(npy, out, size, 1, method=method, tf=tf)
+        r2 = run_mrviz(npy, out, size, 2, method=method, tf=tf)
+        walls[method] = r1["wall"]
+        row = {"input": f"grid {n}^3", "method": method, "cells": (n - 1) ** 3,
+               "size": list(size), "mrviz_w1": r1, "mrviz_w2": r2,
+               "cells_per_s_w1": (n - 1) ** 3 / r1["wall"],
+               "w2_over_w1": r1["wall"] / r2["wall"]}
+        if method == "bricks":
+            row["rays_per_s_w1"] = r1["rays"] / r1["wall"]
+        else:
+            row["fragments_per_s_w1"] = r1["fragments"] / r1["wall"]
+        if use_vtk and method == "bricks":
+            _, plan = build_volume_job(npy, out, size=size, tf=tf)
+            from mrviz.kernels import transfer as TFN
+
+            res = TFN.get(tf).resolve((float(values.min()), float(values.max())),
+                                      float(np.sqrt(3) * (n - 1)))
+            img_data = vtk_image(values)
+            for mp in ("vtkFixedPointVolumeRayCastMapper", "vtkSmartVolumeMapper"):
+                try:
+                    sec, img = run_vtk(img_data, mp, plan.camera, res)
+                    row[mp] = {"seconds": sec, "mean_abs_rgb_diff": _diff(out, img)}
+                except Exception as e:
+                    row[mp] = {"error": str(e)[:200]}
+            best = min((v["seconds"] for k, v in row.items() if k.startswith("vtk")
+                        and "seconds" in v), default=None)
+            row["vtk_best_over_mrviz_w1"] = best and best / r1["wall"]
+        rows.append(row)
+        _print_row(row)
+    if "faces" in walls:
+        print(f"  bricks speed-up over faces (1 worker): {walls['faces'] / walls['bricks']:.1f}x")
+        rows.append({"bricks_over_faces": walls["faces"] / walls["bricks"]})
+
+
+def _resolved(tf, mesh):
+    from mrviz.kernels import transfer as TFN
+
+    b = mesh.bounds
+    return TFN.get(tf).resolve((float(mesh.scalar.min()), float(mesh.scalar.max())),
+                               float(np.linalg.norm(b[1] - b[0])))
+
+
+def _print_row(row):
+    r1, r2 = row["mrviz_w1"], row["mrviz_w2"]
+    rate = (f"{row['fragments_per_s_w1'] / 1e6:.2f} Mfrag/s" if "fragments_per_s_w1" in row
+            else f"{row['rays_per_s_w1'] / 1e6:.2f} Mrays/s")
+    line = (f"{row['input']:>14} {row['method']:>6} {row['size'][0]:>5}^2  "
+            f"w1 {r1['wall']:7.2f}s  w2 {r2['wall']:7.2f}s  w2/w1 {row['w2_over_w1']:.2f}x  "
+            f"{row['cells_per_s_w1'] / 1e6:.2f} Mcells/s  {rate}")
+    for k, v in row.items():
+        if k.startswith("vtk") and isinstance(v, dict):
+            line += (f"\n{'':>22}{k}: " + (f"{v['seconds']:.2f}s, mean |RGB diff| "
+                                           f"{v['mean_abs_rgb_diff']:.1f}/255"
+                                           if "seconds" in v else v["error"]))
+    if row.get("vtk_best_over_mrviz_w1"):
+        line += f"\n{'':>22}fastest VTK / mrviz w1 = {row['vtk_best_over_mrviz_w1']:.2f}x"
+    print(line, flush=True)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="reduced sizes (a minute or two)")
+    ap.add_argument("--out", default=None, help="write the results as JSON here")
+    ap.add_argument("--tf", default="viridis")
+    ap.add_argument("--no-vtk", action="store_true")
+    args = ap.parse_args(argv)
+
+    from mrviz.io.tetmesh import grid_to_tets, read_tetmesh
+
+    use_vtk = not args.no_vtk and vtk_available()
+    if not use_vtk:
+        print("VTK peers skipped (pip install vtk)")
+    tet_sizes = [(128, 128), (256, 256)] if args.quick else [(1024, 1024), (4096, 4096)]
+    nsyn = 17 if args.quick else 97
+    ngrid = 64 if args.quick else 512
+    gsize = (128, 128) if args.quick else (1024, 1024)
+    rows: list[dict] = []
+    with tempfile.TemporaryDirectory(prefix="bench_volume_") as tmp:
+        reactor = read_tetmesh(REACTOR, "Temp")
+        bench_tets("reactor", reactor, tet_sizes, tmp, rows, use_vtk, args.tf)
+        syn = grid_to_tets(field(nsyn))
+        print(f"synthetic mesh: {len(syn.tets):,} tets")
+        bench_tets(f"synthetic {nsyn}^3", syn, tet_sizes, tmp, rows, use_vtk, args.tf)
+        del syn
+        values = field(ngrid)
+        npy = os.path.join(tmp, "grid.npy")
+        np.save(npy, values)
+        bench_grid(npy, values, gsize, tmp, rows, use_vtk, args.tf)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(rows, f, indent=1, default=float)
+        print(f"results: {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
