@@ -76,7 +76,7 @@ class LocalDriver(FileDriver):
     def __init__(self, settings):
         super().__init__(settings)
         self._ctx = mp.get_context("forkserver")
-        self._ctx.set_forkserver_preload(["numpy", "mrviz.engines.localfs"])
+        self._ctx.set_forkserver_preload(["mrviz.engines.warm"])
         self._workers: list[_Worker] = []
         self._steps_id = None
 

@@ -66,7 +66,7 @@ def argsort_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     keys = np.ascontiguousarray(keys, dtype=np.uint64)
     n = len(keys)
-    if n < 2:
+    if n < 2 or not (keys[1:] < keys[:-1]).any():  # already in order (one map run, equal keys)
         return keys.copy(), np.arange(n, dtype=np.int64)
     idx_bits = int(n - 1).bit_length()
     kmin = keys.min()
