@@ -125,3 +125,23 @@ def test_degenerate_tets_are_left_out_of_faces():
     tets = np.array([[0, 1, 2, 3], [0, 1, 2, 4]])  # the second is flat
     faces, cells, degenerate = tet_faces(pts, tets)
     assert degenerate == 1 and len(faces) == 4 and (cells.max(axis=1) == 0).all()
+
+
+@pytest.mark.parametrize("ext", [".vtk", ".vtu"])
+def test_legacy_vtk_and_xml_files_read_the_same(tmp_path, ext):
+    g = grid_to_tets(np.arange(8.0).reshape(2, 2, 2))
+    path = _write(tmp_path, "m" + ext, g.points, [("tetra", g.tets)], {"f": g.scalar})
+    m = read_tetmesh(path, "f")
+    np.testing.assert_allclose(m.points, g.points)
+    np.testing.assert_array_equal(m.tets, g.tets)
+    np.testing.assert_allclose(m.scalar, g.scalar)
+
+
+def test_gmsh_file_is_read(tmp_path):
+    # meshio's Gmsh writer keeps cells but not point data: the reader must get
+    # as far as the point data and say what is missing
+    g = grid_to_tets(np.arange(8.0).reshape(2, 2, 2))
+    path = _write(tmp_path, "m.msh", g.points, [("tetra", g.tets)], {"f": g.scalar})
+    assert len(meshio.read(path).cells[0].data) == len(g.tets)
+    with pytest.raises(InputError, match="m.msh: the mesh has no point data"):
+        read_tetmesh(path, "f")
