@@ -161,8 +161,8 @@ class VolumePlan:
     method : str
     xs, rgb, sigma : numpy.ndarray
         The resolved transfer function.
-    cam : numpy.ndarray, shape (16,)
-        ``eye, s, u, f, ortho, tan_v, aspect, ortho_height``.
+    cam : numpy.ndarray, shape (17,)
+        ``eye, s, u, f, ortho, tan_v, aspect, ortho_height, near``.
     step : float
         Bricks: sampling step in world units.
     tmin : float
@@ -426,7 +426,7 @@ def _open(input: Any, scalar: str | None, spacing, origin) -> _Input:
 
 def _camera_array(cam: Camera) -> np.ndarray:
     v = cam.view_matrix()
-    out = np.zeros(16)
+    out = np.zeros(17)
     out[0:3] = cam.eye
     out[3:6] = v[0, :3]
     out[6:9] = v[1, :3]
@@ -435,6 +435,7 @@ def _camera_array(cam: Camera) -> np.ndarray:
     out[13] = math.tan(math.radians(cam.fov) / 2.0)
     out[14] = cam.aspect
     out[15] = cam.ortho_height
+    out[16] = cam.near
     return out
 
 

@@ -361,8 +361,9 @@ def cast_brick(data, lo, box_lo, box_hi, cam, axis_world, inv_sp, org, rect, wid
     box_lo, box_hi : numpy.ndarray, shape (3,), float64
         The brick's box in global index coordinates (neighbouring bricks share
         faces, so a ray's pieces tile its path).
-    cam : numpy.ndarray, shape (16,), float64
-        ``eye (3), s (3), u (3), f (3), ortho, tan_v, aspect, ortho_height``.
+    cam : numpy.ndarray, shape (17,), float64
+        ``eye (3), s (3), u (3), f (3), ortho, tan_v, aspect, ortho_height, near``;
+        rays start at the near plane.
     axis_world, inv_sp, org : numpy.ndarray, shape (3,)
         Kernel axis ``c`` (x, y, z index axes) is world axis ``axis_world[c]``;
         index = ``(world - org[c]) * inv_sp[c]``.
@@ -414,7 +415,8 @@ def cast_brick(data, lo, box_lo, box_hi, cam, axis_world, inv_sp, org, rect, wid
                 dn = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
                 for c in range(3):
                     d[c] /= dn
-            t0 = 0.0
+            # the near plane: depth = t (d . f)
+            t0 = cam[16] / (d[0] * cam[9] + d[1] * cam[10] + d[2] * cam[11])
             t1 = np.inf
             for c in range(3):
                 w = axis_world[c]
