@@ -277,13 +277,14 @@ class VolumeMap:
         n0, n1, n2 = g.shape
         B = split.brick
         cam = p.camera
-        data = g.read_planes(split.k0, split.k1 + 1).astype(np.float32)
-        ctx.advance(data.nbytes)
         axis_world = g.axis_world
         inv_sp = 1.0 / np.asarray(g.spacing, np.float64)
         org = np.asarray(g.origin, np.float64)
         for kb in range(split.k0, split.k1, B):
             ke = min(kb + B, split.k1)
+            # one brick layer at a time (its B + 1 sample planes) bounds the memory
+            data = g.read_planes(kb, ke + 1).astype(np.float32)
+            ctx.advance(data.nbytes)
             for jb in range(0, n1 - 1, B):
                 je = min(jb + B, n1 - 1)
                 for ib in range(0, n2 - 1, B):
@@ -294,8 +295,7 @@ class VolumeMap:
                     ctx.count("bricks", 1)
                     if rect[0] >= rect[1] or rect[2] >= rect[3]:
                         continue
-                    sub = np.ascontiguousarray(
-                        data[kb - split.k0:ke - split.k0 + 1, jb:je + 1, ib:ie + 1])
+                    sub = np.ascontiguousarray(data[:, jb:je + 1, ib:ie + 1])
                     keys, dep, rgba = VI.cast_brick(
                         sub, box_lo, box_lo, box_hi, p.cam, axis_world, inv_sp, org, rect,
                         rp.W, rp.H, rp.T, rp.ntx, p.step, p.xs, p.rgb, p.sigma, p.tmin)
