@@ -289,3 +289,26 @@ def test_merge_sorted_records_matches_numpy_reductions():
     mask = Q.referenced_mask(keys, is_v)
     ref = np.isin(keys, keys[~is_v]) & is_v
     np.testing.assert_array_equal(mask, ref)
+
+
+def test_cell_local_quadrics_give_the_same_vertices():
+    rng = np.random.default_rng(8)
+    origin, step, inv, dims = _grid((9, 7, 5), (10.0, -3.0, 2.0), (19.0, 4.0, 7.0))
+    ref = origin + step * dims / 2
+    tris = (origin + rng.random((3000, 3)) * (step * dims)).reshape(-1, 9)
+    cells, quads, _, _ = Q.cluster_triangles(tris, ref, origin, inv, dims)
+    world = Q.solve_vertices(cells, quads, ref, origin, step, dims)
+    local = Q.localize_quadrics(cells, quads, ref, origin, step, dims)
+    np.testing.assert_allclose(Q.solve_local_vertices(cells, local, origin, step, dims), world,
+                               atol=1e-9)
+    # the error about the centre, up to the dropped constant: E(m + y) - E(m)
+    ijk = Q.cell_coords(cells, dims)
+    m = origin + (ijk + 0.5) * step - ref
+    y = rng.normal(size=m.shape) * step
+    lq = np.zeros((len(cells), 10))
+    lq[:, :9] = local
+    np.testing.assert_allclose(Q.quadric_error(quads, m + y) - Q.quadric_error(quads, m),
+                               Q.quadric_error(lq, y), rtol=1e-9, atol=1e-9)
+    # shuffled as float32 the vertices move by a tiny fraction of a cell
+    v32 = Q.solve_local_vertices(cells, local.astype(np.float32), origin, step, dims)
+    assert np.percentile(np.linalg.norm(v32 - world, axis=1), 99) < 1e-4 * np.linalg.norm(step)

@@ -212,7 +212,9 @@ def test_one_or_many_map_tasks_and_reducers(tmp_path):
     many = read_ply(out)
     assert r1.report["steps"][0]["maps"] == 1 and r2.report["steps"][0]["maps"] > 20
     np.testing.assert_array_equal(one.faces, many.faces)
-    np.testing.assert_allclose(one.vertices, many.vertices, atol=1e-6)
+    # per-task partial quadric sums travel as float32: vertices agree to ~1e-5 of a cell
+    diag = r1.report["simplify"]["cell_diagonal"]
+    np.testing.assert_allclose(one.vertices, many.vertices, rtol=0, atol=1e-4 * diag)
 
 
 # --------------------------------------------------------------------------- input and output

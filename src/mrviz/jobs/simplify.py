@@ -17,11 +17,14 @@ Step 1, ``cluster``
 -------------------
 *map* (one task per byte range of the triangle soup, read in 4 MiB chunks):
 for every triangle with finite coordinates its area-weighted plane quadric and
-the cells of its corners. Per chunk, a hash table sums the quadrics per cell
-(``Q`` records: cell -> quadric), and every triangle spanning three distinct
-cells yields its cell triple, rotated so that its smallest cell comes first
-(orientation kept) and kept once per set of cells (``T`` records: smallest cell
--> triple).
+the cells of its corners. Per chunk, a hash table sums the quadrics per cell (in
+float64); each sum is then re-expressed about its cell's centre without the
+constant term, which leaves 9 coefficients of the cell's own scale, shipped as
+float32 (``Q`` records: cell -> quadric; 37-byte records instead of 81 -- the
+rounding, ~1e-7 relative, moves vertices by ~1e-5 of a cell), and every
+triangle spanning three distinct cells yields its cell triple, rotated so that
+its smallest cell comes first (orientation kept) and kept once per set of cells
+(``T`` records: smallest cell -> triple, its cells as raw bytes of the record).
 
 *combine*: per spill of a map task, ``Q`` records of one cell are summed and
 ``T`` records of one cell set are deduplicated (first occurrence wins), so the
@@ -98,8 +101,9 @@ import numpy as np
 from mrviz.errors import InputError
 from mrviz.job import Batch, Job, PlanInfo, RangePartitioner, Step, TaskContext, choose_reducers
 
-#: Records of step 1's map and combine: a quadric (Q) or a cell triple (T, in q[:3] as uint64).
-CLUSTER_DTYPE = np.dtype([("q", "<f8", (10,)), ("kind", "u1")])
+#: Records of step 1's map and combine: a quadric about the cell centre (Q, 9 float32:
+#: A and b) or a cell triple (T, its 3 uint64 cells in the bytes of q[:6]).
+CLUSTER_DTYPE = np.dtype([("q", "<f4", (9,)), ("kind", "u1")])
 #: Records between step 1 and step 2: a vertex (V, xyz float64 bits) or a triple (T) or a
 #: reference (R, nothing).
 ASSEMBLE_DTYPE = np.dtype([("w", "<u8", (3,)), ("kind", "u1")])
@@ -204,22 +208,24 @@ def make_grid(bounds: np.ndarray, grid: int | Iterable[int] | None = None,
 
 
 def _cluster_map(split, ctx: TaskContext, grid: Grid) -> Iterator[Batch]:
-    from mrviz.kernels.quadrics import cluster_triangles
+    from mrviz.kernels.quadrics import cluster_triangles, localize_quadrics
 
-    origin, _, inv, dims, ref = grid.arrays()
+    origin, step, inv, dims, ref = grid.arrays()
     for rec in split.chunks(ctx, chunk_bytes=MAP_CHUNK_BYTES):
         tris = np.ascontiguousarray(rec["v"]).reshape(-1, 9)
         cells, quads, triples, skipped = cluster_triangles(tris, ref, origin, inv, dims)
         ctx.count("triangles_in", len(tris))
         if skipped:
             ctx.count("triangles_nonfinite", skipped)
-        yield _cluster_batch(cells, quads, triples)
+        local = localize_quadrics(cells, quads, ref, origin, step, dims)
+        yield _cluster_batch(cells, local, triples)
 
 
 def _cluster_batch(cells: np.ndarray, quads: np.ndarray, triples: np.ndarray,
                    sort: bool = False) -> Batch:
-    """Q records for ``cells`` and T records for ``triples``; with ``sort`` (both
-    inputs sorted by key) interleaved in key order, each key's Q record first."""
+    """Q records for ``cells`` (cell-local quadrics, stored as float32) and T
+    records for ``triples``; with ``sort`` (both inputs sorted by key)
+    interleaved in key order, each key's Q record first."""
     m, k = len(cells), len(triples)
     tkeys = triples[:, 0]
     if sort:
@@ -232,9 +238,10 @@ def _cluster_batch(cells: np.ndarray, quads: np.ndarray, triples: np.ndarray,
     keys[tpos] = tkeys
     values = np.zeros(m + k, CLUSTER_DTYPE)
     values["q"][qpos] = quads
-    qt = np.zeros((k, 10), np.float64)
-    qt[:, :3] = triples.view(np.float64)
-    values["q"][tpos] = qt
+    # the cells go in as raw bytes (integer copies: no float ever holds them)
+    bits = np.zeros((k, 9), np.uint32)
+    bits[:, :6] = np.ascontiguousarray(triples).view(np.uint32)
+    values["q"].view(np.uint32)[tpos] = bits
     values["kind"][tpos] = KIND_T
     return Batch(keys, values)
 
@@ -247,7 +254,7 @@ def _merge_cluster(batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     from mrviz.kernels.quadrics import merge_sorted_records
 
     q = batch.values["q"]
-    return merge_sorted_records(batch.keys, q, q[:, :3].view(np.uint64),
+    return merge_sorted_records(batch.keys, q, q.view(np.uint32)[:, :6].view(np.uint64),
                                 batch.values["kind"] == KIND_T)
 
 
@@ -257,12 +264,12 @@ def _cluster_combine(batch: Batch) -> Batch:
 
 
 def _cluster_reduce(chunks: Iterator[Batch], ctx: TaskContext, grid: Grid) -> Iterator[Batch]:
-    from mrviz.kernels.quadrics import solve_vertices
+    from mrviz.kernels.quadrics import solve_local_vertices
 
-    origin, step, _, dims, ref = grid.arrays()
+    origin, step, _, dims, _ = grid.arrays()
     for chunk in chunks:
         cells, sums, triples = _merge_cluster(chunk)
-        verts = solve_vertices(cells, sums, ref, origin, step, dims)
+        verts = solve_local_vertices(cells, sums, origin, step, dims)
         m, k = len(cells), len(triples)
         values = np.zeros(m + k, ASSEMBLE_DTYPE)
         values["w"][:m] = verts.view(np.uint64)

@@ -48,9 +48,10 @@ Representative vertex
    optimal position inside its cell. When the optimum is not unique (a flat or
    creased cell: every point of the plane inside the box has the same error),
    the candidate nearest the cell centre wins among those within a relative
-   1e-9 of the least error -- the constrained counterpart of the
-   pseudo-inverse's minimum-norm choice; an arbitrary choice there flips
-   output triangles in flat regions. VTK instead shrinks the offset ``d`` to
+   1e-5 of the least error (well above the ~1e-7 rounding of quadrics shuffled
+   as float32) -- the constrained counterpart of the pseudo-inverse's
+   minimum-norm choice; an arbitrary choice there flips output triangles in
+   flat regions. VTK instead shrinks the offset ``d`` to
    the cell's circumscribed sphere (radius half the diagonal), which may leave
    the vertex outside the cell and is not the constrained optimum.
 
@@ -445,8 +446,9 @@ def merge_sorted_records(keys, quadrics, cellbits, is_triple):
     ----------
     keys : numpy.ndarray, shape (n,), uint64
         Ascending.
-    quadrics : numpy.ndarray, shape (n, 10), float64
-        The quadric of each quadric record (ignored for triangle records).
+    quadrics : numpy.ndarray, shape (n, q), float32 or float64
+        The quadric of each quadric record (ignored for triangle records), any
+        number ``q`` of coefficients; sums are taken in float64.
     cellbits : numpy.ndarray, shape (n, 3), uint64
         The cells of each triangle record (ignored for quadric records).
     is_triple : numpy.ndarray, shape (n,), bool
@@ -454,13 +456,14 @@ def merge_sorted_records(keys, quadrics, cellbits, is_triple):
     Returns
     -------
     cells : numpy.ndarray, shape (m,), uint64
-    sums : numpy.ndarray, shape (m, 10), float64
+    sums : numpy.ndarray, shape (m, q), float64
     triples : numpy.ndarray, shape (k, 3), uint64
         Sorted by ``(c0, min(c1, c2), max(c1, c2))``.
     """
     n = keys.shape[0]
+    nq = quadrics.shape[1]
     cells = np.empty(n, np.uint64)
-    sums = np.empty((n, 10), np.float64)
+    sums = np.empty((n, nq), np.float64)
     triples = np.empty((n, 3), np.uint64)
     m = 0
     k = 0
@@ -484,10 +487,10 @@ def merge_sorted_records(keys, quadrics, cellbits, is_triple):
             else:
                 if not have_q:
                     cells[m] = key
-                    for a in range(10):
+                    for a in range(nq):
                         sums[m, a] = 0.0
                     have_q = True
-                for a in range(10):
+                for a in range(nq):
                     sums[m, a] += quadrics[j, a]
             j += 1
         if have_q:
@@ -638,10 +641,11 @@ def _solve_cell(q, centre, half, threshold, out, A, W, V, w, r, d):
     # Box-constrained minimum: faces (2-D pseudo-inverse solves) and edges (1-D, clamped).
     best = np.inf
     best_n = np.inf
-    # Energies within ``etol`` count as equal; among them the candidate nearest the
-    # centre wins, so a flat or creased cell gets the minimiser nearest its centre.
+    # Energies within ``etol`` count as equal (well above the float32 rounding of the
+    # shuffled quadrics); among them the candidate nearest the centre wins, so a flat
+    # or creased cell gets the minimiser nearest its centre.
     hh = half[0] * half[0] + half[1] * half[1] + half[2] * half[2]
-    etol = 1e-9 * (wmax * hh + np.sqrt(hh) * np.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2]))
+    etol = 1e-5 * (wmax * hh + np.sqrt(hh) * np.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2]))
     for fi in range(3):
         j = (fi + 1) % 3
         k = (fi + 2) % 3
@@ -762,4 +766,96 @@ def solve_vertices(cells, quadrics, ref, origin, step, dims, threshold=SV_THRESH
         _solve_cell(quadrics[t], centre, half, threshold, off, A, W, V, w, r, d)
         for a in range(3):
             out[t, a] = centre[a] + off[a] + ref[a]
+    return out
+
+
+# --------------------------------------------------------------------------- cell-local quadrics
+
+
+@njit(cache=True)
+def localize_quadrics(cells, quadrics, ref, origin, step, dims):
+    """Express each cell's quadric about its cell centre, dropping the constant.
+
+    About the centre ``m`` (``t = m - ref``), ``A`` is unchanged and ``b``
+    becomes ``A t + b``; the constant term does not move the minimiser. The
+    coefficients are then small numbers of the cell's own scale, which is what
+    lets the shuffle carry them as float32 (:data:`LOCAL_COEFFS` of them).
+
+    Parameters
+    ----------
+    cells : numpy.ndarray, shape (m,), uint64
+    quadrics : numpy.ndarray, shape (m, 10), float64
+        About ``ref``.
+    ref, origin, step : numpy.ndarray, shape (3,), float64
+    dims : numpy.ndarray, shape (3,), int64
+
+    Returns
+    -------
+    numpy.ndarray, shape (m, 9), float64
+        ``a00 a01 a02 b0 a11 a12 b1 a22 b2`` about each cell's centre.
+    """
+    m = cells.shape[0]
+    ijk = cell_coords(cells, dims)
+    out = np.empty((m, 9), np.float64)
+    for i in range(m):
+        q = quadrics[i]
+        t0 = origin[0] + (ijk[i, 0] + 0.5) * step[0] - ref[0]
+        t1 = origin[1] + (ijk[i, 1] + 0.5) * step[1] - ref[1]
+        t2 = origin[2] + (ijk[i, 2] + 0.5) * step[2] - ref[2]
+        out[i, 0] = q[0]
+        out[i, 1] = q[1]
+        out[i, 2] = q[2]
+        out[i, 3] = q[0] * t0 + q[1] * t1 + q[2] * t2 + q[3]
+        out[i, 4] = q[4]
+        out[i, 5] = q[5]
+        out[i, 6] = q[1] * t0 + q[4] * t1 + q[5] * t2 + q[6]
+        out[i, 7] = q[7]
+        out[i, 8] = q[2] * t0 + q[5] * t1 + q[7] * t2 + q[8]
+    return out
+
+
+LOCAL_COEFFS = 9
+
+
+@njit(cache=True)
+def solve_local_vertices(cells, local, origin, step, dims, threshold=SV_THRESHOLD):
+    """Representative vertex of every cell from quadrics about the cell centres.
+
+    Same rule as :func:`solve_vertices`.
+
+    Parameters
+    ----------
+    cells : numpy.ndarray, shape (m,), uint64
+    local : numpy.ndarray, shape (m, 9)
+        Summed quadrics from :func:`localize_quadrics` (float32 or float64).
+    origin, step : numpy.ndarray, shape (3,), float64
+    dims : numpy.ndarray, shape (3,), int64
+    threshold : float
+
+    Returns
+    -------
+    numpy.ndarray, shape (m, 3), float64
+    """
+    m = cells.shape[0]
+    ijk = cell_coords(cells, dims)
+    out = np.empty((m, 3), np.float64)
+    A = np.empty((3, 3))
+    W = np.empty((3, 3))
+    V = np.empty((3, 3))
+    w = np.empty(3)
+    r = np.empty(3)
+    d = np.empty(3)
+    off = np.empty(3)
+    zero = np.zeros(3)
+    half = np.empty(3)
+    q = np.empty(10, np.float64)
+    for t in range(m):
+        for a in range(9):
+            q[a] = local[t, a]
+        q[9] = 0.0
+        for a in range(3):
+            half[a] = 0.5 * step[a]
+        _solve_cell(q, zero, half, threshold, off, A, W, V, w, r, d)
+        for a in range(3):
+            out[t, a] = origin[a] + (ijk[t, a] + 0.5) * step[a] + off[a]
     return out
