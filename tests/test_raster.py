@@ -288,3 +288,17 @@ def test_near_plane_clipping_matches_raycast():
     close = both & (ref < 3)
     assert close.sum() > 100
     np.testing.assert_allclose(zb[close], ref[close], rtol=2e-4)
+
+
+@pytest.mark.parametrize("k, bg", [(1, None), (3, None), (4, (10, 200, 30))])
+def test_fused_resolve_equals_numpy_average_then_convert(k, bg):
+    rng = np.random.default_rng(k)
+    side = 12 * k
+    a = rng.random((side * side, 1)) * (rng.random((side * side, 1)) < 0.7)
+    pm = np.concatenate([rng.random((side * side, 3)) * a, a], 1).astype(np.float32)
+    th, tw = 11, 9
+    ref = R.to_uint8_rgba(R.supersample_average(pm.reshape(side, side, 4)[:th * k, :tw * k], k),
+                          bg)
+    got = R.resolve_uint8(pm, side, k, th, tw, np.asarray(bg or (0, 0, 0), np.float64),
+                          bg is not None)
+    np.testing.assert_array_equal(got, ref)

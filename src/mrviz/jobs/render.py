@@ -412,12 +412,13 @@ def _tile_segments(chunks: Iterable[Batch], tile_samples: int, ctx: TaskContext
 
 
 def resolve_tile(plan: RenderPlan, tid: int, parts: list[Batch]) -> np.ndarray:
-    """The pixels of tile ``tid`` from its fragments.
+    """The output pixels of tile ``tid`` from its fragments.
 
     Returns
     -------
-    numpy.ndarray, shape (th, tw, 4), float32 premultiplied RGBA
-        ``th, tw`` the tile's size in pixels (smaller at the image edges).
+    numpy.ndarray, shape (th, tw, 4), uint8 RGBA (straight alpha, over the
+    background when the plan has one); ``th, tw`` the tile's size in pixels
+    (smaller at the image edges).
     """
     p = plan
     T = p.T
@@ -434,12 +435,13 @@ def resolve_tile(plan: RenderPlan, tid: int, parts: list[Batch]) -> np.ndarray:
     tx, ty = tid % p.ntx, tid // p.ntx
     th = min(p.tile_px, p.height - ty * p.tile_px)
     tw = min(p.tile_px, p.width - tx * p.tile_px)
-    img = rgba.reshape(T, T, 4)[:th * p.ss, :tw * p.ss]
-    return R.supersample_average(img, p.ss)
+    bg = np.asarray(p.background if p.background is not None else (0, 0, 0), np.float64)
+    return R.resolve_uint8(rgba, T, p.ss, th, tw, bg, p.background is not None)
 
 
 def finish_pixels(plan: RenderPlan, premult: np.ndarray) -> np.ndarray:
-    """Premultiplied float RGBA to the output's uint8 RGBA (over the background)."""
+    """Premultiplied float RGBA ``(h, w, 4)`` to the output's uint8 RGBA (over
+    the background). (Used by other jobs that resolve their own tiles.)"""
     return R.to_uint8_rgba(premult, plan.background)
 
 
@@ -457,7 +459,7 @@ class RenderReduce:
             os.makedirs(tiles_dir, exist_ok=True)
         n = 0
         for tid, parts in _tile_segments(chunks, p.T * p.T, ctx):
-            tile = finish_pixels(p, resolve_tile(p, tid, parts))
+            tile = resolve_tile(p, tid, parts)
             tx, ty = tid % p.ntx, tid // p.ntx
             if writer is not None:
                 writer.add(tx, ty, tile)

@@ -1006,6 +1006,69 @@ def glass_blend(local, depth, color, npix, opacity, k):
     return out
 
 
+@njit(cache=True)
+def resolve_uint8(premult, side, k, th, tw, bg, has_bg):
+    """Average ``k x k`` samples and convert to straight-alpha uint8 RGBA in one pass.
+
+    Parameters
+    ----------
+    premult : numpy.ndarray, shape (side * side, 4), float32
+        Premultiplied samples of a square tile, row-major.
+    side : int
+        Tile side in samples.
+    k : int
+        Supersampling factor.
+    th, tw : int
+        Output size in pixels (``th * k, tw * k <= side``).
+    bg : numpy.ndarray, shape (3,), float64
+        Background colour 0..255, composited when ``has_bg``.
+
+    Returns
+    -------
+    numpy.ndarray, shape (th, tw, 4), uint8
+        Same values as ``to_uint8_rgba(supersample_average(...), bg)``.
+    """
+    out = np.empty((th, tw, 4), np.uint8)
+    inv = 1.0 / (k * k)
+    for py in range(th):
+        for px in range(tw):
+            r = 0.0
+            g = 0.0
+            b = 0.0
+            a = 0.0
+            for sy in range(k):
+                row = (py * k + sy) * side + px * k
+                for sx in range(k):
+                    i = row + sx
+                    r += premult[i, 0]
+                    g += premult[i, 1]
+                    b += premult[i, 2]
+                    a += premult[i, 3]
+            # float32 average, as supersample_average stores it
+            r = np.float64(np.float32(r * inv))
+            g = np.float64(np.float32(g * inv))
+            b = np.float64(np.float32(b * inv))
+            a = np.float64(np.float32(a * inv))
+            if has_bg:
+                r = r + (1.0 - a) * (bg[0] / 255.0)
+                g = g + (1.0 - a) * (bg[1] / 255.0)
+                b = b + (1.0 - a) * (bg[2] / 255.0)
+                a = 1.0
+            elif a > 0.0:
+                r = r / a
+                g = g / a
+                b = b / a
+            else:
+                r = 0.0
+                g = 0.0
+                b = 0.0
+            out[py, px, 0] = np.uint8(min(255.0, max(0.0, np.rint(r * 255.0))))
+            out[py, px, 1] = np.uint8(min(255.0, max(0.0, np.rint(g * 255.0))))
+            out[py, px, 2] = np.uint8(min(255.0, max(0.0, np.rint(b * 255.0))))
+            out[py, px, 3] = np.uint8(min(255.0, max(0.0, np.rint(a * 255.0))))
+    return out
+
+
 def supersample_average(img: np.ndarray, k: int) -> np.ndarray:
     """Average ``k x k`` blocks of samples.
 
