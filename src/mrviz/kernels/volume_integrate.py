@@ -16,9 +16,11 @@ splits the segment at the transfer function's breakpoints, so on each piece
 * the transmittance is exact: ``T = exp(-(sigma_a + sigma_b) l / 2)``;
 * the colour is ``c_a (1 - T) + (c_b - c_a) (int_0^l T(t) dt / l - T)`` (an
   integration by parts, exact), where the remaining integral of
-  ``exp(-quadratic)`` is computed by composite 5-point Gauss-Legendre with
-  pieces of optical depth at most 1/2 (relative error below 1e-9), truncated
-  where the optical depth passes 40 (``T < 5e-18``).
+  ``exp(-quadratic)`` is closed-form for constant ``sigma``, the exponential
+  series to fourth order below an optical depth of 0.05 (relative error
+  below 3e-9), and otherwise composite 5-point Gauss-Legendre with pieces of
+  optical depth at most 1/2 (relative error below 1e-9), truncated where the
+  optical depth passes 40 (``T < 5e-18``).
 
 Front to back, a ray stops when its transmittance falls below ``tmin``.
 
@@ -94,6 +96,21 @@ def _int_transmittance(sa, sb, ell):
     qend = a * end + b * end * end
     if qend < 1e-12:
         return end
+    if b == 0.0:  # constant sigma: closed form
+        return -math.expm1(-qend) / a
+    if qend < 0.05:
+        # ell * int_0^1 exp(-(A u + B u^2)) du by the series of exp to Q^4
+        # (truncation below qend^5 / 120 < 3e-9 relative)
+        A = a * ell
+        Bq = b * ell * ell
+        A2 = A * A
+        B2 = Bq * Bq
+        m1 = A / 2.0 + Bq / 3.0
+        m2 = A2 / 3.0 + A * Bq / 2.0 + B2 / 5.0
+        m3 = A2 * A / 4.0 + 0.6 * A2 * Bq + A * B2 / 2.0 + B2 * Bq / 7.0
+        m4 = (A2 * A2 / 5.0 + 2.0 * A2 * A * Bq / 3.0 + 6.0 * A2 * B2 / 7.0
+              + A * B2 * Bq / 2.0 + B2 * B2 / 9.0)
+        return ell * (1.0 - m1 + m2 / 2.0 - m3 / 6.0 + m4 / 24.0)
     npieces = 1 + int(qend * 2.0)
     h = end / npieces
     total = 0.0
