@@ -79,8 +79,10 @@ def test_same_bytes_on_every_engine(tmp_path, engine):
     ref = tmp_path / "ref"
     run_iso(tmp_path / "f.raw", [-1.0, 0.0, 0.8], ref, ply=True, normals=True, slabs=5)
     out = tmp_path / engine
+    # 5 reducers for 3 isovalues: two isovalues are written in two parts each
     r = run_iso(tmp_path / "f.raw", [-1.0, 0.0, 0.8], out, ply=True, normals=True, slabs=5,
-                engine=engine, workers=2)
+                engine=engine, workers=2, reducers=5)
+    assert r.report["steps"][0]["reducers"] == 5
     assert files(out) == files(ref)
     assert r.counters["triangles"] == sum(
         row["triangles"] for row in r.report["isosurface"]["levels"])
@@ -331,3 +333,67 @@ def test_command_line_render(tmp_path, capsys):
     # distinct colours for the three surfaces
     assert len(np.unique(im[im[..., 3] > 0][:, :3] // 32, axis=0)) >= 3
     assert "isosurface triangles rendered" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------- parts: slab ranges
+
+
+def reference_ply(tmp_path, f, level, normals, name="ref.ply"):
+    """The PLY of the whole volume in one piece, welded in memory (the kernel's
+    hash weld, not the streamed part weld nor the seam merge)."""
+    from mrviz.jobs.isosurface import write_level_ply
+    from mrviz.kernels.marching_cubes import marching_cubes_chunks
+
+    recs = [r for _, r in marching_cubes_chunks(f, [level], normals=normals, ids=True)]
+    path = str(tmp_path / name)
+    write_level_ply(path, recs, normals)
+    return open(path, "rb").read()
+
+
+def test_reducer_count_never_changes_the_result(tmp_path):
+    # two blobs apart along z: some slab ranges of a level hold no triangles,
+    # so parts are not always neighbours
+    z, y, x = np.meshgrid(np.arange(34.0), np.arange(13.0), np.arange(12.0), indexing="ij")
+    f = np.maximum(4.5 - np.sqrt((x - 5.5) ** 2 + (y - 6) ** 2 + (z - 7) ** 2),
+                   5.2 - np.sqrt((x - 6) ** 2 + (y - 6.5) ** 2 + (z - 24.3) ** 2))
+    f = (f + 0.3 * smooth_field(f.shape, seed=7)).astype(np.float32)
+    np.save(tmp_path / "f.npy", f)
+    levels = [0.0, 2.0]
+    outs = {}
+    for reducers, slabs in ((1, 6), (5, 6), (9, 17)):
+        out = tmp_path / f"r{reducers}"
+        r = run_iso(tmp_path / "f.npy", levels, out, ply=True, normals=True, slabs=slabs,
+                    reducers=reducers)
+        assert r.report["steps"][0]["reducers"] == reducers
+        outs[reducers] = files(out)
+        assert sorted(os.listdir(out)) == ["iso_000.ply", "iso_000.soup", "iso_000.soup.json",
+                                           "iso_001.ply", "iso_001.soup", "iso_001.soup.json",
+                                           "isosurface.json"]
+    assert outs[1] == outs[5] == outs[9]
+    for i, lv in enumerate(levels):
+        assert outs[9][f"iso_{i:03d}.ply"] == reference_ply(tmp_path, f, lv, True)
+        m = read_ply(str(tmp_path / "r9" / f"iso_{i:03d}.ply"))
+        assert len(m.faces) > 300
+        assert len(np.unique(m.vertices, axis=0)) == len(m.vertices)  # no seam duplicates
+        side = json.load(open(tmp_path / "r9" / f"iso_{i:03d}.soup.json"))
+        tris, _ = read_soup(str(tmp_path / "r9" / f"iso_{i:03d}.soup"))
+        assert side["count"] == len(tris) == len(m.faces)
+        np.testing.assert_array_equal(side["bounds"], [tris.reshape(-1, 3).min(axis=0),
+                                                       tris.reshape(-1, 3).max(axis=0)])
+
+
+def test_streamed_weld_holds_a_few_slices_only(tmp_path):
+    from mrviz.jobs.isosurface_parts import WeldedPartWriter
+    from mrviz.kernels.marching_cubes import marching_cubes_chunks
+
+    f = smooth_field((40, 20, 22), seed=3)
+    recs = np.concatenate([r for _, r in marching_cubes_chunks(f, [0.2], ids=True)])
+    w = WeldedPartWriter(str(tmp_path / "p.ply"), False, 20, 22)
+    for s in range(0, len(recs), 1000):  # pieces of 1000 triangles
+        w.add(recs[s:s + 1000])
+    w.close()
+    assert open(tmp_path / "p.ply", "rb").read() == reference_ply(tmp_path, f, 0.2, False)
+    # welding keeps vertices of about three slices plus one piece, not the surface's
+    assert len(recs) > 10000
+    assert w.peak_carry <= 3 * (3 * 20 * 22 + 19 * 21) + 3 * 1000
+    assert w.peak_carry < w.nv / 2

@@ -9,16 +9,23 @@
   global cell order.
 * **map**: marching cubes for every isovalue in one pass over the slab
   (:mod:`mrviz.kernels.marching_cubes`), in pieces of cell layers so the
-  output held at once stays within the budget; emits isovalue index ->
-  triangle records (grid-edge ids, corners, optional normals).
-* **partition**: by isovalue index (modulo the reducer count); reducers write
-  their isovalues in parallel.
-* **reduce**: receives one isovalue's triangles from all slabs in slab order,
-  streams them into a triangle soup (``iso_NNN.soup`` + sidecar) and, on
-  request, welds them by grid-edge id into an indexed PLY (``iso_NNN.ply``).
-* **publish** (driver): writes empty surfaces for isovalues that produced no
-  triangles, a summary ``isosurface.json``, and renames the whole directory
-  into place.
+  output held at once stays within the budget; emits (isovalue index, slab)
+  -> triangle records (grid-edge ids, corners, optional normals).
+* **partition**: by isovalue and slab range (:class:`LevelSlabPartitioner`):
+  with no more reducers than isovalues each reducer owns whole isovalues;
+  with more, an isovalue's slabs are cut into contiguous ranges, one reducer
+  each, so several reducers write one surface in parallel.
+* **reduce**: receives its isovalues' triangles in slab order and writes one
+  *part* per isovalue (:mod:`mrviz.jobs.isosurface_parts`): the triangle
+  soup, streamed, and on request the part welded by grid-edge id into an
+  indexed PLY, streamed too (only the vertices of the last few slices are
+  held), with the ids of its vertices on its first and last slice.
+* **publish** (driver): joins each isovalue's parts in slab order into
+  ``iso_NNN.soup`` (+ sidecar) and ``iso_NNN.ply``, matching seam vertices
+  by their global edge id so the PLY has no duplicates and the same bytes
+  for any slab or reducer count (a single part is just renamed); writes
+  empty surfaces for isovalues that produced no triangles, a summary
+  ``isosurface.json``, and renames the whole directory into place.
 """
 
 from __future__ import annotations
@@ -36,7 +43,7 @@ import numpy as np
 
 from mrviz.errors import InputError
 from mrviz.io.volume import Volume, open_volume
-from mrviz.job import Batch, Job, ModuloPartitioner, PlanInfo, Step, TaskContext
+from mrviz.job import Batch, Job, PlanInfo, Step, TaskContext
 from mrviz.kernels.marching_cubes import MAX_LEVELS, marching_cubes_chunks, record_dtype
 
 SOUP_NAME = "iso_{:03d}.soup"
@@ -278,8 +285,17 @@ def iso_chunks(split: SlabSplit, params: IsoParams, memory: int,
         a = b
 
 
+#: Keys are ``level << SLAB_BITS | slab``: an isovalue and the slab it comes from.
+SLAB_BITS = 32
+
+
+def level_slab_key(level: int, slab: int) -> int:
+    """The shuffle key of isovalue (user index) ``level`` from slab ``slab``."""
+    return (int(level) << SLAB_BITS) | int(slab)
+
+
 class IsoMap:
-    """``map(split, ctx)``: isovalue index -> triangle records (picklable)."""
+    """``map(split, ctx)``: (isovalue index, slab) -> triangle records (picklable)."""
 
     def __init__(self, params: IsoParams):
         self.params = params
@@ -289,60 +305,95 @@ class IsoMap:
         for u, rec in iso_chunks(split, self.params, ctx.memory, ctx):
             tris += len(rec) * len(self.params.owners[u])
             for i in self.params.owners[u]:
-                yield Batch(np.full(len(rec), i, np.uint64), rec)
+                yield Batch(np.full(len(rec), level_slab_key(i, split.index), np.uint64), rec)
         ctx.count("triangles", tris)
         ctx.count("slab_layers", split.c1 - split.c0)
 
 
+@dataclass(frozen=True)
+class LevelSlabPartitioner:
+    """Keys ``level << 32 | slab`` to reducers.
+
+    With at most one reducer per isovalue, ``partition = level mod P`` (each
+    reducer writes whole surfaces). With more reducers than isovalues, level
+    ``l`` gets ``ranges[l]`` reducers, each owning a contiguous slab range
+    ``slab * ranges[l] // slabs``; they write parts that publish joins.
+    """
+
+    num_partitions: int
+    nlevels: int
+    slabs: int
+    ranges: tuple[int, ...] = ()
+
+    def __call__(self, keys: np.ndarray) -> np.ndarray:
+        level = (keys >> np.uint64(SLAB_BITS)).astype(np.int64)
+        if not self.ranges:
+            return level % self.num_partitions
+        slab = (keys & np.uint64((1 << SLAB_BITS) - 1)).astype(np.int64)
+        r = np.asarray(self.ranges, np.int64)
+        start = np.concatenate([[0], np.cumsum(r)[:-1]])
+        return start[level] + slab * r[level] // self.slabs
+
+
 class IsoPartitioner:
-    """Isovalue index modulo the reducer count: at most one reducer per isovalue."""
+    """Builds the :class:`LevelSlabPartitioner`: the user's reducer count, else
+    one per isovalue and at least one per worker (capped at one per isovalue
+    and slab)."""
 
-    def __init__(self, nlevels: int):
+    def __init__(self, nlevels: int, source: SlabSource):
         self.nlevels = nlevels
+        self.source = source
 
-    def __call__(self, plan: PlanInfo) -> ModuloPartitioner:
-        n = min(self.nlevels, plan.reducers or self.nlevels)
-        return ModuloPartitioner(max(1, n))
+    def __call__(self, plan: PlanInfo) -> LevelSlabPartitioner:
+        slabs = self.source.count(plan)
+        nl = max(1, self.nlevels)
+        n = plan.reducers or max(nl, plan.workers)
+        n = max(1, min(int(n), nl * slabs))
+        if n <= nl:
+            return LevelSlabPartitioner(n, nl, slabs)
+        ranges = tuple(min(slabs, n // nl + (1 if i < n % nl else 0)) for i in range(nl))
+        return LevelSlabPartitioner(sum(ranges), nl, slabs, ranges)
 
 
 # --------------------------------------------------------------------------- reduce
 
 
-class _LevelWriter:
-    """Writes one isovalue's soup (streamed) and PLY (welded at the end)."""
+class _PartWriter:
+    """Writes one isovalue's part (one slab range): soup and welded PLY, streamed."""
 
-    def __init__(self, params: IsoParams, out_dir: str, index: int):
+    def __init__(self, params: IsoParams, ctx: TaskContext, level: int, slab: int,
+                 shape: tuple[int, int, int]):
         from mrviz.io.soup import SoupWriter
+        from mrviz.jobs.isosurface_parts import WeldedPartWriter, part_stem
 
-        self.params, self.out_dir, self.index = params, out_dir, index
-        self.soup = SoupWriter(os.path.join(out_dir, SOUP_NAME.format(index))) \
-            if params.soup else None
-        self.parts: list[np.ndarray] = []
-        self.count = 0
+        self.level = level
+        stem = os.path.join(ctx.output_dir, part_stem(level, slab))
+        self.soup = SoupWriter(stem + ".soup") if params.soup else None
+        self.ply = WeldedPartWriter(stem + ".ply", params.normals, shape[1], shape[2],
+                                    ctx.memory, ctx.scratch_dir) if params.ply else None
 
     def add(self, rec: np.ndarray) -> None:
-        n = len(rec)
-        self.count += n
         if self.soup is not None:
-            self.soup.write(rec["p"].reshape(n, 3, 3))
-        if self.params.ply:
-            self.parts.append(rec)
+            self.soup.write(rec["p"].reshape(len(rec), 3, 3))
+        if self.ply is not None:
+            self.ply.add(rec)
 
     def close(self) -> None:
         if self.soup is not None:
             self.soup.close()
-        if self.params.ply:
-            write_level_ply(os.path.join(self.out_dir, PLY_NAME.format(self.index)),
-                            self.parts, self.params.normals)
-            self.parts = []
+        if self.ply is not None:
+            self.ply.close()
 
     def abort(self) -> None:
         if self.soup is not None:
             self.soup.abort()
+        if self.ply is not None:
+            self.ply.abort()
 
 
 def write_level_ply(path: str, parts: list[np.ndarray], normals: bool) -> tuple[int, int]:
-    """Weld triangle records by grid-edge id and write an indexed PLY.
+    """Weld triangle records (in memory) by grid-edge id and write an indexed PLY
+    (for empty surfaces, and as the in-memory reference of the streamed weld).
 
     Returns
     -------
@@ -363,26 +414,30 @@ def write_level_ply(path: str, parts: list[np.ndarray], normals: bool) -> tuple[
 
 
 class IsoReduce:
-    """``reduce(chunks, ctx)``: one file set per isovalue of the partition."""
+    """``reduce(chunks, ctx)``: one part (soup, PLY) per isovalue of the
+    partition, covering the partition's slabs of that isovalue."""
 
-    def __init__(self, params: IsoParams):
+    def __init__(self, params: IsoParams, shape: tuple[int, int, int]):
         self.params = params
+        self.shape = tuple(int(s) for s in shape)
 
     def __call__(self, chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
-        cur: _LevelWriter | None = None
+        cur: _PartWriter | None = None
+        sb = np.uint64(SLAB_BITS)
         try:
             for b in chunks:
                 if len(b) == 0:
                     continue
-                keys = b.keys
-                starts = np.flatnonzero(np.diff(keys)) + 1 if keys[0] != keys[-1] else []
-                bounds = [0, *[int(s) for s in starts], len(b)]
+                levels = b.keys >> sb
+                cuts = np.flatnonzero(levels[1:] != levels[:-1]) + 1
+                bounds = [0, *[int(c) for c in cuts], len(b)]
                 for s, e in zip(bounds[:-1], bounds[1:], strict=True):
-                    k = int(keys[s])
-                    if cur is None or cur.index != k:
+                    lv = int(levels[s])
+                    if cur is None or cur.level != lv:
                         if cur is not None:
                             cur.close()
-                        cur = _LevelWriter(self.params, ctx.output_dir, k)
+                        slab = int(b.keys[s] & np.uint64((1 << SLAB_BITS) - 1))
+                        cur = _PartWriter(self.params, ctx, lv, slab, self.shape)
                     cur.add(b.values[s:e])
             if cur is not None:
                 cur.close()
@@ -406,9 +461,13 @@ class IsoPublish:
     def __call__(self, tmp_dir: str, final: str, result: Any) -> None:
         from mrviz.io.atomic import publish
         from mrviz.io.soup import SoupWriter, soup_info
+        from mrviz.jobs.isosurface_parts import level_parts, merge_level
 
         os.makedirs(tmp_dir, exist_ok=True)
         p = self.params
+        for lv, parts in level_parts(tmp_dir).items():
+            merge_level(tmp_dir, lv, parts, SOUP_NAME.format(lv), PLY_NAME.format(lv),
+                        p.soup, p.ply, p.normals)
         rows = []
         for i, level in enumerate(p.levels):
             soup = os.path.join(tmp_dir, SOUP_NAME.format(i))
@@ -455,7 +514,7 @@ def build_isosurface_job(
     params = make_params(levels, normals=normals, ply=ply, soup=soup)
     source = SlabSource(volume, slabs=slabs, ghost=1 if normals else 0)
     step = Step("isosurface", IsoMap(params), params.value_dtype,
-                IsoPartitioner(len(params.levels)), IsoReduce(params))
+                IsoPartitioner(len(params.levels), source), IsoReduce(params, volume.shape))
     return Job("isosurface", source, [step], output=str(output),
                publish=IsoPublish(params, volume, data_range))
 

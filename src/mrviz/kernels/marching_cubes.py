@@ -628,3 +628,20 @@ def weld(
     if normals is not None:
         vn = np.ascontiguousarray(normals, dtype=np.float32).reshape(-1, 3)[first]
     return verts, faces, vn
+
+
+def weld_indices(edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex numbering of :func:`weld` without gathering coordinates.
+
+    Parameters
+    ----------
+    edges : numpy.ndarray, shape (n, 3), uint64
+
+    Returns
+    -------
+    faces : numpy.ndarray, shape (n, 3), int64
+        Vertex index of each corner, vertices numbered in order of first use.
+    first : numpy.ndarray, shape (v,), int64
+        Flat corner index (``3 * triangle + corner``) of each vertex's first use.
+    """
+    return _weld(np.ascontiguousarray(edges, dtype=np.uint64).reshape(-1, 3))
