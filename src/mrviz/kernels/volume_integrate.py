@@ -154,7 +154,7 @@ def segment(s0, s1, length, xs, rgb, sig, acc):
     _segment(s0, s1, length, xs, rgb, sig, acc)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _segment(s0, s1, length, xs, rgb, sig, acc):
     if not (length > 0.0) or acc[3] <= 0.0:
         return
