@@ -79,6 +79,9 @@ class RenderPlan:
         Opaque background colour; None = transparent.
     window_samples : int or None
         Samples of the map's dense window buffer (default: from task memory).
+    fragment_alpha : bool
+        Glass: every fragment's opacity is the alpha byte of its colour (set by
+        the map, e.g. per surface) instead of ``opacity``.
     """
 
     width: int
@@ -96,6 +99,7 @@ class RenderPlan:
     background: tuple | None = None
     window_samples: int | None = None
     camera: dict = field(default_factory=dict)
+    fragment_alpha: bool = False
 
     @property
     def W(self) -> int:  # noqa: N802 - samples
@@ -191,7 +195,7 @@ class FragmentMapper:
     ----------
     plan : RenderPlan
     memory : int
-        Task memory budget; the dense window buffer takes about a sixth.
+        Task memory budget; the dense window buffer (8 bytes a sample) takes a quarter.
     """
 
     GLASS_CHUNK = 1 << 15
@@ -202,7 +206,7 @@ class FragmentMapper:
         self.skipped = 0
         self.triangles = 0
         p = plan
-        budget = p.window_samples or max(p.T * p.T, memory // 64)
+        budget = p.window_samples or max(p.T * p.T, memory // 32)
         # emit at most ~memory/32 bytes of fragments (24 bytes each while built) at a time
         self.emit_samples = max(p.T * p.T, memory // 32 // 24)
         tile_samples = p.T * p.T
@@ -241,9 +245,11 @@ class FragmentMapper:
 
     # feeding ----------------------------------------------------------------
     def add(self, tris: np.ndarray, normals: np.ndarray | None = None,
-            scalars: np.ndarray | None = None) -> Iterator[Batch]:
+            scalars: np.ndarray | None = None, alpha: int | None = None) -> Iterator[Batch]:
         """Rasterise triangles ``(n, 3, 3)`` (optional per-vertex ``normals``
-        ``(n, 3, 3)`` and ``scalars`` ``(n, 3)``); yields fragment batches."""
+        ``(n, 3, 3)`` and ``scalars`` ``(n, 3)``); yields fragment batches.
+        ``alpha`` (0..255, glass modes) is written into the fragments' colour
+        (see ``RenderPlan.fragment_alpha``)."""
         p = self.plan
         tris = np.ascontiguousarray(tris, np.float32).reshape(-1, 3, 3)
         self.triangles += len(tris)
@@ -258,6 +264,8 @@ class FragmentMapper:
                     None if scalars is None else scalars[sl], tile=p.T)
                 self.generated += len(k)
                 self.skipped += sk
+                if alpha is not None:
+                    c = (c & np.uint32(0x00FFFFFF)) | np.uint32((int(alpha) & 255) << 24)
                 if len(k):
                     yield _frag_batch(k, d, c)
             return
@@ -317,8 +325,9 @@ class RenderMap:
     def __call__(self, split: Any, ctx: TaskContext) -> Iterator[Batch]:
         mapper = FragmentMapper(self.plan, ctx.memory)
         chunk = max(4096, ctx.memory // 16 // 48)
-        for tris, normals, scalars in split_triangles(split, ctx, chunk):
-            yield from mapper.add(tris, normals, scalars)
+        for tris, normals, scalars, *alpha in split_triangles(split, ctx, chunk):
+            # a split may add a fourth item: the chunk's fragment alpha
+            yield from mapper.add(tris, normals, scalars, *alpha)
         yield from mapper.finish()
         mapper.count(ctx)
 
@@ -430,6 +439,10 @@ def resolve_tile(plan: RenderPlan, tid: int, parts: list[Batch]) -> np.ndarray:
         cb = np.zeros(T * T, np.uint32)
         R.zbuffer_scatter(local, d, c, zb, cb)
         rgba = R.opaque_rgba(zb, cb)
+    elif p.fragment_alpha:
+        from mrviz.kernels.glass import glass_blend_alpha
+
+        rgba = glass_blend_alpha(local, d, c, T * T, p.kbuffer)
     else:
         rgba = R.glass_blend(local, d, c, T * T, p.opacity, p.kbuffer)
     tx, ty = tid % p.ntx, tid // p.ntx
