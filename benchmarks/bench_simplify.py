@@ -19,11 +19,16 @@ grid (64^3, 256^3, 1024^3) it runs
   installed, in a child process,
 
 and prints the ratios (mrviz 1 worker against VTK per core; 2 workers against
-1). Then it reproduces the paper's Figure 8 table (job 1 and job 2 times and
-output size against grid size, 8^3 .. 1024^3) on one soup and renders Figure 9's
-sequence of simplified meshes with ``mrviz.render``.
+1). A column "mrviz inline" runs the same job on the inline engine (one process,
+no worker pool to start), which separates the per-triangle cost from the local
+engine's fixed start-up cost (a worker process importing numpy/numba and
+loading the compiled kernels, 1-2 s). Then it reproduces the paper's Figure 8
+table (job 1 and job 2 times and output size against grid size, 8^3 .. 1024^3)
+on one soup and renders Figure 9's sequence of simplified meshes with
+``mrviz.render``.
 
-Full scale (about an hour on 2 cores; needs ~6 GB of disk and the peers)::
+Full scale (one to two hours on 2 cores; needs ~6 GB of disk, 8 GB of RAM for VTK at
+30M triangles, and the peers)::
 
     python benchmarks/bench_simplify.py --out bench_simplify_results
 
@@ -249,17 +254,18 @@ def main(argv: list[str] | None = None) -> int:
                   f"({time.perf_counter() - t:.1f} s to write)", flush=True)
             soups.append((path, count))
         run_mrviz(soups[0][0], 8, 1, work)  # fill numba's cache before timing
-        print("\n| triangles | grid | mrviz 1w | mrviz 2w | 2w/1w | peak RSS 1w | VTK | "
-              "mrviz/VTK per core | Open3D | out triangles (mrviz / VTK) |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
+        print("\n| triangles | grid | mrviz 1w | mrviz 2w | 2w/1w | peak RSS 1w | mrviz inline | "
+              "VTK | mrviz/VTK per core | Open3D | out triangles (mrviz / VTK) |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
         for path, count in soups:
             for g in args.grids:
                 m1 = run_mrviz(path, g, 1, work)
                 m2 = run_mrviz(path, g, 2, work)
+                mi = run_mrviz(path, g, 1, work, engine="inline")  # no worker pool to start
                 v = run_peer("vtk", path, g)
                 o = run_peer("open3d", path, g)
                 row = {"soup": os.path.basename(path), "triangles": count, "grid": g,
-                       "mrviz_1": m1, "mrviz_2": m2, "vtk": v, "open3d": o}
+                       "mrviz_1": m1, "mrviz_2": m2, "mrviz_inline": mi, "vtk": v, "open3d": o}
                 rows.append(row)
 
                 def rate(r, count=count):
@@ -269,7 +275,8 @@ def main(argv: list[str] | None = None) -> int:
                 ratio = f"{v['wall'] / m1['wall']:.2f}x" if "wall" in v else "-"
                 vt = v.get("out_triangles", "-")
                 print(f"| {count / 1e6:.2f}M | {g}^3 | {rate(m1)} | {rate(m2)} | "
-                      f"{m1['wall'] / m2['wall']:.2f}x | {mb(m1['peak_rss'])} | {rate(v)} | "
+                      f"{m1['wall'] / m2['wall']:.2f}x | {mb(m1['peak_rss'])} | {rate(mi)} | "
+                      f"{rate(v)} | "
                       f"{ratio} | {rate(o)} | {m1['out_triangles']:,} / {vt} |", flush=True)
         if not args.no_figures:
             figures(soups[-1], args.fig_grids, out_dir, work, rows)
