@@ -13,9 +13,9 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "simplify", help="simplify a mesh by quadric vertex clustering on a regular grid",
         description="Out-of-core simplification (Lindstrom & Silva's OoCSx) as one chained "
-                    "job: step 1 sums plane quadrics per grid cell and solves one vertex per "
-                    "cell, step 2 keeps the triangles spanning three cells. Memory does not "
-                    "grow with the input.")
+                    "job: step 1 sums plane quadrics per grid cell, solves one vertex per "
+                    "cell and keeps the triangles spanning three cells; step 2 joins them "
+                    "into an indexed mesh. Memory does not grow with the input.")
     p.add_argument("input", help="triangle soup (with its .json sidecar) or .ply/.obj/.stl mesh")
     p.add_argument("-o", "--output", required=True,
                    help="OUT.ply (indexed binary PLY) or any other name for a triangle soup")
