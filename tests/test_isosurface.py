@@ -397,3 +397,54 @@ def test_streamed_weld_holds_a_few_slices_only(tmp_path):
     assert len(recs) > 10000
     assert w.peak_carry <= 3 * (3 * 20 * 22 + 19 * 21) + 3 * 1000
     assert w.peak_carry < w.nv / 2
+
+
+def test_glass_outer_makes_the_innermost_surface_opaque(tmp_path, capsys):
+    """Two concentric spheres (radius 16 at isovalue 0, radius 8 at isovalue 8),
+    seen head-on: a pixel of the inner disc sees the outer front layer (glass,
+    opacity a) then the inner sphere (opaque): alpha 1 and colour
+    a * outer + (1 - a) * inner; a pixel of the ring between sees the outer
+    sphere twice: alpha 1 - (1 - a)**2. Plain glass: 1 - (1 - a)**4 at the centre."""
+    from PIL import Image
+
+    from mrviz.jobs.isosurface import render_isosurface
+    from mrviz.kernels.colormap import lut
+
+    g = np.arange(40) - 19.5
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    f = (16.0 - np.sqrt(x * x + y * y + z * z)).astype(np.float32)
+    np.save(tmp_path / "s.npy", f)
+    np.save(tmp_path / "n.npy", -f)  # values rise outwards: the lowest isovalue is inside
+    lo, hi = lut("viridis")[0].astype(float), lut("viridis")[-1].astype(float)
+    a = 77 / 255  # opacity 0.3 as a byte
+
+    def image(name, vol, levels, **kw):
+        render_isosurface(str(tmp_path / vol), levels, str(tmp_path / name), engine="inline",
+                          size=(80, 80), slabs=3, **kw)
+        return np.asarray(Image.open(tmp_path / name).convert("RGBA")).astype(float)
+
+    im = image("auto.png", "s.npy", [0.0, 8.0], glass_outer=True)
+    ring = (im[..., 3] > 0) & (im[..., 3] < 255)
+    assert (im[..., 3] == 255).sum() > 200 and ring.sum() > 200
+    np.testing.assert_allclose(im[40, 40], [*(a * lo + (1 - a) * hi), 255], atol=3)
+    assert abs(np.median(im[..., 3][ring]) - 255 * (1 - (1 - a) ** 2)) <= 1
+    # the same from the negated field: auto picks its lowest isovalue as inner
+    neg = image("neg.png", "n.npy", [-8.0, 0.0], glass_outer=True)
+    np.testing.assert_allclose(neg[40, 40], [*(a * hi + (1 - a) * lo), 255], atol=3)
+    # "low" on the first field: the outer sphere is the opaque one
+    low = image("low.png", "s.npy", [0.0, 8.0], glass_outer="low")
+    np.testing.assert_allclose(low[40, 40], [*lo, 255], atol=3)
+    assert not ((low[..., 3] > 0) & (low[..., 3] < 255))[30:50, 30:50].any()
+    # plain glass (all surfaces at opacity 0.3) through the command line
+    assert main(["isosurface", str(tmp_path / "s.npy"), "--levels", "0.0", "8.0",
+                 "--render", str(tmp_path / "glass.png"), "--size", "80x80", "--effect",
+                 "glass", "--engine", "inline", "--no-progress"]) == 0
+    im = np.asarray(Image.open(tmp_path / "glass.png").convert("RGBA")).astype(float)
+    assert abs(im[40, 40, 3] - 255 * (1 - 0.7**4)) <= 1
+    assert main(["isosurface", str(tmp_path / "s.npy"), "--levels", "0.0", "8.0",
+                 "--render", str(tmp_path / "cli.png"), "--size", "80x80", "--glass-outer",
+                 "--slabs", "3", "--engine", "inline", "--no-progress"]) == 0
+    assert open(tmp_path / "cli.png", "rb").read() == open(tmp_path / "auto.png", "rb").read()
+    assert main(["isosurface", str(tmp_path / "s.npy"), "--levels", "0.0", "8.0",
+                 "--glass-outer", "-o", str(tmp_path / "o"), "--engine", "inline"]) == 2
+    assert "--glass-outer needs --render" in capsys.readouterr().err

@@ -36,6 +36,12 @@ def register(subparsers) -> None:
                    help="render the isosurfaces into OUT.png (or OUT.dzi) in the same job, "
                         "without writing them (several isovalues get distinct colours; "
                         "--effect glass for see-through surfaces)")
+    p.add_argument("--glass-outer", nargs="?", const="auto", default=None,
+                   choices=["auto", "high", "low"], metavar="INNER",
+                   help="with --render: the innermost surface opaque, all others glass "
+                        "(--opacity); the innermost is the highest isovalue (high), the "
+                        "lowest (low), or, by default (auto), the one farther from the values "
+                        "of the first and last slices")
     add_view_args(p)
     add_engine_args(p)
     p.set_defaults(func=run)
@@ -48,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
     levels = parse_levels(args.levels)
     if args.output is None and args.render is None:
         raise InputError("isosurface: give -o OUTDIR for the surfaces, --render OUT.png, or both")
+    if args.glass_outer and args.render is None:
+        raise InputError("isosurface: --glass-outer needs --render OUT.png")
     if args.output is not None:
         if args.normals and not args.ply:
             print("mrviz: note: --normals only affects the PLY meshes (give --ply); the soups "
@@ -98,7 +106,8 @@ def _render(args: argparse.Namespace, levels) -> None:
     view = view_kwargs(args)
     view = {k: v for k, v in view.items() if v is not None}
     result = render_isosurface(args.volume, levels, args.render, slabs=args.slabs,
-                               spacing=args.spacing, **view, **engine_kwargs(args))
+                               spacing=args.spacing, glass_outer=args.glass_outer or False,
+                               **view, **engine_kwargs(args))
     c = result.counters
     print(f"wrote {args.render}: {int(c.get('isosurface_triangles', 0)):,} isosurface triangles "
           f"rendered, {int(c.get('fragments_generated', 0)):,} fragments, "

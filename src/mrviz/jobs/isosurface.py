@@ -629,11 +629,14 @@ class IsoTriangleSplit:
 
     ``triangles(ctx, chunk)`` yields ``(tris, normals, scalars)`` like the render
     job's own splits; the per-vertex scalar is the isovalue, so a colormap gives
-    every surface its own colour.
+    every surface its own colour. With ``alphas`` (one byte per distinct
+    isovalue) it yields ``(tris, normals, scalars, alpha)``: the surface's
+    opacity for a render plan with ``fragment_alpha``.
     """
 
     slab: SlabSplit
     params: IsoParams
+    alphas: tuple[int, ...] | None = None
 
     @property
     def index(self) -> int:
@@ -652,7 +655,11 @@ class IsoTriangleSplit:
             tris = np.ascontiguousarray(rec["p"]).reshape(n, 3, 3)
             nrm = np.ascontiguousarray(rec["n"]).reshape(n, 3, 3) if self.params.normals \
                 else None
-            yield tris, nrm, np.full((n, 3), self.params.unique[u], np.float32)
+            sc = np.full((n, 3), self.params.unique[u], np.float32)
+            if self.alphas is None:
+                yield tris, nrm, sc
+            else:
+                yield tris, nrm, sc, self.alphas[u]
         if ctx is not None:
             ctx.count("isosurface_triangles", n_tri)
 
@@ -663,13 +670,37 @@ class IsoTriangleSource:
 
     slabs: SlabSource
     params: IsoParams
+    alphas: tuple[int, ...] | None = None
 
     @property
     def nbytes(self) -> int:
         return self.slabs.nbytes
 
     def splits(self, plan: PlanInfo) -> list[IsoTriangleSplit]:
-        return [IsoTriangleSplit(s, self.params) for s in self.slabs.splits(plan)]
+        return [IsoTriangleSplit(s, self.params, self.alphas) for s in self.slabs.splits(plan)]
+
+
+def innermost_level(volume: Volume, unique: np.ndarray, inner: str = "auto") -> int:
+    """Index (into the sorted distinct isovalues) of the innermost surface.
+
+    ``"high"``: the highest isovalue (fields that rise inwards: densities,
+    MRI, ``R - r``); ``"low"``: the lowest; ``"auto"``: decided from the
+    values outside, taken as the median of the first and last slices (two
+    slice reads): if it is below the isovalues' median the highest isovalue
+    is innermost, else the lowest.
+    """
+    if inner not in ("auto", "high", "low"):
+        raise InputError(f"--glass-outer: choose auto, high or low, got {inner!r}")
+    if len(unique) <= 1 or inner == "high":
+        return len(unique) - 1
+    if inner == "low":
+        return 0
+    nz = volume.shape[0]
+    ends = [volume.read_slab(z, z + 1) for z in sorted({0, nz - 1})]
+    vals = np.concatenate([np.asarray(e, np.float64).ravel() for e in ends])
+    vals = vals[np.isfinite(vals)]
+    outside = float(np.median(vals)) if len(vals) else -np.inf
+    return len(unique) - 1 if outside <= float(np.median(unique)) else 0
 
 
 def volume_bounds(volume: Volume) -> np.ndarray:
@@ -697,6 +728,7 @@ def render_isosurface(
     slabs: int | None = None,
     spacing: tuple[float, float, float] | None = None,
     origin: tuple[float, float, float] | None = None,
+    glass_outer: bool | str = False,
     **view: Any,
 ):
     """Render isosurfaces straight from the volume, without writing them.
@@ -715,6 +747,11 @@ def render_isosurface(
         Shade with the volume-gradient normals (default) instead of flat faces.
     engine, workers, reducers, memory, spark_master, max_attempts, progress
         As for :func:`mrviz.run`.
+    glass_outer : bool or {"auto", "high", "low"}
+        Every surface but the innermost is glass (opacity ``opacity``), the
+        innermost opaque; implies ``effect="glass"`` unless
+        ``"colormap-glass"`` is given. The innermost is the highest or lowest
+        isovalue (``True`` = ``"auto"``, see :func:`innermost_level`).
     **view
         Options of :func:`mrviz.jobs.render.render` (``size``, ``effect``,
         ``opacity``, ``colormap``, ``azimuth``, ``elevation``, ``zoom``, ...).
@@ -734,13 +771,26 @@ def render_isosurface(
         volume, spacing=spacing, origin=origin)
     lv, _ = resolve_levels(levels, vol)
     params = make_params(lv, normals=normals, soup=False, ids=False)
-    source = IsoTriangleSource(SlabSource(vol, slabs=slabs, ghost=1 if normals else 0), params)
     view = dict(view)
+    alphas = None
+    if glass_outer:
+        if view.get("effect") in (None, "opaque"):
+            view["effect"] = "glass"
+        opacity = float(view.get("opacity") or 0.3)
+        if not 0.0 < opacity <= 1.0:
+            raise InputError(f"--opacity: must be in (0, 1], got {opacity}")
+        inner = innermost_level(vol, params.unique,
+                                "auto" if glass_outer is True else str(glass_outer))
+        glass = min(255, max(1, int(opacity * 255 + 0.5)))
+        alphas = tuple(255 if u == inner else glass for u in range(len(params.unique)))
+    source = IsoTriangleSource(SlabSource(vol, slabs=slabs, ghost=1 if normals else 0), params,
+                               alphas)
     view.setdefault("bounds", volume_bounds(vol))
     several = len(params.unique) > 1
     cmap = view.get("colormap") or ("viridis" if several else None)
     job, plan = build_render_job(source, image, workers=workers, reducers=reducers,
                                  memory=memory, **view)
+    plan.fragment_alpha = alphas is not None
     if cmap is not None and len(params.unique):
         # colour each surface by its isovalue (the render job cannot know the
         # scalar range of a source it has not read)
