@@ -15,8 +15,10 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "isosurface", help="extract isosurfaces of a volume (marching cubes)",
         description="Marching cubes as a MapReduce job: map = every isovalue on a slab of "
-                    "slices, key = isovalue, reduce = write one surface per isovalue "
-                    "(triangle soup, optionally an indexed PLY welded at the grid edges).")
+                    "slices, key = (isovalue, slab), reduce = write the surface of an isovalue "
+                    "over a range of slabs (triangle soup, optionally an indexed PLY welded at "
+                    "the grid edges); with more --reducers than isovalues several reducers "
+                    "write one surface, joined seamlessly when the job ends.")
     p.add_argument("volume", help="volume: .nii, .nii.gz, .npy, or raw data with a .json sidecar")
     p.add_argument("--levels", nargs="+", required=True, metavar="L",
                    help="isovalues, or a single integer N for N levels evenly spaced inside "
