@@ -329,6 +329,9 @@ def merge_plys(paths: list[str], final: str, normals: bool, chunk: int = 1 << 20
         for p, (nv, nf, off), (base, ml, gm) in zip(paths, heads, maps, strict=True):
             with open(p, "rb") as src:
                 src.seek(off + nv * vdt.itemsize)
+                if base == 0 and len(ml) == 0:  # the first part: indices are global already
+                    _copy_range(src, out, nf * _FACE_DT.itemsize)
+                    continue
                 for s in range(0, nf, chunk):
                     f = np.fromfile(src, _FACE_DT, min(chunk, nf - s))
                     idx = f["i"].astype(np.int64)
