@@ -448,3 +448,19 @@ def test_glass_outer_makes_the_innermost_surface_opaque(tmp_path, capsys):
     assert main(["isosurface", str(tmp_path / "s.npy"), "--levels", "0.0", "8.0",
                  "--glass-outer", "-o", str(tmp_path / "o"), "--engine", "inline"]) == 2
     assert "--glass-outer needs --render" in capsys.readouterr().err
+
+
+def test_noisy_field_with_nans_welds_the_same_in_any_number_of_parts(tmp_path):
+    # many small components, NaN holes, a slab per cell layer and more reducers
+    # than slab ranges of some levels: every seam case at once
+    rng = np.random.default_rng(11)
+    f = (smooth_field((19, 13, 15), seed=5) + rng.normal(0, 0.6, (19, 13, 15))).astype(np.float32)
+    f[rng.random(f.shape) < 0.02] = np.nan
+    np.save(tmp_path / "f.npy", f)
+    levels = [-0.4, 0.1, 0.7]
+    run_iso(tmp_path / "f.npy", levels, tmp_path / "one", ply=True, slabs=1, reducers=1)
+    run_iso(tmp_path / "f.npy", levels, tmp_path / "many", ply=True, slabs=18, reducers=40)
+    assert files(tmp_path / "one") == files(tmp_path / "many")
+    for i, lv in enumerate(levels):
+        assert files(tmp_path / "many")[f"iso_{i:03d}.ply"] == reference_ply(tmp_path, f, lv,
+                                                                               False)
