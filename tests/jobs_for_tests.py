@@ -162,3 +162,19 @@ def map_big_endian(split: RandomSplit, ctx):
 def big_endian_job(split_list, reducers=2, key_range=500):
     step = Step("be", map_big_endian, BIG, KeyRange(key_range, reducers), identity_reduce, BIG)
     return Job("be", ListSource(split_list), [step], collect=True)
+
+
+@dataclass(frozen=True)
+class SleepMap:
+    seconds: float
+
+    def __call__(self, split, ctx):
+        import time
+
+        time.sleep(self.seconds)
+        yield from map_records(split, ctx)
+
+
+def sleep_job(n_splits=4, seconds=0.5):
+    step = Step("sleep", SleepMap(seconds), VAL, KeyRange(500, 2), identity_reduce, VAL)
+    return Job("sleep", ListSource(splits(n_splits, 100)), [step], collect=True)

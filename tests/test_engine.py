@@ -208,3 +208,12 @@ def test_big_endian_values_keep_their_bytes(engine):
     np.testing.assert_array_equal(out.keys, ref.keys)
     np.testing.assert_array_equal(out.values["v"].astype("<i8"), ref.values["v"])
     np.testing.assert_array_equal(out.values["seq"].astype("<i8"), ref.values["seq"])
+
+
+def test_report_phase_wall_is_elapsed_not_summed_task_time():
+    """Two workers run four map tasks at once: the phase's elapsed wall time is
+    less than the tasks' summed wall time."""
+    r = mrviz.run(J.sleep_job(n_splits=4, seconds=0.5), engine="local", workers=2)
+    m = r.report["steps"][0]["map"]
+    assert m["task_wall"] >= 4 * 0.5
+    assert m["wall"] < m["task_wall"] * 0.8

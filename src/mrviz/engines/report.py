@@ -50,13 +50,18 @@ class PhaseReport:
         self.task_wall.append(float(stats.get("wall", 0.0)))
 
     def to_dict(self) -> dict[str, Any]:
+        """Counters summed over tasks; ``wall`` is the phase's elapsed time and
+        ``task_wall`` the tasks' summed wall time."""
         n = max(1, len(self.task_wall))
+        summed = {k: (round(v, 6) if isinstance(v, float) else v)
+                  for k, v in self.counters.items() if k != "wall"}
         return {
             "tasks": self.tasks,
             "attempts": self.attempts,
+            **summed,
             "wall": round(self.wall, 6),
+            "task_wall": round(self.counters["wall"], 6),
             "mean_task_wall": round(sum(self.task_wall) / n, 6),
-            **{k: (round(v, 6) if isinstance(v, float) else v) for k, v in self.counters.items()},
         }
 
 
