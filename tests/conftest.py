@@ -14,9 +14,20 @@ os.environ["PYTHONPATH"] = os.pathsep.join(
 )
 
 ENGINES = ["inline", "local", "spark"]
-DATA = os.path.abspath(
-    os.environ.get("MRVIZ_DATA") or os.path.join(_here, "..", "..", "shared", "data")
-)
+
+
+def _find_data() -> str:
+    """``$MRVIZ_DATA``, else the workplace's ``shared/data`` beside the checkout
+    (a clone elsewhere, as in CI, falls back to ``/work/shared/data``)."""
+    if os.environ.get("MRVIZ_DATA"):
+        return os.path.abspath(os.environ["MRVIZ_DATA"])
+    for cand in (os.path.join(_here, "..", "..", "shared", "data"), "/work/shared/data"):
+        if os.path.isdir(cand):
+            return os.path.abspath(cand)
+    return os.path.abspath(os.path.join(_here, "..", "..", "shared", "data"))
+
+
+DATA = _find_data()
 
 
 @pytest.fixture(params=ENGINES)

@@ -8,6 +8,7 @@ import warnings
 
 import numpy as np
 import pytest
+from conftest import DATA
 
 import mrviz
 from mrviz.cli import main
@@ -17,9 +18,7 @@ from mrviz.io.soup import read_soup
 from mrviz.io.volume import write_raw
 from mrviz.jobs.isosurface import IsosurfaceWarning, parse_levels
 
-HEAD = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "t1_head_256.nii.gz")
-if not os.path.exists(HEAD):
-    HEAD = "/work/shared/data/t1_head_256.nii.gz"
+HEAD = os.path.join(DATA, "t1_head_256.nii.gz")
 
 
 def smooth_field(shape=(20, 16, 18), seed=1) -> np.ndarray:

@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 import pytest
+from conftest import DATA
 from scipy.special import ellipeinc, ellipkinc
 
 from mrviz.kernels import mc_tables
@@ -18,9 +19,7 @@ from mrviz.kernels.marching_cubes import (
     weld,
 )
 
-HEAD = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "t1_head_256.nii.gz")
-if not os.path.exists(HEAD):
-    HEAD = "/work/shared/data/t1_head_256.nii.gz"
+HEAD = os.path.join(DATA, "t1_head_256.nii.gz")
 
 
 def grid(n: int, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -7,12 +7,12 @@ import os
 import meshio
 import numpy as np
 import pytest
+from conftest import DATA
 
 from mrviz.errors import InputError
 from mrviz.io.meshes import mesh_to_soup, read_mesh, vertex_normals, write_ply
 from mrviz.io.soup import read_soup, soup_info
 
-DATA = "/work/shared/data"
 needs_data = pytest.mark.skipif(not os.path.isdir(DATA), reason=f"{DATA} not present")
 
 TET_V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)

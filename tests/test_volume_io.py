@@ -9,14 +9,13 @@ import os
 import nibabel as nib
 import numpy as np
 import pytest
+from conftest import DATA
 
 from mrviz.errors import InputError
 from mrviz.io import volume as vio
 from mrviz.io.volume import open_volume, write_raw
 
-HEAD = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "t1_head_256.nii.gz")
-if not os.path.exists(HEAD):
-    HEAD = "/work/shared/data/t1_head_256.nii.gz"
+HEAD = os.path.join(DATA, "t1_head_256.nii.gz")
 
 
 @pytest.fixture(autouse=True)
