@@ -131,6 +131,18 @@ def plain_spark(path: str, out_dir: str, workers: int, nred: int,
 # --------------------------------------------------------------------------- main
 
 
+def warm_up(tmp: str, no_spark: bool) -> None:
+    """A tiny baseline job on each engine first, so that no timed run pays for
+    compiling the numba kernels into their cache or for starting Spark's JVM."""
+    work = tempfile.mkdtemp(prefix="mrviz-warm-", dir=tmp)
+    inp = os.path.join(work, "input.bin")
+    B.generate(inp, 8 << 20)
+    for engine in ("inline", "local") + (() if no_spark else ("spark",)):
+        mrviz.run(B.baseline_job(inp, os.path.join(work, f"out-{engine}")), engine=engine,
+                  workers=2, reducers=2)
+    shutil.rmtree(work)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", nargs="+", type=parse_size, default=[1 << 30, 4 << 30])
@@ -140,6 +152,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args(argv)
     os.environ.setdefault("SPARK_LOCAL_IP", "127.0.0.1")
+    warm_up(args.tmp, args.no_spark)
     rows = []
     for size in args.sizes:
         work = tempfile.mkdtemp(prefix="mrviz-bench-", dir=args.tmp)

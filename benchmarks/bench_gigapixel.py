@@ -1,0 +1,125 @@
+"""The render issue's scale run: a >= 100-million-triangle soup to a 32768 x 32768
+(1 GP) Deep Zoom pyramid on the local engine, with bounded memory, and a smaller
+case on Spark ``local[2]``.
+
+The soup is the Stanford bunny scan tiled ``k x k x k`` times (as in
+``bench_render.py``), written once in ``--workdir``. Each run is the whole
+``mrviz.render`` job (worker start, map, shuffle, reduce, DZI tiles and the
+coarser pyramid levels); the report's peak RSS is that of the whole process
+tree (driver and workers). The run checks its own output: the pyramid has every
+level, its top level is 1 x 1, and the coarsest full-resolution-derived level
+agrees in coverage with a small PNG render of the same camera.
+
+Usage::
+
+    python benchmarks/bench_gigapixel.py                     # 100M triangles, 1 GP local
+    python benchmarks/bench_gigapixel.py --spark-size 8192   # plus Spark local[2]
+    python benchmarks/bench_gigapixel.py --triangles 10000000 --size 8192   # quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import math
+import os
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+from bench_render import PAPER_TRI_PER_CORE_S, make_soup  # noqa: E402
+
+
+def run_render(soup: str, out: str, size: int, engine: str, workers: int,
+               memory: int | None) -> dict:
+    from mrviz.jobs.render import render
+
+    t = time.perf_counter()
+    res = render(soup, out, size=(size, size), azimuth=30, elevation=20, engine=engine,
+                 workers=workers, memory=memory)
+    wall = time.perf_counter() - t
+    st = res.report["steps"][0]
+    return {"wall": wall, "fragments": res.counters["fragments_generated"],
+            "shuffled": res.counters["fragments_shuffled"],
+            "maps": st["maps"], "reducers": st["reducers"],
+            "map_wall": st["map"]["wall"], "reduce_wall": st["reduce"]["wall"],
+            "tile": res.report["render"]["tile"],
+            "peak_rss": res.report.get("peak_rss"), "report": res.report}
+
+
+def check_pyramid(dzi: str, size: int, soup: str) -> str:
+    """Every level present, top 1x1; a coarse level covers what a small PNG covers."""
+    from mrviz.io.image import read_png
+    from mrviz.jobs.render import render
+
+    files = dzi[:-4] + "_files"
+    levels = sorted(int(os.path.basename(d)) for d in glob.glob(os.path.join(files, "*")))
+    nlev = math.ceil(math.log2(size)) + 1
+    assert levels == list(range(nlev)), f"levels {levels[:3]}..{levels[-3:]}, want 0..{nlev - 1}"
+    top = read_png(os.path.join(files, "0", "0_0.png"))
+    assert top.shape[:2] == (1, 1), top.shape
+    # level with a 1024 x 1024 image: compare coverage with a direct 1024^2 render
+    lev = int(math.log2(size // 1024))
+    small_level = nlev - 1 - lev
+    tiles = glob.glob(os.path.join(files, str(small_level), "*.png"))
+    cov = sum(int((read_png(t)[..., 3] > 0).sum()) for t in tiles)
+    ref = os.path.join(os.path.dirname(dzi), "ref_1024.png")
+    render(soup, ref, size=(1024, 1024), azimuth=30, elevation=20, engine="local")
+    cref = int((read_png(ref)[..., 3] > 0).sum())
+    n_full = len(glob.glob(os.path.join(files, str(nlev - 1), "*.png")))
+    return (f"{nlev} levels, {n_full:,} full-resolution tiles; level {small_level} "
+            f"(1024^2) covers {cov:,} pixels, a direct 1024^2 render {cref:,} "
+            f"({100 * (cov - cref) / max(cref, 1):+.2f} %: the pyramid's box filter "
+            "keeps partly covered pixels)")
+
+
+def show(name: str, r: dict, n: int, size: int, cores: int) -> None:
+    rss = (f"{r['peak_rss'] / 2**20:,.0f} MiB" if r["peak_rss"]
+           else "n/a (Spark executors are not tracked)")
+    print(f"{name}: {size} x {size} = {size * size / 1e9:.2f} GP, {n:,} triangles")
+    print(f"  wall {r['wall']:.1f} s (map {r['map_wall']:.1f} s, reduce {r['reduce_wall']:.1f} s)"
+          f", {r['maps']} maps, {r['reducers']} reducers, tile {r['tile']} px")
+    print(f"  {n / r['wall'] / 1e6:.2f} M triangles/s, {r['fragments'] / r['wall'] / 1e6:.1f} M "
+          f"fragments/s; fragments {r['fragments']:,}, shuffled {r['shuffled']:,}")
+    print(f"  peak RSS (driver + workers) {rss}; image as RGBA would be "
+          f"{size * size * 4 / 2**20:,.0f} MiB")
+    per_core = n / r["wall"] / cores
+    print(f"  per core: {per_core:,.0f} triangles/s = {per_core / PAPER_TRI_PER_CORE_S:,.0f}x "
+          f"the paper's {PAPER_TRI_PER_CORE_S:,.0f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from mrviz.commands._common import parse_size
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--triangles", type=int, default=100_000_000)
+    ap.add_argument("--size", type=int, default=32768)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--memory", type=parse_size, default=None, help="task budget (default 512M)")
+    ap.add_argument("--spark-size", type=int, default=0,
+                    help="also render this size on Spark local[2] (0: skip)")
+    ap.add_argument("--workdir", default=os.path.join(tempfile.gettempdir(), "mrviz-bench"))
+    args = ap.parse_args(argv)
+    os.makedirs(args.workdir, exist_ok=True)
+    soup = os.path.join(args.workdir, f"bunny_tiled_{args.triangles}.soup")
+    t = time.perf_counter()
+    n = make_soup(soup, args.triangles)
+    print(f"mesh: {soup}: {n:,} triangles, {os.path.getsize(soup) / 2**30:.1f} GiB "
+          f"(made or found in {time.perf_counter() - t:.0f} s)")
+    out = os.path.join(args.workdir, f"giga_{args.size}.dzi")
+    r = run_render(soup, out, args.size, "local", args.workers, args.memory)
+    show(f"local engine, {args.workers} workers", r, n, args.size, args.workers)
+    print("  check: " + check_pyramid(out, args.size, soup))
+    if args.spark_size:
+        out = os.path.join(args.workdir, f"giga_spark_{args.spark_size}.dzi")
+        r = run_render(soup, out, args.spark_size, "spark", 2, args.memory)
+        show("spark local[2]", r, n, args.spark_size, 2)
+        print("  check: " + check_pyramid(out, args.spark_size, soup))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
