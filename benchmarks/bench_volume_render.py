@@ -52,7 +52,8 @@ import time
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-REACTOR = os.path.join(HERE, "..", "..", "shared", "data", "reactor_tets.vtu")
+DATA = os.environ.get("MRVIZ_DATA", os.path.join(HERE, "..", "..", "shared", "data"))
+REACTOR = os.path.join(DATA, "reactor_tets.vtu")
 
 
 def field(n: int) -> np.ndarray:
@@ -291,6 +292,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     ap.add_argument("--tf", default="viridis")
     ap.add_argument("--no-vtk", action="store_true")
+    ap.add_argument("--tet-n", type=int, default=None,
+                    help="samples per side of the synthetic tet mesh (6 (n-1)^3 tets; default 97)")
+    ap.add_argument("--tet-sizes", type=int, nargs="+", default=None,
+                    help="image sides for the tet meshes (default 1024 4096)")
+    ap.add_argument("--grid", type=int, default=None, help="grid side (default 512)")
     args = ap.parse_args(argv)
 
     from mrviz.io.tetmesh import grid_to_tets, read_tetmesh
@@ -299,8 +305,10 @@ def main(argv=None) -> int:
     if not use_vtk:
         print("VTK peers skipped (pip install vtk)")
     tet_sizes = [(128, 128), (256, 256)] if args.quick else [(1024, 1024), (4096, 4096)]
-    nsyn = 17 if args.quick else 97
-    ngrid = 64 if args.quick else 512
+    if args.tet_sizes:
+        tet_sizes = [(t, t) for t in args.tet_sizes]
+    nsyn = args.tet_n or (17 if args.quick else 97)
+    ngrid = args.grid or (64 if args.quick else 512)
     gsize = (128, 128) if args.quick else (1024, 1024)
     rows: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="bench_volume_") as tmp:
