@@ -396,7 +396,7 @@ class TilePartitionerFactory:
 # --------------------------------------------------------------------------- reduce
 
 
-def _tile_segments(chunks: Iterable[Batch], tile_samples: int, ctx: TaskContext
+def tile_segments(chunks: Iterable[Batch], tile_samples: int, ctx: TaskContext
                    ) -> Iterator[tuple[int, list[Batch]]]:
     """Group a key-sorted stream into ``(tile id, batches)``."""
     cur = -1
@@ -466,12 +466,12 @@ class RenderReduce:
 
     def __call__(self, chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
         p = self.plan
-        writer = _DziBlockWriter(p, ctx.output_dir) if p.kind == "dzi" else None
+        writer = DziBlockWriter(p, ctx.output_dir) if p.kind == "dzi" else None
         tiles_dir = os.path.join(ctx.output_dir, "tiles")
         if writer is None:
             os.makedirs(tiles_dir, exist_ok=True)
         n = 0
-        for tid, parts in _tile_segments(chunks, p.T * p.T, ctx):
+        for tid, parts in tile_segments(chunks, p.T * p.T, ctx):
             tile = resolve_tile(p, tid, parts)
             tx, ty = tid % p.ntx, tid // p.ntx
             if writer is not None:
@@ -487,7 +487,7 @@ class RenderReduce:
         return iter(())
 
 
-class _DziBlockWriter:
+class DziBlockWriter:
     """Writes full-resolution DZI tiles and, per finished block, the coarser
     levels inside the block (so publish only builds the levels above)."""
 
@@ -739,7 +739,9 @@ def _bounds(pts: np.ndarray) -> np.ndarray | None:
 # --------------------------------------------------------------------------- API
 
 
-def _parse_background(bg: Any) -> tuple | None:
+def parse_background(bg: Any) -> tuple | None:
+    """``None``/``"transparent"``, ``"R,G,B"``, ``"#rrggbb"``, ``"white"``,
+    ``"black"`` or an RGB sequence to an ``(r, g, b)`` tuple of 0..255 (or None)."""
     if bg is None or (isinstance(bg, str) and bg.lower() in ("none", "transparent")):
         return None
     if isinstance(bg, str):
@@ -828,7 +830,7 @@ def build_render_job(
         raise InputError(f"{output}: {w}x{h} is too large for one PNG "
                          f"(at most {PNG_MAX_PIXELS} pixels); write a .dzi pyramid instead")
     check_writable_dir(output)
-    bg = _parse_background(background)
+    bg = parse_background(background)
 
     inp = open_input(input, split_bytes=split_bytes)
     if inp.count == 0 and inp.bounds is None and bounds is None and camera is None \

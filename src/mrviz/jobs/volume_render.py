@@ -360,12 +360,12 @@ class VolumeReduce:
 
     def __call__(self, chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
         rp = self.plan.render
-        writer = RJ._DziBlockWriter(rp, ctx.output_dir) if rp.kind == "dzi" else None
+        writer = RJ.DziBlockWriter(rp, ctx.output_dir) if rp.kind == "dzi" else None
         tiles_dir = os.path.join(ctx.output_dir, "tiles")
         if writer is None:
             os.makedirs(tiles_dir, exist_ok=True)
         n = 0
-        for tid, parts in RJ._tile_segments(chunks, rp.T * rp.T, ctx):
+        for tid, parts in RJ.tile_segments(chunks, rp.T * rp.T, ctx):
             tile = RJ.finish_pixels(rp, self.resolve(tid, parts))
             tx, ty = tid % rp.ntx, tid // rp.ntx
             if writer is not None:
@@ -507,7 +507,7 @@ def build_volume_job(
     if kind == "png" and w * h > RJ.PNG_MAX_PIXELS:
         raise InputError(f"{output}: {w}x{h} is too large for one PNG; write a .dzi instead")
     check_writable_dir(output)
-    bg = RJ._parse_background(background)
+    bg = RJ.parse_background(background)
     try:
         tfun = TFN.get(tf)
     except ValueError as e:
