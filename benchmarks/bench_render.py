@@ -184,6 +184,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-datashader", action="store_true")
     ap.add_argument("--no-dask", action="store_true")
     ap.add_argument("--no-vtk", action="store_true")
+    ap.add_argument("--vtk-max-size", type=int, default=4096,
+                    help="skip VTK above this side (here its first Render() at 8192^2 of "
+                         "13M triangles had not returned after 10 minutes)")
     args = ap.parse_args(argv)
     tri_target = args.triangles or (1_000_000 if args.quick else 10_000_000)
     sizes = [int(s) for s in (args.sizes or ("512,1024,2048" if args.quick
@@ -200,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
         row = {"size": size}
         for w in workers:
             row[f"mrviz{w}"] = bench_mrviz(soup, size, w, args.workdir)
-        need_tris = not (args.no_datashader and args.no_vtk)
+        use_vtk = not args.no_vtk and size <= args.vtk_max_size
+        need_tris = not (args.no_datashader and not use_vtk)
         tris, pr = load_projected(soup, cam) if need_tris else (None, None)
         if not args.no_datashader:
             try:
@@ -209,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
                     row["ds_dask"] = bench_datashader(pr, size, use_dask=True)
             except (ImportError, MemoryError) as e:
                 print(f"datashader at {size}: {type(e).__name__}: {e}")
-        if not args.no_vtk:
+        if use_vtk:
             try:
                 row["vtk"] = bench_vtk(tris, cam, size)
             except ImportError as e:
@@ -217,6 +221,7 @@ def main(argv: list[str] | None = None) -> int:
         del tris, pr
         rows.append(row)
         _print_row(row, n, workers)
+        sys.stdout.flush()
     return 0
 
 
