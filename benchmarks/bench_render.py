@@ -197,6 +197,9 @@ def main(argv: list[str] | None = None) -> int:
     n = make_soup(soup, tri_target)
     print(f"mesh: {soup}: {n:,} triangles (bunny scan tiled)")
     print(f"paper: {PAPER_TRI_PER_CORE_S:,.0f} triangles per core-second")
+    # fill numba's cache and the page cache first, as the peers get a compile
+    # call and a loaded mesh before they are timed
+    bench_mrviz(soup, 256, workers[-1], args.workdir)
     rows = []
     for size in sizes:
         cam = camera_for(soup, size)
