@@ -54,6 +54,8 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 DATA = os.environ.get("MRVIZ_DATA", os.path.join(HERE, "..", "..", "shared", "data"))
 REACTOR = os.path.join(DATA, "reactor_tets.vtu")
+#: Cells x pixels above which the VTK tet mappers are not run (set by --vtk-max-work).
+VTK_MAX_WORK = 6e12
 
 
 def field(n: int) -> np.ndarray:
@@ -191,7 +193,7 @@ def _diff(png: str, ref: np.ndarray) -> float:
     return float(np.abs(read_png(png)[..., :3].astype(int) - ref.astype(int)).mean())
 
 
-def bench_tets(name, mesh, sizes, tmp, rows, use_vtk, tf):
+def bench_tets(name, mesh, sizes, tmp, rows, use_vtk, tf, vtk_max_work=VTK_MAX_WORK):
     from mrviz.jobs.volume_render import build_volume_job
 
     ug = vtk_ugrid(mesh) if use_vtk else None
@@ -204,7 +206,12 @@ def bench_tets(name, mesh, sizes, tmp, rows, use_vtk, tf):
                "cells_per_s_w1": len(mesh.tets) / r1["wall"],
                "fragments_per_s_w1": r1["fragments"] / r1["wall"],
                "w2_over_w1": r1["wall"] / r2["wall"]}
-        if use_vtk:
+        work = len(mesh.tets) * size[0] * size[1]
+        if use_vtk and work > vtk_max_work:
+            row["vtk_skipped"] = (f"{len(mesh.tets):,} cells x {size[0]}^2 pixels is above "
+                                  f"--vtk-max-work {vtk_max_work:.0e}")
+            print(f"  VTK skipped: {row['vtk_skipped']}")
+        elif use_vtk:
             _, plan = build_volume_job(mesh, out, size=size, tf=tf)
             res = _resolved(tf, mesh)
             for mp in ("vtkProjectedTetrahedraMapper", "vtkUnstructuredGridVolumeRayCastMapper"):
@@ -297,6 +304,9 @@ def main(argv=None) -> int:
     ap.add_argument("--tet-sizes", type=int, nargs="+", default=None,
                     help="image sides for the tet meshes (default 1024 4096)")
     ap.add_argument("--grid", type=int, default=None, help="grid side (default 512)")
+    ap.add_argument("--vtk-max-work", type=float, default=VTK_MAX_WORK,
+                    help="skip the VTK tet mappers above cells x pixels (default 6e12: "
+                         "5.3M tets at 1024^2 runs, at 4096^2 it does not)")
     args = ap.parse_args(argv)
 
     from mrviz.io.tetmesh import grid_to_tets, read_tetmesh
@@ -313,10 +323,11 @@ def main(argv=None) -> int:
     rows: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="bench_volume_") as tmp:
         reactor = read_tetmesh(REACTOR, "Temp")
-        bench_tets("reactor", reactor, tet_sizes, tmp, rows, use_vtk, args.tf)
+        bench_tets("reactor", reactor, tet_sizes, tmp, rows, use_vtk, args.tf, args.vtk_max_work)
         syn = grid_to_tets(field(nsyn))
         print(f"synthetic mesh: {len(syn.tets):,} tets")
-        bench_tets(f"synthetic {nsyn}^3", syn, tet_sizes, tmp, rows, use_vtk, args.tf)
+        bench_tets(f"synthetic {nsyn}^3", syn, tet_sizes, tmp, rows, use_vtk, args.tf,
+                   args.vtk_max_work)
         del syn
         values = field(ngrid)
         npy = os.path.join(tmp, "grid.npy")
