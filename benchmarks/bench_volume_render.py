@@ -304,6 +304,7 @@ def main(argv=None) -> int:
     ap.add_argument("--tet-sizes", type=int, nargs="+", default=None,
                     help="image sides for the tet meshes (default 1024 4096)")
     ap.add_argument("--grid", type=int, default=None, help="grid side (default 512)")
+    ap.add_argument("--no-tets", action="store_true", help="only the structured grid")
     ap.add_argument("--vtk-max-work", type=float, default=VTK_MAX_WORK,
                     help="skip the VTK tet mappers above cells x pixels (default 6e12: "
                          "5.3M tets at 1024^2 runs, at 4096^2 it does not)")
@@ -322,13 +323,15 @@ def main(argv=None) -> int:
     gsize = (128, 128) if args.quick else (1024, 1024)
     rows: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="bench_volume_") as tmp:
-        reactor = read_tetmesh(REACTOR, "Temp")
-        bench_tets("reactor", reactor, tet_sizes, tmp, rows, use_vtk, args.tf, args.vtk_max_work)
-        syn = grid_to_tets(field(nsyn))
-        print(f"synthetic mesh: {len(syn.tets):,} tets")
-        bench_tets(f"synthetic {nsyn}^3", syn, tet_sizes, tmp, rows, use_vtk, args.tf,
-                   args.vtk_max_work)
-        del syn
+        if not args.no_tets:
+            reactor = read_tetmesh(REACTOR, "Temp")
+            bench_tets("reactor", reactor, tet_sizes, tmp, rows, use_vtk, args.tf,
+                       args.vtk_max_work)
+            syn = grid_to_tets(field(nsyn))
+            print(f"synthetic mesh: {len(syn.tets):,} tets")
+            bench_tets(f"synthetic {nsyn}^3", syn, tet_sizes, tmp, rows, use_vtk, args.tf,
+                       args.vtk_max_work)
+            del syn
         values = field(ngrid)
         npy = os.path.join(tmp, "grid.npy")
         np.save(npy, values)
