@@ -397,7 +397,7 @@ class TilePartitionerFactory:
 
 
 def tile_segments(chunks: Iterable[Batch], tile_samples: int, ctx: TaskContext
-                   ) -> Iterator[tuple[int, list[Batch]]]:
+                  ) -> Iterator[tuple[int, list[Batch]]]:
     """Group a key-sorted stream into ``(tile id, batches)``."""
     cur = -1
     parts: list[Batch] = []

@@ -467,67 +467,13 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
 
 @njit(cache=True)
 def _fill_staged(st_x, st_y, st_a, st_c, ns, win, zb, cb, n, lut, base):
-    """Z-buffer ``ns`` staged flat-coloured triangles (a lean copy of :func:`_fill`
-    for the common case: same snapping, fill rule and interpolation)."""
-    wx0 = win[0]
-    wy0 = win[1]
-    wx1 = win[2]
-    wy1 = win[3]
-    ww = wx1 - wx0
+    """Z-buffer ``ns`` staged flat-coloured triangles."""
+    empty_k = np.empty(0, np.uint64)
+    empty_d = np.empty(0, np.float32)
+    empty_c = np.empty(0, np.uint32)
     for t in range(ns):
-        x0, y0 = st_x[t, 0], st_y[t, 0]
-        x1, y1 = st_x[t, 1], st_y[t, 1]
-        x2, y2 = st_x[t, 2], st_y[t, 2]
-        q0, q1, q2 = st_a[t, 0, 0], st_a[t, 1, 0], st_a[t, 2, 0]
-        d0, d1, d2 = st_a[t, 0, 1], st_a[t, 1, 1], st_a[t, 2, 1]
-        area = (x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0)
-        if area == 0:
-            continue
-        if area < 0:
-            x1, y1, x2, y2 = x2, y2, x1, y1
-            q1, q2 = q2, q1
-            d1, d2 = d2, d1
-        xlo = max(wx0, -((HALF - min(x0, min(x1, x2))) >> SUB_BITS))
-        xhi = min(wx1 - 1, (max(x0, max(x1, x2)) - HALF) >> SUB_BITS)
-        if xlo > xhi:
-            continue
-        ylo = max(wy0, -((HALF - min(y0, min(y1, y2))) >> SUB_BITS))
-        yhi = min(wy1 - 1, (max(y0, max(y1, y2)) - HALF) >> SUB_BITS)
-        if ylo > yhi:
-            continue
-        dx0, dy0 = x2 - x1, y2 - y1
-        dx1, dy1 = x0 - x2, y0 - y2
-        dx2, dy2 = x1 - x0, y1 - y0
-        b0 = 0 if (dy0 < 0 or (dy0 == 0 and dx0 > 0)) else -1
-        b1 = 0 if (dy1 < 0 or (dy1 == 0 and dx1 > 0)) else -1
-        b2 = 0 if (dy2 < 0 or (dy2 == 0 and dx2 > 0)) else -1
-        px = xlo * SUB + HALF
-        py = ylo * SUB + HALF
-        r0 = dx0 * (py - y1) - dy0 * (px - x1)
-        r1 = dx1 * (py - y2) - dy1 * (px - x2)
-        r2 = dx2 * (py - y0) - dy2 * (px - x0)
-        c = st_c[t]
-        for y in range(ylo, yhi + 1):
-            e0, e1, e2 = r0, r1, r2
-            row = (y - wy0) * ww - wx0
-            for x in range(xlo, xhi + 1):
-                if ((e0 + b0) | (e1 + b1) | (e2 + b2)) >= 0:
-                    l0 = float(e0)
-                    l1 = float(e1)
-                    l2 = float(e2)
-                    fd = np.float32((l0 * d0 + l1 * d1 + l2 * d2) / (l0 * q0 + l1 * q1 + l2 * q2))
-                    li = row + x
-                    z = zb[li]
-                    if fd < z or (fd == z and c < cb[li]):
-                        zb[li] = fd
-                        cb[li] = c
-                    n += 1
-                e0 -= dy0 * SUB
-                e1 -= dy1 * SUB
-                e2 -= dy2 * SUB
-            r0 += dx0 * SUB
-            r1 += dx1 * SUB
-            r2 += dx2 * SUB
+        n = _fill(st_x[t], st_y[t], st_a[t], win, MODE_ZBUF, zb, cb, empty_k, empty_d,
+                  empty_c, n, 0, 0, 0, COLOR_BASE, lut, base, 0.0, 0.0, True, st_c[t])
     return n
 
 
