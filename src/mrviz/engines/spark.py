@@ -137,7 +137,13 @@ class _MapTask:
         step = self.steps[self.i]
         start, t0, c0 = time.time(), time.perf_counter(), time.process_time()
         if self.first:
-            split = next(iter(records))
+            records = iter(records)
+            split = next(records)
+            # drain the input: a PySpark worker whose input stream is left
+            # unread is not reused, and every task would pay for a new Python
+            # process (imports, numba cache loads, fresh memory)
+            for _ in records:
+                pass
             map_index = split.index
         else:
             prev = self.steps[self.i - 1]
