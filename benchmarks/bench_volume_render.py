@@ -54,7 +54,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 DATA = os.environ.get("MRVIZ_DATA", os.path.join(HERE, "..", "..", "shared", "data"))
 REACTOR = os.path.join(DATA, "reactor_tets.vtu")
-#: Cells x pixels above which the VTK tet mappers are not run (set by --vtk-max-work).
+#: Default of --vtk-max-work: cells x pixels above which the VTK tet mappers are not run.
 VTK_MAX_WORK = 6e12
 
 
