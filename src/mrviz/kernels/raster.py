@@ -32,12 +32,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from mrviz.kernels import edges as E
+from mrviz.kernels.edges import HALF, MAX_SIDE, SUB, SUB_BITS, guard_band  # noqa: F401
+
 #: Value of one fragment.
 FRAG_DTYPE = np.dtype([("depth", "<f4"), ("color", "<u4")])
 
-SUB_BITS = 8  # sub-sample snapping: 8 fractional bits
-SUB = 1 << SUB_BITS
-HALF = SUB // 2
 
 MODE_EMIT = 0  # write fragments into flat arrays
 MODE_ZBUF = 1  # z-buffer into a dense window buffer
@@ -47,12 +47,6 @@ COLOR_SCALAR = 1  # per-vertex scalar through the LUT
 COLOR_DEPTH = 2  # depth through the LUT
 
 NATTR = 7  # clip x, y, z, w, eye depth, intensity, scalar
-MAX_SIDE = 1 << 20  # samples per image side (keeps fixed point inside int64)
-
-
-def guard_band(width: int, height: int) -> float:
-    """Guard-band half-width in NDC units: keeps snapped coordinates below 2**29."""
-    return max(1.5, float(1 << 22) / max(width, height, 1) - 1.0)
 
 
 def pack_rgba(r, g, b, a=255):
@@ -92,92 +86,65 @@ def _color(depth, inten, s, smode, lut, base, smin, sinv):
 @njit(cache=True, inline="always")
 def _fill(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx, width,
           smode, lut, base, smin, sinv, flat, cflat):
-    """Rasterise one snapped screen triangle; returns the new fragment count.
+    """Rasterise one snapped screen triangle along exact spans; returns the new
+    fragment count.
 
     ``sx, sy``: (3,) int64 fixed-point vertices; ``att``: (3, 4) float64
     ``[1/w, d/w, I/w, s/w]`` per vertex. With ``flat`` every fragment has the
     colour ``cflat``. Attributes are interpolated perspective-correctly from
     the exact integer edge values: ``a = sum(e_i a_i / w_i) / sum(e_i / w_i)``.
     """
-    i0, i1, i2 = 0, 1, 2
-    area = (sx[1] - sx[0]) * (sy[2] - sy[0]) - (sy[1] - sy[0]) * (sx[2] - sx[0])
-    if area == 0:
+    (area, xlo, xhi, ylo, yhi, c0, c1, c2, ex0, ex1, ex2, ey0, ey1, ey2,
+     b0, b1, b2) = E.triangle_setup(sx[0], sy[0], sx[1], sy[1], sx[2], sy[2],
+                                    win[0], win[1], win[2], win[3])
+    if area == 0 or xlo > xhi or ylo > yhi:
         return n
-    if area < 0:
-        i1, i2 = 2, 1
-        area = -area
-    x0, y0, x1, y1, x2, y2 = sx[i0], sy[i0], sx[i1], sy[i1], sx[i2], sy[i2]
-    minx = min(x0, min(x1, x2))
-    maxx = max(x0, max(x1, x2))
-    miny = min(y0, min(y1, y2))
-    maxy = max(y0, max(y1, y2))
-    xlo = max(win[0], -((HALF - minx) >> SUB_BITS))  # ceil((minx - HALF) / SUB)
-    xhi = min(win[2] - 1, (maxx - HALF) >> SUB_BITS)
-    ylo = max(win[1], -((HALF - miny) >> SUB_BITS))
-    yhi = min(win[3] - 1, (maxy - HALF) >> SUB_BITS)
-    if xlo > xhi or ylo > yhi:
-        return n
-    # edge k is opposite vertex k: e0 = v1->v2, e1 = v2->v0, e2 = v0->v1
-    ax0, ay0, dx0, dy0 = x1, y1, x2 - x1, y2 - y1
-    ax1, ay1, dx1, dy1 = x2, y2, x0 - x2, y0 - y2
-    ax2, ay2, dx2, dy2 = x0, y0, x1 - x0, y1 - y0
-    # top-left rule: include samples exactly on left edges (dy < 0) and top edges
-    b0 = 0 if (dy0 < 0 or (dy0 == 0 and dx0 > 0)) else -1
-    b1 = 0 if (dy1 < 0 or (dy1 == 0 and dx1 > 0)) else -1
-    b2 = 0 if (dy2 < 0 or (dy2 == 0 and dx2 > 0)) else -1
-    px = xlo * SUB + HALF
-    py = ylo * SUB + HALF
-    r0 = dx0 * (py - ay0) - dy0 * (px - ax0)
-    r1 = dx1 * (py - ay1) - dy1 * (px - ax1)
-    r2 = dx2 * (py - ay2) - dy2 * (px - ax2)
-    sx0, sx1, sx2 = -dy0 * SUB, -dy1 * SUB, -dy2 * SUB
-    sy0, sy1, sy2 = dx0 * SUB, dx1 * SUB, dx2 * SUB
-    q0, q1, q2 = att[i0, 0], att[i1, 0], att[i2, 0]
-    d0, d1, d2 = att[i0, 1], att[i1, 1], att[i2, 1]
-    c0, c1, c2 = att[i0, 2], att[i1, 2], att[i2, 2]
-    s0, s1, s2 = att[i0, 3], att[i1, 3], att[i2, 3]
+    i1, i2 = (1, 2) if area > 0 else (2, 1)
+    q0, q1, q2 = att[0, 0], att[i1, 0], att[i2, 0]
+    d0, d1, d2 = att[0, 1], att[i1, 1], att[i2, 1]
+    c0_, c1_, c2_ = att[0, 2], att[i1, 2], att[i2, 2]
+    s0, s1, s2 = att[0, 3], att[i1, 3], att[i2, 3]
+    v0, v1, v2 = E.inv_step(ex0), E.inv_step(ex1), E.inv_step(ex2)
+    nx = xhi - xlo + 1
     wx0 = win[0]
     wy0 = win[1]
     ww = win[2] - win[0]
     for y in range(ylo, yhi + 1):
-        e0, e1, e2 = r0, r1, r2
-        for x in range(xlo, xhi + 1):
-            if ((e0 + b0) | (e1 + b1) | (e2 + b2)) >= 0:
-                l0 = float(e0)
-                l1 = float(e1)
-                l2 = float(e2)
-                if flat:
-                    fd = np.float32((l0 * d0 + l1 * d1 + l2 * d2) / (l0 * q0 + l1 * q1 + l2 * q2))
-                    c = cflat
+        a, b = E.row_span(c0, c1, c2, ex0, ex1, ex2, v0, v1, v2, nx)
+        for i in range(a, b):
+            x = xlo + i
+            l0 = float(c0 - b0 + i * ex0)
+            l1 = float(c1 - b1 + i * ex1)
+            l2 = float(c2 - b2 + i * ex2)
+            if flat:
+                fd = np.float32((l0 * d0 + l1 * d1 + l2 * d2) / (l0 * q0 + l1 * q1 + l2 * q2))
+                c = cflat
+            else:
+                iq = 1.0 / (l0 * q0 + l1 * q1 + l2 * q2)
+                depth = (l0 * d0 + l1 * d1 + l2 * d2) * iq
+                inten = (l0 * c0_ + l1 * c1_ + l2 * c2_) * iq
+                s = (l0 * s0 + l1 * s1 + l2 * s2) * iq if smode == COLOR_SCALAR else 0.0
+                c = _color(depth, inten, s, smode, lut, base, smin, sinv)
+                fd = np.float32(depth)
+            if mode == MODE_ZBUF:
+                li = (y - wy0) * ww + (x - wx0)
+                if fd < zb[li] or (fd == zb[li] and c < cb[li]):
+                    zb[li] = fd
+                    cb[li] = c
+            else:
+                if tile > 0:
+                    tx = x // tile
+                    ty = y // tile
+                    k = ((ty * ntx + tx) * tile + (y - ty * tile)) * tile + (x - tx * tile)
                 else:
-                    iq = 1.0 / (l0 * q0 + l1 * q1 + l2 * q2)
-                    depth = (l0 * d0 + l1 * d1 + l2 * d2) * iq
-                    inten = (l0 * c0 + l1 * c1 + l2 * c2) * iq
-                    s = (l0 * s0 + l1 * s1 + l2 * s2) * iq if smode == COLOR_SCALAR else 0.0
-                    c = _color(depth, inten, s, smode, lut, base, smin, sinv)
-                    fd = np.float32(depth)
-                if mode == MODE_ZBUF:
-                    li = (y - wy0) * ww + (x - wx0)
-                    if fd < zb[li] or (fd == zb[li] and c < cb[li]):
-                        zb[li] = fd
-                        cb[li] = c
-                else:
-                    if tile > 0:
-                        tx = x // tile
-                        ty = y // tile
-                        k = ((ty * ntx + tx) * tile + (y - ty * tile)) * tile + (x - tx * tile)
-                    else:
-                        k = y * width + x
-                    keys[n] = np.uint64(k)
-                    dep[n] = fd
-                    col[n] = c
-                n += 1
-            e0 += sx0
-            e1 += sx1
-            e2 += sx2
-        r0 += sy0
-        r1 += sy1
-        r2 += sy2
+                    k = y * width + x
+                keys[n] = np.uint64(k)
+                dep[n] = fd
+                col[n] = c
+            n += 1
+        c0 += ey0
+        c1 += ey1
+        c2 += ey2
     return n
 
 
@@ -187,72 +154,6 @@ def _fill_call(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx, wid
     """:func:`_fill` as a real call (keeps :func:`_raster` small and quick to load)."""
     return _fill(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx, width,
                  smode, lut, base, smin, sinv, flat, cflat)
-
-
-@njit(cache=True)
-def _plane(p, v, g):
-    if p == 0:
-        return v[2] + v[3]
-    if p == 1:
-        return g * v[3] - v[0]
-    if p == 2:
-        return g * v[3] + v[0]
-    if p == 3:
-        return g * v[3] - v[1]
-    return g * v[3] + v[1]
-
-
-@njit(cache=True)
-def _clip(poly, m, tmp, g):
-    """Clip polygon ``poly[:m]`` (rows of NATTR) against the near plane and the
-    guard band; returns the new vertex count (result in ``poly``)."""
-    for p in range(5):
-        if m == 0:
-            return 0
-        out = 0
-        for i in range(m):
-            j = (i + 1) % m
-            dp = _plane(p, poly[i], g)
-            dq = _plane(p, poly[j], g)
-            if dp >= 0.0:
-                tmp[out, :] = poly[i, :]
-                out += 1
-            if (dp >= 0.0) != (dq >= 0.0):
-                # interpolate from the inside vertex, so the two triangles that
-                # share this edge compute the same point
-                if dp >= 0.0:
-                    t = dp / (dp - dq)
-                    for a in range(NATTR):
-                        tmp[out, a] = poly[i, a] + t * (poly[j, a] - poly[i, a])
-                else:
-                    t = dq / (dq - dp)
-                    for a in range(NATTR):
-                        tmp[out, a] = poly[j, a] + t * (poly[i, a] - poly[j, a])
-                out += 1
-        m = out
-        poly[:m, :] = tmp[:m, :]
-    return m
-
-
-@njit(cache=True, inline="always")
-def _covers(sx, sy, x, y):
-    """Whether snapped triangle ``sx, sy`` covers the centre of sample (x, y)
-    (same arithmetic and fill rule as :func:`_fill`)."""
-    area = (sx[1] - sx[0]) * (sy[2] - sy[0]) - (sy[1] - sy[0]) * (sx[2] - sx[0])
-    if area == 0:
-        return False
-    i1, i2 = (2, 1) if area < 0 else (1, 2)
-    px = x * SUB + HALF
-    py = y * SUB + HALF
-    vx = (sx[0], sx[i1], sx[i2])
-    vy = (sy[0], sy[i1], sy[i2])
-    for k in range(3):
-        ax, ay = vx[(k + 1) % 3], vy[(k + 1) % 3]
-        dx, dy = vx[(k + 2) % 3] - ax, vy[(k + 2) % 3] - ay
-        e = dx * (py - ay) - dy * (px - ax)
-        if e < 0 or (e == 0 and not (dy < 0 or (dy == 0 and dx > 0))):
-            return False
-    return True
 
 
 @njit(cache=True, inline="always")
@@ -314,7 +215,7 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
     col = np.empty(cap, np.uint32)
     n = 0
     nskip = 0
-    g = max(1.5, float(1 << 22) / max(width, height, 1) - 1.0)
+    g = E.guard_band(width, height)
     sinv = 1.0 / (smax - smin) if smax > smin else 0.0
     has_vn = vnorm.shape[0] == tris.shape[0] and tris.shape[0] > 0
     has_s = scal.shape[0] == tris.shape[0] and tris.shape[0] > 0
@@ -397,7 +298,8 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
             yhi = min(wy1 - 1, (np.int64(maxy) - HALF) >> SUB_BITS)
             if ylo > yhi:
                 continue
-            if xlo == xhi and ylo == yhi and not _covers(sx, sy, xlo, ylo):
+            if xlo == xhi and ylo == yhi and not E.covers(sx[0], sy[0], sx[1], sy[1], sx[2], sy[2],
+                                                            xlo, ylo):
                 continue  # the one candidate sample is outside (common for tiny triangles)
         ex, ey, ez = v[1, 0] - v[0, 0], v[1, 1] - v[0, 1], v[1, 2] - v[0, 2]
         fx, fy, fz = v[2, 0] - v[0, 0], v[2, 1] - v[0, 1], v[2, 2] - v[0, 2]
@@ -416,14 +318,14 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
         cflat = _color(0.0, poly[0, 5], 0.0, COLOR_BASE, lut, base, smin, sinv)
         m = 3
         if not inside_all:
-            m = _clip(poly, m, tmp, g)
+            m = E.clip_polygon(poly, m, tmp, g)
             if m < 3:
                 continue
             for i in range(m):
                 iw = 1.0 / poly[i, 3]
                 att[i, 0] = iw
-                sx[i] = np.int64(np.rint((poly[i, 0] * iw + 1.0) * hw))
-                sy[i] = np.int64(np.rint((1.0 - poly[i, 1] * iw) * hh))
+                sx[i] = E.snap_x(poly[i, 0], iw, hw)
+                sy[i] = E.snap_y(poly[i, 1], iw, hh)
         for i in range(m):
             iw = att[i, 0]
             att[i, 1] = poly[i, 4] * iw

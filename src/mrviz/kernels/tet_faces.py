@@ -9,8 +9,9 @@ eye-space depth, the scalar interpolated perspective-correctly (exact for a
 linear field) and the cell *behind* the face, the one the ray enters: the
 cell on the side away from the eye.
 
-The rasterisation follows :mod:`mrviz.kernels.raster` exactly (its clipping
-routine, fixed-point snapping and top-left fill rule), so the faces of a cell
+The rasterisation shares :mod:`mrviz.kernels.edges` with
+:mod:`mrviz.kernels.raster` (clipping, fixed-point snapping, top-left fill
+rule, exact spans), so the faces of a cell
 tile its projection without gaps or double hits and a ray through the
 interior of a convex cell meets its boundary in exactly two fragments.
 
@@ -23,7 +24,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from mrviz.kernels.raster import HALF, NATTR, SUB, SUB_BITS, _clip
+from mrviz.kernels import edges as E
+from mrviz.kernels.edges import SUB
+
+NATTR = 7  # clip x, y, z, w, eye depth, (unused), scalar
 
 #: Value of one volume fragment.
 FRAG_DTYPE = np.dtype([("depth", "<f4"), ("scalar", "<f4"), ("cell", "<i4")])
@@ -34,67 +38,42 @@ CELL_SAT = (1 << 31) - 1
 
 @njit(cache=True, inline="always")
 def _fill(sx, sy, att, win, keys, dep, sca, cel, n, tile, ntx, width, cell):
-    """Rasterise one snapped triangle (``att`` rows ``[1/w, d/w, s/w]``)."""
-    i0, i1, i2 = 0, 1, 2
-    area = (sx[1] - sx[0]) * (sy[2] - sy[0]) - (sy[1] - sy[0]) * (sx[2] - sx[0])
-    if area == 0:
+    """Rasterise one snapped triangle (``att`` rows ``[1/w, d/w, s/w]``) along
+    exact spans (:func:`mrviz.kernels.edges.triangle_setup`)."""
+    (area, xlo, xhi, ylo, yhi, c0, c1, c2, ex0, ex1, ex2, ey0, ey1, ey2,
+     b0, b1, b2) = E.triangle_setup(sx[0], sy[0], sx[1], sy[1], sx[2], sy[2],
+                                    win[0], win[1], win[2], win[3])
+    if area == 0 or xlo > xhi or ylo > yhi:
         return n
-    if area < 0:
-        i1, i2 = 2, 1
-        area = -area
-    x0, y0, x1, y1, x2, y2 = sx[i0], sy[i0], sx[i1], sy[i1], sx[i2], sy[i2]
-    minx = min(x0, min(x1, x2))
-    maxx = max(x0, max(x1, x2))
-    miny = min(y0, min(y1, y2))
-    maxy = max(y0, max(y1, y2))
-    xlo = max(win[0], -((HALF - minx) >> SUB_BITS))
-    xhi = min(win[2] - 1, (maxx - HALF) >> SUB_BITS)
-    ylo = max(win[1], -((HALF - miny) >> SUB_BITS))
-    yhi = min(win[3] - 1, (maxy - HALF) >> SUB_BITS)
-    if xlo > xhi or ylo > yhi:
-        return n
-    ax0, ay0, dx0, dy0 = x1, y1, x2 - x1, y2 - y1
-    ax1, ay1, dx1, dy1 = x2, y2, x0 - x2, y0 - y2
-    ax2, ay2, dx2, dy2 = x0, y0, x1 - x0, y1 - y0
-    b0 = 0 if (dy0 < 0 or (dy0 == 0 and dx0 > 0)) else -1
-    b1 = 0 if (dy1 < 0 or (dy1 == 0 and dx1 > 0)) else -1
-    b2 = 0 if (dy2 < 0 or (dy2 == 0 and dx2 > 0)) else -1
-    px = xlo * SUB + HALF
-    py = ylo * SUB + HALF
-    r0 = dx0 * (py - ay0) - dy0 * (px - ax0)
-    r1 = dx1 * (py - ay1) - dy1 * (px - ax1)
-    r2 = dx2 * (py - ay2) - dy2 * (px - ax2)
-    sx0, sx1, sx2 = -dy0 * SUB, -dy1 * SUB, -dy2 * SUB
-    sy0, sy1, sy2 = dx0 * SUB, dx1 * SUB, dx2 * SUB
-    inv_area = 1.0 / float(area)
-    q0, q1, q2 = att[i0, 0], att[i1, 0], att[i2, 0]
-    d0, d1, d2 = att[i0, 1], att[i1, 1], att[i2, 1]
-    s0, s1, s2 = att[i0, 2], att[i1, 2], att[i2, 2]
+    i1, i2 = (1, 2) if area > 0 else (2, 1)
+    inv_area = 1.0 / float(abs(area))
+    q0, q1, q2 = att[0, 0], att[i1, 0], att[i2, 0]
+    d0, d1, d2 = att[0, 1], att[i1, 1], att[i2, 1]
+    s0, s1, s2 = att[0, 2], att[i1, 2], att[i2, 2]
+    v0, v1, v2 = E.inv_step(ex0), E.inv_step(ex1), E.inv_step(ex2)
+    nx = xhi - xlo + 1
     for y in range(ylo, yhi + 1):
-        e0, e1, e2 = r0, r1, r2
-        for x in range(xlo, xhi + 1):
-            if (e0 + b0) >= 0 and (e1 + b1) >= 0 and (e2 + b2) >= 0:
-                l0 = e0 * inv_area
-                l1 = e1 * inv_area
-                l2 = e2 * inv_area
-                iq = 1.0 / (l0 * q0 + l1 * q1 + l2 * q2)
-                if tile > 0:
-                    tx = x // tile
-                    ty = y // tile
-                    k = ((ty * ntx + tx) * tile + (y - ty * tile)) * tile + (x - tx * tile)
-                else:
-                    k = y * width + x
-                keys[n] = np.uint64(k)
-                dep[n] = np.float32((l0 * d0 + l1 * d1 + l2 * d2) * iq)
-                sca[n] = np.float32((l0 * s0 + l1 * s1 + l2 * s2) * iq)
-                cel[n] = cell
-                n += 1
-            e0 += sx0
-            e1 += sx1
-            e2 += sx2
-        r0 += sy0
-        r1 += sy1
-        r2 += sy2
+        a, b = E.row_span(c0, c1, c2, ex0, ex1, ex2, v0, v1, v2, nx)
+        for i in range(a, b):
+            x = xlo + i
+            l0 = (c0 - b0 + i * ex0) * inv_area
+            l1 = (c1 - b1 + i * ex1) * inv_area
+            l2 = (c2 - b2 + i * ex2) * inv_area
+            iq = 1.0 / (l0 * q0 + l1 * q1 + l2 * q2)
+            if tile > 0:
+                tx = x // tile
+                ty = y // tile
+                k = ((ty * ntx + tx) * tile + (y - ty * tile)) * tile + (x - tx * tile)
+            else:
+                k = y * width + x
+            keys[n] = np.uint64(k)
+            dep[n] = np.float32((l0 * d0 + l1 * d1 + l2 * d2) * iq)
+            sca[n] = np.float32((l0 * s0 + l1 * s1 + l2 * s2) * iq)
+            cel[n] = cell
+            n += 1
+        c0 += ey0
+        c1 += ey1
+        c2 += ey2
     return n
 
 
@@ -156,7 +135,7 @@ def raster_faces(points, pscal, faces, cells, mvp, eye, fwd, ortho, width, heigh
     cel = np.empty(cap, np.int32)
     n = 0
     edge_on = 0
-    g = max(1.5, float(1 << 22) / max(width, height, 1) - 1.0)
+    g = E.guard_band(width, height)
     poly = np.empty((9, NATTR))
     tmp = np.empty((9, NATTR))
     sx = np.empty(9, np.int64)
@@ -218,13 +197,13 @@ def raster_faces(points, pscal, faces, cells, mvp, eye, fwd, ortho, width, heigh
             continue
         m = 3
         if not inside_all:
-            m = _clip(poly, m, tmp, g)
+            m = E.clip_polygon(poly, m, tmp, g)
             if m < 3:
                 continue
         for i in range(m):
             iw = 1.0 / poly[i, 3]
-            sx[i] = np.int64(np.rint((poly[i, 0] * iw + 1.0) * hw))
-            sy[i] = np.int64(np.rint((1.0 - poly[i, 1] * iw) * hh))
+            sx[i] = E.snap_x(poly[i, 0], iw, hw)
+            sy[i] = E.snap_y(poly[i, 1], iw, hh)
             att[i, 0] = iw
             att[i, 1] = poly[i, 4] * iw
             att[i, 2] = poly[i, 6] * iw
