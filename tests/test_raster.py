@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from mrviz.camera import Camera
+from mrviz.kernels import composite
 from mrviz.kernels import raster as R
 
 ZFAR = 100.0
@@ -210,7 +211,7 @@ def test_glass_two_planes_analytic():
         dep = np.concatenate([p[1] for p in parts])
         col = np.concatenate([p[2] for p in parts])
         o = np.argsort(keys, kind="stable")
-        out = R.glass_blend(keys[o].astype(np.int64), dep[o], col[o], 16, a, 0)
+        out = composite.blend_colors(keys[o].astype(np.int64), dep[o], col[o], 16, a, 0)
         want = [a, 0, (1 - a) * a, 1 - (1 - a) ** 2]
         np.testing.assert_allclose(out, np.tile(want, (16, 1)), rtol=1e-6)
     # k-buffer of 1 keeps the front plane only
@@ -219,7 +220,7 @@ def test_glass_two_planes_analytic():
     dep, col = np.concatenate([d2, d1])[o], np.concatenate([c2, c1])[o]
     idx = R.knearest_per_key(keys, dep, col, 1)
     assert (dep[idx] == 5.0).all() and len(idx) == 16
-    out = R.glass_blend(keys[idx].astype(np.int64), dep[idx], col[idx], 16, a, 0)
+    out = composite.blend_colors(keys[idx].astype(np.int64), dep[idx], col[idx], 16, a, 0)
     np.testing.assert_allclose(out[0], [a, 0, 0, a], rtol=1e-6)
 
 

@@ -8,14 +8,26 @@ import numpy as np
 import pytest
 
 import mrviz
+from mrviz.blobs import unpack_blobs
 from mrviz.camera import Camera
 from mrviz.cli import main as cli
 from mrviz.errors import InputError
 from mrviz.io.image import files_dir, level_size, max_level, read_dzi_descriptor, read_png
 from mrviz.io.meshes import Mesh, read_mesh
 from mrviz.io.soup import write_soup
-from mrviz.jobs.render import FragmentMapper, build_render_job, render
+from mrviz.job import Batch, TaskContext
+from mrviz.jobs.image_tiles import tile_blocks, tile_segments
+from mrviz.jobs.render import (
+    CombineTileBlocks,
+    FragmentMapper,
+    build_render_job,
+    render,
+    resolve_blocks,
+    resolve_tile,
+)
 from mrviz.kernels import raster as R
+from mrviz.kernels import tileblock as TB
+from mrviz.kernels.sort import argsort_keys
 
 
 def pixel_camera(w, h):
@@ -124,6 +136,65 @@ def test_same_bytes_on_every_engine(engine, tmp_path):
     assert open(out, "rb").read() == open(ref, "rb").read()
 
 
+@pytest.mark.parametrize("effect", [dict(effect="opaque"),
+                                    dict(effect="glass", opacity=0.3),
+                                    dict(effect="colormap-glass", opacity=0.25, kbuffer=2)])
+def test_tile_blocks_give_the_fragment_records_bytes(engine, tmp_path, effect):
+    """The paper's per-sample records are the oracle of the tile-block shuffle:
+    same bytes for opaque, glass with all layers and a k-buffer, with many
+    splits (several blocks per tile) and several windows (a tile emitted more
+    than once by one task, merged by the combine)."""
+    src = _scene(tmp_path)
+    kw = dict(size=(90, 70), supersample=2, azimuth=25, elevation=15, tile=16, **effect)
+    for i, extra in enumerate([dict(), dict(split_bytes=36 * 400, window_samples=32 * 32 * 2,
+                                            reducers=3, memory=16 << 20)]):
+        ref = str(tmp_path / f"frag{i}.png")
+        r0 = render(src, ref, engine="inline", shuffle="fragments", **kw, **extra)
+        out = str(tmp_path / f"tiles{i}.png")
+        r1 = render(src, out, engine=engine, workers=2, shuffle="tiles", **kw, **extra)
+        assert open(out, "rb").read() == open(ref, "rb").read(), extra
+        assert r1.report["render"]["shuffle"] == "tiles"
+        # the blocks carry the samples the records carry, in fewer, larger records
+        assert r1.counters["fragments_shuffled"] == r0.counters["fragments_shuffled"]
+        assert r1.counters["tile_blocks_shuffled"] < r1.counters["fragments_shuffled"]
+
+
+@pytest.mark.parametrize("effect", [dict(effect="opaque"), dict(effect="glass"),
+                                    dict(effect="glass", kbuffer=2)])
+def test_combine_merges_the_blocks_a_task_emitted_for_one_tile(effect):
+    """A task that emits a tile several times (several windows, or glass
+    flushes) sends one merged block per tile, with the pixels of the fragment
+    records of the same triangles."""
+    rng = np.random.default_rng(3)
+    c = rng.uniform(-1, 1, size=(2000, 1, 3))
+    tris = (c + rng.normal(scale=0.15, size=(2000, 3, 3))).astype(np.float32)
+    kw = dict(size=(64, 48), supersample=2, tile=16, window_samples=32 * 32, **effect)
+    _, tplan = build_render_job(tris, "/tmp/unused.png", shuffle="tiles", **kw)
+    _, fplan = build_render_job(tris, "/tmp/unused.png", shuffle="fragments", **kw)
+
+    def emit(plan):
+        m = FragmentMapper(plan)
+        m.emit_samples = 300  # many small glass flushes
+        out = [b for part in np.array_split(tris, 5) for b in m.add(part)]
+        return Batch.concat(out + list(m.finish()), out[0].values.dtype)
+
+    blocks, frags = emit(tplan), emit(fplan)
+    keys, order = argsort_keys(blocks.keys)
+    merged = CombineTileBlocks(tplan)(Batch(keys, blocks.values[order]))
+    tiles, _, _ = unpack_blobs(merged)
+    assert len(np.unique(unpack_blobs(blocks)[0])) < len(unpack_blobs(blocks)[0])  # repeats
+    assert (np.diff(tiles.astype(np.int64)) > 0).all()  # one block per tile after the combine
+    fk, fo = argsort_keys(frags.keys)
+    by_tile = {t: list(parts) for t, parts in
+               tile_segments([Batch(fk, frags.values[fo])], tplan.T ** 2, TaskContext(
+                   "t", "reduce", 0, 1, "", "", 1 << 20))}
+    for tid, words, offsets in tile_blocks([merged], TaskContext("t", "reduce", 0, 1, "", "",
+                                                                 1 << 20)):
+        want = resolve_tile(fplan, tid, by_tile.pop(tid))
+        np.testing.assert_array_equal(resolve_blocks(tplan, tid, words, offsets), want)
+    assert not by_tile
+
+
 def test_same_image_for_any_split_reducer_and_window_layout(tmp_path):
     src = _scene(tmp_path)
     kw = dict(size=(100, 70), supersample=2, azimuth=-20, elevation=10, engine="inline")
@@ -201,21 +272,40 @@ def _raycast_depth(cam, tris, xs, ys):
     return out
 
 
-def test_bunny_depth_matches_brute_force_raycast(data_dir):
+def map_fragments(plan, batches):
+    """(tile-major sample key, depth) of every sample a map emitted, from
+    fragment records or from tile blocks."""
+    if plan.shuffle == "fragments":
+        return (np.concatenate([b.keys for b in batches]),
+                np.concatenate([b.values["depth"] for b in batches]))
+    keys, depth = [], []
+    for b in batches:
+        tiles, data, offsets = unpack_blobs(b)
+        words = data.view(np.uint32)
+        for i, tid in enumerate(tiles):
+            local, layers = TB.decode_layers(words, offsets[i:i + 2] // 4)
+            keys.append(np.uint64(tid) * np.uint64(plan.T ** 2) + local.astype(np.uint64))
+            depth.append(layers[:, 0].copy().view(np.float32))
+    return np.concatenate(keys), np.concatenate(depth)
+
+
+@pytest.mark.parametrize("shuffle", ["tiles", "fragments"])
+def test_bunny_depth_matches_brute_force_raycast(data_dir, shuffle):
     m = read_mesh(os.path.join(data_dir, "bunny_scan.ply"))
     tris = m.vertices[m.faces]
     b = np.array([m.vertices.min(0), m.vertices.max(0)])
     w, h = 48, 40
     cam = Camera.around(b, w, h, azimuth=30, elevation=15, zoom=1.3)
-    job, plan = build_render_job(tris, "/tmp/unused.png", size=(w, h), camera=cam)
+    job, plan = build_render_job(tris, "/tmp/unused.png", size=(w, h), camera=cam,
+                                 shuffle=shuffle)
     mapper = FragmentMapper(plan)
-    batches = list(mapper.add(tris)) + list(mapper.finish())
+    keys, dep = map_fragments(plan, list(mapper.add(tris)) + list(mapper.finish()))
     depth = np.full(w * h, np.inf)
-    for bt in batches:  # ss = 1, single tile layout: decode keys to pixels
-        tid, loc = bt.keys // (plan.T ** 2), bt.keys % (plan.T ** 2)
-        x = (tid % plan.ntx) * plan.T + loc % plan.T
-        y = (tid // plan.ntx) * plan.T + loc // plan.T
-        depth[(y * w + x).astype(np.int64)] = bt.values["depth"]
+    # ss = 1, single tile layout: decode keys to pixels
+    tid, loc = keys // (plan.T ** 2), keys % (plan.T ** 2)
+    x = (tid % plan.ntx) * plan.T + loc % plan.T
+    y = (tid // plan.ntx) * plan.T + loc // plan.T
+    depth[(y * w + x).astype(np.int64)] = dep
     ys, xs = np.mgrid[0:h, 0:w] + 0.5
     ref = _raycast_depth(cam, tris, xs.ravel(), ys.ravel())
     hit_r, hit_d = np.isfinite(ref), np.isfinite(depth)

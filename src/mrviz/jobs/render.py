@@ -25,16 +25,29 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from mrviz.blobs import blob_dtype, pack_blobs, unpack_blobs
 from mrviz.camera import Camera
 from mrviz.errors import InputError
-from mrviz.job import Batch, ByteRangeSplit, Job, PlanInfo, Step, TaskContext
+from mrviz.job import Batch, ByteRangeSplit, Job, Step, TaskContext
+from mrviz.jobs.image_tiles import (
+    TilePartitionerFactory,
+    TilePublish,
+    TileWriter,
+    choose_tile_and_reducers,
+    tile_blocks,
+    tile_pixel_shape,
+    tile_segments,
+)
+from mrviz.kernels import composite
 from mrviz.kernels import raster as R
+from mrviz.kernels import tileblock as TB
+from mrviz.kernels.sort import argsort_keys, gather
 
 EFFECTS = ("opaque", "glass", "colormap-glass")
 #: Largest image written as one PNG (w * h pixels); beyond it use .dzi.
@@ -43,8 +56,11 @@ PNG_MAX_PIXELS = 16384 * 16384
 MAX_PIXELS = 1 << 36
 MAX_SUPERSAMPLE = 8
 DEFAULT_COLOR = (222, 214, 196)
-DZI_TILE = 256
 FRAG_BYTES = 8 + R.FRAG_DTYPE.itemsize
+#: Shuffle units: sparse tile blocks (default) or the paper's per-sample fragments.
+SHUFFLE_UNITS = ("tiles", "fragments")
+#: Record dtype of tile-block pieces.
+TILE_BLOB = blob_dtype()
 
 
 # --------------------------------------------------------------------------- plan
@@ -82,6 +98,9 @@ class RenderPlan:
     fragment_alpha : bool
         Glass: every fragment's opacity is the alpha byte of its colour (set by
         the map, e.g. per surface) instead of ``opacity``.
+    shuffle : {"tiles", "fragments"}
+        The unit through the shuffle: one sparse tile block per (tile, map
+        task), or one record per covered sample (the paper's).
     """
 
     width: int
@@ -100,6 +119,7 @@ class RenderPlan:
     window_samples: int | None = None
     camera: dict = field(default_factory=dict)
     fragment_alpha: bool = False
+    shuffle: str = "tiles"
 
     @property
     def W(self) -> int:  # noqa: N802 - samples
@@ -187,9 +207,14 @@ def _frag_batch(keys: np.ndarray, depth: np.ndarray, color: np.ndarray) -> Batch
     return Batch(keys, v)
 
 
+def _block_batch(tile_ids: np.ndarray, words: np.ndarray, offsets: np.ndarray) -> Batch:
+    return pack_blobs(tile_ids.astype(np.uint64), words.view(np.uint8), offsets * 4, TILE_BLOB)
+
+
 class FragmentMapper:
     """The render map over in-memory triangles: feed chunks with :meth:`add`,
-    then :meth:`finish`; both yield fragment batches.
+    then :meth:`finish`; both yield batches of the plan's shuffle unit (tile
+    block pieces, or fragments).
 
     Parameters
     ----------
@@ -205,6 +230,7 @@ class FragmentMapper:
         self.generated = 0
         self.skipped = 0
         self.triangles = 0
+        self.tiles = plan.shuffle == "tiles"
         p = plan
         budget = p.window_samples or max(p.T * p.T, memory // 32)
         # emit at most ~memory/32 bytes of fragments (24 bytes each while built) at a time
@@ -222,6 +248,8 @@ class FragmentMapper:
         self._cb: np.ndarray | None = None
         self._dirty: np.ndarray | None = None
         self._single = self.nwx * self.nwy == 1
+        self._pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._pending_n = 0
 
     # windows ----------------------------------------------------------------
     def _window(self, w: int) -> tuple[np.ndarray, np.ndarray]:
@@ -247,7 +275,7 @@ class FragmentMapper:
     def add(self, tris: np.ndarray, normals: np.ndarray | None = None,
             scalars: np.ndarray | None = None, alpha: int | None = None) -> Iterator[Batch]:
         """Rasterise triangles ``(n, 3, 3)`` (optional per-vertex ``normals``
-        ``(n, 3, 3)`` and ``scalars`` ``(n, 3)``); yields fragment batches.
+        ``(n, 3, 3)`` and ``scalars`` ``(n, 3)``); yields batches.
         ``alpha`` (0..255, glass modes) is written into the fragments' colour
         (see ``RenderPlan.fragment_alpha``)."""
         p = self.plan
@@ -256,18 +284,7 @@ class FragmentMapper:
         if len(tris) == 0:
             return
         if not p.opaque:
-            for s in range(0, len(tris), self.GLASS_CHUNK):
-                sl = slice(s, s + self.GLASS_CHUNK)
-                k, d, c, sk = R.rasterize(
-                    tris[sl], p.mvp, p.W, p.H, p.shading,
-                    None if normals is None else normals[sl],
-                    None if scalars is None else scalars[sl], tile=p.T)
-                self.generated += len(k)
-                self.skipped += sk
-                if alpha is not None:
-                    c = (c & np.uint32(0x00FFFFFF)) | np.uint32((int(alpha) & 255) << 24)
-                if len(k):
-                    yield _frag_batch(k, d, c)
+            yield from self._add_glass(tris, normals, scalars, alpha)
             return
         if self._single:
             # one window: no binning; every tile is emitted (once) by finish()
@@ -292,8 +309,52 @@ class FragmentMapper:
             _, _, nf, _ = R.zbuffer_window(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,
                                            window=win, order=idx, zb=zb, cb=cb)
             self.generated += nf
-            if not self._single:
-                yield from self._emit(w)
+            yield from self._emit(w)
+
+    def _add_glass(self, tris, normals, scalars, alpha) -> Iterator[Batch]:
+        p = self.plan
+        for s in range(0, len(tris), self.GLASS_CHUNK):
+            sl = slice(s, s + self.GLASS_CHUNK)
+            k, d, c, sk = R.rasterize(
+                tris[sl], p.mvp, p.W, p.H, p.shading,
+                None if normals is None else normals[sl],
+                None if scalars is None else scalars[sl], tile=p.T)
+            self.generated += len(k)
+            self.skipped += sk
+            if alpha is not None:
+                c = (c & np.uint32(0x00FFFFFF)) | np.uint32((int(alpha) & 255) << 24)
+            if not len(k):
+                continue
+            if not self.tiles:
+                yield _frag_batch(k, d, c)
+                continue
+            self._pending.append((k, d, c))
+            self._pending_n += len(k)
+            if self._pending_n >= self.emit_samples:
+                yield from self._flush_glass()
+
+    def _flush_glass(self) -> Iterator[Batch]:
+        """The pending glass fragments as layered tile blocks (the k nearest
+        per sample with a k-buffer)."""
+        if not self._pending:
+            return
+        p = self.plan
+        keys = np.concatenate([k for k, _, _ in self._pending])
+        depth = np.concatenate([d for _, d, _ in self._pending])
+        color = np.concatenate([c for _, _, c in self._pending])
+        self._pending, self._pending_n = [], 0
+        keys, order = argsort_keys(keys)
+        depth, color = depth[order], color[order]
+        if p.kbuffer:
+            keep = R.knearest_per_key(keys, depth, color, p.kbuffer)
+            keys, depth, color = keys[keep], depth[keep], color[keep]
+        S = np.uint64(p.T * p.T)
+        layers = np.empty((len(keys), 2), np.uint32)
+        layers[:, 0] = depth.view(np.uint32)
+        layers[:, 1] = color
+        tiles, words, offsets = TB.encode_layers((keys // S).astype(np.int64),
+                                                 (keys % S).astype(np.int64), layers, int(S))
+        yield _block_batch(tiles, words, offsets)
 
     def _emit(self, w: int) -> Iterator[Batch]:
         wt, win = self._window(w)
@@ -301,14 +362,22 @@ class FragmentMapper:
         p = self.plan
         rows = max(1, self.emit_samples // (p.T * p.T * int(wt[2] - wt[0])))
         for ty in range(int(wt[1]), int(wt[3]), rows):
+            if self.tiles:
+                tiles, words, offsets = TB.encode_window(zb, cb, win, wt, p.T, p.ntx, dirty,
+                                                         ty, ty + rows)
+                if len(tiles):
+                    yield _block_batch(tiles, words, offsets)
+                continue
             k, d, c = R.emit_dirty_tiles(zb, cb, win, wt, p.T, p.ntx, dirty, ty, ty + rows)
             if len(k):
                 yield _frag_batch(k, d, c)
 
     def finish(self) -> Iterator[Batch]:
-        """Yield what is still buffered (the single-window z-buffer)."""
+        """Yield what is still buffered (the single-window z-buffer, pending
+        glass fragments)."""
         if self._single and self._zb is not None:
             yield from self._emit(0)
+        yield from self._flush_glass()
 
     def count(self, ctx: TaskContext) -> None:
         ctx.count("fragments_generated", self.generated)
@@ -332,12 +401,14 @@ class RenderMap:
         mapper.count(ctx)
 
 
+# --------------------------------------------------------------------------- combine
+
+
 def combine_nearest(batch: Batch) -> Batch:
-    """Per-task z-buffer: the nearest fragment per key (input in emission order)."""
+    """Per-task z-buffer of fragment records: the nearest fragment per key
+    (input in emission order)."""
     if R.strictly_increasing(batch.keys):
         return batch
-    from mrviz.kernels.sort import argsort_keys, gather
-
     keys, order = argsort_keys(batch.keys)
     values = gather(batch.values, order)
     win = R.nearest_per_key(keys, values["depth"], values["color"])
@@ -345,7 +416,8 @@ def combine_nearest(batch: Batch) -> Batch:
 
 
 class CombineKNearest:
-    """Glass k-buffer combine: the ``k`` nearest fragments per key (sorted input)."""
+    """Glass k-buffer combine of fragment records: the ``k`` nearest per key
+    (sorted input)."""
 
     def __init__(self, k: int):
         self.k = int(k)
@@ -356,72 +428,73 @@ class CombineKNearest:
         return batch.take(idx)
 
 
-# --------------------------------------------------------------------------- partition
+class CombineTileBlocks:
+    """Merge the blocks of one tile that a map task emitted more than once
+    (one z-buffer, or one layer list cut to the k nearest), key-sorted input."""
 
-
-@dataclass(frozen=True)
-class TilePartitioner:
-    """Keys to reducers by block of tiles, blocks dealt round-robin.
-
-    ``tile = key // tile_samples`` (row-major over ``ntx`` tiles per row);
-    ``block = (ty // B) * nbx + tx // B``; ``partition = block % P``.
-    """
-
-    num_partitions: int
-    tile_samples: int
-    ntx: int
-    block: int
-
-    def __call__(self, keys: np.ndarray) -> np.ndarray:
-        tid = keys // np.uint64(self.tile_samples)
-        tx = tid % np.uint64(self.ntx)
-        ty = tid // np.uint64(self.ntx)
-        b = np.uint64(self.block)
-        nbx = np.uint64(-(-self.ntx // self.block))
-        blk = (ty // b) * nbx + tx // b
-        return (blk % np.uint64(self.num_partitions)).astype(np.int64)
-
-
-class TilePartitionerFactory:
     def __init__(self, plan: RenderPlan):
         self.plan = plan
 
-    def __call__(self, info: PlanInfo) -> TilePartitioner:
+    def __call__(self, batch: Batch) -> Batch:
+        keys, data, offsets = unpack_blobs(batch)
+        if len(keys) < 2 or R.strictly_increasing(keys):
+            return batch
+        words = data.view(np.uint32)
+        woff = offsets // 4
+        cuts = np.concatenate([[0], np.flatnonzero(np.diff(keys)) + 1, [len(keys)]])
+        out_tiles, out_words = [], []
+        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+            part = words[woff[a]:woff[b]]
+            if b - a > 1:
+                part = self._merge(int(keys[a]), part, woff[a:b + 1] - woff[a])
+            out_tiles.append(int(keys[a]))
+            out_words.append(part)
+        lens = np.array([len(w) for w in out_words], np.int64)
+        offs = np.concatenate([[0], np.cumsum(lens)])
+        return _block_batch(np.array(out_tiles, np.int64), np.concatenate(out_words), offs)
+
+    def _merge(self, tid: int, words: np.ndarray, offsets: np.ndarray) -> np.ndarray:
         p = self.plan
-        n = info.reducers or p.reducers
-        n = max(1, min(int(n), p.nblocks))
-        return TilePartitioner(n, p.T * p.T, p.ntx, p.block)
+        S = p.T * p.T
+        if p.opaque:
+            zb = np.full(S, np.inf, np.float32)
+            cb = np.zeros(S, np.uint32)
+            TB.merge_nearest(words, offsets, zb, cb)
+            return TB.encode_zbuffer(zb, cb, p.T)
+        local, layers = TB.decode_layers(words, offsets)
+        order = composite.group_by_sample(local, S)
+        local, layers = local[order], layers[order]
+        if p.kbuffer:
+            keep = R.knearest_per_key(local.astype(np.uint64),
+                                      np.ascontiguousarray(layers[:, 0]).view(np.float32),
+                                      np.ascontiguousarray(layers[:, 1]), p.kbuffer)
+            local, layers = local[keep], layers[keep]
+        _, w, _ = TB.encode_layers(np.full(len(local), tid, np.int64), local,
+                                   np.ascontiguousarray(layers), S)
+        return w
 
 
 # --------------------------------------------------------------------------- reduce
 
 
-def tile_segments(chunks: Iterable[Batch], tile_samples: int, ctx: TaskContext
-                  ) -> Iterator[tuple[int, list[Batch]]]:
-    """Group a key-sorted stream into ``(tile id, batches)``."""
-    cur = -1
-    parts: list[Batch] = []
-    ts = np.uint64(tile_samples)
-    for b in chunks:
-        if len(b) == 0:
-            continue
-        ctx.count("fragments_shuffled", len(b))
-        tid = (b.keys // ts).astype(np.int64)
-        cuts = np.flatnonzero(np.diff(tid)) + 1
-        bounds = np.concatenate([[0], cuts, [len(b)]])
-        for s, e in zip(bounds[:-1], bounds[1:], strict=True):
-            t = int(tid[s])
-            if t != cur:
-                if parts:
-                    yield cur, parts
-                cur, parts = t, []
-            parts.append(b.take(slice(s, e)))
-    if parts:
-        yield cur, parts
+def _finish_tile(plan: RenderPlan, tid: int, rgba: np.ndarray) -> np.ndarray:
+    """Premultiplied samples ``(T * T, 4)`` of tile ``tid`` to its uint8 RGBA
+    pixels ``(th, tw, 4)`` (straight alpha, over the background if any)."""
+    _, _, th, tw = tile_pixel_shape(plan, tid)
+    p = plan
+    bg = np.asarray(p.background if p.background is not None else (0, 0, 0), np.float64)
+    return R.resolve_uint8(rgba, p.T, p.ss, th, tw, bg, p.background is not None)
+
+
+def _blend(plan: RenderPlan, local: np.ndarray, depth: np.ndarray, color: np.ndarray
+           ) -> np.ndarray:
+    """Glass: blend a tile's layers (``local`` non-decreasing) front to back."""
+    opacity = -1.0 if plan.fragment_alpha else plan.opacity
+    return composite.blend_colors(local, depth, color, plan.T * plan.T, opacity, plan.kbuffer)
 
 
 def resolve_tile(plan: RenderPlan, tid: int, parts: list[Batch]) -> np.ndarray:
-    """The output pixels of tile ``tid`` from its fragments.
+    """The output pixels of tile ``tid`` from its fragment records.
 
     Returns
     -------
@@ -439,17 +512,29 @@ def resolve_tile(plan: RenderPlan, tid: int, parts: list[Batch]) -> np.ndarray:
         cb = np.zeros(T * T, np.uint32)
         R.zbuffer_scatter(local, d, c, zb, cb)
         rgba = R.opaque_rgba(zb, cb)
-    elif p.fragment_alpha:
-        from mrviz.kernels.glass import glass_blend_alpha
-
-        rgba = glass_blend_alpha(local, d, c, T * T, p.kbuffer)
     else:
-        rgba = R.glass_blend(local, d, c, T * T, p.opacity, p.kbuffer)
-    tx, ty = tid % p.ntx, tid // p.ntx
-    th = min(p.tile_px, p.height - ty * p.tile_px)
-    tw = min(p.tile_px, p.width - tx * p.tile_px)
-    bg = np.asarray(p.background if p.background is not None else (0, 0, 0), np.float64)
-    return R.resolve_uint8(rgba, T, p.ss, th, tw, bg, p.background is not None)
+        rgba = _blend(p, local, np.ascontiguousarray(d), np.ascontiguousarray(c))
+    return _finish_tile(p, tid, rgba)
+
+
+def resolve_blocks(plan: RenderPlan, tid: int, words: np.ndarray, offsets: np.ndarray
+                   ) -> np.ndarray:
+    """The output pixels of tile ``tid`` from its tile blocks (see
+    :func:`resolve_tile`); the same bytes as from the same fragments."""
+    p = plan
+    S = p.T * p.T
+    if p.opaque:
+        zb = np.full(S, np.inf, np.float32)
+        cb = np.zeros(S, np.uint32)
+        TB.merge_nearest(words, offsets, zb, cb)
+        rgba = R.opaque_rgba(zb, cb)
+    else:
+        local, layers = TB.decode_layers(words, offsets)
+        order = composite.group_by_sample(local, S)
+        layers = layers[order]
+        rgba = _blend(p, local[order], np.ascontiguousarray(layers[:, 0]).view(np.float32),
+                      np.ascontiguousarray(layers[:, 1]))
+    return _finish_tile(p, tid, rgba)
 
 
 def finish_pixels(plan: RenderPlan, premult: np.ndarray) -> np.ndarray:
@@ -466,127 +551,15 @@ class RenderReduce:
 
     def __call__(self, chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
         p = self.plan
-        writer = DziBlockWriter(p, ctx.output_dir) if p.kind == "dzi" else None
-        tiles_dir = os.path.join(ctx.output_dir, "tiles")
-        if writer is None:
-            os.makedirs(tiles_dir, exist_ok=True)
-        n = 0
-        for tid, parts in tile_segments(chunks, p.T * p.T, ctx):
-            tile = resolve_tile(p, tid, parts)
-            tx, ty = tid % p.ntx, tid // p.ntx
-            if writer is not None:
-                writer.add(tx, ty, tile)
-            else:
-                path = os.path.join(tiles_dir, f"{tx}_{ty}.npy")
-                np.save(path + ".tmp.npy", tile)
-                os.replace(path + ".tmp.npy", path)
-            n += 1
-        if writer is not None:
-            writer.close()
-        ctx.count("tiles_written", n)
+        writer = TileWriter(p, ctx.output_dir)
+        if p.shuffle == "tiles":
+            for tid, words, offsets in tile_blocks(chunks, ctx):
+                writer.add(tid, resolve_blocks(p, tid, words, offsets))
+        else:
+            for tid, parts in tile_segments(chunks, p.T * p.T, ctx):
+                writer.add(tid, resolve_tile(p, tid, parts))
+        writer.close(ctx)
         return iter(())
-
-
-class DziBlockWriter:
-    """Writes full-resolution DZI tiles and, per finished block, the coarser
-    levels inside the block (so publish only builds the levels above)."""
-
-    def __init__(self, plan: RenderPlan, output_dir: str):
-        from mrviz.io.image import TileStore
-
-        self.plan = plan
-        bg = plan.background
-        empty = (0, 0, 0, 0) if bg is None else (*bg, 255)
-        self.store = TileStore(os.path.join(output_dir, "files"), plan.width, plan.height,
-                               plan.tile_px, empty=empty)
-        self.levels = int(round(math.log2(plan.block)))
-        self.cache: dict[tuple[int, int, int], np.ndarray] = {}
-        self.block_row = -1
-        self.blocks: set[tuple[int, int]] = set()
-
-    def add(self, tx: int, ty: int, tile: np.ndarray) -> None:
-        B = self.plan.block
-        if ty // B != self.block_row:
-            self._flush()
-            self.block_row = ty // B
-        self.store.write(self.store.top, tx, ty, tile)
-        if self.levels:
-            self.cache[(self.store.top, tx, ty)] = tile
-            self.blocks.add((tx // B, ty // B))
-
-    def _get(self, level: int, col: int, row: int) -> np.ndarray | None:
-        t = self.cache.get((level, col, row))
-        if t is None and self.plan.background is not None:
-            return self.store.empty_tile(self.store.shape(level, col, row))
-        return t
-
-    def _flush(self) -> None:
-        B = self.plan.block
-        st = self.store
-        for bx, by in sorted(self.blocks):
-            for j in range(1, self.levels + 1):
-                level = st.top - j
-                span = B >> j
-                for row in range(by * span, (by + 1) * span):
-                    for col in range(bx * span, (bx + 1) * span):
-                        ncols, nrows = _grid(st, level)
-                        if col >= ncols or row >= nrows:
-                            continue
-                        t = st.parent(level, col, row, get=self._get)
-                        if t is not None:
-                            st.write(level, col, row, t)
-                            self.cache[(level, col, row)] = t
-        self.cache.clear()
-        self.blocks.clear()
-
-    def close(self) -> None:
-        self._flush()
-
-
-def _grid(store, level: int) -> tuple[int, int]:
-    from mrviz.io.image import tile_grid
-
-    return tile_grid(store.width, store.height, level, store.tile)
-
-
-# --------------------------------------------------------------------------- publish
-
-
-class RenderPublish:
-    """``publish(tmp_dir, final, result)``: assemble the PNG or finish the DZI."""
-
-    def __init__(self, plan: RenderPlan):
-        self.plan = plan
-
-    def __call__(self, tmp_dir: str, final: str, result: Any) -> None:
-        p = self.plan
-        if p.kind == "dzi":
-            from mrviz.io.image import build_pyramid, max_level, publish_dzi
-
-            files = os.path.join(tmp_dir, "files")
-            os.makedirs(files, exist_ok=True)
-            bg = p.background
-            empty = (0, 0, 0, 0) if bg is None else (*bg, 255)
-            start = max_level(p.width, p.height) - int(round(math.log2(p.block)))
-            build_pyramid(files, p.width, p.height, p.tile_px, from_level=max(0, start),
-                          empty=empty)
-            publish_dzi(files, final, p.width, p.height, p.tile_px)
-            return
-        from mrviz.io.image import write_png
-
-        img = np.zeros((p.height, p.width, 4), np.uint8)
-        if p.background is not None:
-            img[..., :3] = p.background
-            img[..., 3] = 255
-        tiles = os.path.join(tmp_dir, "tiles")
-        for name in os.listdir(tiles) if os.path.isdir(tiles) else ():
-            if not name.endswith(".npy") or name.endswith(".tmp.npy"):
-                continue
-            tx, ty = (int(v) for v in name[:-4].split("_"))
-            t = np.load(os.path.join(tiles, name))
-            y0, x0 = ty * p.tile_px, tx * p.tile_px
-            img[y0:y0 + t.shape[0], x0:x0 + t.shape[1]] = t
-        write_png(final, img if p.background is None else img[..., :3])
 
 
 # --------------------------------------------------------------------------- planning helpers
@@ -635,38 +608,6 @@ def estimate_fragments(cam: Camera, ss: int, sample: np.ndarray, total: int) -> 
     inside = (x.max(1) >= 0) & (x.min(1) <= W) & (y.max(1) >= 0) & (y.min(1) <= H)
     area = np.where(inside & np.isfinite(area), np.minimum(area, W * H), 0.0)
     return float(area.mean() * total)
-
-
-def choose_tile_and_reducers(width: int, height: int, ss: int, kind: str, est_shuffle_bytes: float,
-                             workers: int, memory: int, tile: int | None,
-                             reducers: int | None) -> tuple[int, int, int]:
-    """Tile size (pixels), block side (tiles) and reducer count.
-
-    Reducers: enough that each one's share of the (estimated) shuffle sorts
-    within its memory budget, at least one per worker. Tiles: 256 px for DZI;
-    for PNG the largest power of two from 512 down to 16 giving at least four
-    blocks per reducer.
-    """
-    by_bytes = math.ceil(est_shuffle_bytes * 2.3 / max(1, memory))
-    r = reducers or max(workers, by_bytes, 1)
-    if tile is None:
-        if kind == "dzi":
-            tile = DZI_TILE
-        else:
-            tile = 16
-            for t in (512, 256, 128, 64, 32, 16):
-                if (-(-width // t)) * (-(-height // t)) >= 4 * r:
-                    tile = t
-                    break
-    ntiles_x, ntiles_y = -(-width // tile), -(-height // tile)
-    block = 1
-    if kind == "dzi":
-        for b in (4, 2):
-            if (-(-ntiles_x // b)) * (-(-ntiles_y // b)) >= 4 * r:
-                block = b
-                break
-    nblocks = (-(-ntiles_x // block)) * (-(-ntiles_y // block))
-    return tile, block, max(1, min(r, nblocks))
 
 
 # --------------------------------------------------------------------------- inputs
@@ -790,6 +731,7 @@ def build_render_job(
     memory: int | None = None,
     split_bytes: int | None = None,
     window_samples: int | None = None,
+    shuffle: str = "tiles",
 ) -> tuple[Job, RenderPlan]:
     """Validate the options and build the render :class:`~mrviz.job.Job`
     (see :func:`render` for the parameters)."""
@@ -820,6 +762,9 @@ def build_render_job(
         raise InputError(f"--zoom: must be positive, got {zoom}")
     if kbuffer is not None and int(kbuffer) < 1:
         raise InputError(f"--kbuffer: must be at least 1, got {kbuffer}")
+    if shuffle not in SHUFFLE_UNITS:
+        raise InputError(f"--shuffle: unknown unit {shuffle!r} (choose from "
+                         f"{', '.join(SHUFFLE_UNITS)})")
     if tile is not None and not (8 <= int(tile) <= 4096):
         raise InputError(f"--tile: must be 8..4096 pixels, got {tile}")
     ext = os.path.splitext(str(output))[1].lower()
@@ -875,16 +820,21 @@ def build_render_job(
                                                     mem, tile, reducers)
     plan = RenderPlan(w, h, ss, tile_px, camera.matrix(), shading, effect, float(opacity),
                       int(kbuffer or 0), kind, block, nred, bg, window_samples,
-                      camera.to_dict())
-    if effect == "opaque":
-        combine, combine_sorted = combine_nearest, False
-    elif kbuffer:
-        combine, combine_sorted = CombineKNearest(int(kbuffer)), True
+                      camera.to_dict(), shuffle=shuffle)
+    if shuffle == "tiles":
+        step = Step("render", RenderMap(plan), TILE_BLOB,
+                    TilePartitionerFactory(plan, tile_keys=True), RenderReduce(plan),
+                    combine=CombineTileBlocks(plan), combine_sorted=True)
     else:
-        combine, combine_sorted = None, True
-    step = Step("render", RenderMap(plan), R.FRAG_DTYPE, TilePartitionerFactory(plan),
-                RenderReduce(plan), combine=combine, combine_sorted=combine_sorted)
-    job = Job("render", inp.source, [step], output=str(output), publish=RenderPublish(plan))
+        if effect == "opaque":
+            combine, combine_sorted = combine_nearest, False
+        elif kbuffer:
+            combine, combine_sorted = CombineKNearest(int(kbuffer)), True
+        else:
+            combine, combine_sorted = None, True
+        step = Step("render", RenderMap(plan), R.FRAG_DTYPE, TilePartitionerFactory(plan),
+                    RenderReduce(plan), combine=combine, combine_sorted=combine_sorted)
+    job = Job("render", inp.source, [step], output=str(output), publish=TilePublish(plan))
     job.estimate = {"fragments": est, "triangles": count}  # type: ignore[attr-defined]
     return job, plan
 
@@ -945,7 +895,9 @@ def render(
         ``color`` (base RGB), ``ambient``, ``background`` (RGB, ``#rrggbb`` or
         None for transparent), ``kbuffer`` (glass: blend the k nearest layers,
         which also bounds the shuffle), ``tile`` (tile size in pixels),
-        ``split_bytes``, ``window_samples``.
+        ``split_bytes``, ``window_samples``, ``shuffle`` (``"tiles"``, the
+        default: one sparse tile block per tile and map task; ``"fragments"``:
+        the paper's record per covered sample).
 
     Returns
     -------
@@ -964,6 +916,7 @@ def render(
     result.report["render"] = {
         "size": [plan.width, plan.height], "supersample": plan.ss, "tile": plan.tile_px,
         "block": plan.block, "effect": plan.effect, "kind": plan.kind,
+        "shuffle": plan.shuffle,
         "estimated_fragments": job.estimate["fragments"],  # type: ignore[attr-defined]
         "camera": plan.camera,
     }

@@ -36,6 +36,7 @@ import numpy as np
 from mrviz.camera import Camera
 from mrviz.errors import InputError
 from mrviz.job import Batch, Job, ListSource, Step, TaskContext
+from mrviz.jobs import image_tiles
 from mrviz.jobs import render as RJ
 from mrviz.kernels import raster as R
 from mrviz.kernels import tet_faces as TFK
@@ -330,7 +331,7 @@ def _screen_rect(cam: Camera, g: Grid, box_lo: np.ndarray, box_hi: np.ndarray,
 
 class VolumeReduce:
     """``reduce(chunks, ctx)``: integrate or composite each tile and write it
-    where :class:`mrviz.jobs.render.RenderPublish` expects it."""
+    where :class:`mrviz.jobs.image_tiles.TilePublish` expects it."""
 
     def __init__(self, plan: VolumePlan):
         self.plan = plan
@@ -360,12 +361,12 @@ class VolumeReduce:
 
     def __call__(self, chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
         rp = self.plan.render
-        writer = RJ.DziBlockWriter(rp, ctx.output_dir) if rp.kind == "dzi" else None
+        writer = image_tiles.DziBlockWriter(rp, ctx.output_dir) if rp.kind == "dzi" else None
         tiles_dir = os.path.join(ctx.output_dir, "tiles")
         if writer is None:
             os.makedirs(tiles_dir, exist_ok=True)
         n = 0
-        for tid, parts in RJ.tile_segments(chunks, rp.T * rp.T, ctx):
+        for tid, parts in image_tiles.tile_segments(chunks, rp.T * rp.T, ctx):
             tile = RJ.finish_pixels(rp, self.resolve(tid, parts))
             tx, ty = tid % rp.ntx, tid // rp.ntx
             if writer is not None:
@@ -569,17 +570,17 @@ def build_volume_job(
             estimate.update(fragments=est, voxels=nv)
     if step is None:
         step = 0.5 * float(min(inp.grid.spacing)) if inp.kind == "grid" else 0.0
-    tile_px, block, nred = RJ.choose_tile_and_reducers(w, h, ss, kind, est_bytes, workers, mem,
-                                                       tile, reducers)
+    tile_px, block, nred = image_tiles.choose_tile_and_reducers(
+        w, h, ss, kind, est_bytes, workers, mem, tile, reducers)
     shading = R.Shading(camera.eye, camera.forward, ortho=camera.ortho)
     rp = RJ.RenderPlan(w, h, ss, tile_px, camera.matrix(), shading, "volume", 0.0, 0, kind,
                        block, nred, bg, None, camera.to_dict())
     plan = VolumePlan(rp, method, res.xs, res.rgb, res.sigma, _camera_array(camera),
                       float(step))
     st = Step("volume-render", VolumeMap(plan), plan.value_dtype,
-              RJ.TilePartitionerFactory(rp), VolumeReduce(plan))
+              image_tiles.TilePartitionerFactory(rp), VolumeReduce(plan))
     job = Job("volume-render", ListSource(splits), [st], output=str(output),
-              publish=RJ.RenderPublish(rp))
+              publish=image_tiles.TilePublish(rp))
     job.estimate = estimate  # type: ignore[attr-defined]
     return job, plan
 

@@ -33,6 +33,7 @@ import numpy as np
 from numba import njit
 
 from mrviz.kernels import edges as E
+from mrviz.kernels.composite import sort_segment
 from mrviz.kernels.edges import HALF, MAX_SIDE, SUB, SUB_BITS, guard_band  # noqa: F401
 
 #: Value of one fragment.
@@ -790,22 +791,6 @@ def nearest_per_key(keys, depth, color):
 
 
 @njit(cache=True)
-def _sort_segment(idx, depth, color):
-    """Sort fragment indices ``idx`` in place by (depth, colour)."""
-    m = idx.shape[0]
-    if m > 32:
-        o = np.argsort(depth[idx], kind="mergesort")
-        idx[:] = idx[o]
-    for a in range(1, m):  # insertion sort; also fixes depth ties after argsort
-        cur = idx[a]
-        b = a - 1
-        while b >= 0 and _less(depth[cur], color[cur], depth[idx[b]], color[idx[b]]):
-            idx[b + 1] = idx[b]
-            b -= 1
-        idx[b + 1] = cur
-
-
-@njit(cache=True)
 def knearest_per_key(keys, depth, color, k):
     """K-buffer combine: indices of the ``k`` nearest fragments of every key.
 
@@ -823,7 +808,7 @@ def knearest_per_key(keys, depth, color, k):
         while j < n and keys[j] == keys[i]:
             j += 1
         seg = np.arange(i, j)
-        _sort_segment(seg, depth, color)
+        sort_segment(seg, depth, color)
         for a in range(min(k, j - i)):
             out[m] = seg[a]
             m += 1
@@ -854,57 +839,6 @@ def opaque_rgba(zb, cb):
             out[i, 1] = ((c >> 8) & 255) / 255.0
             out[i, 2] = ((c >> 16) & 255) / 255.0
             out[i, 3] = 1.0
-    return out
-
-
-@njit(cache=True)
-def glass_blend(local, depth, color, npix, opacity, k):
-    """Front-to-back blending of all fragments of each sample.
-
-    Parameters
-    ----------
-    local : numpy.ndarray, shape (n,), int64, sorted
-        Sample index of each fragment (fragments of a sample are contiguous).
-    depth, color : numpy.ndarray, shape (n,)
-    npix : int
-        Samples in the output.
-    opacity : float
-        Opacity of every surface layer.
-    k : int
-        Blend only the ``k`` nearest layers (0 = all).
-
-    Returns
-    -------
-    numpy.ndarray, shape (npix, 4), float32
-        Premultiplied RGBA: ``C = sum_i a c_i (1 - a)**i``, alpha ``1 - (1 - a)**n``.
-    """
-    out = np.zeros((npix, 4), np.float32)
-    n = local.shape[0]
-    i = 0
-    while i < n:
-        j = i + 1
-        while j < n and local[j] == local[i]:
-            j += 1
-        seg = np.arange(i, j)
-        _sort_segment(seg, depth, color)
-        m = j - i if k <= 0 else min(k, j - i)
-        trans = 1.0
-        r = 0.0
-        g = 0.0
-        b = 0.0
-        for a in range(m):
-            c = color[seg[a]]
-            w = trans * opacity
-            r += w * (c & 255) / 255.0
-            g += w * ((c >> 8) & 255) / 255.0
-            b += w * ((c >> 16) & 255) / 255.0
-            trans *= 1.0 - opacity
-        li = local[i]
-        out[li, 0] = r
-        out[li, 1] = g
-        out[li, 2] = b
-        out[li, 3] = 1.0 - trans
-        i = j
     return out
 
 

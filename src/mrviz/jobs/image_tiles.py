@@ -1,0 +1,305 @@
+"""Image tiles: the one place where rendering jobs split an image for the
+shuffle, and write and publish it.
+
+Every image job (surface rendering, volume rendering, the isosurface render
+chain) divides the image into square tiles of ``tile_px`` pixels (``T =
+tile_px * ss`` samples) numbered row-major (``tid = ty * ntx + tx``). The
+shuffle carries either
+
+* **tile blocks** (the default unit): one variable-length record per (tile,
+  map task), the tile's covered samples in a sparse encoding
+  (:mod:`mrviz.kernels.tileblock`), carried as blob pieces
+  (:mod:`mrviz.blobs`) keyed by tile id, or
+* **fragments** (the paper's unit): one record per sample, keyed by the
+  sample's tile-major index ``tid * T * T + ly * T + lx``.
+
+Reducers own blocks of ``block x block`` tiles, dealt round-robin
+(:class:`TilePartitioner`); they composite each tile, average its
+supersamples and write it (:class:`TileWriter`): a DZI tile with the coarser
+levels inside the block, or a raw tile that :class:`TilePublish` assembles
+into the PNG. Publish completes the pyramid above the blocks.
+
+The plan objects passed here need the attributes of
+:class:`mrviz.jobs.render.RenderPlan`: ``width, height, ss, tile_px, T, ntx,
+nty, block, nblocks, kind, background, reducers``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mrviz.blobs import blob_groups
+from mrviz.job import Batch, PlanInfo, TaskContext
+from mrviz.kernels.tileblock import count_layers
+
+#: Tile size of DZI pyramids (pixels).
+DZI_TILE = 256
+
+# --------------------------------------------------------------------------- partition
+
+
+@dataclass(frozen=True)
+class TilePartitioner:
+    """Keys to reducers by block of tiles, blocks dealt round-robin.
+
+    ``tile = key // key_per_tile`` (``T * T`` for fragment keys, 1 for tile
+    block keys); ``block = (ty // B) * nbx + tx // B``; ``partition = block % P``.
+    """
+
+    num_partitions: int
+    key_per_tile: int
+    ntx: int
+    block: int
+
+    def __call__(self, keys: np.ndarray) -> np.ndarray:
+        tid = keys // np.uint64(self.key_per_tile) if self.key_per_tile != 1 else keys
+        tx = tid % np.uint64(self.ntx)
+        ty = tid // np.uint64(self.ntx)
+        b = np.uint64(self.block)
+        nbx = np.uint64(-(-self.ntx // self.block))
+        blk = (ty // b) * nbx + tx // b
+        return (blk % np.uint64(self.num_partitions)).astype(np.int64)
+
+
+class TilePartitionerFactory:
+    """Builds the :class:`TilePartitioner` once the engine knows ``--reducers``.
+
+    Parameters
+    ----------
+    plan
+        The image plan.
+    tile_keys : bool
+        Keys are tile ids (tile blocks) rather than sample indices (fragments).
+    """
+
+    def __init__(self, plan: Any, tile_keys: bool = False):
+        self.plan = plan
+        self.tile_keys = tile_keys
+
+    def __call__(self, info: PlanInfo) -> TilePartitioner:
+        p = self.plan
+        n = info.reducers or p.reducers
+        n = max(1, min(int(n), p.nblocks))
+        return TilePartitioner(n, 1 if self.tile_keys else p.T * p.T, p.ntx, p.block)
+
+
+def choose_tile_and_reducers(width: int, height: int, ss: int, kind: str, est_shuffle_bytes: float,
+                             workers: int, memory: int, tile: int | None,
+                             reducers: int | None) -> tuple[int, int, int]:
+    """Tile size (pixels), block side (tiles) and reducer count.
+
+    Reducers: enough that each one's share of the (estimated) shuffle sorts
+    within its memory budget, at least one per worker. Tiles: 256 px for DZI;
+    for PNG the largest power of two from 512 down to 16 giving at least four
+    blocks per reducer.
+    """
+    by_bytes = math.ceil(est_shuffle_bytes * 2.3 / max(1, memory))
+    r = reducers or max(workers, by_bytes, 1)
+    if tile is None:
+        if kind == "dzi":
+            tile = DZI_TILE
+        else:
+            tile = 16
+            for t in (512, 256, 128, 64, 32, 16):
+                if (-(-width // t)) * (-(-height // t)) >= 4 * r:
+                    tile = t
+                    break
+    ntiles_x, ntiles_y = -(-width // tile), -(-height // tile)
+    block = 1
+    if kind == "dzi":
+        for b in (4, 2):
+            if (-(-ntiles_x // b)) * (-(-ntiles_y // b)) >= 4 * r:
+                block = b
+                break
+    nblocks = (-(-ntiles_x // block)) * (-(-ntiles_y // block))
+    return tile, block, max(1, min(r, nblocks))
+
+
+# --------------------------------------------------------------------------- reduce input
+
+
+def tile_segments(chunks: Iterable[Batch], tile_samples: int, ctx: TaskContext
+                  ) -> Iterator[tuple[int, list[Batch]]]:
+    """Group a key-sorted stream of fragment records into ``(tile id, batches)``."""
+    cur = -1
+    parts: list[Batch] = []
+    ts = np.uint64(tile_samples)
+    for b in chunks:
+        if len(b) == 0:
+            continue
+        ctx.count("fragments_shuffled", len(b))
+        tid = (b.keys // ts).astype(np.int64)
+        cuts = np.flatnonzero(np.diff(tid)) + 1
+        bounds = np.concatenate([[0], cuts, [len(b)]])
+        for s, e in zip(bounds[:-1], bounds[1:], strict=True):
+            t = int(tid[s])
+            if t != cur:
+                if parts:
+                    yield cur, parts
+                cur, parts = t, []
+            parts.append(b.take(slice(s, e)))
+    if parts:
+        yield cur, parts
+
+
+def tile_blocks(chunks: Iterable[Batch], ctx: TaskContext
+                ) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """Group a key-sorted stream of tile-block pieces into ``(tile id, words,
+    offsets)``: the tile's blocks (one per map task and emission) as uint32
+    words, block ``i`` at ``words[offsets[i]:offsets[i + 1]]``."""
+    for b in chunks:
+        if len(b) == 0:
+            continue
+        for tid, data, offsets in blob_groups(b):
+            words, woff = data.view(np.uint32), offsets // 4
+            ctx.count("tile_blocks_shuffled", len(offsets) - 1)
+            ctx.count("fragments_shuffled", int(count_layers(words, woff)))
+            yield tid, words, woff
+
+
+def tile_pixel_shape(plan: Any, tid: int) -> tuple[int, int, int, int]:
+    """``(tx, ty, th, tw)``: tile position and its size in pixels (smaller at
+    the image's right and bottom edges)."""
+    tx, ty = tid % plan.ntx, tid // plan.ntx
+    th = min(plan.tile_px, plan.height - ty * plan.tile_px)
+    tw = min(plan.tile_px, plan.width - tx * plan.tile_px)
+    return tx, ty, th, tw
+
+
+# --------------------------------------------------------------------------- writing
+
+
+class TileWriter:
+    """Writes a reducer's finished tiles (uint8 RGBA, in tile order): DZI tiles
+    (with the coarser levels inside each block), or raw tiles for the PNG."""
+
+    def __init__(self, plan: Any, output_dir: str):
+        self.plan = plan
+        self.count = 0
+        self.dzi = DziBlockWriter(plan, output_dir) if plan.kind == "dzi" else None
+        self.tiles_dir = os.path.join(output_dir, "tiles")
+        if self.dzi is None:
+            os.makedirs(self.tiles_dir, exist_ok=True)
+
+    def add(self, tid: int, tile: np.ndarray) -> None:
+        """Write tile ``tid``, shape (th, tw, 4) uint8."""
+        tx, ty = tid % self.plan.ntx, tid // self.plan.ntx
+        if self.dzi is not None:
+            self.dzi.add(tx, ty, tile)
+        else:
+            path = os.path.join(self.tiles_dir, f"{tx}_{ty}.npy")
+            np.save(path + ".tmp.npy", tile)
+            os.replace(path + ".tmp.npy", path)
+        self.count += 1
+
+    def close(self, ctx: TaskContext | None = None) -> None:
+        if self.dzi is not None:
+            self.dzi.close()
+        if ctx is not None:
+            ctx.count("tiles_written", self.count)
+
+
+class DziBlockWriter:
+    """Writes full-resolution DZI tiles and, per finished block, the coarser
+    levels inside the block (so publish only builds the levels above)."""
+
+    def __init__(self, plan: Any, output_dir: str):
+        from mrviz.io.image import TileStore
+
+        self.plan = plan
+        self.store = TileStore(os.path.join(output_dir, "files"), plan.width, plan.height,
+                               plan.tile_px, empty=empty_rgba(plan.background))
+        self.levels = int(round(math.log2(plan.block)))
+        self.cache: dict[tuple[int, int, int], np.ndarray] = {}
+        self.block_row = -1
+        self.blocks: set[tuple[int, int]] = set()
+
+    def add(self, tx: int, ty: int, tile: np.ndarray) -> None:
+        B = self.plan.block
+        if ty // B != self.block_row:
+            self._flush()
+            self.block_row = ty // B
+        self.store.write(self.store.top, tx, ty, tile)
+        if self.levels:
+            self.cache[(self.store.top, tx, ty)] = tile
+            self.blocks.add((tx // B, ty // B))
+
+    def _get(self, level: int, col: int, row: int) -> np.ndarray | None:
+        t = self.cache.get((level, col, row))
+        if t is None and self.plan.background is not None:
+            return self.store.empty_tile(self.store.shape(level, col, row))
+        return t
+
+    def _flush(self) -> None:
+        from mrviz.io.image import tile_grid
+
+        B = self.plan.block
+        st = self.store
+        for bx, by in sorted(self.blocks):
+            for j in range(1, self.levels + 1):
+                level = st.top - j
+                span = B >> j
+                ncols, nrows = tile_grid(st.width, st.height, level, st.tile)
+                for row in range(by * span, (by + 1) * span):
+                    for col in range(bx * span, (bx + 1) * span):
+                        if col >= ncols or row >= nrows:
+                            continue
+                        t = st.parent(level, col, row, get=self._get)
+                        if t is not None:
+                            st.write(level, col, row, t)
+                            self.cache[(level, col, row)] = t
+        self.cache.clear()
+        self.blocks.clear()
+
+    def close(self) -> None:
+        self._flush()
+
+
+def empty_rgba(background: tuple | None) -> tuple[int, int, int, int]:
+    """The colour of an empty tile: transparent, or the opaque background."""
+    return (0, 0, 0, 0) if background is None else (*background, 255)
+
+
+# --------------------------------------------------------------------------- publish
+
+
+class TilePublish:
+    """``publish(tmp_dir, final, result)``: assemble the PNG from the reducers'
+    raw tiles, or complete the DZI pyramid above the reducers' blocks."""
+
+    def __init__(self, plan: Any):
+        self.plan = plan
+
+    def __call__(self, tmp_dir: str, final: str, result: Any) -> None:
+        p = self.plan
+        if p.kind == "dzi":
+            from mrviz.io.image import build_pyramid, max_level, publish_dzi
+
+            files = os.path.join(tmp_dir, "files")
+            os.makedirs(files, exist_ok=True)
+            start = max_level(p.width, p.height) - int(round(math.log2(p.block)))
+            build_pyramid(files, p.width, p.height, p.tile_px, from_level=max(0, start),
+                          empty=empty_rgba(p.background))
+            publish_dzi(files, final, p.width, p.height, p.tile_px)
+            return
+        from mrviz.io.image import write_png
+
+        img = np.zeros((p.height, p.width, 4), np.uint8)
+        if p.background is not None:
+            img[..., :3] = p.background
+            img[..., 3] = 255
+        tiles = os.path.join(tmp_dir, "tiles")
+        for name in os.listdir(tiles) if os.path.isdir(tiles) else ():
+            if not name.endswith(".npy") or name.endswith(".tmp.npy"):
+                continue
+            tx, ty = (int(v) for v in name[:-4].split("_"))
+            t = np.load(os.path.join(tiles, name))
+            y0, x0 = ty * p.tile_px, tx * p.tile_px
+            img[y0:y0 + t.shape[0], x0:x0 + t.shape[1]] = t
+        write_png(final, img if p.background is None else img[..., :3])
