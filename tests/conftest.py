@@ -17,17 +17,28 @@ ENGINES = ["inline", "local", "spark"]
 
 
 def _find_data() -> str:
-    """``$MRVIZ_DATA``, else the workplace's ``shared/data`` beside the checkout
-    (a clone elsewhere, as in CI, falls back to ``/work/shared/data``)."""
+    """``$MRVIZ_DATA``, else ``shared/data`` beside the checkout or beside its
+    folder (``.ci/run`` exports ``MRVIZ_DATA`` when the machine has the data)."""
     if os.environ.get("MRVIZ_DATA"):
         return os.path.abspath(os.environ["MRVIZ_DATA"])
-    for cand in (os.path.join(_here, "..", "..", "shared", "data"), "/work/shared/data"):
-        if os.path.isdir(cand):
-            return os.path.abspath(cand)
-    return os.path.abspath(os.path.join(_here, "..", "..", "shared", "data"))
+    checkout = os.path.dirname(_here)
+    # beside the checkout, or beside the folder that holds it (a git worktree in wt/NAME)
+    for up in (os.path.dirname(checkout), os.path.dirname(os.path.dirname(checkout))):
+        if os.path.isdir(os.path.join(up, "shared", "data")):
+            return os.path.join(up, "shared", "data")
+    return os.path.join(os.path.dirname(checkout), "shared", "data")
 
 
 DATA = _find_data()
+IN_CI = bool(os.environ.get("CI"))
+
+
+def unavailable(reason: str) -> None:
+    """A test prerequisite is missing: skip here, fail in CI (where ``.ci/run``
+    installs every prerequisite, so a skip there would hide a check)."""
+    if IN_CI:
+        pytest.fail(f"{reason} (CI must provide it: see .ci/run)", pytrace=False)
+    pytest.skip(reason)
 
 
 @pytest.fixture(params=ENGINES)
@@ -38,7 +49,7 @@ def engine(request) -> str:
 
 @pytest.fixture(scope="session")
 def data_dir() -> str:
-    """The real datasets of ../shared/data (skips with a reason when absent)."""
+    """The real datasets of ../shared/data (skips with a reason when absent, fails in CI)."""
     if not os.path.isdir(DATA):
-        pytest.skip(f"real data folder {DATA} is absent")
+        unavailable(f"real data folder {DATA} is absent (set MRVIZ_DATA)")
     return DATA

@@ -8,7 +8,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import DATA
+from conftest import DATA, unavailable
 
 import mrviz
 from mrviz.cli import main
@@ -144,7 +144,7 @@ def test_head_surfaces_are_closed_off_the_boundary(tmp_path):
     import nibabel as nib
 
     if not os.path.exists(HEAD):
-        pytest.skip(f"real data not found: {HEAD}")
+        unavailable(f"real data not found: {HEAD}")
     vol = np.asarray(nib.load(HEAD).dataobj).T[::3, ::3, ::3].copy()  # 86^3 uint8
     np.save(tmp_path / "h.npy", vol)
     run_iso(tmp_path / "h.npy", [35.5, 120.5], tmp_path / "o", ply=True, slabs=5)
@@ -180,7 +180,7 @@ def test_against_scikit_image_lorensen_on_the_head(tmp_path):
     from mrviz.kernels import mc_tables
 
     if not os.path.exists(HEAD):
-        pytest.skip(f"real data not found: {HEAD}")
+        unavailable(f"real data not found: {HEAD}")
     vol = np.asarray(nib.load(HEAD).dataobj).T[::2, ::2, ::2].copy()  # (z, y, x) 128^3
     np.save(tmp_path / "h.npy", vol)
     levels = [40.5, 100.5, 150.5]  # between the integer voxel values: no ties

@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 import pytest
-from conftest import DATA
+from conftest import DATA, unavailable
 from scipy.special import ellipeinc, ellipkinc
 
 from mrviz.kernels import mc_tables
@@ -211,7 +211,7 @@ def test_real_head_is_closed():
     import nibabel as nib
 
     if not os.path.exists(HEAD):
-        pytest.skip(f"real data not found: {HEAD}")
+        unavailable(f"real data not found: {HEAD}")
     vol = np.asarray(nib.load(HEAD).dataobj)[::4, ::4, ::4].T.copy()  # (z, y, x) 64^3
     for level in (30.5, 90.0):
         tr = marching_cubes(vol, level)

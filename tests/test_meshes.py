@@ -13,7 +13,7 @@ from mrviz.errors import InputError
 from mrviz.io.meshes import mesh_to_soup, read_mesh, vertex_normals, write_ply
 from mrviz.io.soup import read_soup, soup_info
 
-needs_data = pytest.mark.skipif(not os.path.isdir(DATA), reason=f"{DATA} not present")
+needs_data = pytest.mark.usefixtures("data_dir")  # skips here, fails in CI, when absent
 
 TET_V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
 TET_F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], np.int64)

@@ -9,7 +9,7 @@ import os
 import nibabel as nib
 import numpy as np
 import pytest
-from conftest import DATA
+from conftest import DATA, unavailable
 
 from mrviz.errors import InputError
 from mrviz.io import volume as vio
@@ -116,7 +116,7 @@ def test_nifti_scaling_is_applied(tmp_path):
 
 def test_real_head_volume():
     if not os.path.exists(HEAD):
-        pytest.skip(f"real data not found: {HEAD}")
+        unavailable(f"real data not found: {HEAD}")
     v = open_volume(HEAD)
     truth = np.asarray(nib.load(HEAD).dataobj)
     assert v.shape == truth.shape[::-1] and np.dtype(v.dtype) == np.uint8

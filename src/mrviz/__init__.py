@@ -6,6 +6,7 @@ numba compilation, no pyspark import):
 * :func:`mrviz.run` runs a :class:`mrviz.job.Job` on an engine.
 * :func:`mrviz.baseline`, :func:`mrviz.render`, :func:`mrviz.isosurface`,
   :func:`mrviz.simplify`, :func:`mrviz.volume_render` build and run the jobs.
+* :func:`mrviz.show` displays a PNG or DZI output in a Jupyter notebook.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ _API = {
     "isosurface": "mrviz.jobs.isosurface:isosurface",
     "simplify": "mrviz.jobs.simplify:simplify",
     "volume_render": "mrviz.jobs.volume_render:volume_render",
+    "show": "mrviz.viewer.notebook:show",
 }
 
 __all__ = sorted(_API)

@@ -9,6 +9,7 @@ import warnings
 from mrviz.commands._common import add_engine_args, engine_kwargs, positive_int, require_file
 from mrviz.commands.render import add_view_args, view_kwargs
 from mrviz.errors import InputError
+from mrviz.viewer import add_view_option, view_if_asked
 
 
 def register(subparsers) -> None:
@@ -45,6 +46,7 @@ def register(subparsers) -> None:
                         "lowest (low), or, by default (auto), the one farther from the values "
                         "of the first and last slices")
     add_view_args(p)
+    add_view_option(p)
     add_engine_args(p)
     p.set_defaults(func=run)
 
@@ -58,6 +60,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("isosurface: give -o OUTDIR for the surfaces, --render OUT.png, or both")
     if args.glass_outer and args.render is None:
         raise InputError("isosurface: --glass-outer needs --render OUT.png")
+    if args.view and args.render is None:
+        raise InputError("isosurface: --view needs --render OUT.png")
     if args.output is not None:
         if args.normals and not args.ply:
             print("mrviz: note: --normals only affects the PLY meshes (give --ply); the soups "
@@ -115,3 +119,4 @@ def _render(args: argparse.Namespace, levels) -> None:
           f"rendered, {int(c.get('fragments_generated', 0)):,} fragments, "
           f"{result.report.get('wall', 0):.2f} s")
     _report(args, result, args.render)
+    view_if_asked(args, args.render)

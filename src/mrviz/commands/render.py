@@ -8,6 +8,7 @@ import re
 
 from mrviz.commands._common import add_engine_args, engine_kwargs, require_file
 from mrviz.errors import InputError
+from mrviz.viewer import add_view_option, view_if_asked
 
 
 def parse_image_size(text: str) -> tuple[int, int]:
@@ -67,6 +68,7 @@ def register(subparsers) -> None:
     p.add_argument("input", help="triangle soup (with its .json sidecar) or .ply/.obj/.stl mesh")
     p.add_argument("-o", "--output", required=True, help="OUT.png or OUT.dzi")
     add_view_args(p)
+    add_view_option(p)
     add_engine_args(p)
     p.set_defaults(func=run)
 
@@ -75,6 +77,8 @@ def write_job_report(result, args: argparse.Namespace, output: str) -> str:
     from mrviz.engines.report import write_report
 
     path = args.report or (os.path.splitext(output)[0] + ".report.json")
+    if getattr(args, "input", None):
+        result.report.setdefault("input", args.input)  # shown by the viewer
     write_report(result.report, path)
     return path
 
@@ -99,4 +103,5 @@ def run(args: argparse.Namespace) -> int:
     if skipped:
         print(f"skipped {skipped:,} triangles with non-finite coordinates")
     print(f"report: {write_job_report(result, args, args.output)}")
+    view_if_asked(args, args.output)
     return 0

@@ -6,6 +6,7 @@ import argparse
 
 from mrviz.commands._common import add_engine_args, engine_kwargs, require_file
 from mrviz.commands.render import parse_image_size, write_job_report
+from mrviz.viewer import add_view_option, view_if_asked
 
 
 def register(subparsers) -> None:
@@ -45,6 +46,7 @@ def register(subparsers) -> None:
     g.add_argument("--step", type=float, default=None,
                    help="bricks: sampling step in world units (default half a voxel)")
     g.add_argument("--brick", type=int, default=32, help="bricks: brick side in voxels (32)")
+    add_view_option(p)
     add_engine_args(p)
     p.set_defaults(func=run)
 
@@ -67,4 +69,5 @@ def run(args: argparse.Namespace) -> int:
         what = f"{int(c.get('bricks', 0)):,} bricks, {int(c.get('rays', 0)):,} rays"
     print(f"wrote {args.output}: {what}, {result.report.get('wall', 0):.2f} s")
     print(f"report: {write_job_report(result, args, args.output)}")
+    view_if_asked(args, args.output)
     return 0

@@ -295,6 +295,14 @@ def publish_dzi(tmp_files: str, dzi_path: str, width: int, height: int, tile: in
 
     publish(tmp_files, files_dir(dzi_path))
     write_dzi_descriptor(dzi_path, width, height, tile)
+    _write_viewer_page(dzi_path)
+
+
+def _write_viewer_page(dzi_path: str) -> None:
+    """``index.html`` and OpenSeadragon beside the DZI (:mod:`mrviz.viewer.page`)."""
+    from mrviz.viewer.page import write_index
+
+    write_index(dzi_path)
 
 
 def build_pyramid(tmp_files: str, width: int, height: int, tile: int, from_level: int | None = None,

@@ -1,0 +1,133 @@
+"""The viewer page: one HTML template for ``mrviz view`` and for the
+``index.html`` written beside every DZI.
+
+The page (``page.html``) loads OpenSeadragon from ``openseadragon/`` beside
+it and the images and job reports by relative URLs, so a folder holding
+``NAME.dzi``, ``NAME_files/``, ``NAME.report.json``, ``index.html`` and
+``openseadragon/`` opens from any static web server.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from importlib import resources
+
+OSD_VERSION = "6.1.1"
+OSD_DIR = "openseadragon"  # the vendored OpenSeadragon, beside the page
+
+
+@dataclass(frozen=True)
+class ViewImage:
+    """One image the page can show, by URLs relative to the page.
+
+    Attributes
+    ----------
+    name : str
+        File name shown to the user.
+    kind : str
+        ``"dzi"`` (a Deep Zoom descriptor) or ``"png"``.
+    url : str
+        The ``.dzi`` or ``.png``.
+    report : str or None
+        The job report (``NAME.report.json``) when it exists.
+    """
+
+    name: str
+    kind: str
+    url: str
+    report: str | None
+
+
+def image_of(path: str, folder: str, report_to_come: bool = False) -> ViewImage:
+    """The :class:`ViewImage` of the output ``path`` as seen from ``folder``.
+
+    Its report is ``NAME.report.json`` when that file exists, or always with
+    ``report_to_come`` (the command writes it after the job has published)."""
+    rel = os.path.relpath(os.path.abspath(path), os.path.abspath(folder)).replace(os.sep, "/")
+    report = os.path.splitext(path)[0] + ".report.json"
+    kind = "dzi" if path.lower().endswith(".dzi") else "png"
+    has_report = report_to_come or os.path.isfile(report)
+    return ViewImage(os.path.basename(path), kind, rel,
+                     os.path.splitext(rel)[0] + ".report.json" if has_report else None)
+
+
+def images_in(folder: str, first: str | None = None, report_to_come: bool = False
+              ) -> list[ViewImage]:
+    """Every ``.dzi`` (with its ``_files``) and ``.png`` directly in ``folder``;
+    ``first`` (a path) leads, then DZIs, then PNGs, each by name."""
+    found = []
+    for name in sorted(os.listdir(folder)):
+        p = os.path.join(folder, name)
+        low = name.lower()
+        if name.startswith(".") or not os.path.isfile(p):
+            continue
+        if low.endswith(".dzi") and os.path.isdir(os.path.splitext(p)[0] + "_files"):
+            found.append((0, p))
+        elif low.endswith(".png"):
+            found.append((1, p))
+    found.sort()
+    paths = [p for _, p in found]
+    if first is not None:
+        first = os.path.join(folder, os.path.basename(first))
+        paths = [first] + [p for p in paths if os.path.basename(p) != os.path.basename(first)]
+    return [image_of(p, folder, report_to_come and p == first) for p in paths]
+
+
+def page_html(images: list[ViewImage], title: str) -> str:
+    """The viewer page for ``images`` (the first is shown first)."""
+    template = resources.files("mrviz.viewer").joinpath("page.html").read_text("utf-8")
+    config = {"osd": OSD_DIR + "/", "images": [vars(i) for i in images]}
+    # '<' escaped so no "</script>" in a file name can end the JSON block
+    blob = json.dumps(config).replace("<", "\\u003c")
+    return (template.replace("__TITLE__", html.escape(title))
+            .replace("__OSD__", OSD_DIR + "/").replace("__CONFIG__", blob))
+
+
+def osd_files() -> resources.abc.Traversable:
+    """The vendored OpenSeadragon folder inside the installed package."""
+    return resources.files("mrviz.viewer").joinpath(OSD_DIR)
+
+
+def copy_openseadragon(folder: str) -> None:
+    """Put the vendored OpenSeadragon in ``folder/openseadragon`` unless this
+    version is there already (written under a temporary name, then renamed)."""
+    from mrviz.io.atomic import publish, remove, temp_name
+
+    dest = os.path.join(folder, OSD_DIR)
+    stamp = os.path.join(dest, "VENDORED.md")
+    if os.path.isfile(stamp) and f"`openseadragon` {OSD_VERSION} " in _read(stamp):
+        return
+    tmp = temp_name(dest)
+    try:
+        with resources.as_file(osd_files()) as src:
+            shutil.copytree(src, tmp)
+        publish(tmp, dest)
+    except BaseException:
+        remove(tmp)
+        raise
+
+
+def write_index(dzi_path: str) -> str:
+    """Write ``index.html`` (and ``openseadragon/``) beside a published DZI so
+    its folder opens from any static web server; returns the page's path.
+
+    The page lists every image of the folder, ``dzi_path`` first."""
+    from mrviz.io.atomic import atomic_path
+
+    folder = os.path.dirname(os.path.abspath(dzi_path))
+    copy_openseadragon(folder)
+    images = images_in(folder, first=dzi_path, report_to_come=True)
+    page = page_html(images, os.path.basename(dzi_path))
+    path = os.path.join(folder, "index.html")
+    with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
+        f.write(page)
+    return path
+
+
+def _read(path: str) -> str:
+    with open(path, encoding="utf-8") as f:
+        return f.read()
