@@ -365,7 +365,8 @@ def test_reducer_count_never_changes_the_result(tmp_path):
                     reducers=reducers)
         assert r.report["steps"][0]["reducers"] == reducers
         outs[reducers] = files(out)
-        assert sorted(os.listdir(out)) == ["iso_000.ply", "iso_000.soup", "iso_000.soup.json",
+        assert sorted(os.listdir(out)) == [".mrviz-output",
+                                           "iso_000.ply", "iso_000.soup", "iso_000.soup.json",
                                            "iso_001.ply", "iso_001.soup", "iso_001.soup.json",
                                            "isosurface.json"]
     assert outs[1] == outs[5] == outs[9]

@@ -486,6 +486,12 @@ class Job:
     publish : callable, optional
     collect : bool
         Return the last step's reduce output in ``JobResult.outputs``.
+    output_kind : str
+        What ``output`` is (``png``, ``ply``, ``soup``, ... or, for a directory,
+        the job's name when empty): an existing ``output`` is replaced only when
+        it is a previous output of this kind (:func:`mrviz.io.atomic.check_outputs`).
+    overwrite : bool
+        Replace whatever is at ``output`` (never one of the job's inputs).
     """
 
     name: str
@@ -494,3 +500,5 @@ class Job:
     output: str | None = None
     publish: Callable[[str, str, Any], None] | None = None
     collect: bool = False
+    output_kind: str = ""
+    overwrite: bool = False

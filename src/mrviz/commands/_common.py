@@ -50,6 +50,9 @@ def add_engine_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.add_argument("--report", default=None,
                    help="where to write the JSON job report (default: next to the output)")
+    g.add_argument("--overwrite", action="store_true",
+                   help="replace whatever is at the output paths (default: only a previous "
+                        "mrviz output of the same kind; inputs are never replaced)")
 
 
 def engine_kwargs(args: argparse.Namespace) -> dict[str, Any]:
@@ -62,7 +65,30 @@ def engine_kwargs(args: argparse.Namespace) -> dict[str, Any]:
         "spark_master": args.spark_master,
         "max_attempts": args.max_attempts,
         "progress": None if not args.no_progress else False,
+        "overwrite": args.overwrite,
     }
+
+
+def report_path(args: argparse.Namespace, output: str, directory: bool = False) -> str:
+    """``--report``, or the default beside ``output``: its name without the
+    extension (a directory output: its whole name) + ``.report.json``."""
+    import os
+
+    if args.report:
+        return args.report
+    out = os.path.normpath(output)
+    return (out if directory else os.path.splitext(out)[0]) + ".report.json"
+
+
+def check_report(args: argparse.Namespace, report: str, inputs: Any = (),
+                 outputs: Any = ()) -> str:
+    """Check, before the job runs, that ``report`` can be written and clashes
+    with no input and no other output (``outputs``: paths or (path, kind)); returns it."""
+    from mrviz.io.atomic import check_outputs, input_files
+
+    others = [o[0] if isinstance(o, tuple) else o for o in outputs]
+    check_outputs([(report, "report")], input_files(*inputs), args.overwrite, others=others)
+    return report
 
 
 def require_file(path: str) -> str:

@@ -9,7 +9,13 @@ import os
 import shutil
 import sys
 
-from mrviz.commands._common import add_engine_args, engine_kwargs, parse_size, require_file
+from mrviz.commands._common import (
+    add_engine_args,
+    check_report,
+    engine_kwargs,
+    parse_size,
+    require_file,
+)
 from mrviz.errors import InputError
 
 COLUMNS = [
@@ -83,10 +89,12 @@ def run(args: argparse.Namespace) -> int:
     if args.weak_scaling:
         return _weak_scaling(args, kw)
     size = None if args.input else (args.size or 256 << 20)
+    report_path = args.report or os.path.join(args.output, "_report.json")
+    if args.report:
+        check_report(args, args.report, [args.input] if args.input else [], [args.output])
     out = mrviz.baseline(args.input, args.output, size=size, seed=args.seed,
                          verify_output=not args.no_verify, **kw)
     result, row, checks = out["result"], out["row"], out["verify"]
-    report_path = args.report or os.path.join(args.output, "_report.json")
     report = dict(result.report, figure4=row, verify=checks)
     write_report(report, report_path)
     print(format_report(result.report))
@@ -103,27 +111,42 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _weak_scaling(args: argparse.Namespace, kw: dict) -> int:
-    import mrviz
+    from mrviz.engines.settings import resolve
+    from mrviz.io.atomic import check_outputs, publish, remove, temp_name
 
     if args.input:
         raise InputError("--weak-scaling generates its own inputs; drop --input")
     if args.min_size > args.max_size:
         raise InputError("--min-size must not exceed --max-size")
-    from mrviz.engines.settings import resolve
+    settings = resolve(**{k: v for k, v in kw.items() if k != "overwrite"})
+    check_outputs([(args.output, "baseline-weak-scaling")], overwrite=args.overwrite)
+    tmp = temp_name(args.output)
+    os.makedirs(tmp)
+    try:
+        status = _weak_scaling_into(tmp, args, kw, settings)
+        if status == 0:
+            publish(tmp, args.output, kind="baseline-weak-scaling")
+            print(f"tables and plot in {args.output}")
+        return status
+    finally:
+        remove(tmp)
 
-    settings = resolve(**{k: v for k, v in kw.items()})
-    os.makedirs(args.output, exist_ok=True)
+
+def _weak_scaling_into(out: str, args: argparse.Namespace, kw: dict, settings) -> int:
+    import mrviz
+
     rows = []
     size = args.min_size
     split = 64 << 20
+    kw = dict(kw, overwrite=False)
     while size <= args.max_size:
         # maps double with the data (64 MiB splits, the paper's block size); reducers
         # too, chosen so each partition sorts in memory (the paper's fixed 16:1
         # ratio would make every reducer an external sort here), unless --reducers
-        run_dir = os.path.join(args.output, f"run-{size >> 20}M")
-        out = mrviz.baseline(None, run_dir, size=size, seed=args.seed,
+        run_dir = os.path.join(out, f"run-{size >> 20}M")
+        res = mrviz.baseline(None, run_dir, size=size, seed=args.seed,
                              verify_output=not args.no_verify, **kw, split_bytes=split)
-        row, checks = out["row"], out["verify"]
+        row, checks = res["row"], res["verify"]
         row["ok"] = None if checks is None else checks["ok"]
         rows.append(row)
         shutil.rmtree(run_dir, ignore_errors=True)
@@ -132,20 +155,19 @@ def _weak_scaling(args: argparse.Namespace, kw: dict) -> int:
             print(f"mrviz: baseline check FAILED at {_bytes(size)}", file=sys.stderr)
             return 1
         size *= 2
-    md = os.path.join(args.output, "weak_scaling.md")
+    md = os.path.join(out, "weak_scaling.md")
     with open(md, "w") as f:
         f.write(f"Weak scaling of the baseline job on {kw['engine']} "
                 f"({settings.workers} workers)\n\n")
         f.write(markdown_table(rows))
-    with open(os.path.join(args.output, "weak_scaling.csv"), "w", newline="") as f:
+    with open(os.path.join(out, "weak_scaling.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    with open(os.path.join(args.output, "weak_scaling.json"), "w") as f:
+    with open(os.path.join(out, "weak_scaling.json"), "w") as f:
         json.dump(rows, f, indent=2)
-    plot_phases(rows, os.path.join(args.output, "weak_scaling.png"))
+    plot_phases(rows, os.path.join(out, "weak_scaling.png"))
     print(markdown_table(rows), end="")
-    print(f"tables and plot in {args.output}")
     return 0
 
 

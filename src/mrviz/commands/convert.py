@@ -19,14 +19,19 @@ def register(subparsers) -> None:
                    help="write the per-vertex scalar (48-byte records); error if there is none")
     g.add_argument("--no-scalar", dest="scalar", action="store_false",
                    help="drop the per-vertex scalar (36-byte records)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace whatever is at OUTPUT (default: only a previous soup)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from mrviz.io.atomic import check_outputs, input_files
     from mrviz.io.meshes import mesh_to_soup
-    from mrviz.io.soup import soup_info
+    from mrviz.io.soup import sidecar_path, soup_info
 
     require_file(args.input)
+    check_outputs([(args.output, "soup"), (sidecar_path(args.output), "soup-sidecar")],
+                  input_files(args.input), args.overwrite)
     n = mesh_to_soup(args.input, args.output, scalar=args.scalar)
     info = soup_info(args.output, scan=False)
     b = info.bounds

@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 
-from mrviz.commands._common import add_engine_args, engine_kwargs
+from mrviz.commands._common import add_engine_args, check_report, engine_kwargs, report_path
 
 
 def torus_knot(p: int = 2, q: int = 3, n: int = 720, m: int = 48, tube: float = 0.28
@@ -71,6 +71,7 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mrviz.commands.render import parse_image_size, summary, write_job_report
+    from mrviz.io.atomic import image_outputs
     from mrviz.io.meshes import Mesh, read_mesh
     from mrviz.jobs.render import render
 
@@ -94,6 +95,8 @@ def run(args: argparse.Namespace) -> int:
         what = "a generated (2, 3) torus knot"
         view.update(up="y", azimuth=0.0, elevation=35.0, zoom=1.2, color=(120, 170, 220))
     kw = engine_kwargs(args)
+    check_report(args, report_path(args, args.output), [path] if path else [],
+                 image_outputs(args.output))
     result = render(mesh, args.output, size=size, **view, **kw)
     print(f"rendered {what}")
     print(summary(result, args.output))

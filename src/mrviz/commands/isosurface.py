@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import os
 import warnings
 
-from mrviz.commands._common import add_engine_args, engine_kwargs, positive_int, require_file
+from mrviz.commands._common import (
+    add_engine_args,
+    engine_kwargs,
+    positive_int,
+    report_path,
+    require_file,
+)
 from mrviz.commands.render import add_view_args, view_kwargs
 from mrviz.errors import InputError
 from mrviz.viewer import add_view_option, view_if_asked
@@ -62,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("isosurface: --glass-outer needs --render OUT.png")
     if args.view and args.render is None:
         raise InputError("isosurface: --view needs --render OUT.png")
+    _check_outputs(args)
     if args.output is not None:
         if args.normals and not args.ply:
             print("mrviz: note: --normals only affects the PLY meshes (give --ply); the soups "
@@ -72,12 +78,26 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _report_path(args: argparse.Namespace, output: str) -> str:
+    return report_path(args, output, directory=not output.endswith((".png", ".dzi")))
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Both jobs' outputs and reports against each other and the input, before either runs."""
+    from mrviz.io.atomic import check_outputs, image_outputs, input_files
+
+    outs = []
+    if args.output is not None:
+        outs += [(args.output, "isosurface"), (_report_path(args, args.output), "report")]
+    if args.render is not None:
+        outs += image_outputs(args.render) + [(_report_path(args, args.render), "report")]
+    check_outputs(outs, input_files(args.volume), args.overwrite)
+
+
 def _report(args: argparse.Namespace, result, output: str) -> None:
     from mrviz.engines.report import write_report
 
-    stem = os.path.splitext(os.path.normpath(output))[0] if output.endswith((".png", ".dzi")) \
-        else os.path.normpath(output)
-    report = args.report or (stem + ".report.json")
+    report = _report_path(args, output)
     write_report(result.report, report)
     print(f"report: {report}")
 

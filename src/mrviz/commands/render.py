@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import os
 import re
 
-from mrviz.commands._common import add_engine_args, engine_kwargs, require_file
+from mrviz.commands._common import (
+    add_engine_args,
+    check_report,
+    engine_kwargs,
+    report_path,
+    require_file,
+)
 from mrviz.errors import InputError
 from mrviz.viewer import add_view_option, view_if_asked
 
@@ -76,7 +81,7 @@ def register(subparsers) -> None:
 def write_job_report(result, args: argparse.Namespace, output: str) -> str:
     from mrviz.engines.report import write_report
 
-    path = args.report or (os.path.splitext(output)[0] + ".report.json")
+    path = report_path(args, output)
     if getattr(args, "input", None):
         result.report.setdefault("input", args.input)  # shown by the viewer
     write_report(result.report, path)
@@ -92,11 +97,13 @@ def summary(result, output: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from mrviz.io.atomic import image_outputs
     from mrviz.jobs.render import render
 
     require_file(args.input)
     if args.supersample < 1:
         raise InputError(f"--supersample: must be at least 1, got {args.supersample}")
+    check_report(args, report_path(args, args.output), [args.input], image_outputs(args.output))
     result = render(args.input, args.output, **view_kwargs(args), **engine_kwargs(args))
     skipped = int(result.counters.get("triangles_skipped", 0))
     print(summary(result, args.output))

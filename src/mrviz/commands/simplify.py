@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import os
 
-from mrviz.commands._common import add_engine_args, engine_kwargs, require_file
+from mrviz.commands._common import add_engine_args, engine_kwargs, report_path, require_file
 from mrviz.errors import InputError
 
 
@@ -31,7 +30,6 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mrviz.engines.report import write_report
     from mrviz.jobs.simplify import simplify
 
     require_file(args.input)
@@ -40,8 +38,10 @@ def run(args: argparse.Namespace) -> int:
         if len(args.grid) not in (1, 3):
             raise InputError(f"--grid: give N or NX NY NZ, got {len(args.grid)} numbers")
         grid = args.grid[0] if len(args.grid) == 1 else tuple(args.grid)
+    report = report_path(args, args.output)
+    # simplify checks the report with its other outputs before any work
     result = simplify(args.input, args.output, grid=grid, cell=args.cell, soup=args.soup,
-                      **engine_kwargs(args))
+                      report=report, **engine_kwargs(args))
     info = result.report["simplify"]
     dims = "x".join(str(d) for d in info["grid"]["dims"])
     print(f"wrote {args.output}: {info['output_vertices']:,} vertices, "
@@ -49,7 +49,5 @@ def run(args: argparse.Namespace) -> int:
           f"(grid {dims}, {result.report.get('wall', 0):.2f} s)")
     if info["triangles_nonfinite"]:
         print(f"skipped {info['triangles_nonfinite']:,} triangles with non-finite coordinates")
-    report = args.report or (os.path.splitext(args.output)[0] + ".report.json")
-    write_report(result.report, report)
     print(f"report: {report}")
     return 0

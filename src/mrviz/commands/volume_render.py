@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import argparse
 
-from mrviz.commands._common import add_engine_args, engine_kwargs, require_file
+from mrviz.commands._common import (
+    add_engine_args,
+    check_report,
+    engine_kwargs,
+    report_path,
+    require_file,
+)
 from mrviz.commands.render import parse_image_size, write_job_report
 from mrviz.viewer import add_view_option, view_if_asked
 
@@ -52,9 +58,12 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from mrviz.io.atomic import image_outputs
     from mrviz.jobs.volume_render import volume_render
 
     require_file(args.input)
+    check_report(args, report_path(args, args.output), [args.input, args.tf],
+                 image_outputs(args.output))
     result = volume_render(
         args.input, args.output, scalar=args.scalar, tf=args.tf, method=args.method,
         size=args.size, supersample=args.supersample, azimuth=args.azimuth,

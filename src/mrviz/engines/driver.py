@@ -24,10 +24,11 @@ from mrviz.engines.localfs import (
     reduce_output_paths,
 )
 from mrviz.engines.memory import PeakRSS
+from mrviz.engines.outputs import check_job_output, finish_report, make_output_tmp, publish_output
 from mrviz.engines.progress import Progress
-from mrviz.engines.report import JobResult, StepReport, build_report
+from mrviz.engines.report import JobResult, StepReport
 from mrviz.engines.settings import Settings
-from mrviz.io.atomic import remove, temp_name
+from mrviz.io.atomic import remove
 from mrviz.job import BatchSplit, Job, PlanInfo
 
 
@@ -52,38 +53,25 @@ class FileDriver:
     def run(self, job: Job) -> JobResult:
         s = self.settings
         t0 = time.perf_counter()
-        base = s.tmp_dir or None
-        work = tempfile.mkdtemp(prefix=f"mrviz-{job.name}-", dir=base)
-        output_tmp = temp_name(job.output) if job.output else os.path.join(work, "output")
-        os.makedirs(output_tmp)
+        check_job_output(job)
+        work = tempfile.mkdtemp(prefix=f"mrviz-{job.name}-", dir=s.tmp_dir or None)
+        output_tmp = None
         reports: list[StepReport] = []
         ok = False
         try:
+            output_tmp = make_output_tmp(job, work)
             with PeakRSS() as peak:
-                outputs, report_steps = self._run_steps(job, work, output_tmp)
-                reports = report_steps
+                outputs, reports = self._run_steps(job, work, output_tmp)
                 result = JobResult(outputs, dict(self.counters), {}, job.output)
-                if job.output:
-                    t = time.perf_counter()
-                    if job.publish is not None:
-                        job.publish(output_tmp, job.output, result)
-                        remove(output_tmp)
-                    else:
-                        from mrviz.io.atomic import publish
-
-                        publish(output_tmp, job.output)
-                    self.counters["publish_time"] = time.perf_counter() - t
+                publish_output(job, output_tmp, result, self.counters)
             ok = True
         finally:
             self.close()
             shutil.rmtree(work, ignore_errors=True)
-            if not ok:
+            if not ok and output_tmp is not None:
                 remove(output_tmp)
-        result.counters = dict(self.counters)
-        result.report = build_report(job.name, self.engine_name, s.to_dict(), reports,
-                                     self.counters, time.perf_counter() - t0,
-                                     peak.value or None)
-        return result
+        return finish_report(result, job, self.engine_name, s, reports, self.counters,
+                             time.perf_counter() - t0, peak.value or None)
 
     def _run_steps(self, job: Job, work: str, output_tmp: str):
         s = self.settings

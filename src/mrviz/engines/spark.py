@@ -25,12 +25,13 @@ import uuid
 
 import numpy as np
 
+from mrviz.engines.outputs import check_job_output, finish_report, make_output_tmp, publish_output
 from mrviz.engines.progress import Progress
-from mrviz.engines.report import JobResult, StepReport, build_report, new_stats
+from mrviz.engines.report import JobResult, StepReport, new_stats
 from mrviz.engines.settings import Settings
 from mrviz.engines.tasks import FileSegment, MemorySegment, run_map, run_reduce, write_batch
 from mrviz.errors import InputError, JobFailed
-from mrviz.io.atomic import remove, temp_name
+from mrviz.io.atomic import remove
 from mrviz.job import Batch, BatchSplit, Job, PlanInfo, TaskContext
 
 _LOCK = threading.Lock()
@@ -270,12 +271,11 @@ class SparkDriver:
 
     def run(self, job: Job) -> JobResult:
         s = self.settings
+        check_job_output(job)
         t_ctx = time.perf_counter()
         sc = spark_context(s)
         t0 = time.perf_counter()
-        output_tmp = (temp_name(job.output) if job.output
-                      else tempfile.mkdtemp(prefix="mrviz-out-", dir=s.tmp_dir))
-        os.makedirs(output_tmp, exist_ok=True)
+        output_tmp = make_output_tmp(job, s.tmp_dir)
         acc = sc.accumulator({}, _accumulator_param())
         group = f"mrviz-{job.name}-{uuid.uuid4().hex[:8]}"
         sc.setJobGroup(group, f"mrviz {job.name}")
@@ -323,16 +323,7 @@ class SparkDriver:
                 raise JobFailed(_task_error(e)) from None
             counters, outputs = self._finish(job, acc.value, reports, rows)
             result = JobResult(outputs, counters, {}, job.output)
-            if job.output:
-                t = time.perf_counter()
-                if job.publish is not None:
-                    job.publish(output_tmp, job.output, result)
-                    remove(output_tmp)
-                else:
-                    from mrviz.io.atomic import publish
-
-                    publish(output_tmp, job.output)
-                counters["publish_time"] = time.perf_counter() - t
+            publish_output(job, output_tmp, result, counters)
             ok = True
         finally:
             stop.set()
@@ -341,11 +332,9 @@ class SparkDriver:
             sc.setLocalProperty("spark.jobGroup.id", None)
             if not ok or not job.output:
                 remove(output_tmp)
-        result.report = build_report(job.name, "spark", s.to_dict(), reports, counters,
-                                     time.perf_counter() - t0, None)
-        result.report["spark_master"] = sc.master
-        result.report["spark_startup"] = round(t0 - t_ctx, 6)
-        return result
+        return finish_report(result, job, "spark", s, reports, counters,
+                             time.perf_counter() - t0, None, spark_master=sc.master,
+                             spark_startup=round(t0 - t_ctx, 6))
 
     def _finish(self, job: Job, acc: dict, reports: list[StepReport], rows):
         counters: dict[str, float] = {}

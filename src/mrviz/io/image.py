@@ -21,7 +21,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from mrviz.io.atomic import atomic_path
+from mrviz.io.atomic import DZI_COMMENT, PNG_SOFTWARE, atomic_path
 
 
 def write_png(path: str, rgba: np.ndarray) -> None:
@@ -32,13 +32,16 @@ def write_png(path: str, rgba: np.ndarray) -> None:
     rgba : numpy.ndarray, shape (h, w, 4) or (h, w, 3) or (h, w), uint8
     """
     from PIL import Image
+    from PIL.PngImagePlugin import PngInfo
 
     a = np.ascontiguousarray(rgba)
     if a.dtype != np.uint8:
         raise TypeError(f"write_png needs uint8 pixels, got {a.dtype}")
     mode = "L" if a.ndim == 2 else {3: "RGB", 4: "RGBA"}[a.shape[2]]
+    info = PngInfo()
+    info.add_text("Software", PNG_SOFTWARE)  # marks it as mrviz's (io.atomic.output_kind)
     with atomic_path(path) as tmp:
-        Image.fromarray(a, mode).save(tmp, format="PNG", compress_level=1)
+        Image.fromarray(a, mode).save(tmp, format="PNG", compress_level=1, pnginfo=info)
 
 
 def read_png(path: str) -> np.ndarray:
@@ -107,6 +110,7 @@ def tile_path(files: str, level: int, col: int, row: int, fmt: str = "png") -> s
 def dzi_xml(width: int, height: int, tile: int, overlap: int = 0, fmt: str = "png") -> str:
     return (
         '<?xml version="1.0" encoding="UTF-8"?>\n'
+        f"<!-- {DZI_COMMENT} -->\n"
         '<Image xmlns="http://schemas.microsoft.com/deepzoom/2008" '
         f'Format="{fmt}" Overlap="{overlap}" TileSize="{tile}">\n'
         f'  <Size Width="{width}" Height="{height}"/>\n'

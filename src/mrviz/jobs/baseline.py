@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from mrviz.io.atomic import atomic_path, check_writable_dir
+from mrviz.io.atomic import atomic_path, check_outputs, input_files
 from mrviz.job import (
     Batch,
     ByteRangeSplit,
@@ -206,7 +206,8 @@ def baseline(input: str | None = None, output: str = "baseline-out", size: int |
     output : str
         Directory of the sorted partition files.
     size : int, optional
-    engine : keyword arguments of :func:`mrviz.run`.
+    engine : keyword arguments of :func:`mrviz.run`, and ``overwrite`` (replace
+        whatever is at ``output``; by default only a previous baseline output).
 
     Returns
     -------
@@ -218,7 +219,8 @@ def baseline(input: str | None = None, output: str = "baseline-out", size: int |
     import mrviz
     from mrviz.errors import InputError
 
-    check_writable_dir(output)
+    overwrite = bool(engine.pop("overwrite", False))
+    check_outputs([(output, "baseline")], input_files(input), overwrite)
     generated = None
     if input is None:
         if not size:
@@ -229,6 +231,7 @@ def baseline(input: str | None = None, output: str = "baseline-out", size: int |
         input = generated
     try:
         job = baseline_job(input, output, engine.pop("split_bytes", None))
+        job.overwrite = overwrite
         result = mrviz.run(job, **engine)
         row = figure4_row(result, job.source.nbytes)
         checks = verify(input, output) if verify_output else None

@@ -546,6 +546,7 @@ def isosurface(
     spacing: tuple[float, float, float] | None = None,
     origin: tuple[float, float, float] | None = None,
     soup: bool = True,
+    overwrite: bool = False,
 ):
     """Extract isosurfaces of a volume as a MapReduce job.
 
@@ -575,6 +576,9 @@ def isosurface(
         Override the volume's (world ``x, y, z``).
     soup : bool
         Write the triangle soups (default True).
+    overwrite : bool
+        Replace whatever is at ``output`` (by default only a previous
+        isosurface output directory is replaced).
 
     Returns
     -------
@@ -583,16 +587,15 @@ def isosurface(
         ``counters["triangles"]`` the total.
     """
     from mrviz.engines import run
-    from mrviz.io.atomic import check_writable_dir
+    from mrviz.io.atomic import check_outputs, input_files
 
+    check_outputs([(str(output), "isosurface")], input_files(volume), overwrite)
     vol = volume if isinstance(volume, Volume) else open_volume(
         volume, spacing=spacing, origin=origin)
-    check_writable_dir(str(output))
-    if os.path.exists(output) and not os.path.isdir(output):
-        raise InputError(f"{output}: exists and is not a directory")
     lv, rng = resolve_levels(levels, vol)
     job = build_isosurface_job(vol, lv, output, ply=ply, normals=normals, soup=soup,
                                slabs=slabs, data_range=rng)
+    job.overwrite = overwrite
     result = run(job, engine=engine, workers=workers, reducers=reducers, memory=memory,
                  spark_master=spark_master, max_attempts=max_attempts, progress=progress)
     with open(os.path.join(output, SUMMARY)) as f:
@@ -788,8 +791,10 @@ def render_isosurface(
     view.setdefault("bounds", volume_bounds(vol))
     several = len(params.unique) > 1
     cmap = view.get("colormap") or ("viridis" if several else None)
+    from mrviz.io.atomic import input_files
+
     job, plan = build_render_job(source, image, workers=workers, reducers=reducers,
-                                 memory=memory, **view)
+                                 memory=memory, inputs=input_files(volume), **view)
     plan.fragment_alpha = alphas is not None
     if cmap is not None and len(params.unique):
         # colour each surface by its isovalue (the render job cannot know the

@@ -732,10 +732,12 @@ def build_render_job(
     split_bytes: int | None = None,
     window_samples: int | None = None,
     shuffle: str = "tiles",
+    overwrite: bool = False,
+    inputs: Any = None,
 ) -> tuple[Job, RenderPlan]:
     """Validate the options and build the render :class:`~mrviz.job.Job`
     (see :func:`render` for the parameters)."""
-    from mrviz.io.atomic import check_writable_dir
+    from mrviz.io.atomic import check_outputs, image_outputs, input_files
     from mrviz.kernels.colormap import NAMES, lut
 
     try:
@@ -774,7 +776,8 @@ def build_render_job(
     if kind == "png" and w * h > PNG_MAX_PIXELS:
         raise InputError(f"{output}: {w}x{h} is too large for one PNG "
                          f"(at most {PNG_MAX_PIXELS} pixels); write a .dzi pyramid instead")
-    check_writable_dir(output)
+    check_outputs(image_outputs(output), input_files(input) if inputs is None else inputs,
+                  overwrite)
     bg = parse_background(background)
 
     inp = open_input(input, split_bytes=split_bytes)
@@ -834,7 +837,8 @@ def build_render_job(
             combine, combine_sorted = None, True
         step = Step("render", RenderMap(plan), R.FRAG_DTYPE, TilePartitionerFactory(plan),
                     RenderReduce(plan), combine=combine, combine_sorted=combine_sorted)
-    job = Job("render", inp.source, [step], output=str(output), publish=TilePublish(plan))
+    job = Job("render", inp.source, [step], output=str(output), publish=TilePublish(plan),
+              output_kind=kind, overwrite=overwrite)
     job.estimate = {"fragments": est, "triangles": count}  # type: ignore[attr-defined]
     return job, plan
 
@@ -897,7 +901,9 @@ def render(
         which also bounds the shuffle), ``tile`` (tile size in pixels),
         ``split_bytes``, ``window_samples``, ``shuffle`` (``"tiles"``, the
         default: one sparse tile block per tile and map task; ``"fragments"``:
-        the paper's record per covered sample).
+        the paper's record per covered sample);
+        ``overwrite`` (replace whatever is at ``output``; by default only a
+        previous mrviz image is replaced).
 
     Returns
     -------

@@ -481,6 +481,7 @@ def simplify(
     progress: bool | None = False,
     report: str | None = None,
     tmp_dir: str | None = None,
+    overwrite: bool = False,
 ):
     """Simplify a mesh by quadric vertex clustering on a regular grid (OoCSx).
 
@@ -504,6 +505,9 @@ def simplify(
         Write the JSON job report here.
     tmp_dir : str, optional
         Engine scratch space (and where a mesh input is converted).
+    overwrite : bool
+        Replace whatever is at the output paths (by default only previous
+        mrviz outputs of the same kind are replaced).
 
     Returns
     -------
@@ -518,16 +522,20 @@ def simplify(
         Missing or malformed input, no triangles, bad grid or cell size.
     """
     from mrviz.engines import run
-    from mrviz.io.atomic import check_writable_dir
-    from mrviz.io.soup import soup_source
+    from mrviz.io.atomic import check_outputs, input_files
+    from mrviz.io.soup import sidecar_path, soup_source
 
     if grid is None and cell is None:
         grid = 64
     if soup is True:
         soup = os.path.splitext(output)[0] + ".soup"
-    check_writable_dir(output)
+    outs = [(output, "ply")] if str(output).lower().endswith(".ply") else [
+        (output, "soup"), (sidecar_path(output), "soup-sidecar")]
     if soup:
-        check_writable_dir(soup)
+        outs += [(soup, "soup"), (sidecar_path(soup), "soup-sidecar")]
+    if report:
+        outs.append((report, "report"))
+    check_outputs(outs, input_files(input), overwrite)
     work = tempfile.mkdtemp(prefix="mrviz-simplify-", dir=tmp_dir)
     try:
         soup_path, info = _prepare_input(input, work)
@@ -537,6 +545,7 @@ def simplify(
             raise InputError(f"{input}: no triangle has finite coordinates")
         g = make_grid(info.bounds, grid, cell)
         job = simplify_job(BalancedSource(soup_source(soup_path, split_bytes)), g, output, soup)
+        job.output_kind, job.overwrite = outs[0][1], overwrite
         result = run(job, engine, workers=workers, reducers=reducers, memory=memory,
                      split_bytes=split_bytes, spark_master=spark_master,
                      max_attempts=max_attempts, progress=progress, tmp_dir=tmp_dir)

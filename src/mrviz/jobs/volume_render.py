@@ -474,10 +474,11 @@ def build_volume_job(
     workers: int | None = None,
     reducers: int | None = None,
     memory: int | None = None,
+    overwrite: bool = False,
 ) -> tuple[Job, VolumePlan]:
     """Validate the options and build the volume render job (parameters as
     :func:`volume_render`)."""
-    from mrviz.io.atomic import check_writable_dir
+    from mrviz.io.atomic import check_outputs, image_outputs, input_files
 
     try:
         w, h = (int(v) for v in size)
@@ -507,7 +508,7 @@ def build_volume_job(
     kind = ext[1:]
     if kind == "png" and w * h > RJ.PNG_MAX_PIXELS:
         raise InputError(f"{output}: {w}x{h} is too large for one PNG; write a .dzi instead")
-    check_writable_dir(output)
+    check_outputs(image_outputs(output), input_files(input, tf), overwrite)
     bg = RJ.parse_background(background)
     try:
         tfun = TFN.get(tf)
@@ -580,7 +581,7 @@ def build_volume_job(
     st = Step("volume-render", VolumeMap(plan), plan.value_dtype,
               image_tiles.TilePartitionerFactory(rp), VolumeReduce(plan))
     job = Job("volume-render", ListSource(splits), [st], output=str(output),
-              publish=image_tiles.TilePublish(rp))
+              publish=image_tiles.TilePublish(rp), output_kind=kind, overwrite=overwrite)
     job.estimate = estimate  # type: ignore[attr-defined]
     return job, plan
 
@@ -633,7 +634,8 @@ def volume_render(
         :func:`mrviz.render`); ``step`` (bricks: sampling step in world units,
         default half the smallest spacing); ``brick`` (brick side in voxels,
         default 32); ``faces_per_split``, ``layers_per_split`` (map task
-        sizes); ``spacing``, ``origin`` (of a volume array or file).
+        sizes); ``spacing``, ``origin`` (of a volume array or file);
+        ``overwrite`` (replace whatever is at ``output``).
 
     Returns
     -------
