@@ -22,6 +22,11 @@ Contract an engine guarantees to a step
   order), each chunk holding whole groups of equal keys. It yields output
   batches (chained to the next step, or collected for the caller) and may
   write files into ``ctx.output_dir``.
+* A **map-only** step (``Step.map_only``, built by :func:`map_only_step`) has
+  no shuffle and no reduce: each map task owns its output (for example the
+  part of a surface that one slab produces) and may write files into
+  ``ctx.output_dir`` itself; the batches it yields are the step's output, one
+  output per map task in split order (chained to the next step, or collected).
 """
 
 from __future__ import annotations
@@ -450,21 +455,44 @@ class Step:
         If true (default) ``combine`` receives its batch sorted by key
         (stable); if false, in emission order (for combines that scatter into
         a dense buffer, such as a z-buffer, and need no sort).
+    map_only : bool
+        No shuffle and no reduce (``partitioner``, ``reduce`` and ``combine``
+        unused): the map's batches are the step's output. See
+        :func:`map_only_step`.
     """
 
     name: str
     map: MapFn
     value_dtype: np.dtype
-    partitioner: Callable[[PlanInfo], Partitioner]
-    reduce: ReduceFn
+    partitioner: Callable[[PlanInfo], Partitioner] | None
+    reduce: ReduceFn | None
     out_dtype: np.dtype | None = None
     combine: CombineFn | None = None
     combine_sorted: bool = True
+    map_only: bool = False
 
     def __post_init__(self) -> None:
         self.value_dtype = np.dtype(self.value_dtype)
+        if self.map_only:
+            self.out_dtype = self.value_dtype
+        elif self.partitioner is None or self.reduce is None:
+            raise ValueError(f"step {self.name!r}: a partitioner and a reduce are needed "
+                             "unless the step is map-only")
         if self.out_dtype is not None:
             self.out_dtype = np.dtype(self.out_dtype)
+
+
+def map_only_step(name: str, map: MapFn, value_dtype: np.dtype) -> Step:
+    """A step whose map tasks own their output: no shuffle, no reduce.
+
+    For work where one map task already holds everything of its output (a
+    slab's part of an isosurface): the map writes its files into
+    ``ctx.output_dir`` (under temporary names, renamed when whole, since a
+    failed task is run again) and the job's publish joins them. The batches
+    the map yields (of ``value_dtype``, possibly none) are the step's output,
+    one per map task in split order.
+    """
+    return Step(name, map, value_dtype, None, None, map_only=True)
 
 
 @dataclass

@@ -84,8 +84,9 @@ class FileDriver:
             plan = PlanInfo(input_bytes, s.workers, s.memory, s.reducers, s.split_bytes)
             if i == 0:
                 splits = job.source.splits(plan)
-            partitioner = step.partitioner(plan)
-            rep = StepReport(step.name, len(splits), partitioner.num_partitions)
+            partitioner = None if step.map_only else step.partitioner(plan)
+            rep = StepReport(step.name, len(splits),
+                             0 if partitioner is None else partitioner.num_partitions)
             reports.append(rep)
             # map phase
             specs = [
@@ -99,25 +100,17 @@ class FileDriver:
             self.progress.finish()
             rep.map.wall = time.perf_counter() - t
             self._absorb(results, rep.map)
-            # reduce phase
-            sizes = partition_sizes(work, i, len(specs), partitioner.num_partitions,
-                                    step.value_dtype)
-            rspecs = [
-                TaskSpec("reduce", i, p, work, output_tmp, s.memory, maps=len(specs),
-                         nbytes=int(sizes[p]))
-                for p in range(partitioner.num_partitions)
-            ]
-            t = time.perf_counter()
-            self.progress.start(f"{step.name} reduce", int(sizes.sum()), len(rspecs))
-            results = self.run_tasks(rspecs, steps, rep.reduce)
-            self.progress.finish()
-            rep.reduce.wall = time.perf_counter() - t
-            self._absorb(results, rep.reduce)
-            # chain: this step's reduce outputs are the next step's splits
+            if partitioner is None:  # map-only: the map outputs are the step's outputs
+                outputs = len(specs)
+            else:
+                self._reduce_phase(i, step, steps, partitioner, len(specs), work, output_tmp,
+                                   rep)
+                outputs = partitioner.num_partitions
+            # chain: this step's outputs are the next step's splits
             dtype = step.out_dtype
             splits = []
             input_bytes = 0
-            for p in range(partitioner.num_partitions):
+            for p in range(outputs):
                 data, index = reduce_output_paths(work, i, p)
                 nbytes = os.path.getsize(data)
                 input_bytes += nbytes
@@ -133,6 +126,24 @@ class FileDriver:
             for sp in splits:
                 outputs.append(Batch.concat(list(sp.batches()), last.out_dtype))
         return outputs, reports
+
+    def _reduce_phase(self, i: int, step, steps, partitioner, maps: int, work: str,
+                      output_tmp: str, rep: StepReport) -> None:
+        """Run step ``i``'s reduce tasks over the outputs of its ``maps`` map tasks."""
+        s = self.settings
+        sizes = partition_sizes(work, i, maps, partitioner.num_partitions,
+                                step.value_dtype)
+        rspecs = [
+            TaskSpec("reduce", i, p, work, output_tmp, s.memory, maps=maps,
+                     nbytes=int(sizes[p]))
+            for p in range(partitioner.num_partitions)
+        ]
+        t = time.perf_counter()
+        self.progress.start(f"{step.name} reduce", int(sizes.sum()), len(rspecs))
+        results = self.run_tasks(rspecs, steps, rep.reduce)
+        self.progress.finish()
+        rep.reduce.wall = time.perf_counter() - t
+        self._absorb(results, rep.reduce)
 
     def _absorb(self, results: list[dict], phase) -> None:
         for r in results:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from mrviz.engines.report import new_stats
-from mrviz.engines.tasks import FileSegment, run_map, run_reduce, write_batch
+from mrviz.engines.tasks import FileSegment, run_map, run_map_only, run_reduce, write_batch
 from mrviz.job import Batch, Step, TaskContext
 
 _INDEX_COLS = 5  # partition, run, key_offset, value_offset, count
@@ -137,7 +137,17 @@ def execute(spec: TaskSpec, steps: list[Step], progress=None) -> dict:
     os.makedirs(scratch, exist_ok=True)
     ctx = TaskContext(step.name, spec.kind, spec.task, spec.attempt, spec.output_dir, scratch,
                       spec.memory, {}, progress)
-    if spec.kind == "map":
+    if spec.kind == "map" and step.map_only:
+        # the map's output is the step's output: stored as a reduce output
+        writer = _IndexedWriter(*reduce_output_paths(spec.work_dir, spec.step, spec.task), stats)
+        try:
+            run_map_only(step, spec.split, ctx, lambda b: writer.add(spec.task, 0, b), stats)
+        except BaseException:
+            writer.abort()
+            raise
+        writer.close()
+        stats["disk_read"] += int(getattr(spec.split, "nbytes", 0))
+    elif spec.kind == "map":
         writer = _IndexedWriter(*map_output_paths(spec.work_dir, spec.step, spec.task), stats)
         try:
             run_map(step, spec.partitioner, spec.split, ctx, writer.add, stats)

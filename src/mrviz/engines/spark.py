@@ -29,7 +29,14 @@ from mrviz.engines.outputs import check_job_output, finish_report, make_output_t
 from mrviz.engines.progress import Progress
 from mrviz.engines.report import JobResult, StepReport, new_stats
 from mrviz.engines.settings import Settings
-from mrviz.engines.tasks import FileSegment, MemorySegment, run_map, run_reduce, write_batch
+from mrviz.engines.tasks import (
+    FileSegment,
+    MemorySegment,
+    run_map,
+    run_map_only,
+    run_reduce,
+    write_batch,
+)
 from mrviz.errors import InputError, JobFailed
 from mrviz.io.atomic import remove
 from mrviz.job import Batch, BatchSplit, Job, PlanInfo, TaskContext
@@ -165,7 +172,14 @@ class _MapTask:
                             np.ascontiguousarray(batch.values).tobytes())))
 
         try:
-            run_map(step, self.partitioner, split, ctx, sink, stats)
+            if step.map_only:  # the map's batches are the step's output, keyed by map task
+                def emit(batch: Batch) -> None:
+                    out.append((index, (len(out), len(batch), batch.keys.tobytes(),
+                                        np.ascontiguousarray(batch.values).tobytes())))
+
+                run_map_only(step, split, ctx, emit, stats)
+            else:
+                run_map(step, self.partitioner, split, ctx, sink, stats)
         finally:
             shutil.rmtree(scratch, ignore_errors=True)
         if self.first:
@@ -294,15 +308,16 @@ class SparkDriver:
             maps = len(splits)
             for i, step in enumerate(job.steps):
                 plan = PlanInfo(input_bytes, s.workers, s.memory, s.reducers, s.split_bytes)
-                partitioner = step.partitioner(plan)
-                P = partitioner.num_partitions
+                partitioner = None if step.map_only else step.partitioner(plan)
+                P = 0 if partitioner is None else partitioner.num_partitions
                 reports.append(StepReport(step.name, maps, P))
-                mapped = rdd.mapPartitionsWithIndex(
+                rdd = rdd.mapPartitionsWithIndex(
                     _MapTask(job.steps, i, partitioner, s, output_tmp, acc, first=i == 0))
-                shuffled = mapped.partitionBy(P, _identity)
-                rdd = shuffled.mapPartitionsWithIndex(
-                    _ReduceTask(job.steps, i, s, output_tmp, acc))
-                maps = P
+                if partitioner is not None:  # a map-only step's map output is its output
+                    shuffled = rdd.partitionBy(P, _identity)
+                    rdd = shuffled.mapPartitionsWithIndex(
+                        _ReduceTask(job.steps, i, s, output_tmp, acc))
+                    maps = P
                 if i + 1 < len(job.steps):
                     # the next step plans from this step's output size, as on the
                     # file engines, so both choose the same partitioner
@@ -362,7 +377,7 @@ class SparkDriver:
             by_part: dict[int, list] = {}
             for part, (seq, n, kb, vb) in rows:
                 by_part.setdefault(part, []).append((seq, MemorySegment(kb, vb, n).read(dtype)))
-            for p in range(reports[-1].reducers):
+            for p in range(reports[-1].reducers or reports[-1].maps):
                 parts = [b for _, b in sorted(by_part.get(p, []), key=lambda x: x[0])]
                 outputs.append(Batch.concat(parts, dtype))
         return counters, outputs

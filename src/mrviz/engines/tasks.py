@@ -108,6 +108,21 @@ def run_map(step: Step, partitioner, split, ctx: TaskContext, sink: RunSink,
         stats["records_in"] += int(split.count)
 
 
+def run_map_only(step: Step, split, ctx: TaskContext, emit: Callable[[Batch], None],
+                 stats: dict) -> None:
+    """Run one map task of a map-only step: its batches are the step's output
+    (no partitioning, no shuffle); files it writes are its own business."""
+    for batch in step.map(split, ctx):
+        _check_batch(step, batch)
+        stats["records_emitted"] += len(batch)
+        stats["records_out"] += len(batch)
+        stats["bytes_out"] += batch.nbytes
+        emit(batch)
+    stats["bytes_in"] += int(getattr(split, "nbytes", 0))
+    if hasattr(split, "count"):
+        stats["records_in"] += int(split.count)
+
+
 # --------------------------------------------------------------------------- segments
 
 
