@@ -16,7 +16,7 @@ from mrviz.errors import InputError
 from mrviz.io.meshes import read_ply
 from mrviz.io.soup import read_soup
 from mrviz.io.volume import write_raw
-from mrviz.jobs.isosurface import IsosurfaceWarning, parse_levels
+from mrviz.jobs.isosurface import IsosurfaceWarning, parse_count, parse_levels
 
 HEAD = os.path.join(DATA, "t1_head_256.nii.gz")
 
@@ -59,7 +59,8 @@ def test_slab_count_never_changes_the_result(tmp_path):
     outs = {}
     for slabs in (1, 3, 17):
         out = tmp_path / f"o{slabs}"
-        r = run_iso(tmp_path / "f.npy", [-0.7, 0.5], out, ply=True, normals=True, slabs=slabs)
+        r = run_iso(tmp_path / "f.npy", [-0.7, 0.5], out, soup=True, normals=True, slabs=slabs,
+                    workers=1)
         assert r.report["steps"][0]["maps"] == slabs
         outs[slabs] = files(out)
     assert outs[1] == outs[3] == outs[17]
@@ -76,12 +77,14 @@ def test_same_bytes_on_every_engine(tmp_path, engine):
     f = smooth_field((24, 14, 15), seed=4)
     write_raw(str(tmp_path / "f.raw"), f, spacing=(0.5, 1.0, 1.5))
     ref = tmp_path / "ref"
-    run_iso(tmp_path / "f.raw", [-1.0, 0.0, 0.8], ref, ply=True, normals=True, slabs=5)
+    run_iso(tmp_path / "f.raw", [-1.0, 0.0, 0.8], ref, soup=True, normals=True, slabs=1)
     out = tmp_path / engine
-    # 5 reducers for 3 isovalues: two isovalues are written in two parts each
-    r = run_iso(tmp_path / "f.raw", [-1.0, 0.0, 0.8], out, ply=True, normals=True, slabs=5,
-                engine=engine, workers=2, reducers=5)
-    assert r.report["steps"][0]["reducers"] == 5
+    # 5 slabs: every surface is joined from parts written by different map tasks
+    r = run_iso(tmp_path / "f.raw", [-1.0, 0.0, 0.8], out, soup=True, normals=True, slabs=5,
+                engine=engine, workers=2)
+    step = r.report["steps"][0]
+    assert step["maps"] == 5 and step["reducers"] == 0  # map-only: nothing shuffled
+    assert r.report["disk_written"] == 0  # no map output files: the maps write the parts
     assert files(out) == files(ref)
     assert r.counters["triangles"] == sum(
         row["triangles"] for row in r.report["isosurface"]["levels"])
@@ -97,7 +100,7 @@ def test_sphere_through_the_job_within_1_percent(tmp_path):
     radius = 1.1
     f = radius - np.sqrt(x * x + y * y + z * z)
     write_raw(str(tmp_path / "s.raw"), f, spacing=(h, h, h), origin=(g[0], g[0], g[0]))
-    run_iso(tmp_path / "s.raw", [0.0], tmp_path / "o", slabs=4)
+    run_iso(tmp_path / "s.raw", [0.0], tmp_path / "o", slabs=4, soup=True, ply=False)
     tris, _ = read_soup(str(tmp_path / "o" / "iso_000.soup"))
     a, v = area_volume(tris)
     assert abs(a / (4 * np.pi * radius**2) - 1) < 0.01
@@ -117,8 +120,8 @@ def test_axis_order_gives_the_same_world_surface(tmp_path):
     f = 3.2 - np.sqrt((x - 3.7) ** 2 + (y - 4.1) ** 2 + (z - 5.3) ** 2)
     np.save(tmp_path / "c.npy", f)
     np.save(tmp_path / "f.npy", np.asfortranarray(f))
-    run_iso(tmp_path / "c.npy", [0.0], tmp_path / "oc")
-    run_iso(tmp_path / "f.npy", [0.0], tmp_path / "of", slabs=3)
+    run_iso(tmp_path / "c.npy", [0.0], tmp_path / "oc", soup=True)
+    run_iso(tmp_path / "f.npy", [0.0], tmp_path / "of", slabs=3, soup=True)
     tc, _ = read_soup(str(tmp_path / "oc" / "iso_000.soup"))
     tf, _ = read_soup(str(tmp_path / "of" / "iso_000.soup"))
     np.testing.assert_array_equal(np.unique(tc.reshape(-1, 3), axis=0),
@@ -147,7 +150,7 @@ def test_head_surfaces_are_closed_off_the_boundary(tmp_path):
         unavailable(f"real data not found: {HEAD}")
     vol = np.asarray(nib.load(HEAD).dataobj).T[::3, ::3, ::3].copy()  # 86^3 uint8
     np.save(tmp_path / "h.npy", vol)
-    run_iso(tmp_path / "h.npy", [35.5, 120.5], tmp_path / "o", ply=True, slabs=5)
+    run_iso(tmp_path / "h.npy", [35.5, 120.5], tmp_path / "o", slabs=5)
     nz, ny, nx = vol.shape
     for i in range(2):
         m = read_ply(str(tmp_path / "o" / f"iso_{i:03d}.ply"))
@@ -184,7 +187,7 @@ def test_against_scikit_image_lorensen_on_the_head(tmp_path):
     vol = np.asarray(nib.load(HEAD).dataobj).T[::2, ::2, ::2].copy()  # (z, y, x) 128^3
     np.save(tmp_path / "h.npy", vol)
     levels = [40.5, 100.5, 150.5]  # between the integer voxel values: no ties
-    run_iso(tmp_path / "h.npy", levels, tmp_path / "o", slabs=3)
+    run_iso(tmp_path / "h.npy", levels, tmp_path / "o", slabs=3, soup=True, ply=False)
     nz, ny, nx = vol.shape
     for i, lv in enumerate(levels):
         ours, _ = read_soup(str(tmp_path / "o" / f"iso_{i:03d}.soup"))
@@ -217,25 +220,26 @@ def test_out_of_range_and_constant_volumes_warn_and_write_empty_surfaces(tmp_pat
     np.save(tmp_path / "f.npy", f)
     with pytest.warns(IsosurfaceWarning, match="outside the data range"):
         r = mrviz.isosurface(str(tmp_path / "f.npy"), [0.0, 50.0], str(tmp_path / "o"),
-                             ply=True, engine="inline")
+                             soup=True, engine="inline")
     rows = r.report["isosurface"]["levels"]
     assert rows[0]["triangles"] > 0 and rows[1]["triangles"] == 0
     assert os.path.getsize(tmp_path / "o" / "iso_001.soup") == 0
     assert read_ply(str(tmp_path / "o" / "iso_001.ply")).faces.shape == (0, 3)
     np.save(tmp_path / "c.npy", np.full((5, 5, 5), 7, np.uint8))
     with pytest.warns(IsosurfaceWarning, match="constant"):
-        r = mrviz.isosurface(str(tmp_path / "c.npy"), 3, str(tmp_path / "oc"), engine="inline")
+        r = mrviz.isosurface(str(tmp_path / "c.npy"), output=str(tmp_path / "oc"), count=3,
+                             engine="inline")
     assert [row["triangles"] for row in r.report["isosurface"]["levels"]] == [0, 0, 0]
 
 
 def test_levels_count_is_evenly_spaced_inside_the_range(tmp_path):
     f = np.linspace(0, 10, 6 * 6 * 6).reshape(6, 6, 6)
     np.save(tmp_path / "f.npy", f)
-    r = run_iso(tmp_path / "f.npy", 4, tmp_path / "o")
+    r = run_iso(tmp_path / "f.npy", None, tmp_path / "o", count=4)
     assert [row["isovalue"] for row in r.report["isosurface"]["levels"]] == [2.0, 4.0, 6.0, 8.0]
     # integer voxels: half-integers, so that no voxel sits exactly on an isovalue
     np.save(tmp_path / "u.npy", np.arange(6 * 6 * 6, dtype=np.uint8).reshape(6, 6, 6))
-    r = run_iso(tmp_path / "u.npy", 3, tmp_path / "ou")
+    r = run_iso(tmp_path / "u.npy", None, tmp_path / "ou", count=3)
     assert [row["isovalue"] for row in r.report["isosurface"]["levels"]] == [53.5, 107.5, 161.5]
 
 
@@ -243,20 +247,26 @@ def test_nan_region_produces_no_triangles(tmp_path):
     f = smooth_field((10, 10, 10))
     f[:, :, 5:] = np.nan
     np.save(tmp_path / "f.npy", f)
-    run_iso(tmp_path / "f.npy", [0.0], tmp_path / "o", slabs=2)
+    run_iso(tmp_path / "f.npy", [0.0], tmp_path / "o", slabs=2, soup=True)
     tris, _ = read_soup(str(tmp_path / "o" / "iso_000.soup"))
     assert len(tris) > 0 and tris[:, :, 0].max() <= 4.0  # no cell touching x >= 5
 
 
-def test_parse_levels():
-    assert parse_levels(["5"]) == 5
+def test_parse_levels_are_always_isovalues_and_the_count_is_its_own():
+    # issue 13: "--levels 40" is the isovalue 40, not forty surfaces
+    np.testing.assert_array_equal(parse_levels(["40"]), [40.0])
+    np.testing.assert_array_equal(parse_levels(40), [40.0])
     np.testing.assert_array_equal(parse_levels(["5.0"]), [5.0])
     np.testing.assert_array_equal(parse_levels(["1", "2.5", "-3e1"]), [1, 2.5, -30])
     for bad, msg in ((["a"], "not a number"), (["1", "x"], "not a number"),
-                     (["nan"], "finite"), (0, "1..254"), ([], "give isovalues"),
+                     (["nan"], "finite"), ([], "give one or more"),
                      ([True], "not a number")):
         with pytest.raises(InputError, match=msg):
             parse_levels(bad)
+    assert parse_count("5") == 5
+    for bad in (0, 255, "x", 2.5, True):
+        with pytest.raises(InputError, match="--count"):
+            parse_count(bad)
 
 
 def test_bad_inputs_through_the_api(tmp_path):
@@ -280,7 +290,7 @@ def test_command_line(tmp_path, capsys):
     np.save(tmp_path / "f.npy", f)
     out = tmp_path / "o"
     assert main(["isosurface", str(tmp_path / "f.npy"), "--levels", "0.1", "9",
-                 "-o", str(out), "--ply", "--engine", "inline", "--no-progress"]) == 0
+                 "-o", str(out), "--engine", "inline", "--no-progress"]) == 0
     text = capsys.readouterr().out
     assert "warning" in text and "outside the data range" in text and "isovalue 0.1" in text
     summary = json.load(open(out / "isosurface.json"))
@@ -300,7 +310,7 @@ def test_render_chained_equals_rendering_the_written_surface(tmp_path):
     from PIL import Image
 
     from mrviz.io.volume import open_volume
-    from mrviz.jobs.isosurface import render_isosurface, volume_bounds
+    from mrviz.jobs.isosurface_render import render_isosurface, volume_bounds
 
     z, y, x = np.meshgrid(np.arange(20.0), np.arange(18.0), np.arange(16.0), indexing="ij")
     f = 6.5 - np.sqrt((x - 7.2) ** 2 + (y - 8.1) ** 2 + (z - 9.6) ** 2) + 0.4 * np.sin(x)
@@ -309,7 +319,7 @@ def test_render_chained_equals_rendering_the_written_surface(tmp_path):
             "bounds": volume_bounds(open_volume(str(tmp_path / "b.npy")))}
     render_isosurface(str(tmp_path / "b.npy"), [0.0], str(tmp_path / "chained.png"),
                       normals=False, engine="inline", slabs=3, **view)
-    run_iso(tmp_path / "b.npy", [0.0], tmp_path / "o")
+    run_iso(tmp_path / "b.npy", [0.0], tmp_path / "o", soup=True)
     mrviz.render(str(tmp_path / "o" / "iso_000.soup"), str(tmp_path / "direct.png"),
                  engine="inline", **view)
     a = np.asarray(Image.open(tmp_path / "chained.png").convert("RGBA")).astype(int)
@@ -324,7 +334,7 @@ def test_command_line_render(tmp_path, capsys):
 
     np.save(tmp_path / "f.npy", smooth_field((12, 12, 12)))
     png = tmp_path / "r.png"
-    assert main(["isosurface", str(tmp_path / "f.npy"), "--levels", "3", "--render", str(png),
+    assert main(["isosurface", str(tmp_path / "f.npy"), "--count", "3", "--render", str(png),
                  "--size", "64x48", "--effect", "glass", "--engine", "inline",
                  "--no-progress"]) == 0
     im = np.asarray(Image.open(png).convert("RGBA"))
@@ -349,54 +359,102 @@ def reference_ply(tmp_path, f, level, normals, name="ref.ply"):
     return open(path, "rb").read()
 
 
-def test_reducer_count_never_changes_the_result(tmp_path):
-    # two blobs apart along z: some slab ranges of a level hold no triangles,
-    # so parts are not always neighbours
+def test_slab_and_group_counts_never_change_the_result(tmp_path):
+    # two blobs apart along z: some slabs of a level hold no triangles, so
+    # parts are not always neighbours; more workers than slabs deal the
+    # isovalues out in groups (one task per slab and group)
     z, y, x = np.meshgrid(np.arange(34.0), np.arange(13.0), np.arange(12.0), indexing="ij")
     f = np.maximum(4.5 - np.sqrt((x - 5.5) ** 2 + (y - 6) ** 2 + (z - 7) ** 2),
                    5.2 - np.sqrt((x - 6) ** 2 + (y - 6.5) ** 2 + (z - 24.3) ** 2))
     f = (f + 0.3 * smooth_field(f.shape, seed=7)).astype(np.float32)
     np.save(tmp_path / "f.npy", f)
-    levels = [0.0, 2.0]
+    levels = [0.0, 2.0, 2.0]  # a repeated isovalue is written once and copied
     outs = {}
-    for reducers, slabs in ((1, 6), (5, 6), (9, 17)):
-        out = tmp_path / f"r{reducers}"
-        r = run_iso(tmp_path / "f.npy", levels, out, ply=True, normals=True, slabs=slabs,
-                    reducers=reducers)
-        assert r.report["steps"][0]["reducers"] == reducers
-        outs[reducers] = files(out)
-        assert sorted(os.listdir(out)) == [".mrviz-output",
-                                           "iso_000.ply", "iso_000.soup", "iso_000.soup.json",
-                                           "iso_001.ply", "iso_001.soup", "iso_001.soup.json",
-                                           "isosurface.json"]
-    assert outs[1] == outs[5] == outs[9]
+    for workers, slabs, maps in ((1, 1, 1), (4, 1, 2), (8, 5, 10), (1, 17, 17)):
+        out = tmp_path / f"w{workers}s{slabs}"
+        r = run_iso(tmp_path / "f.npy", levels, out, soup=True, normals=True, slabs=slabs,
+                    workers=workers)
+        assert r.report["steps"][0]["maps"] == maps
+        outs[maps] = files(out)
+        assert sorted(os.listdir(out)) == [".mrviz-output"] + [
+            f"iso_{i:03d}.{ext}" for i in range(3) for ext in ("ply", "soup", "soup.json")
+        ] + ["isosurface.json"]
+    assert outs[1] == outs[2] == outs[10] == outs[17]
     for i, lv in enumerate(levels):
-        assert outs[9][f"iso_{i:03d}.ply"] == reference_ply(tmp_path, f, lv, True)
-        m = read_ply(str(tmp_path / "r9" / f"iso_{i:03d}.ply"))
+        assert outs[17][f"iso_{i:03d}.ply"] == reference_ply(tmp_path, f, lv, True)
+        m = read_ply(str(tmp_path / "w1s17" / f"iso_{i:03d}.ply"))
         assert len(m.faces) > 300
         assert len(np.unique(m.vertices, axis=0)) == len(m.vertices)  # no seam duplicates
-        side = json.load(open(tmp_path / "r9" / f"iso_{i:03d}.soup.json"))
-        tris, _ = read_soup(str(tmp_path / "r9" / f"iso_{i:03d}.soup"))
+        side = json.load(open(tmp_path / "w1s17" / f"iso_{i:03d}.soup.json"))
+        tris, _ = read_soup(str(tmp_path / "w1s17" / f"iso_{i:03d}.soup"))
         assert side["count"] == len(tris) == len(m.faces)
         np.testing.assert_array_equal(side["bounds"], [tris.reshape(-1, 3).min(axis=0),
                                                        tris.reshape(-1, 3).max(axis=0)])
 
 
-def test_streamed_weld_holds_a_few_slices_only(tmp_path):
-    from mrviz.jobs.isosurface_parts import WeldedPartWriter
+def test_streamed_weld_holds_two_slices_only(tmp_path):
+    """The map-side weld, fed in pieces, gives the in-memory weld's bytes; its
+    table is fixed by the slice size (two slices of edges, one layer of cell
+    centres), not by the surface."""
+    from mrviz.jobs.isosurface_parts import PartWriter, join_plys, weld_table_bytes
     from mrviz.kernels.marching_cubes import marching_cubes_chunks
 
     f = smooth_field((40, 20, 22), seed=3)
     recs = np.concatenate([r for _, r in marching_cubes_chunks(f, [0.2], ids=True)])
-    w = WeldedPartWriter(str(tmp_path / "p.ply"), False, 20, 22)
+    stem = str(tmp_path / "iso_000.p000000")
+    w = PartWriter(stem, ply=True, soup=False, normals=False, ny=20, nx=22, z_lo=0, z_hi=39)
     for s in range(0, len(recs), 1000):  # pieces of 1000 triangles
         w.add(recs[s:s + 1000])
     w.close()
+    assert w._tags.nbytes + w._index.nbytes == weld_table_bytes(20, 22) == 8 * 7 * 20 * 22
+    assert len(recs) > 10000 and w.nv > weld_table_bytes(20, 22) // 8
+    join_plys([stem], str(tmp_path / "p.ply"), False)
     assert open(tmp_path / "p.ply", "rb").read() == reference_ply(tmp_path, f, 0.2, False)
-    # welding keeps vertices of about three slices plus one piece, not the surface's
-    assert len(recs) > 10000
-    assert w.peak_carry <= 3 * (3 * 20 * 22 + 19 * 21) + 3 * 1000
-    assert w.peak_carry < w.nv / 2
+    assert sorted(os.listdir(tmp_path)) == ["p.ply", "ref.ply"]  # no part files left
+
+
+def test_no_soup_and_soup_only_report_the_right_counts(tmp_path, capsys):
+    """Issue 12: ``--no-soup`` crashed after publishing with ``"triangles": null``;
+    it is now the default path (PLY only). Counts come from the PLY faces; the
+    soup-only run counts the same triangles."""
+    f = smooth_field((14, 12, 11), seed=2)
+    np.save(tmp_path / "f.npy", f)
+    want = sum(len(r) for _, r in __import__(
+        "mrviz.kernels.marching_cubes", fromlist=["x"]).marching_cubes_chunks(f, [0.3]))
+    for flags, name, kinds in ((["--no-soup"], "a", {"ply"}), ([], "b", {"ply"}),
+                               (["--soup-only"], "c", {"soup", "soup.json"}),
+                               (["--soup"], "d", {"ply", "soup", "soup.json"})):
+        out = tmp_path / name
+        assert main(["isosurface", str(tmp_path / "f.npy"), "--levels", "0.3", "-o", str(out),
+                     "--engine", "inline", "--no-progress", *flags]) == 0
+        text = capsys.readouterr().out
+        assert f"isovalue 0.3: {want:,} triangles" in text
+        summary = json.load(open(out / "isosurface.json"))
+        assert summary["levels"][0]["triangles"] == want
+        assert {n.split(".", 1)[1] for n in os.listdir(out) if n.startswith("iso_0")} == kinds
+    assert len(read_ply(str(tmp_path / "a" / "iso_000.ply")).faces) == want
+    assert len(read_soup(str(tmp_path / "c" / "iso_000.soup"))[0]) == want
+
+
+def test_levels_forty_is_the_isovalue_forty(tmp_path, capsys):
+    """Issue 13: an integer ``--levels`` is an isovalue; ``--count`` asks for
+    evenly spaced ones."""
+    np.save(tmp_path / "u.npy", np.arange(6 * 6 * 6, dtype=np.uint8).reshape(6, 6, 6))
+    assert main(["isosurface", str(tmp_path / "u.npy"), "--levels", "40", "-o",
+                 str(tmp_path / "o"), "--engine", "inline", "--no-progress"]) == 0
+    rows = json.load(open(tmp_path / "o" / "isosurface.json"))["levels"]
+    assert [r["isovalue"] for r in rows] == [40.0]
+    assert main(["isosurface", str(tmp_path / "u.npy"), "--count", "3", "-o",
+                 str(tmp_path / "c"), "--engine", "inline", "--no-progress"]) == 0
+    rows = json.load(open(tmp_path / "c" / "isosurface.json"))["levels"]
+    assert [r["isovalue"] for r in rows] == [53.5, 107.5, 161.5]
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:  # argparse: one line, exit 2
+        main(["isosurface", str(tmp_path / "u.npy"), "--count", "3", "--levels", "4",
+              "-o", str(tmp_path / "x"), "--engine", "inline"])
+    assert e.value.code == 2 and "not allowed with" in capsys.readouterr().err
+    with pytest.raises(InputError, match="not both"):
+        mrviz.isosurface(str(tmp_path / "u.npy"), [4.0], str(tmp_path / "x"), count=3)
 
 
 def test_glass_outer_makes_the_innermost_surface_opaque(tmp_path, capsys):
@@ -407,7 +465,7 @@ def test_glass_outer_makes_the_innermost_surface_opaque(tmp_path, capsys):
     sphere twice: alpha 1 - (1 - a)**2. Plain glass: 1 - (1 - a)**4 at the centre."""
     from PIL import Image
 
-    from mrviz.jobs.isosurface import render_isosurface
+    from mrviz.jobs.isosurface_render import render_isosurface
     from mrviz.kernels.colormap import lut
 
     g = np.arange(40) - 19.5
@@ -451,15 +509,14 @@ def test_glass_outer_makes_the_innermost_surface_opaque(tmp_path, capsys):
 
 
 def test_noisy_field_with_nans_welds_the_same_in_any_number_of_parts(tmp_path):
-    # many small components, NaN holes, a slab per cell layer and more reducers
-    # than slab ranges of some levels: every seam case at once
+    # many small components, NaN holes and a slab per cell layer: every seam case at once
     rng = np.random.default_rng(11)
     f = (smooth_field((19, 13, 15), seed=5) + rng.normal(0, 0.6, (19, 13, 15))).astype(np.float32)
     f[rng.random(f.shape) < 0.02] = np.nan
     np.save(tmp_path / "f.npy", f)
     levels = [-0.4, 0.1, 0.7]
-    run_iso(tmp_path / "f.npy", levels, tmp_path / "one", ply=True, slabs=1, reducers=1)
-    run_iso(tmp_path / "f.npy", levels, tmp_path / "many", ply=True, slabs=18, reducers=40)
+    run_iso(tmp_path / "f.npy", levels, tmp_path / "one", slabs=1, workers=1)
+    run_iso(tmp_path / "f.npy", levels, tmp_path / "many", slabs=18, workers=2)
     assert files(tmp_path / "one") == files(tmp_path / "many")
     for i, lv in enumerate(levels):
         assert files(tmp_path / "many")[f"iso_{i:03d}.ply"] == reference_ply(tmp_path, f, lv,

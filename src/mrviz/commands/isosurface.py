@@ -20,22 +20,29 @@ from mrviz.viewer import add_view_option, view_if_asked
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "isosurface", help="extract isosurfaces of a volume (marching cubes)",
-        description="Marching cubes as a MapReduce job: map = every isovalue on a slab of "
-                    "slices, key = (isovalue, slab), reduce = write the surface of an isovalue "
-                    "over a range of slabs (triangle soup, optionally an indexed PLY welded at "
-                    "the grid edges); with more --reducers than isovalues several reducers "
-                    "write one surface, joined seamlessly when the job ends.")
+        description="Marching cubes as a map-only MapReduce job: a map task takes a slab "
+                    "of slices and a group of isovalues and writes its part of each surface "
+                    "(an indexed PLY welded at the grid edges; triangle soups with --soup); "
+                    "the parts of a surface are joined seamlessly when the job ends.")
     p.add_argument("volume", help="volume: .nii, .nii.gz, .npy, or raw data with a .json sidecar")
-    p.add_argument("--levels", nargs="+", required=True, metavar="L",
-                   help="isovalues, or a single integer N for N levels evenly spaced inside "
-                        "the data range (write e.g. 100.0 for the single isovalue 100)")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--levels", nargs="+", metavar="L",
+                       help="isovalues (40 is the isovalue 40)")
+    which.add_argument("--count", type=positive_int, metavar="N",
+                       help="N isovalues evenly spaced inside the data range")
     p.add_argument("-o", "--output", default=None, metavar="OUTDIR",
-                   help="output directory (iso_NNN.soup + .json, iso_NNN.ply, isosurface.json); "
-                        "required unless --render is given")
-    p.add_argument("--ply", action="store_true", help="also write indexed binary PLY meshes")
+                   help="output directory (iso_NNN.ply, with --soup iso_NNN.soup + .json, "
+                        "isosurface.json); required unless --render is given")
+    kind = p.add_mutually_exclusive_group()
+    kind.add_argument("--soup", action="store_true",
+                      help="also write the triangle soups (iso_NNN.soup + .json)")
+    kind.add_argument("--soup-only", action="store_true",
+                      help="write the triangle soups only, no PLY")
     p.add_argument("--normals", action="store_true",
                    help="per-vertex normals from the volume gradient in the PLY")
-    p.add_argument("--no-soup", action="store_true", help="do not write the triangle soups")
+    # the spellings of the old defaults (PLY opt-in, soup opt-out) still work
+    p.add_argument("--ply", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--no-soup", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--slabs", type=positive_int, default=None,
                    help="number of slabs (default: from --memory, at least one per worker)")
     p.add_argument("--spacing", type=float, nargs=3, default=None, metavar=("SX", "SY", "SZ"),
@@ -57,10 +64,11 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mrviz.jobs.isosurface import parse_levels
+    from mrviz.jobs.isosurface import parse_count, parse_levels
 
     require_file(args.volume)
-    levels = parse_levels(args.levels)
+    levels = parse_levels(args.levels) if args.levels is not None else None
+    count = parse_count(args.count) if args.count is not None else None
     if args.output is None and args.render is None:
         raise InputError("isosurface: give -o OUTDIR for the surfaces, --render OUT.png, or both")
     if args.glass_outer and args.render is None:
@@ -69,12 +77,12 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("isosurface: --view needs --render OUT.png")
     _check_outputs(args)
     if args.output is not None:
-        if args.normals and not args.ply:
-            print("mrviz: note: --normals only affects the PLY meshes (give --ply); the soups "
-                  "hold coordinates only")
-        _extract(args, levels)
+        if args.normals and args.soup_only:
+            print("mrviz: note: --normals only affects the PLY meshes; the soups hold "
+                  "coordinates only")
+        _extract(args, levels, count)
     if args.render is not None:
-        _render(args, levels)
+        _render(args, levels, count)
     return 0
 
 
@@ -102,13 +110,14 @@ def _report(args: argparse.Namespace, result, output: str) -> None:
     print(f"report: {report}")
 
 
-def _extract(args: argparse.Namespace, levels) -> None:
+def _extract(args: argparse.Namespace, levels, count) -> None:
     from mrviz.jobs.isosurface import IsosurfaceWarning, isosurface
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", IsosurfaceWarning)
-        result = isosurface(args.volume, levels, args.output, ply=args.ply,
-                            normals=args.normals, soup=not args.no_soup, slabs=args.slabs,
+        result = isosurface(args.volume, levels, args.output, ply=not args.soup_only,
+                            normals=args.normals, count=count,
+                            soup=args.soup or args.soup_only, slabs=args.slabs,
                             spacing=args.spacing, **engine_kwargs(args))
     for w in caught:
         if issubclass(w.category, IsosurfaceWarning):
@@ -121,17 +130,19 @@ def _extract(args: argparse.Namespace, levels) -> None:
         files = ", ".join(f for f in (row["soup"], row["ply"]) if f)
         print(f"isovalue {iso}: {row['triangles']:,} triangles -> {files}")
     total = int(result.counters.get("triangles", 0))
+    rss = result.report.get("peak_rss")
     print(f"wrote {args.output}: {len(summary['levels'])} surfaces, {total:,} triangles, "
-          f"{result.report.get('wall', 0):.2f} s")
+          f"{result.report.get('wall', 0):.2f} s"
+          + (f", peak RSS {rss / 2**20:,.0f} MiB" if rss else ""))
     _report(args, result, args.output)
 
 
-def _render(args: argparse.Namespace, levels) -> None:
-    from mrviz.jobs.isosurface import render_isosurface
+def _render(args: argparse.Namespace, levels, count) -> None:
+    from mrviz.jobs.isosurface_render import render_isosurface
 
     view = view_kwargs(args)
     view = {k: v for k, v in view.items() if v is not None}
-    result = render_isosurface(args.volume, levels, args.render, slabs=args.slabs,
+    result = render_isosurface(args.volume, levels, args.render, count=count, slabs=args.slabs,
                                spacing=args.spacing, glass_outer=args.glass_outer or False,
                                **view, **engine_kwargs(args))
     c = result.counters

@@ -51,6 +51,35 @@ class Mesh:
 # --------------------------------------------------------------------------- writing
 
 
+#: Bytes of the header of every PLY mrviz writes: padded (inside its comment
+#: line) to a fixed size, so a streaming writer can reserve it, write the
+#: vertices behind it and fill in the counts when it knows them.
+PLY_HEADER_BYTES = 512
+#: PLY face record: ``list uchar int vertex_indices`` with three indices.
+PLY_FACE_DTYPE = np.dtype([("n", "u1"), ("i", "<i4", (3,))])
+
+
+def ply_vertex_dtype(normals: bool) -> np.dtype:
+    """PLY vertex record: ``x y z`` (and ``nx ny nz``) little-endian float32."""
+    names = ["x", "y", "z"] + (["nx", "ny", "nz"] if normals else [])
+    return np.dtype([(n, "<f4") for n in names])
+
+
+def ply_header(n_vertices: int, n_faces: int, normals: bool) -> bytes:
+    """The binary little-endian PLY header of ``n_vertices`` vertices (with or
+    without normals) and ``n_faces`` triangles, exactly :data:`PLY_HEADER_BYTES` long."""
+    if n_vertices >= 2**31:
+        raise ValueError("too many vertices for int32 PLY indices")
+    body = [f"element vertex {int(n_vertices)}"]
+    body += [f"property float {n}" for n in ply_vertex_dtype(normals).names]
+    body += [f"element face {int(n_faces)}", "property list uchar int vertex_indices",
+             "end_header"]
+    head, comment = "ply\nformat binary_little_endian 1.0\n", "comment written by mrviz"
+    tail = "\n" + "\n".join(body) + "\n"
+    pad = PLY_HEADER_BYTES - len(head) - len(comment) - len(tail)
+    return (head + comment + " " * pad + tail).encode("ascii")
+
+
 def write_ply(
     path: str,
     vertices: np.ndarray,
@@ -78,27 +107,20 @@ def write_ply(
     n, m = len(vertices), len(faces)
     if m and (faces.min() < 0 or faces.max() >= n):
         raise ValueError("face indices out of range of the vertices")
-    if n >= 2**31:
-        raise ValueError("too many vertices for int32 PLY indices")
-    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if normals is not None:
         normals = np.asarray(normals)
         if normals.shape != vertices.shape:
             raise ValueError(f"normals must have shape {vertices.shape}, got {normals.shape}")
-        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
-    vrec = np.empty(n, np.dtype(fields))
-    vrec["x"], vrec["y"], vrec["z"] = vertices[:, 0], vertices[:, 1], vertices[:, 2]
+    header = ply_header(n, m, normals is not None)  # checks the vertex count
+    vrec = np.empty((n, 3 if normals is None else 6), "<f4")
+    vrec[:, :3] = vertices
     if normals is not None:
-        vrec["nx"], vrec["ny"], vrec["nz"] = normals[:, 0], normals[:, 1], normals[:, 2]
-    frec = np.empty(m, np.dtype([("n", "u1"), ("i", "<i4", (3,))]))
+        vrec[:, 3:] = normals
+    frec = np.empty(m, PLY_FACE_DTYPE)
     frec["n"] = 3
     frec["i"] = faces
-    header = ["ply", "format binary_little_endian 1.0", "comment written by mrviz",
-              f"element vertex {n}"]
-    header += [f"property float {name}" for name, _ in fields]
-    header += [f"element face {m}", "property list uchar int vertex_indices", "end_header"]
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(header)
         vrec.tofile(f)
         frec.tofile(f)
 

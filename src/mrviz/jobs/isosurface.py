@@ -1,31 +1,28 @@
-"""Isosurface extraction as one MapReduce step (paper sections 4.2 and 5.3).
+"""Isosurface extraction as one map-only MapReduce step (paper sections 4.2 and 5.3).
 
-* **splits**: slabs of whole slices of the volume's slowest axis, each owning a
-  range of cell layers and reading one slice beyond it (the overlap slice;
-  with normals one more on each side for the gradient). Slabs are sized for the
-  task memory budget, at least one per worker. The slab count never changes
-  the result: vertices carry the global id of their grid edge and are
-  computed from the same two values in every slab, and triangles come out in
-  global cell order.
-* **map**: marching cubes for every isovalue in one pass over the slab
-  (:mod:`mrviz.kernels.marching_cubes`), in pieces of cell layers so the
-  output held at once stays within the budget; emits (isovalue index, slab)
-  -> triangle records (grid-edge ids, corners, optional normals).
-* **partition**: by isovalue and slab range (:class:`LevelSlabPartitioner`):
-  with no more reducers than isovalues each reducer owns whole isovalues;
-  with more, an isovalue's slabs are cut into contiguous ranges, one reducer
-  each, so several reducers write one surface in parallel.
-* **reduce**: receives its isovalues' triangles in slab order and writes one
-  *part* per isovalue (:mod:`mrviz.jobs.isosurface_parts`): the triangle
-  soup, streamed, and on request the part welded by grid-edge id into an
-  indexed PLY, streamed too (only the vertices of the last few slices are
-  held), with the ids of its vertices on its first and last slice.
+* **splits**: a slab of whole slices of the volume's slowest axis and a group
+  of isovalues (:class:`IsoSource`). A slab owns a range of cell layers and
+  reads one slice beyond it (the overlap slice; with normals one more on each
+  side for the gradient); slabs are sized for the task memory budget. When
+  there are fewer slabs than workers, the isovalues are dealt out in groups
+  first (a group's surfaces are written whole, nothing to join), then the
+  slabs are cut finer. A group holds no more isovalues than the budget allows
+  weld tables for. Neither count ever changes the result: vertices carry the
+  global id of their grid edge and are computed from the same two values in
+  every slab, and triangles come out in global cell order.
+* **map** (map-only: a slab's triangles of an isovalue come from one task, so
+  nothing is shuffled): marching cubes for every isovalue of the group in one
+  pass over the slab (:mod:`mrviz.kernels.marching_cubes`), in pieces of cell
+  layers so the output held at once stays within the budget, each isovalue's
+  triangles written straight into its *part* (:mod:`mrviz.jobs.isosurface_parts`):
+  welded by grid-edge id into PLY vertex and face blocks (the default) and/or
+  the triangle soup.
 * **publish** (driver): joins each isovalue's parts in slab order into
-  ``iso_NNN.soup`` (+ sidecar) and ``iso_NNN.ply``, matching seam vertices
-  by their global edge id so the PLY has no duplicates and the same bytes
-  for any slab or reducer count (a single part is just renamed); writes
-  empty surfaces for isovalues that produced no triangles, a summary
-  ``isosurface.json``, and renames the whole directory into place.
+  ``iso_NNN.ply`` (and ``iso_NNN.soup`` + sidecar), matching seam vertices by
+  their global edge id so the PLY has no duplicates and the same bytes for
+  any slab count (a single part is completed in place), several isovalues at
+  once; writes empty surfaces for isovalues that produced no triangles, a
+  summary ``isosurface.json``, and renames the whole directory into place.
 """
 
 from __future__ import annotations
@@ -34,6 +31,7 @@ import json
 import math
 import numbers
 import os
+import shutil
 import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -43,7 +41,7 @@ import numpy as np
 
 from mrviz.errors import InputError
 from mrviz.io.volume import Volume, open_volume
-from mrviz.job import Batch, Job, PlanInfo, Step, TaskContext
+from mrviz.job import Batch, Job, PlanInfo, TaskContext, map_only_step
 from mrviz.kernels.marching_cubes import MAX_LEVELS, marching_cubes_chunks, record_dtype
 
 SOUP_NAME = "iso_{:03d}.soup"
@@ -58,34 +56,23 @@ class IsosurfaceWarning(UserWarning):
 # --------------------------------------------------------------------------- levels
 
 
-def parse_levels(levels: Any, where: str = "--levels") -> int | np.ndarray:
-    """Levels as the user gave them: an int N (evenly spaced) or isovalues.
-
-    Strings are accepted (from the command line): a single integer literal
-    means a count, anything else must be numbers.
+def parse_levels(levels: Any, where: str = "--levels") -> np.ndarray:
+    """Isovalues as the user gave them: numbers (strings from the command line
+    are parsed; ``"40"`` is the isovalue 40, never a count).
 
     Raises
     ------
     InputError
-        Not numbers, non-finite, or a count outside ``1..MAX_LEVELS``.
+        Not numbers, non-finite, none, or more than ``MAX_LEVELS``.
     """
     if isinstance(levels, str):
         levels = levels.replace(",", " ").split()
-    if isinstance(levels, (list, tuple)) and len(levels) == 1 and isinstance(levels[0], str):
-        text = levels[0].strip()
-        if text.isdigit():
-            levels = int(text)
-    if isinstance(levels, numbers.Integral) and not isinstance(levels, bool):
-        n = int(levels)
-        if not 1 <= n <= MAX_LEVELS:
-            raise InputError(f"{where}: the number of levels must be 1..{MAX_LEVELS}, got {n}")
-        return n
     if isinstance(levels, numbers.Real) and not isinstance(levels, bool):
         levels = [levels]
     if isinstance(levels, np.ndarray):
         levels = levels.ravel().tolist()
     if not isinstance(levels, Sequence) or len(levels) == 0:
-        raise InputError(f"{where}: give isovalues or a count, got {levels!r}")
+        raise InputError(f"{where}: give one or more isovalues, got {levels!r}")
     out = []
     for v in levels:
         if isinstance(v, bool):
@@ -100,6 +87,19 @@ def parse_levels(levels: Any, where: str = "--levels") -> int | np.ndarray:
     if len(out) > MAX_LEVELS:
         raise InputError(f"{where}: at most {MAX_LEVELS} isovalues in one job, got {len(out)}")
     return np.asarray(out, np.float64)
+
+
+def parse_count(count: Any, where: str = "--count") -> int:
+    """The number of evenly spaced isovalues, ``1..MAX_LEVELS``."""
+    if isinstance(count, bool) or not isinstance(count, (numbers.Integral, str)):
+        raise InputError(f"{where}: give a whole number of isovalues, got {count!r}")
+    try:
+        n = int(count)
+    except ValueError:
+        raise InputError(f"{where}: give a whole number of isovalues, got {count!r}") from None
+    if not 1 <= n <= MAX_LEVELS:
+        raise InputError(f"{where}: the number of isovalues must be 1..{MAX_LEVELS}, got {n}")
+    return n
 
 
 def even_levels(n: int, data_range: tuple[float, float] | None,
@@ -118,6 +118,21 @@ def even_levels(n: int, data_range: tuple[float, float] | None,
     if integer and hi - lo >= 1:
         lv = np.clip(np.floor(lv) + 0.5, lo + 0.5, hi - 0.5)
     return lv
+
+
+def resolve_levels(levels: Any, count: Any, volume: Volume
+                   ) -> tuple[np.ndarray, tuple[float, float] | None]:
+    """Isovalues from ``levels`` (values) or ``count`` (evenly spaced inside the
+    data range, which is then computed and returned)."""
+    if (levels is None) == (count is None):
+        raise InputError("give isovalues (--levels) or a number of isovalues (--count), "
+                         "not both" if levels is not None else
+                         "give isovalues (--levels) or a number of isovalues (--count)")
+    if levels is not None:
+        return parse_levels(levels), None
+    n = parse_count(count)
+    rng = volume.data_range()
+    return even_levels(n, rng, volume.value_dtype.kind in "iu"), rng
 
 
 # --------------------------------------------------------------------------- splits
@@ -171,7 +186,8 @@ class SlabSource:
     def nbytes(self) -> int:
         return self.volume.nbytes
 
-    def count(self, plan: PlanInfo) -> int:
+    def memory_count(self, plan: PlanInfo) -> int:
+        """Slabs needed for the memory budget alone (or the forced count)."""
         layers = max(1, self.volume.shape[0] - 1)
         if self.slabs:
             return max(1, min(int(self.slabs), layers))
@@ -179,13 +195,82 @@ class SlabSource:
         # a slab in memory holds slices of the value dtype (scaled NIfTI: float32)
         mem_slice = v.shape[1] * v.shape[2] * max(v.itemsize, v.value_dtype.itemsize)
         target = max(mem_slice, plan.memory // 4)
-        return max(1, min(layers, max(plan.workers, -(-v.shape[0] * mem_slice // target))))
+        return max(1, min(layers, -(-v.shape[0] * mem_slice // target)))
 
-    def splits(self, plan: PlanInfo) -> list[SlabSplit]:
+    def count(self, plan: PlanInfo) -> int:
+        """Slabs for the budget, and at least one per worker (unless forced)."""
+        n = self.memory_count(plan)
+        if self.slabs:
+            return n
+        return max(1, min(max(1, self.volume.shape[0] - 1), max(plan.workers, n)))
+
+    def slab_splits(self, n: int) -> list[SlabSplit]:
+        """``n`` slabs of (nearly) equal cell-layer counts."""
         layers = max(0, self.volume.shape[0] - 1)
-        n = self.count(plan)
         cuts = [round(i * layers / n) for i in range(n + 1)]
         return [SlabSplit(i, self.volume, cuts[i], cuts[i + 1], self.ghost) for i in range(n)]
+
+    def splits(self, plan: PlanInfo) -> list[SlabSplit]:
+        return self.slab_splits(self.count(plan))
+
+
+@dataclass(frozen=True)
+class IsoSplit:
+    """One map task: a slab and the isovalues (indices into the sorted distinct
+    isovalues) it extracts."""
+
+    index: int
+    slab: SlabSplit
+    levels: tuple[int, ...]
+    group: int = 0
+
+    @property
+    def nbytes(self) -> int:
+        return self.slab.nbytes
+
+
+@dataclass
+class IsoSource:
+    """Slabs times groups of isovalues (see the module doc).
+
+    Parameters
+    ----------
+    slabs : SlabSource
+    nlevels : int
+        Distinct isovalues.
+    level_bytes : int
+        Memory a task holds per isovalue while writing (its weld table).
+    """
+
+    slabs: SlabSource
+    nlevels: int
+    level_bytes: int = 0
+
+    @property
+    def nbytes(self) -> int:
+        return self.slabs.nbytes
+
+    def layout(self, plan: PlanInfo) -> tuple[int, int]:
+        """``(slabs, groups)``."""
+        nl = max(1, self.nlevels)
+        layers = max(1, self.slabs.volume.shape[0] - 1)
+        n = self.slabs.memory_count(plan)
+        per_group = nl
+        if self.level_bytes:
+            per_group = max(1, min(nl, (plan.memory // 4) // self.level_bytes))
+        groups = -(-nl // per_group)
+        if n * groups < plan.workers:
+            # several tasks per worker even the load; groups first (no join)
+            groups = max(groups, min(nl, -(-2 * plan.workers // n)))
+            if not self.slabs.slabs:
+                n = max(n, min(layers, -(-plan.workers // groups)))
+        return n, groups
+
+    def splits(self, plan: PlanInfo) -> list[IsoSplit]:
+        n, groups = self.layout(plan)
+        slabs = self.slabs.slab_splits(n)
+        return [IsoSplit(g * n + s.index, s, tuple(range(g, self.nlevels, groups)), g)
+                for g in range(groups) for s in slabs]
 
 
 # --------------------------------------------------------------------------- map
@@ -193,7 +278,7 @@ class SlabSource:
 
 @dataclass(frozen=True)
 class IsoParams:
-    """What map, reduce and publish need (picklable).
+    """What map and publish need (picklable).
 
     Attributes
     ----------
@@ -209,20 +294,19 @@ class IsoParams:
     unique: np.ndarray
     owners: tuple[tuple[int, ...], ...]
     normals: bool = False
-    ply: bool = False
-    soup: bool = True
-    ids: bool = False
+    ply: bool = True
+    soup: bool = False
+    ids: bool = True
 
     @property
     def value_dtype(self) -> np.dtype:
         return record_dtype(self.normals, self.ids)
 
 
-def make_params(levels: np.ndarray, normals: bool = False, ply: bool = False,
-                soup: bool = True, ids: bool | None = None) -> IsoParams:
+def make_params(levels: np.ndarray, normals: bool = False, ply: bool = True,
+                soup: bool = False, ids: bool | None = None) -> IsoParams:
     """Parameters of the map: records carry grid-edge ids only when something
-    welds them (``ids`` defaults to ``ply``), so a soup-only job shuffles plain
-    36-byte soup records."""
+    welds them (``ids`` defaults to ``ply``)."""
     levels = np.asarray(levels, np.float64)
     finite = levels[np.isfinite(levels)]
     unique = np.unique(finite)
@@ -252,13 +336,18 @@ def to_world(rec: np.ndarray, volume: Volume) -> np.ndarray:
 
 
 def iso_chunks(split: SlabSplit, params: IsoParams, memory: int,
-               ctx: TaskContext | None = None) -> Iterator[tuple[int, np.ndarray]]:
-    """``(unique level index, world-space records)`` of one slab, in cell order,
-    computed in pieces of cell layers whose output stays within ``memory / 4``."""
-    if len(params.unique) == 0 or split.c1 <= split.c0:
+               ctx: TaskContext | None = None, levels: Sequence[int] | None = None
+               ) -> Iterator[tuple[int, np.ndarray]]:
+    """``(distinct level index, world-space records)`` of one slab, in cell
+    order per level, computed in pieces of cell layers whose output stays
+    within ``memory / 4``; ``levels`` (indices into ``params.unique``) limits
+    the isovalues (default all)."""
+    index = np.arange(len(params.unique)) if levels is None else np.asarray(levels, np.int64)
+    if len(index) == 0 or split.c1 <= split.c0:
         if ctx is not None:
             ctx.advance(split.nbytes)
         return
+    values = params.unique[index]
     vol = split.volume
     slab, zoff = split.read()
     rec_bytes = params.value_dtype.itemsize
@@ -271,12 +360,12 @@ def iso_chunks(split: SlabSplit, params: IsoParams, memory: int,
     while a < split.c1:
         b = min(split.c1, a + piece)
         chunks = marching_cubes_chunks(
-            slab, params.unique, cells=(a - zoff, b - zoff), z_offset=zoff,
+            slab, values, cells=(a - zoff, b - zoff), z_offset=zoff,
             volume_nz=vol.shape[0], spacing=sp, origin=org, normals=params.normals,
             ids=params.ids, chunk=max(1024, budget // 8 // rec_bytes))
         for u, rec in chunks:
             produced += len(rec) * rec_bytes
-            yield u, to_world(rec, vol)
+            yield int(index[u]), to_world(rec, vol)
         done += b - a
         if ctx is not None:
             ctx.advance(int(split.nbytes * (b - a) / (split.c1 - split.c0)))
@@ -285,110 +374,42 @@ def iso_chunks(split: SlabSplit, params: IsoParams, memory: int,
         a = b
 
 
-#: Keys are ``level << SLAB_BITS | slab``: an isovalue and the slab it comes from.
-SLAB_BITS = 32
-
-
-def level_slab_key(level: int, slab: int) -> int:
-    """The shuffle key of isovalue (user index) ``level`` from slab ``slab``."""
-    return (int(level) << SLAB_BITS) | int(slab)
-
-
 class IsoMap:
-    """``map(split, ctx)``: (isovalue index, slab) -> triangle records (picklable)."""
+    """``map(split, ctx)`` of the map-only step: writes the split's part of each of
+    its isovalues' surfaces into ``ctx.output_dir``; yields nothing (picklable)."""
 
     def __init__(self, params: IsoParams):
         self.params = params
 
-    def __call__(self, split: SlabSplit, ctx: TaskContext) -> Iterator[Batch]:
+    def __call__(self, split: IsoSplit, ctx: TaskContext) -> Iterator[Batch]:
+        from mrviz.jobs.isosurface_parts import PartWriter, part_stem
+
+        p, slab = self.params, split.slab
+        ny, nx = slab.volume.shape[1:]
+        writers: dict[int, PartWriter] = {}
         tris = 0
-        for u, rec in iso_chunks(split, self.params, ctx.memory, ctx):
-            tris += len(rec) * len(self.params.owners[u])
-            for i in self.params.owners[u]:
-                yield Batch(np.full(len(rec), level_slab_key(i, split.index), np.uint64), rec)
+        try:
+            for u, rec in iso_chunks(slab, p, ctx.memory, ctx, split.levels):
+                w = writers.get(u)
+                if w is None:  # a repeated isovalue is written once, copied at publish
+                    stem = os.path.join(ctx.output_dir, part_stem(p.owners[u][0], slab.index))
+                    w = writers[u] = PartWriter(stem, ply=p.ply, soup=p.soup, normals=p.normals,
+                                                ny=ny, nx=nx, z_lo=slab.c0, z_hi=slab.c1)
+                w.add(rec)
+                tris += len(rec) * len(p.owners[u])
+            for w in writers.values():
+                w.close()
+        except BaseException:
+            for w in writers.values():
+                w.abort()
+            raise
         ctx.count("triangles", tris)
-        ctx.count("slab_layers", split.c1 - split.c0)
+        if split.group == 0:
+            ctx.count("slab_layers", slab.c1 - slab.c0)
+        return iter(())
 
 
-@dataclass(frozen=True)
-class LevelSlabPartitioner:
-    """Keys ``level << 32 | slab`` to reducers.
-
-    With at most one reducer per isovalue, ``partition = level mod P`` (each
-    reducer writes whole surfaces). With more reducers than isovalues, level
-    ``l`` gets ``ranges[l]`` reducers, each owning a contiguous slab range
-    ``slab * ranges[l] // slabs``; they write parts that publish joins.
-    """
-
-    num_partitions: int
-    nlevels: int
-    slabs: int
-    ranges: tuple[int, ...] = ()
-
-    def __call__(self, keys: np.ndarray) -> np.ndarray:
-        level = (keys >> np.uint64(SLAB_BITS)).astype(np.int64)
-        if not self.ranges:
-            return level % self.num_partitions
-        slab = (keys & np.uint64((1 << SLAB_BITS) - 1)).astype(np.int64)
-        r = np.asarray(self.ranges, np.int64)
-        start = np.concatenate([[0], np.cumsum(r)[:-1]])
-        return start[level] + slab * r[level] // self.slabs
-
-
-class IsoPartitioner:
-    """Builds the :class:`LevelSlabPartitioner`: the user's reducer count, else
-    one per isovalue and at least one per worker (capped at one per isovalue
-    and slab)."""
-
-    def __init__(self, nlevels: int, source: SlabSource):
-        self.nlevels = nlevels
-        self.source = source
-
-    def __call__(self, plan: PlanInfo) -> LevelSlabPartitioner:
-        slabs = self.source.count(plan)
-        nl = max(1, self.nlevels)
-        n = plan.reducers or max(nl, plan.workers)
-        n = max(1, min(int(n), nl * slabs))
-        if n <= nl:
-            return LevelSlabPartitioner(n, nl, slabs)
-        ranges = tuple(min(slabs, n // nl + (1 if i < n % nl else 0)) for i in range(nl))
-        return LevelSlabPartitioner(sum(ranges), nl, slabs, ranges)
-
-
-# --------------------------------------------------------------------------- reduce
-
-
-class _PartWriter:
-    """Writes one isovalue's part (one slab range): soup and welded PLY, streamed."""
-
-    def __init__(self, params: IsoParams, ctx: TaskContext, level: int, slab: int,
-                 shape: tuple[int, int, int]):
-        from mrviz.io.soup import SoupWriter
-        from mrviz.jobs.isosurface_parts import WeldedPartWriter, part_stem
-
-        self.level = level
-        stem = os.path.join(ctx.output_dir, part_stem(level, slab))
-        self.soup = SoupWriter(stem + ".soup") if params.soup else None
-        self.ply = WeldedPartWriter(stem + ".ply", params.normals, shape[1], shape[2],
-                                    ctx.memory, ctx.scratch_dir) if params.ply else None
-
-    def add(self, rec: np.ndarray) -> None:
-        if self.soup is not None:
-            self.soup.write(rec["p"].reshape(len(rec), 3, 3))
-        if self.ply is not None:
-            self.ply.add(rec)
-
-    def close(self) -> None:
-        if self.soup is not None:
-            self.soup.close()
-        if self.ply is not None:
-            self.ply.close()
-
-    def abort(self) -> None:
-        if self.soup is not None:
-            self.soup.abort()
-        if self.ply is not None:
-            self.ply.abort()
+# --------------------------------------------------------------------------- publish
 
 
 def write_level_ply(path: str, parts: list[np.ndarray], normals: bool) -> tuple[int, int]:
@@ -413,74 +434,58 @@ def write_level_ply(path: str, parts: list[np.ndarray], normals: bool) -> tuple[
     return len(verts), len(faces)
 
 
-class IsoReduce:
-    """``reduce(chunks, ctx)``: one part (soup, PLY) per isovalue of the
-    partition, covering the partition's slabs of that isovalue."""
-
-    def __init__(self, params: IsoParams, shape: tuple[int, int, int]):
-        self.params = params
-        self.shape = tuple(int(s) for s in shape)
-
-    def __call__(self, chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
-        cur: _PartWriter | None = None
-        sb = np.uint64(SLAB_BITS)
-        try:
-            for b in chunks:
-                if len(b) == 0:
-                    continue
-                levels = b.keys >> sb
-                cuts = np.flatnonzero(levels[1:] != levels[:-1]) + 1
-                bounds = [0, *[int(c) for c in cuts], len(b)]
-                for s, e in zip(bounds[:-1], bounds[1:], strict=True):
-                    lv = int(levels[s])
-                    if cur is None or cur.level != lv:
-                        if cur is not None:
-                            cur.close()
-                        slab = int(b.keys[s] & np.uint64((1 << SLAB_BITS) - 1))
-                        cur = _PartWriter(self.params, ctx, lv, slab, self.shape)
-                    cur.add(b.values[s:e])
-            if cur is not None:
-                cur.close()
-                cur = None
-        except BaseException:
-            if cur is not None:
-                cur.abort()
-            raise
-        return iter(())
-
-
-# --------------------------------------------------------------------------- publish
+#: Threads joining isovalues at publish (the work is file copies and numpy
+#: passes that release the GIL).
+PUBLISH_THREADS = 4
 
 
 class IsoPublish:
-    """``publish(tmp_dir, final, result)``: empty surfaces, summary, rename."""
+    """``publish(tmp_dir, final, result)``: join parts, empty surfaces, summary, rename."""
 
     def __init__(self, params: IsoParams, volume: Volume, data_range=None):
         self.params, self.volume, self.data_range = params, volume, data_range
 
     def __call__(self, tmp_dir: str, final: str, result: Any) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
         from mrviz.io.atomic import publish
-        from mrviz.io.soup import SoupWriter, soup_info
-        from mrviz.jobs.isosurface_parts import level_parts, merge_level
+        from mrviz.io.soup import SoupWriter, sidecar_path
+        from mrviz.jobs.isosurface_parts import join_level, level_parts
 
         os.makedirs(tmp_dir, exist_ok=True)
         p = self.params
-        for lv, parts in level_parts(tmp_dir).items():
-            merge_level(tmp_dir, lv, parts, SOUP_NAME.format(lv), PLY_NAME.format(lv),
-                        p.soup, p.ply, p.normals)
+
+        def paths(i: int) -> tuple[str | None, str | None]:
+            return (os.path.join(tmp_dir, SOUP_NAME.format(i)) if p.soup else None,
+                    os.path.join(tmp_dir, PLY_NAME.format(i)) if p.ply else None)
+
+        parts = level_parts(tmp_dir)
+        counts: dict[int, int] = {}
+        threads = max(1, min(PUBLISH_THREADS, os.cpu_count() or 1, len(parts)))
+        with ThreadPoolExecutor(threads) as pool:
+            jobs = {lv: pool.submit(join_level, pp, *paths(lv), p.normals)
+                    for lv, pp in parts.items()}
+            for lv, fut in jobs.items():
+                counts[lv] = fut.result()
+        for owners in p.owners:  # repeated isovalues: copies of the first one's files
+            for i in owners[1:]:
+                for src, dst in zip(paths(owners[0]), paths(i), strict=True):
+                    if src and os.path.exists(src):
+                        shutil.copyfile(src, dst)
+                        if src.endswith(".soup"):
+                            shutil.copyfile(sidecar_path(src), sidecar_path(dst))
+                counts[i] = counts.get(owners[0], 0)
         rows = []
         for i, level in enumerate(p.levels):
-            soup = os.path.join(tmp_dir, SOUP_NAME.format(i))
-            ply = os.path.join(tmp_dir, PLY_NAME.format(i))
-            if p.soup and not os.path.exists(soup):
+            soup, ply = paths(i)
+            if soup and not os.path.exists(soup):
                 SoupWriter(soup).close()
-            if p.ply and not os.path.exists(ply):
+            if ply and not os.path.exists(ply):
                 write_level_ply(ply, [], p.normals)
-            count = soup_info(soup, scan=False).count if p.soup else None
-            row = {"index": i, "isovalue": None if not np.isfinite(level) else float(level),
-                   "soup": SOUP_NAME.format(i) if p.soup else None,
-                   "ply": PLY_NAME.format(i) if p.ply else None, "triangles": count}
-            rows.append(row)
+            rows.append({"index": i, "isovalue": None if not np.isfinite(level) else float(level),
+                         "soup": SOUP_NAME.format(i) if p.soup else None,
+                         "ply": PLY_NAME.format(i) if p.ply else None,
+                         "triangles": int(counts.get(i, 0))})
         v = self.volume
         summary = {
             "format": "mrviz-isosurface", "version": 1, "volume": v.name,
@@ -502,37 +507,31 @@ def build_isosurface_job(
     levels: np.ndarray,
     output: str,
     *,
-    ply: bool = False,
+    ply: bool = True,
     normals: bool = False,
-    soup: bool = True,
+    soup: bool = False,
     slabs: int | None = None,
     data_range: tuple[float, float] | None = None,
 ) -> Job:
     """The isosurface :class:`~mrviz.job.Job` for resolved isovalues (see
     :func:`isosurface`)."""
+    from mrviz.jobs.isosurface_parts import weld_table_bytes
+
     normals = bool(normals and ply)  # normals only go into the PLY
     params = make_params(levels, normals=normals, ply=ply, soup=soup)
-    source = SlabSource(volume, slabs=slabs, ghost=1 if normals else 0)
-    step = Step("isosurface", IsoMap(params), params.value_dtype,
-                IsoPartitioner(len(params.levels), source), IsoReduce(params, volume.shape))
+    slab_source = SlabSource(volume, slabs=slabs, ghost=1 if normals else 0)
+    ny, nx = volume.shape[1:]
+    source = IsoSource(slab_source, len(params.unique), weld_table_bytes(ny, nx) if ply else 0)
+    step = map_only_step("isosurface", IsoMap(params), params.value_dtype)
     return Job("isosurface", source, [step], output=str(output),
                publish=IsoPublish(params, volume, data_range))
 
 
-def resolve_levels(levels: Any, volume: Volume) -> tuple[np.ndarray, tuple[float, float] | None]:
-    """Isovalues from ``levels`` (a count or values) and the data range if computed."""
-    lv = parse_levels(levels)
-    if isinstance(lv, int):
-        rng = volume.data_range()
-        return even_levels(lv, rng, volume.value_dtype.kind in "iu"), rng
-    return lv, None
-
-
 def isosurface(
     volume: Any,
-    levels: Any,
-    output: str,
-    ply: bool = False,
+    levels: Any = None,
+    output: str | None = None,
+    ply: bool = True,
     normals: bool = False,
     engine: str = "local",
     workers: int | None = None,
@@ -542,10 +541,11 @@ def isosurface(
     max_attempts: int = 4,
     progress: bool | None = False,
     *,
+    count: int | None = None,
     slabs: int | None = None,
     spacing: tuple[float, float, float] | None = None,
     origin: tuple[float, float, float] | None = None,
-    soup: bool = True,
+    soup: bool = False,
     overwrite: bool = False,
 ):
     """Extract isosurfaces of a volume as a MapReduce job.
@@ -555,27 +555,32 @@ def isosurface(
     volume : str or Volume
         ``.nii``/``.nii.gz``, ``.npy``, or raw data with a ``.json`` sidecar
         (see :mod:`mrviz.io.volume`).
-    levels : int or sequence of float
-        A count ``N`` (evenly spaced strictly inside the data range) or the
-        isovalues. An isovalue outside the data range (or any, on a constant
-        volume) gives a warning and an empty surface.
+    levels : float or sequence of float
+        The isovalues (``40`` is the isovalue 40). An isovalue outside the data
+        range (or any, on a constant volume) gives a warning and an empty surface.
     output : str
-        Output directory: ``iso_NNN.soup`` (+ ``.json`` sidecar) per isovalue
-        in the order given, ``iso_NNN.ply`` with ``ply``, ``isosurface.json``.
+        Output directory: ``iso_NNN.ply`` per isovalue in the order given (and
+        ``iso_NNN.soup`` + ``.json`` sidecar with ``soup``), ``isosurface.json``.
     ply : bool
-        Also write each surface as an indexed binary PLY, welded at grid edges.
+        Write each surface as an indexed binary PLY, welded at grid edges
+        (default; ``ply=False, soup=True`` writes the soups only).
     normals : bool
         Per-vertex normals from the volume gradient in the PLY (pointing to
         lower values).
-    engine, workers, reducers, memory, spark_master, max_attempts, progress
+    engine, workers, memory, spark_master, max_attempts, progress
         As for :func:`mrviz.run`.
+    reducers
+        Accepted like every job's engine keywords; this job has no reduce.
+    count : int, optional
+        Instead of ``levels``: this many isovalues evenly spaced strictly
+        inside the data range.
     slabs : int, optional
-        Number of slabs (default: from the memory budget, at least one per
-        worker); never changes the result.
+        Number of slabs (default: from the memory budget and the workers);
+        never changes the result.
     spacing, origin : (float, float, float), optional
         Override the volume's (world ``x, y, z``).
     soup : bool
-        Write the triangle soups (default True).
+        Also write the triangle soups (default False).
     overwrite : bool
         Replace whatever is at ``output`` (by default only a previous
         isosurface output directory is replaced).
@@ -589,10 +594,14 @@ def isosurface(
     from mrviz.engines import run
     from mrviz.io.atomic import check_outputs, input_files
 
+    if output is None:
+        raise InputError("isosurface: give an output directory")
+    if not ply and not soup:
+        raise InputError("isosurface: nothing to write (neither PLY nor soup)")
     check_outputs([(str(output), "isosurface")], input_files(volume), overwrite)
     vol = volume if isinstance(volume, Volume) else open_volume(
         volume, spacing=spacing, origin=origin)
-    lv, rng = resolve_levels(levels, vol)
+    lv, rng = resolve_levels(levels, count, vol)
     job = build_isosurface_job(vol, lv, output, ply=ply, normals=normals, soup=soup,
                                slabs=slabs, data_range=rng)
     job.overwrite = overwrite
@@ -619,196 +628,4 @@ def isosurface(
             warnings.warn(f"{vol.name}: isovalue {iso} gives an empty surface ({why})",
                           IsosurfaceWarning, stacklevel=2)
     result.report["isosurface"] = summary
-    return result
-
-
-# --------------------------------------------------------------------------- render chaining
-
-
-@dataclass(frozen=True)
-class IsoTriangleSplit:
-    """A slab whose isosurface triangles feed another job's map directly
-    (paper section 5.3: the isosurface map chained into the surface renderer).
-
-    ``triangles(ctx, chunk)`` yields ``(tris, normals, scalars)`` like the render
-    job's own splits; the per-vertex scalar is the isovalue, so a colormap gives
-    every surface its own colour. With ``alphas`` (one byte per distinct
-    isovalue) it yields ``(tris, normals, scalars, alpha)``: the surface's
-    opacity for a render plan with ``fragment_alpha``.
-    """
-
-    slab: SlabSplit
-    params: IsoParams
-    alphas: tuple[int, ...] | None = None
-
-    @property
-    def index(self) -> int:
-        return self.slab.index
-
-    @property
-    def nbytes(self) -> int:
-        return self.slab.nbytes
-
-    def triangles(self, ctx: TaskContext | None = None, chunk: int = 1 << 20):
-        memory = ctx.memory if ctx is not None else 512 << 20
-        n_tri = 0
-        for u, rec in iso_chunks(self.slab, self.params, memory, ctx):
-            n = len(rec)
-            n_tri += n
-            tris = np.ascontiguousarray(rec["p"]).reshape(n, 3, 3)
-            nrm = np.ascontiguousarray(rec["n"]).reshape(n, 3, 3) if self.params.normals \
-                else None
-            sc = np.full((n, 3), self.params.unique[u], np.float32)
-            if self.alphas is None:
-                yield tris, nrm, sc
-            else:
-                yield tris, nrm, sc, self.alphas[u]
-        if ctx is not None:
-            ctx.count("isosurface_triangles", n_tri)
-
-
-@dataclass
-class IsoTriangleSource:
-    """Slabs of a volume as :class:`IsoTriangleSplit` (a render job's source)."""
-
-    slabs: SlabSource
-    params: IsoParams
-    alphas: tuple[int, ...] | None = None
-
-    @property
-    def nbytes(self) -> int:
-        return self.slabs.nbytes
-
-    def splits(self, plan: PlanInfo) -> list[IsoTriangleSplit]:
-        return [IsoTriangleSplit(s, self.params, self.alphas) for s in self.slabs.splits(plan)]
-
-
-def innermost_level(volume: Volume, unique: np.ndarray, inner: str = "auto") -> int:
-    """Index (into the sorted distinct isovalues) of the innermost surface.
-
-    ``"high"``: the highest isovalue (fields that rise inwards: densities,
-    MRI, ``R - r``); ``"low"``: the lowest; ``"auto"``: decided from the
-    values outside, taken as the median of the first and last slices (two
-    slice reads): if it is below the isovalues' median the highest isovalue
-    is innermost, else the lowest.
-    """
-    if inner not in ("auto", "high", "low"):
-        raise InputError(f"--glass-outer: choose auto, high or low, got {inner!r}")
-    if len(unique) <= 1 or inner == "high":
-        return len(unique) - 1
-    if inner == "low":
-        return 0
-    nz = volume.shape[0]
-    ends = [volume.read_slab(z, z + 1) for z in sorted({0, nz - 1})]
-    vals = np.concatenate([np.asarray(e, np.float64).ravel() for e in ends])
-    vals = vals[np.isfinite(vals)]
-    outside = float(np.median(vals)) if len(vals) else -np.inf
-    return len(unique) - 1 if outside <= float(np.median(unique)) else 0
-
-
-def volume_bounds(volume: Volume) -> np.ndarray:
-    """World bounds ``(2, 3)`` of the grid points."""
-    names = "xyz"
-    n = [volume.shape[volume.axes.index(w)] for w in names]
-    lo = np.asarray(volume.origin, np.float64)
-    hi = lo + np.asarray(volume.spacing) * (np.asarray(n) - 1)
-    return np.array([np.minimum(lo, hi), np.maximum(lo, hi)])
-
-
-def render_isosurface(
-    volume: Any,
-    levels: Any,
-    image: str,
-    normals: bool = True,
-    engine: str = "local",
-    workers: int | None = None,
-    reducers: int | None = None,
-    memory: int | None = None,
-    spark_master: str | None = None,
-    max_attempts: int = 4,
-    progress: bool | None = False,
-    *,
-    slabs: int | None = None,
-    spacing: tuple[float, float, float] | None = None,
-    origin: tuple[float, float, float] | None = None,
-    glass_outer: bool | str = False,
-    **view: Any,
-):
-    """Render isosurfaces straight from the volume, without writing them.
-
-    The render job's map rasterises the triangles the isosurface map produces
-    for its slab (one job: map = marching cubes + rasterise, combine and reduce
-    = the render job's z-buffer or glass blending).
-
-    Parameters
-    ----------
-    volume, levels, slabs, spacing, origin
-        As for :func:`isosurface`.
-    image : str
-        ``OUT.png`` or ``OUT.dzi``.
-    normals : bool
-        Shade with the volume-gradient normals (default) instead of flat faces.
-    engine, workers, reducers, memory, spark_master, max_attempts, progress
-        As for :func:`mrviz.run`.
-    glass_outer : bool or {"auto", "high", "low"}
-        Every surface but the innermost is glass (opacity ``opacity``), the
-        innermost opaque; implies ``effect="glass"`` unless
-        ``"colormap-glass"`` is given. The innermost is the highest or lowest
-        isovalue (``True`` = ``"auto"``, see :func:`innermost_level`).
-    **view
-        Options of :func:`mrviz.jobs.render.render` (``size``, ``effect``,
-        ``opacity``, ``colormap``, ``azimuth``, ``elevation``, ``zoom``, ...).
-        With several isovalues every surface gets its own colour from the
-        colormap (``viridis`` unless given), low to high isovalue.
-
-    Returns
-    -------
-    mrviz.engines.report.JobResult
-    """
-    from mrviz.engines import run
-    from mrviz.jobs.render import build_render_job
-    from mrviz.kernels import raster as R
-    from mrviz.kernels.colormap import lut
-
-    vol = volume if isinstance(volume, Volume) else open_volume(
-        volume, spacing=spacing, origin=origin)
-    lv, _ = resolve_levels(levels, vol)
-    params = make_params(lv, normals=normals, soup=False, ids=False)
-    view = dict(view)
-    alphas = None
-    if glass_outer:
-        if view.get("effect") in (None, "opaque"):
-            view["effect"] = "glass"
-        opacity = float(view.get("opacity") or 0.3)
-        if not 0.0 < opacity <= 1.0:
-            raise InputError(f"--opacity: must be in (0, 1], got {opacity}")
-        inner = innermost_level(vol, params.unique,
-                                "auto" if glass_outer is True else str(glass_outer))
-        glass = min(255, max(1, int(opacity * 255 + 0.5)))
-        alphas = tuple(255 if u == inner else glass for u in range(len(params.unique)))
-    source = IsoTriangleSource(SlabSource(vol, slabs=slabs, ghost=1 if normals else 0), params,
-                               alphas)
-    view.setdefault("bounds", volume_bounds(vol))
-    several = len(params.unique) > 1
-    cmap = view.get("colormap") or ("viridis" if several else None)
-    from mrviz.io.atomic import input_files
-
-    job, plan = build_render_job(source, image, workers=workers, reducers=reducers,
-                                 memory=memory, inputs=input_files(volume), **view)
-    plan.fragment_alpha = alphas is not None
-    if cmap is not None and len(params.unique):
-        # colour each surface by its isovalue (the render job cannot know the
-        # scalar range of a source it has not read)
-        sh = plan.shading
-        lo, hi = float(params.unique[0]), float(params.unique[-1])
-        if hi <= lo:
-            hi = lo + 1.0
-        plan.shading = R.Shading(sh.eye, sh.forward, ortho=sh.ortho, ambient=sh.ambient,
-                                 base=sh.base, lut=lut(cmap), color_mode=R.COLOR_SCALAR,
-                                 vmin=lo, vmax=hi)
-    result = run(job, engine=engine, workers=workers, reducers=reducers, memory=memory,
-                 split_bytes=view.get("split_bytes"), spark_master=spark_master,
-                 max_attempts=max_attempts, progress=progress)
-    result.report["isosurface"] = {"levels": [float(v) for v in params.levels],
-                                   "volume": vol.name, "rendered": str(image)}
     return result

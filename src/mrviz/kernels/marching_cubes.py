@@ -645,3 +645,97 @@ def weld_indices(edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         Flat corner index (``3 * triangle + corner``) of each vertex's first use.
     """
     return _weld(np.ascontiguousarray(edges, dtype=np.uint64).reshape(-1, 3))
+
+
+# --------------------------------------------------------------------------- streamed welding
+
+
+def weld_table_entries(ny: int, nx: int) -> int:
+    """Entries of the table :func:`weld_stream` keeps for a volume of slices
+    ``(ny, nx)``: the edges of two slices (3 per grid point each) and the cell
+    centres of one layer."""
+    return 7 * int(ny) * int(nx)
+
+
+@njit(cache=True, nogil=True)
+def _weld_stream(e32, pts, nrm, with_normals, tags, index, nv, ny, nx, faces, verts, vids):
+    area = ny * nx
+    k = 0
+    centre = np.uint64(1) << np.uint64(63)
+    three = np.uint64(3)
+    ua = np.uint64(area)
+    for i in range(e32.shape[0]):
+        o = 13 * i
+        faces[o] = 3
+        for j in range(3):
+            e = np.uint64(e32[i, 2 * j]) | (np.uint64(e32[i, 2 * j + 1]) << np.uint64(32))
+            if e & centre:
+                lin = e & ~centre
+                z = np.int64(lin // ua)
+                slot = 6 * area + np.int64(lin % ua)
+            else:
+                lin = e // three
+                z = np.int64(lin // ua)
+                slot = (z & 1) * 3 * area + 3 * np.int64(lin % ua) + np.int64(e % three)
+            if tags[slot] == z:
+                g = index[slot]
+            else:
+                tags[slot] = z
+                index[slot] = nv
+                g = nv
+                nv += 1
+                for c in range(3):
+                    verts[k, c] = pts[i, 3 * j + c]
+                if with_normals:
+                    for c in range(3):
+                        verts[k, 3 + c] = nrm[i, 3 * j + c]
+                vids[k] = e
+                k += 1
+            p = o + 1 + 4 * j
+            faces[p] = g & 255
+            faces[p + 1] = (g >> 8) & 255
+            faces[p + 2] = (g >> 16) & 255
+            faces[p + 3] = (g >> 24) & 255
+    return nv, k
+
+
+def weld_stream(rec: np.ndarray, normals: bool, tags: np.ndarray, index: np.ndarray, nv: int,
+                ny: int, nx: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Weld the next records of a stream in cell-layer order into PLY blocks.
+
+    A vertex can be used again only by triangles of the same or the next cell
+    layer, so the vertex index of a grid edge is kept in a table of two
+    slices (slot by slice parity, tagged with the slice) and of one layer's
+    cell centres: no hashing, no table growth, memory fixed by the slice size.
+    Vertices are numbered in order of first use, as :func:`weld` numbers them.
+
+    Parameters
+    ----------
+    rec : numpy.ndarray, shape (n,)
+        Records of :func:`record_dtype` with ids (and ``n`` with ``normals``),
+        continuing the stream in cell-layer order.
+    tags, index : numpy.ndarray, shape (weld_table_entries(ny, nx),), int32
+        The stream's table (``tags`` filled with -1 at the start), updated.
+    nv : int
+        Vertices numbered so far.
+
+    Returns
+    -------
+    vertices : numpy.ndarray, shape (k, 3 or 6), float32
+        The new vertices (``x y z`` and normals): the bytes of PLY vertex records.
+    faces : numpy.ndarray, shape (13 n,), uint8
+        PLY face records (``uchar 3``, three little-endian int32).
+    ids : numpy.ndarray, shape (k,), uint64
+        Grid-edge ids of the new vertices.
+    nv : int
+        Vertices numbered after this call.
+    """
+    n = len(rec)
+    ncomp = 6 if normals else 3
+    verts = np.empty((3 * n, ncomp), np.float32)
+    faces = np.empty(13 * n, np.uint8)
+    vids = np.empty(3 * n, np.uint64)
+    nrm = rec["n"] if normals else np.empty((1, 9), np.float32)
+    nv2, k = _weld_stream(rec["e"], rec["p"], nrm, bool(normals), tags, index, np.int64(nv),
+                          np.int64(ny), np.int64(nx), faces, verts, vids)
+    return verts[:k], faces, vids[:k], int(nv2)
