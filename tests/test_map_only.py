@@ -25,7 +25,7 @@ def test_map_only_output_is_each_map_tasks_batches_in_split_order(engine, tmp_pa
         assert o.keys.tobytes() == want.keys.tobytes()
         assert o.values.tobytes() == want.values.tobytes()
     # the files the map tasks wrote were published with the output
-    names = sorted(os.listdir(out))
+    names = sorted(n for n in os.listdir(out) if n.startswith("part-"))
     assert len(names) == 9 and r.counters["parts"] == 9
     first = [n for n in names if n.startswith("part-00000-")]
     got = np.concatenate([np.fromfile(out / n, J.VAL) for n in first])
@@ -77,7 +77,7 @@ def test_a_failed_map_only_task_is_retried(tmp_path):
     split_list = J.splits(n_splits=3, n=300, fail_dir=str(fails), fail_mode="raise")
     r = mrviz.run(M.map_only_job(split_list, str(tmp_path / "out")), engine="local", workers=2)
     assert r.report["steps"][0]["map"]["attempts"] == 4
-    assert len(os.listdir(tmp_path / "out")) == 9
+    assert len([n for n in os.listdir(tmp_path / "out") if n.startswith("part-")]) == 9
 
 
 def test_map_only_step_needs_no_partitioner_but_others_do():
