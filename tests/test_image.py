@@ -10,7 +10,9 @@ from PIL import Image
 
 from mrviz.io.image import (
     TileStore,
+    adler32_combine,
     build_pyramid,
+    encode_png_strip,
     files_dir,
     level_size,
     max_level,
@@ -18,6 +20,7 @@ from mrviz.io.image import (
     read_png,
     write_dzi,
     write_png,
+    write_png_strips,
 )
 
 
@@ -94,3 +97,38 @@ def test_missing_tiles_are_transparent(tmp_path):
     parent = read_png(os.path.join(files, str(store.top - 1), "0_0.png"))
     assert (parent[16:, 16:] == 255).all() and (parent[:16, :, 3] == 0).all()
     assert not [f for f in os.listdir(files) if f.startswith(".")]
+
+
+@pytest.mark.parametrize("channels", [3, 4])
+def test_png_from_independent_strips_is_one_valid_zlib_stream(tmp_path, channels):
+    """Strips compressed apart and joined decode, by zlib itself (which checks
+    the combined Adler-32) and by Pillow, to the image's own filtered rows."""
+    import struct
+    import zlib
+
+    rng = np.random.default_rng(1)
+    img = rng.integers(0, 256, (41, 29, channels)).astype(np.uint8)
+    img[10:30] = 200  # runs that compress
+    cuts = [0, 1, 17, 18, 41]
+    strips = [encode_png_strip(img[a:b]) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+    path = str(tmp_path / "s.png")
+    write_png_strips(path, 29, 41, channels, strips)
+    np.testing.assert_array_equal(np.asarray(Image.open(path))[..., :channels], img)
+    raw = open(path, "rb").read()
+    pos, idat = 8, b""
+    while pos < len(raw):
+        n, kind = struct.unpack(">I4s", raw[pos:pos + 8])
+        data = raw[pos + 8:pos + 8 + n]
+        assert struct.unpack(">I", raw[pos + 8 + n:pos + 12 + n])[0] == zlib.crc32(kind + data)
+        if kind == b"IDAT":
+            idat += data
+        pos += 12 + n
+    rows = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(41, 1 + 29 * channels)
+    assert (rows[:, 0] == 1).all()  # Sub filter: undo it by a running sum per channel
+    un = np.cumsum(rows[:, 1:].reshape(41, 29, channels).astype(np.int64), axis=1) % 256
+    np.testing.assert_array_equal(un.astype(np.uint8), img)
+    with pytest.raises(ValueError, match="strips hold"):
+        write_png_strips(str(tmp_path / "short.png"), 29, 41, channels, strips[:2])
+    assert not os.path.exists(tmp_path / "short.png")
+    assert adler32_combine(zlib.adler32(b"ab" * 999), zlib.adler32(b"xyz"), 3) == \
+        zlib.adler32(b"ab" * 999 + b"xyz")

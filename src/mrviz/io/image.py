@@ -44,6 +44,110 @@ def write_png(path: str, rgba: np.ndarray) -> None:
         Image.fromarray(a, mode).save(tmp, format="PNG", compress_level=1, pnginfo=info)
 
 
+# --------------------------------------------------------------------------- PNG strips
+#
+# A PNG's pixels are one zlib stream. Strips of rows compressed independently
+# (raw deflate ended by a full flush, so each ends on a byte boundary and no
+# back-reference crosses it) can be concatenated into that stream; the zlib
+# trailer is the Adler-32 of all rows, combined from the strips' own. So
+# reducers encode their strips in parallel and publish only copies bytes.
+
+_ADLER_BASE = 65521
+#: Rows per independently compressed piece: the PNG's bytes do not depend on
+#: how many rows each writer had (tile size, reducer count).
+STRIP_ROWS = 8
+#: Size of the PNG's IDAT chunks.
+IDAT_BYTES = 1 << 20
+
+
+def adler32_combine(a1: int, a2: int, len2: int) -> int:
+    """Adler-32 of ``A + B`` from ``adler32(A)``, ``adler32(B)`` and ``len(B)``
+    (zlib's ``adler32_combine``)."""
+    rem = len2 % _ADLER_BASE
+    s1 = a1 & 0xFFFF
+    s2 = (rem * s1) % _ADLER_BASE
+    s1 += (a2 & 0xFFFF) + _ADLER_BASE - 1
+    s2 += ((a1 >> 16) & 0xFFFF) + ((a2 >> 16) & 0xFFFF) + _ADLER_BASE - rem
+    s1 %= _ADLER_BASE
+    s2 %= _ADLER_BASE
+    return s1 | (s2 << 16)
+
+
+def encode_png_strip(rows: np.ndarray, level: int = 1) -> tuple[bytes, int, int]:
+    """Compress rows of a PNG as independent pieces of its zlib stream (one
+    per :data:`STRIP_ROWS` rows, so the bytes do not depend on where strips
+    are cut, as long as cuts fall on multiples of it).
+
+    Parameters
+    ----------
+    rows : numpy.ndarray, shape (h, w, c), uint8
+        ``c`` = 3 (RGB) or 4 (RGBA), as the whole image.
+
+    Returns
+    -------
+    data : bytes
+        Raw deflate data ending in a full flush (not final).
+    adler : int
+        Adler-32 of the filtered rows.
+    length : int
+        Bytes of the filtered rows (``h * (1 + w * c)``).
+    """
+    import zlib
+
+    h, w, c = rows.shape
+    filt = np.empty((h, 1 + w * c), np.uint8)
+    flat = np.ascontiguousarray(rows).reshape(h, w * c)
+    filt[:, 0] = 1  # the Sub filter: each byte minus the byte one pixel to the left
+    filt[:, 1:1 + c] = flat[:, :c]
+    np.subtract(flat[:, c:], flat[:, :-c], out=filt[:, 1 + c:])
+    raw = filt.tobytes()
+    step = STRIP_ROWS * filt.shape[1]
+    data = []
+    for s in range(0, len(raw), step):
+        z = zlib.compressobj(level, zlib.DEFLATED, -15)
+        data.append(z.compress(raw[s:s + step]) + z.flush(zlib.Z_FULL_FLUSH))
+    return b"".join(data), zlib.adler32(raw), len(raw)
+
+
+def write_png_strips(path: str, width: int, height: int, channels: int, strips) -> None:
+    """Write a PNG from strips of :func:`encode_png_strip`, in row order, atomically.
+
+    Parameters
+    ----------
+    strips : iterable of (bytes, int, int)
+        Every row of the image exactly once, top to bottom.
+    """
+    import struct
+    import zlib
+
+    def chunk(f, kind: bytes, data: bytes) -> None:
+        f.write(struct.pack(">I", len(data)))
+        f.write(kind)
+        f.write(data)
+        f.write(struct.pack(">I", zlib.crc32(data, zlib.crc32(kind))))
+
+    color_type = {3: 2, 4: 6}[channels]
+    adler, total = 1, 0
+    idat = bytearray(b"\x78\x01")  # zlib header: deflate, 32K window, fastest
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(b"\x89PNG\r\n\x1a\n")
+        chunk(f, b"IHDR", struct.pack(">IIBBBBB", width, height, 8, color_type, 0, 0, 0))
+        for data, a, n in strips:
+            idat += data
+            while len(idat) >= IDAT_BYTES:  # chunk boundaries independent of the strips
+                chunk(f, b"IDAT", bytes(idat[:IDAT_BYTES]))
+                del idat[:IDAT_BYTES]
+            adler = adler32_combine(adler, a, n)
+            total += n
+        if total != height * (1 + width * channels):
+            raise ValueError(f"{path}: strips hold {total} bytes of rows, the image "
+                             f"{height * (1 + width * channels)}")
+        # an empty final fixed-Huffman block, then the Adler-32 of every row
+        idat += b"\x03\x00" + struct.pack(">I", adler)
+        chunk(f, b"IDAT", bytes(idat))
+        chunk(f, b"IEND", b"")
+
+
 def read_png(path: str) -> np.ndarray:
     """Read a PNG as RGBA uint8, shape (h, w, 4)."""
     from PIL import Image

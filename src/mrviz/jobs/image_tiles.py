@@ -13,11 +13,12 @@ shuffle carries either
 * **fragments** (the paper's unit): one record per sample, keyed by the
   sample's tile-major index ``tid * T * T + ly * T + lx``.
 
-Reducers own blocks of ``block x block`` tiles, dealt round-robin
-(:class:`TilePartitioner`); they composite each tile, average its
-supersamples and write it (:class:`TileWriter`): a DZI tile with the coarser
-levels inside the block, or a raw tile that :class:`TilePublish` assembles
-into the PNG. Publish completes the pyramid above the blocks.
+Reducers own blocks of ``block x block`` tiles (DZI) or whole rows of tiles
+(PNG), dealt round-robin (:class:`TilePartitioner`); they composite each
+tile, average its supersamples and write it (:class:`TileWriter`): a DZI tile
+with the coarser levels inside the block, or, for a PNG, the tile row as an
+independently compressed strip of the PNG's zlib stream. Publish completes
+the pyramid above the blocks, or joins the strips (a byte copy).
 
 The plan objects passed here need the attributes of
 :class:`mrviz.jobs.render.RenderPlan`: ``width, height, ss, tile_px, T, ntx,
@@ -49,18 +50,22 @@ class TilePartitioner:
     """Keys to reducers by block of tiles, blocks dealt round-robin.
 
     ``tile = key // key_per_tile`` (``T * T`` for fragment keys, 1 for tile
-    block keys); ``block = (ty // B) * nbx + tx // B``; ``partition = block % P``.
+    block keys); ``block = (ty // B) * nbx + tx // B``, or ``ty`` when
+    ``rows`` (a reducer owns whole tile rows); ``partition = block % P``.
     """
 
     num_partitions: int
     key_per_tile: int
     ntx: int
     block: int
+    rows: bool = False
 
     def __call__(self, keys: np.ndarray) -> np.ndarray:
         tid = keys // np.uint64(self.key_per_tile) if self.key_per_tile != 1 else keys
-        tx = tid % np.uint64(self.ntx)
         ty = tid // np.uint64(self.ntx)
+        if self.rows:
+            return (ty % np.uint64(self.num_partitions)).astype(np.int64)
+        tx = tid % np.uint64(self.ntx)
         b = np.uint64(self.block)
         nbx = np.uint64(-(-self.ntx // self.block))
         blk = (ty // b) * nbx + tx // b
@@ -84,9 +89,10 @@ class TilePartitionerFactory:
 
     def __call__(self, info: PlanInfo) -> TilePartitioner:
         p = self.plan
+        rows = p.kind == "png"
         n = info.reducers or p.reducers
-        n = max(1, min(int(n), p.nblocks))
-        return TilePartitioner(n, 1 if self.tile_keys else p.T * p.T, p.ntx, p.block)
+        n = max(1, min(int(n), p.nty if rows else p.nblocks))
+        return TilePartitioner(n, 1 if self.tile_keys else p.T * p.T, p.ntx, p.block, rows)
 
 
 def choose_tile_and_reducers(width: int, height: int, ss: int, kind: str, est_shuffle_bytes: float,
@@ -96,8 +102,8 @@ def choose_tile_and_reducers(width: int, height: int, ss: int, kind: str, est_sh
 
     Reducers: enough that each one's share of the (estimated) shuffle sorts
     within its memory budget, at least one per worker. Tiles: 256 px for DZI;
-    for PNG the largest power of two from 512 down to 16 giving at least four
-    blocks per reducer.
+    for PNG (reducers own tile rows) the largest power of two from 512 down to
+    16 giving at least four tile rows per reducer.
     """
     by_bytes = math.ceil(est_shuffle_bytes * 2.3 / max(1, memory))
     r = reducers or max(workers, by_bytes, 1)
@@ -107,7 +113,7 @@ def choose_tile_and_reducers(width: int, height: int, ss: int, kind: str, est_sh
         else:
             tile = 16
             for t in (512, 256, 128, 64, 32, 16):
-                if (-(-width // t)) * (-(-height // t)) >= 4 * r:
+                if -(-height // t) >= 4 * r:
                     tile = t
                     break
     ntiles_x, ntiles_y = -(-width // tile), -(-height // tile)
@@ -117,7 +123,7 @@ def choose_tile_and_reducers(width: int, height: int, ss: int, kind: str, est_sh
             if (-(-ntiles_x // b)) * (-(-ntiles_y // b)) >= 4 * r:
                 block = b
                 break
-    nblocks = (-(-ntiles_x // block)) * (-(-ntiles_y // block))
+    nblocks = (-(-ntiles_x // block)) * (-(-ntiles_y // block)) if kind == "dzi" else ntiles_y
     return tile, block, max(1, min(r, nblocks))
 
 
@@ -177,32 +183,79 @@ def tile_pixel_shape(plan: Any, tid: int) -> tuple[int, int, int, int]:
 
 class TileWriter:
     """Writes a reducer's finished tiles (uint8 RGBA, in tile order): DZI tiles
-    (with the coarser levels inside each block), or raw tiles for the PNG."""
+    (with the coarser levels inside each block), or PNG strips, one per tile
+    row (a reducer owns whole rows: see :class:`TilePartitioner`)."""
 
     def __init__(self, plan: Any, output_dir: str):
         self.plan = plan
         self.count = 0
         self.dzi = DziBlockWriter(plan, output_dir) if plan.kind == "dzi" else None
-        self.tiles_dir = os.path.join(output_dir, "tiles")
+        self.strips_dir = os.path.join(output_dir, "strips")
+        self._ty = -1
+        self._strip: np.ndarray | None = None
         if self.dzi is None:
-            os.makedirs(self.tiles_dir, exist_ok=True)
+            os.makedirs(self.strips_dir, exist_ok=True)
 
     def add(self, tid: int, tile: np.ndarray) -> None:
         """Write tile ``tid``, shape (th, tw, 4) uint8."""
-        tx, ty = tid % self.plan.ntx, tid // self.plan.ntx
+        p = self.plan
+        tx, ty = tid % p.ntx, tid // p.ntx
         if self.dzi is not None:
             self.dzi.add(tx, ty, tile)
         else:
-            path = os.path.join(self.tiles_dir, f"{tx}_{ty}.npy")
-            np.save(path + ".tmp.npy", tile)
-            os.replace(path + ".tmp.npy", path)
+            if ty != self._ty:
+                self._flush_strip()
+                self._ty = ty
+                self._strip = empty_strip(p, ty)
+            x0 = tx * p.tile_px
+            self._strip[:, x0:x0 + tile.shape[1]] = tile[..., :self._strip.shape[2]]
         self.count += 1
+
+    def _flush_strip(self) -> None:
+        if self._strip is None:
+            return
+        write_strip(os.path.join(self.strips_dir, f"{self._ty}.strip"), self._strip)
+        self._strip = None
 
     def close(self, ctx: TaskContext | None = None) -> None:
         if self.dzi is not None:
             self.dzi.close()
+        self._flush_strip()
         if ctx is not None:
             ctx.count("tiles_written", self.count)
+
+
+def empty_strip(plan: Any, ty: int) -> np.ndarray:
+    """The pixels of tile row ``ty`` before any tile is drawn: shape
+    (th, width, 3) uint8 of the background, or (th, width, 4) transparent."""
+    th = min(plan.tile_px, plan.height - ty * plan.tile_px)
+    if plan.background is None:
+        return np.zeros((th, plan.width, 4), np.uint8)
+    strip = np.empty((th, plan.width, 3), np.uint8)
+    strip[...] = plan.background
+    return strip
+
+
+def write_strip(path: str, rows: np.ndarray) -> None:
+    """Compress rows ``(h, w, c)`` as a PNG strip file (Adler-32, length, data)."""
+    import struct
+
+    from mrviz.io.image import encode_png_strip
+
+    data, adler, length = encode_png_strip(rows)
+    with open(path + ".tmp", "wb") as f:
+        f.write(struct.pack("<IQ", adler, length))
+        f.write(data)
+    os.replace(path + ".tmp", path)
+
+
+def read_strip(path: str) -> tuple[bytes, int, int]:
+    """``(data, adler, length)`` of a strip file from :func:`write_strip`."""
+    import struct
+
+    with open(path, "rb") as f:
+        adler, length = struct.unpack("<IQ", f.read(12))
+        return f.read(), adler, length
 
 
 class DziBlockWriter:
@@ -288,18 +341,20 @@ class TilePublish:
                           empty=empty_rgba(p.background))
             publish_dzi(files, final, p.width, p.height, p.tile_px)
             return
-        from mrviz.io.image import write_png
+        from mrviz.io.image import encode_png_strip, write_png_strips
 
-        img = np.zeros((p.height, p.width, 4), np.uint8)
-        if p.background is not None:
-            img[..., :3] = p.background
-            img[..., 3] = 255
-        tiles = os.path.join(tmp_dir, "tiles")
-        for name in os.listdir(tiles) if os.path.isdir(tiles) else ():
-            if not name.endswith(".npy") or name.endswith(".tmp.npy"):
-                continue
-            tx, ty = (int(v) for v in name[:-4].split("_"))
-            t = np.load(os.path.join(tiles, name))
-            y0, x0 = ty * p.tile_px, tx * p.tile_px
-            img[y0:y0 + t.shape[0], x0:x0 + t.shape[1]] = t
-        write_png(final, img if p.background is None else img[..., :3])
+        strips = os.path.join(tmp_dir, "strips")
+        empty: dict[int, tuple[bytes, int, int]] = {}
+
+        def rows() -> Iterator[tuple[bytes, int, int]]:
+            for ty in range(p.nty):
+                path = os.path.join(strips, f"{ty}.strip")
+                if os.path.exists(path):
+                    yield read_strip(path)
+                    continue
+                blank = empty_strip(p, ty)  # a row of tiles no map task drew into
+                if blank.shape[0] not in empty:
+                    empty[blank.shape[0]] = encode_png_strip(blank)
+                yield empty[blank.shape[0]]
+
+        write_png_strips(final, p.width, p.height, 4 if p.background is None else 3, rows())

@@ -361,24 +361,10 @@ class VolumeReduce:
 
     def __call__(self, chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
         rp = self.plan.render
-        writer = image_tiles.DziBlockWriter(rp, ctx.output_dir) if rp.kind == "dzi" else None
-        tiles_dir = os.path.join(ctx.output_dir, "tiles")
-        if writer is None:
-            os.makedirs(tiles_dir, exist_ok=True)
-        n = 0
+        writer = image_tiles.TileWriter(rp, ctx.output_dir)
         for tid, parts in image_tiles.tile_segments(chunks, rp.T * rp.T, ctx):
-            tile = RJ.finish_pixels(rp, self.resolve(tid, parts))
-            tx, ty = tid % rp.ntx, tid // rp.ntx
-            if writer is not None:
-                writer.add(tx, ty, tile)
-            else:
-                path = os.path.join(tiles_dir, f"{tx}_{ty}.npy")
-                np.save(path + ".tmp.npy", tile)
-                os.replace(path + ".tmp.npy", path)
-            n += 1
-        if writer is not None:
-            writer.close()
-        ctx.count("tiles_written", n)
+            writer.add(tid, RJ.finish_pixels(rp, self.resolve(tid, parts)))
+        writer.close(ctx)
         return iter(())
 
 
