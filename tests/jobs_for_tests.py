@@ -178,3 +178,86 @@ class SleepMap:
 def sleep_job(n_splits=4, seconds=0.5):
     step = Step("sleep", SleepMap(seconds), VAL, KeyRange(500, 2), identity_reduce, VAL)
     return Job("sleep", ListSource(splits(n_splits, 100)), [step], collect=True)
+
+
+@dataclass(frozen=True)
+class Hang:
+    """Announces ``phase`` by creating ``flag_dir/PHASE`` (first task only) and
+    then waits to be signalled; other phases pass straight through."""
+
+    phase: str
+    flag_dir: str
+
+    def hang(self, phase: str) -> None:
+        import time
+
+        if phase != self.phase:
+            return
+        flag = os.path.join(self.flag_dir, phase)
+        with open(flag + ".tmp", "w") as f:
+            f.write(str(os.getpid()))
+        os.replace(flag + ".tmp", flag)
+        time.sleep(120)
+
+
+@dataclass(frozen=True)
+class HangMap:
+    hang: Hang
+
+    def __call__(self, split, ctx):
+        if split.index == 0:
+            self.hang.hang("map")
+        yield from map_records(split, ctx)
+
+
+@dataclass(frozen=True)
+class HangReduce:
+    hang: Hang
+
+    def __call__(self, chunks, ctx):
+        # write a partial output first: it must not survive the signal
+        with open(os.path.join(ctx.output_dir, f"part-{ctx.task}"), "w") as f:
+            f.write("partial")
+        if ctx.task == 0:
+            self.hang.hang("reduce")
+        yield from chunks
+
+
+@dataclass(frozen=True)
+class HangPublish:
+    hang: Hang
+
+    def __call__(self, tmp_dir, final, result):
+        from mrviz.io.atomic import publish
+
+        self.hang.hang("publish")
+        publish(tmp_dir, final)
+
+
+def hang_job(phase: str, flag_dir: str, output: str) -> Job:
+    """A job that stops in ``phase`` (map, reduce or publish) until signalled."""
+    h = Hang(phase, flag_dir)
+    step = Step("hang", HangMap(h), VAL, KeyRange(500, 2), HangReduce(h), VAL)
+    return Job("hang", ListSource(splits(4, 1000)), [step], output=output,
+               publish=HangPublish(h))
+
+
+@dataclass(frozen=True)
+class TimedMap:
+    """map_records that appends ``start end`` (time.time) of each task to a file."""
+
+    log_dir: str
+
+    def __call__(self, split, ctx):
+        import time
+
+        t0 = time.time()
+        time.sleep(0.2)
+        yield from map_records(split, ctx)
+        with open(os.path.join(self.log_dir, f"task-{split.index}"), "w") as f:
+            f.write(f"{t0} {time.time()}")
+
+
+def timed_job(log_dir: str, n_splits: int = 4) -> Job:
+    step = Step("timed", TimedMap(log_dir), VAL, KeyRange(500, 2), identity_reduce, VAL)
+    return Job("timed", ListSource(splits(n_splits, 100)), [step], collect=True)

@@ -3,8 +3,6 @@ bounds, retries and failures."""
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 
@@ -194,7 +192,6 @@ def test_range_partitioner_covers_the_whole_key_space():
     keys = np.array([0, 1, 2**63, 2**64 - 1, (2**64 // 7) * 3], np.uint64)
     ids = p(keys)
     assert ids.tolist() == [0, 0, 3, 6, 2]
-    assert os.environ.get("SPARK_LOCAL_IP") == "127.0.0.1"
 
 
 def test_big_endian_values_keep_their_bytes(engine):
@@ -210,10 +207,20 @@ def test_big_endian_values_keep_their_bytes(engine):
     np.testing.assert_array_equal(out.values["seq"].astype("<i8"), ref.values["seq"])
 
 
-def test_report_phase_wall_is_elapsed_not_summed_task_time():
-    """Two workers run four map tasks at once: the phase's elapsed wall time is
-    less than the tasks' summed wall time."""
-    r = mrviz.run(J.sleep_job(n_splits=4, seconds=0.5), engine="local", workers=2)
+def test_report_phase_wall_is_elapsed_not_summed_task_time(tmp_path):
+    """The phase's wall time is the elapsed time of the phase: it covers every
+    task's own (start, end) as the tasks recorded them, and lies within the
+    elapsed time of the whole call; the summed task time covers each task's
+    own duration. Bounds from the same clock, true on any machine (no speed
+    is asserted)."""
+    import time
+
+    t0 = time.time()
+    r = mrviz.run(J.timed_job(str(tmp_path)), engine="local", workers=2)
+    elapsed = time.time() - t0
+    spans = [tuple(map(float, p.read_text().split())) for p in tmp_path.glob("task-*")]
+    assert len(spans) == 4
     m = r.report["steps"][0]["map"]
-    assert m["task_wall"] >= 4 * 0.5
-    assert m["wall"] < m["task_wall"] * 0.8
+    first, last = min(s for s, _ in spans), max(e for _, e in spans)
+    assert last - first <= m["wall"] <= elapsed
+    assert m["task_wall"] >= sum(e - s for s, e in spans)

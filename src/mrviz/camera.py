@@ -214,6 +214,15 @@ class Camera:
             The world axis that is up. With ``"z"`` the default view looks
             along ``+y`` (from ``-y``) and azimuth turns about ``+z``.
         """
+        from mrviz.errors import InputError
+
+        for name, v in (("azimuth", azimuth), ("elevation", elevation), ("zoom", zoom),
+                        ("fov", fov)):
+            if not math.isfinite(float(v)):
+                raise InputError(f"--{name}: must be a finite number of degrees, got {v}"
+                                 if name != "zoom" else f"--zoom: must be finite, got {v}")
+        if not 0.0 < float(fov) < 180.0:
+            raise InputError(f"--fov: must be between 0 and 180 degrees, got {fov}")
         b = np.asarray(bounds, np.float64).reshape(2, 3)
         if not np.isfinite(b).all():
             raise ValueError("bounds must be finite")

@@ -7,7 +7,7 @@ import importlib
 import pkgutil
 import sys
 
-from mrviz.errors import InputError, JobFailed
+from mrviz.errors import InputError, JobFailed, Terminated, terminate_as_interrupt
 
 
 class _Parser(argparse.ArgumentParser):
@@ -35,11 +35,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; returns the exit status (2 user error, 1 job failed)."""
+    """Run the CLI; returns the exit status (2 user error, 1 job failed, 130
+    interrupted, 143 terminated)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        with terminate_as_interrupt():
+            return int(args.func(args) or 0)
+    except Terminated:
+        print("mrviz: terminated", file=sys.stderr)
+        return 143
     except InputError as e:
         print(f"mrviz: error: {e}", file=sys.stderr)
         return 2

@@ -3,7 +3,9 @@
 :class:`InputError` is a user error (bad file, bad option): the CLI prints its
 message and exits with status 2, without a traceback. :class:`JobFailed` is a
 task that failed its last attempt: the CLI prints the task's own message and
-exits with status 1.
+exits with status 1. :class:`Terminated` is SIGTERM, raised like Ctrl-C's
+:class:`KeyboardInterrupt` (of which it is a kind) so that the same clean-up
+runs; the CLI exits with status 143.
 """
 
 from __future__ import annotations
@@ -24,3 +26,34 @@ class JobFailed(MrvizError, RuntimeError):
         super().__init__(message)
         self.task = task
         self.attempts = attempts
+
+
+class Terminated(KeyboardInterrupt):
+    """The process received SIGTERM (see :func:`terminate_as_interrupt`)."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated("terminated")
+
+
+def terminate_as_interrupt():
+    """Context manager: while inside, SIGTERM raises :class:`Terminated` in the
+    main thread (as SIGINT raises KeyboardInterrupt), unless someone else
+    already handles SIGTERM. Elsewhere (another thread) it does nothing."""
+    import contextlib
+    import signal
+    import threading
+
+    @contextlib.contextmanager
+    def cm():
+        if threading.current_thread() is not threading.main_thread() or \
+                signal.getsignal(signal.SIGTERM) not in (signal.SIG_DFL, None):
+            yield
+            return
+        signal.signal(signal.SIGTERM, _raise_terminated)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+    return cm()

@@ -56,7 +56,11 @@ def add_engine_args(p: argparse.ArgumentParser) -> None:
 
 
 def engine_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    """The keyword arguments of :func:`mrviz.run` from parsed engine options."""
+    """The keyword arguments of :func:`mrviz.run` from parsed engine options
+    (worker count and memory budget checked against the machine first)."""
+    from mrviz.engines.settings import check_limits
+
+    check_limits(args.engine, args.workers, args.memory, args.spark_master)
     return {
         "engine": args.engine,
         "workers": args.workers,

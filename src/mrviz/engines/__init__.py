@@ -52,7 +52,16 @@ def run(job: Job, engine: str = "local", *, workers: int | None = None,
 
 
 def run_with(job: Job, settings: Settings) -> JobResult:
-    """Run ``job`` with resolved :class:`Settings`."""
+    """Run ``job`` with resolved :class:`Settings`. SIGTERM stops it as
+    Ctrl-C does (:class:`mrviz.errors.Terminated`): workers stopped, temporary
+    files and partial outputs removed."""
+    from mrviz.errors import terminate_as_interrupt
+
+    with terminate_as_interrupt():
+        return _run_with(job, settings)
+
+
+def _run_with(job: Job, settings: Settings) -> JobResult:
     if settings.engine == "inline":
         from mrviz.engines.driver import InlineDriver
 

@@ -9,11 +9,14 @@ files and are never recomputed when a reduce task fails.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import pickle
 import signal
+import sys
 import traceback
+import types
 from collections import deque
 from multiprocessing.connection import wait
 
@@ -23,14 +26,19 @@ from mrviz.errors import InputError, JobFailed
 
 
 def _worker_main(conn, steps_blob: bytes) -> None:
-    # a worker ignores Ctrl-C; the driver decides what happens
+    # a worker ignores Ctrl-C and dies quietly on SIGTERM: the driver decides
+    # what happens, stops the workers and removes their files
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    steps = pickle.loads(steps_blob)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        _serve(conn, pickle.loads(steps_blob))
+    except (BrokenPipeError, EOFError, ConnectionResetError):
+        os._exit(1)  # the driver is gone: nobody to report to, no traceback
+
+
+def _serve(conn, steps) -> None:
     while True:
-        try:
-            spec = conn.recv()
-        except EOFError:
-            return
+        spec = conn.recv()
         if spec is None:
             return
 
@@ -39,6 +47,8 @@ def _worker_main(conn, steps_blob: bytes) -> None:
 
         try:
             result = execute(spec, steps, progress)
+        except (BrokenPipeError, ConnectionResetError):
+            raise
         except InputError as e:
             conn.send(("input_error", str(e), ""))
         except BaseException as e:  # noqa: BLE001 - reported to the driver
@@ -47,11 +57,30 @@ def _worker_main(conn, steps_blob: bytes) -> None:
             conn.send(("done", result))
 
 
+@contextlib.contextmanager
+def _caller_main_hidden(steps_blob: bytes):
+    """Start workers without the caller's ``__main__``: multiprocessing would
+    re-import it in every worker, which runs an unguarded script again (and
+    fails for ``python - < script``). Only when the steps refer to objects of
+    ``__main__`` (a job defined in the script itself) is it needed, and kept."""
+    if b"__main__" in steps_blob:
+        yield
+        return
+    main = sys.modules.get("__main__")
+    sys.modules["__main__"] = types.ModuleType("__main__")
+    try:
+        yield
+    finally:
+        if main is not None:
+            sys.modules["__main__"] = main
+
+
 class _Worker:
     def __init__(self, ctx, steps_blob: bytes):
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_worker_main, args=(child, steps_blob), daemon=True)
-        self.proc.start()
+        with _caller_main_hidden(steps_blob):
+            self.proc.start()
         child.close()
         self.spec: TaskSpec | None = None
         self.reported = 0
@@ -80,18 +109,24 @@ class LocalDriver(FileDriver):
         self._workers: list[_Worker] = []
         self._steps_id = None
 
-    def _pool(self, steps) -> list[_Worker]:
+    def _pool(self, steps, tasks: int) -> list[_Worker]:
+        """The workers, started as needed: never more than the tasks at hand."""
         if self._steps_id != id(steps):
             self.close()
             self._blob = pickle.dumps(steps)
             self._steps_id = id(steps)
-        while len(self._workers) < self.settings.workers:
+        while len(self._workers) < min(self.settings.workers, tasks):
             self._workers.append(_Worker(self._ctx, self._blob))
         return self._workers
 
     def close(self) -> None:
+        """Stop the workers: idle ones are asked to exit, busy ones (a job
+        that failed or was interrupted) are killed at once."""
         for w in self._workers:
-            w.stop()
+            if w.spec is None:
+                w.stop()
+            elif w.proc.is_alive():
+                w.proc.kill()
         for w in self._workers:
             w.proc.join(timeout=5)
             w.kill()
@@ -102,7 +137,7 @@ class LocalDriver(FileDriver):
         max_attempts = self.settings.max_attempts
         results: dict[int, dict] = {}
         queue = deque(specs)
-        workers = self._pool(steps)
+        workers = self._pool(steps, len(specs))
         errors: dict[int, str] = {}
         try:
             while len(results) < len(specs):

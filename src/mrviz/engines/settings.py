@@ -11,6 +11,47 @@ DEFAULT_MEMORY = 512 << 20
 MIN_MEMORY = 16 << 20
 ENGINES = ("inline", "local", "spark")
 
+#: At most this many concurrent tasks per core (more only thrash and, on the
+#: local engine, each is a process with its own memory).
+WORKERS_PER_CORE = 4
+
+
+def cores() -> int:
+    """The cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
+
+
+def physical_memory() -> int | None:
+    """Bytes of physical memory, or None when unknown."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_limits(engine: str, workers: int | None, memory: int | None,
+                 spark_master: str | None = None) -> None:
+    """Refuse worker counts and memory budgets the machine cannot hold, before
+    any work starts (:class:`InputError`, with the limit in the message).
+
+    On a Spark cluster master (not ``local[...]``) the tasks run elsewhere: no
+    limit is checked here."""
+    remote = engine == "spark" and bool(spark_master or os.environ.get("MRVIZ_SPARK_MASTER")) \
+        and not str(spark_master or os.environ.get("MRVIZ_SPARK_MASTER")).startswith("local")
+    if remote:
+        return
+    n = cores()
+    if workers is not None and workers > WORKERS_PER_CORE * n:
+        raise InputError(f"--workers: at most {WORKERS_PER_CORE * n} ({WORKERS_PER_CORE} per "
+                         f"core, {n} cores), got {workers}")
+    ram = physical_memory()
+    w = 1 if engine == "inline" else (workers or n)
+    mem = DEFAULT_MEMORY if memory is None else int(memory)
+    if ram and mem * w > ram:
+        raise InputError(f"--memory: {w} tasks of {mem >> 20}M need more than this machine's "
+                         f"{ram >> 20}M of memory (at most {ram // w >> 20}M per task)")
+
 
 @dataclass
 class Settings:
@@ -60,10 +101,10 @@ def resolve(engine: str = "local", workers: int | None = None, reducers: int | N
     if engine not in ENGINES:
         raise InputError(f"--engine: unknown engine {engine!r} (choose from {', '.join(ENGINES)})")
     if workers is None:
-        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
-            os.cpu_count() or 1)
+        workers = cores()
     if workers < 1:
         raise InputError(f"--workers: must be at least 1, got {workers}")
+    check_limits(engine, workers, memory, spark_master)
     if reducers is not None and reducers < 1:
         raise InputError(f"--reducers: must be at least 1, got {reducers}")
     memory = DEFAULT_MEMORY if memory is None else int(memory)
@@ -73,6 +114,8 @@ def resolve(engine: str = "local", workers: int | None = None, reducers: int | N
         raise InputError(f"--max-attempts: must be at least 1, got {max_attempts}")
     if split_bytes is None:
         split_bytes = max(1 << 20, min(64 << 20, memory // 4))
+    spark_master = spark_master or (os.environ.get("MRVIZ_SPARK_MASTER") or None
+                                    if engine == "spark" else None)
     tmp_dir = tmp_dir or os.environ.get("MRVIZ_TMPDIR") or None
     if tmp_dir and not os.path.isdir(tmp_dir):
         raise InputError(f"{tmp_dir}: temporary directory does not exist")

@@ -239,15 +239,31 @@ def publish(tmp: str, final: str, kind: str | None = None) -> None:
     ``kind`` first, unless it already has one."""
     if kind is not None and os.path.isdir(tmp) and _marker_kind(tmp) is None:
         write_marker(tmp, kind)
-    if os.path.isdir(final) and not os.path.islink(final):
-        old = temp_name(final)
-        os.rename(final, old)
-        os.rename(tmp, final)
+    old = None
+    with _signals_deferred():  # never stop between the two renames
+        if os.path.isdir(final) and not os.path.islink(final):
+            old = temp_name(final)
+            os.rename(final, old)
+            os.rename(tmp, final)
+        else:
+            if os.path.isdir(tmp) and os.path.lexists(final):
+                os.remove(final)  # a directory replaces a file (allowed by check_outputs)
+            os.replace(tmp, final)
+    if old is not None:
         shutil.rmtree(old, ignore_errors=True)
-    else:
-        if os.path.isdir(tmp) and os.path.lexists(final):
-            os.remove(final)  # a directory replaces a file (allowed by check_outputs)
-        os.replace(tmp, final)
+
+
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM until the block is done (they are delivered after)."""
+    import signal
+
+    held = {signal.SIGINT, signal.SIGTERM}
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, before)
 
 
 def remove(path: str) -> None:
