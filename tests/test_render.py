@@ -329,9 +329,15 @@ def test_nan_and_inf_triangles_are_skipped_and_counted(tmp_path):
 
 
 def test_empty_mesh_gives_background_image(tmp_path):
+    """An empty mesh given in memory renders the background; an empty file is
+    refused as simplify refuses it (issue 12: a blank picture hid the problem)."""
     p = str(tmp_path / "empty.soup")
     write_soup(p, np.empty((0, 3, 3), np.float32))
-    render(p, str(tmp_path / "e.png"), size=(20, 10), engine="inline", background="white")
+    with pytest.raises(InputError, match="empty.soup: the soup has no triangles"):
+        render(p, str(tmp_path / "e.png"), size=(20, 10), engine="inline", background="white")
+    assert not os.path.exists(tmp_path / "e.png")
+    render(np.empty((0, 3, 3), np.float32), str(tmp_path / "e.png"), size=(20, 10),
+           engine="inline", background="white")
     img = read_png(str(tmp_path / "e.png"))
     assert img.shape == (10, 20, 4) and (img == 255).all()
     render(Mesh(np.empty((0, 3), np.float32), np.empty((0, 3), np.int64)),

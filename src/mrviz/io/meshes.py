@@ -155,15 +155,18 @@ class _PlyHeader:
 
 
 def _parse_ply_header(path: str, f) -> _PlyHeader:
-    magic = f.readline()
+    magic = f.readline(16)
     if magic.strip() != b"ply":
         raise InputError(f"{path}: not a PLY file (no 'ply' magic line)")
     fmt = None
     elements: list[_PlyElement] = []
     while True:
-        raw = f.readline()
+        raw = f.readline(_PLY_MAX_HEADER)
         if not raw:
             raise InputError(f"{path}: PLY header has no end_header line")
+        if f.tell() > _PLY_MAX_HEADER:
+            raise InputError(f"{path}: PLY header longer than {_PLY_MAX_HEADER >> 10} KiB "
+                             "(not a PLY header)")
         line = raw.decode("ascii", "replace").strip()
         if not line or line.startswith(("comment", "obj_info")):
             continue
@@ -173,6 +176,8 @@ def _parse_ply_header(path: str, f) -> _PlyHeader:
                 fmt = {"ascii": "ascii", "binary_little_endian": "<",
                        "binary_big_endian": ">"}[parts[1]]
             elif parts[0] == "element":
+                if int(parts[2]) < 0:
+                    raise ValueError(parts[2])
                 elements.append(_PlyElement(parts[1], int(parts[2]), []))
             elif parts[0] == "property":
                 if parts[1] == "list":
@@ -188,7 +193,32 @@ def _parse_ply_header(path: str, f) -> _PlyHeader:
             raise InputError(f"{path}: bad PLY header line {line!r}") from None
     if fmt is None:
         raise InputError(f"{path}: PLY header has no format line")
-    return _PlyHeader(fmt, elements, f.tell())
+    hdr = _PlyHeader(fmt, elements, f.tell())
+    _check_ply_counts(path, hdr, os.fstat(f.fileno()).st_size)
+    return hdr
+
+
+#: A PLY header is a few hundred bytes; more is not a PLY file.
+_PLY_MAX_HEADER = 1 << 20
+
+
+def _check_ply_counts(path: str, hdr: _PlyHeader, size: int) -> None:
+    """Refuse element counts the file is too small to hold, before anything is
+    allocated: a binary record takes at least its scalar bytes (a list at least
+    its count field), an ASCII record at least two bytes per value."""
+    have = size - hdr.data_offset
+    need = 0
+    for el in hdr.elements:
+        if hdr.fmt == "ascii":
+            per = 2 * len(el.props)
+        else:
+            per = sum(np.dtype(p[1]).itemsize for p in el.props)
+        need += el.count * per
+        if need > have:
+            raise InputError(
+                f"{path}: PLY header claims {el.count:,} {el.name} records, which need at "
+                f"least {need:,} bytes, but the file has {have:,} after its header "
+                "(truncated or corrupt file)")
 
 
 @numba.njit(cache=True)

@@ -209,6 +209,45 @@ def write_soup(path: str, tris: np.ndarray, scalars: np.ndarray | None = None) -
         w.write(tris, scalars)
 
 
+def _numbers(value: Any, shape: tuple[int, ...]) -> bool:
+    """``value`` is nested lists of real numbers (not bools) of ``shape``."""
+    if len(shape) == 0:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return isinstance(value, list) and len(value) == shape[0] and all(
+        _numbers(v, shape[1:]) for v in value)
+
+
+def _check_sidecar(side: str, meta: dict) -> None:
+    """Type-check the fields a reader uses (:class:`InputError` naming the field)."""
+    def bad(field: str, want: str) -> InputError:
+        return InputError(f"{side}: {field!r} must be {want}, got {meta[field]!r}")
+
+    if "count" in meta and not (isinstance(meta["count"], int)
+                                and not isinstance(meta["count"], bool) and meta["count"] >= 0):
+        raise bad("count", "a non-negative integer")
+    if "scalar" in meta and not isinstance(meta["scalar"], bool):
+        raise bad("scalar", "true or false")
+    if "record_bytes" in meta and meta["record_bytes"] not in (36, 48):
+        raise bad("record_bytes", "36 or 48")
+    if "record_bytes" in meta and "scalar" in meta and \
+            (meta["record_bytes"] == 48) != meta["scalar"]:
+        raise InputError(f"{side}: 'record_bytes' {meta['record_bytes']} and 'scalar' "
+                         f"{meta['scalar']} disagree")
+    b = meta.get("bounds")
+    if b is not None:
+        if not _numbers(b, (2, 3)):
+            raise bad("bounds", "null or [[xmin, ymin, zmin], [xmax, ymax, zmax]]")
+        a = np.asarray(b, np.float64)
+        if not np.isfinite(a).all() or (a[0] > a[1]).any():
+            raise bad("bounds", "finite, each minimum at most its maximum")
+    r = meta.get("scalar_range")
+    if r is not None:
+        if not _numbers(r, (2,)):
+            raise bad("scalar_range", "null or [min, max]")
+        if not (np.isfinite(r).all() and r[0] <= r[1]):
+            raise bad("scalar_range", "finite with min at most max")
+
+
 def soup_info(path: str, scan: bool = True) -> SoupInfo:
     """Describe a soup from its sidecar; without a sidecar assume 36-byte records
     and (if ``scan``) find the bounds with one chunked pass.
@@ -232,6 +271,7 @@ def soup_info(path: str, scan: bool = True) -> SoupInfo:
             raise InputError(f"{side}: unreadable soup sidecar ({e})") from None
         if not isinstance(meta, dict) or meta.get("format", FORMAT) != FORMAT:
             raise InputError(f"{side}: not a mrviz triangle-soup sidecar")
+        _check_sidecar(side, meta)
     scalar = bool(meta.get("scalar", meta.get("record_bytes") == 48)) if meta else False
     rec = soup_dtype(scalar).itemsize
     if size % rec:

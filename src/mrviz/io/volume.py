@@ -49,6 +49,7 @@ from __future__ import annotations
 import gzip
 import hashlib
 import json
+import math
 import os
 import sys
 from dataclasses import dataclass, replace
@@ -65,9 +66,11 @@ _AXES = "xyz"
 
 def check_dtype(dtype: Any, where: str) -> np.dtype:
     """The dtype, or :class:`InputError` naming ``where`` if it is not supported."""
+    if not isinstance(dtype, (str, np.dtype, type)):
+        raise InputError(f"{where}: dtype must be a name such as '<f4', got {dtype!r}")
     try:
         dt = np.dtype(dtype)
-    except TypeError:
+    except (TypeError, ValueError, SyntaxError):
         raise InputError(f"{where}: unknown dtype {dtype!r}") from None
     if dt.fields is not None or dt.newbyteorder("=").name not in SUPPORTED_DTYPES:
         raise InputError(
@@ -216,7 +219,8 @@ class Volume:
 
 
 def _check_size(path: str, offset: int, shape, dtype: np.dtype, what: str) -> None:
-    need = offset + int(np.prod(shape)) * dtype.itemsize
+    # Python integers: a shape such as 2**32 x 2**32 x 1 must not wrap around
+    need = int(offset) + math.prod(int(n) for n in shape) * dtype.itemsize
     size = os.path.getsize(path)
     if size != need:
         raise InputError(
@@ -226,13 +230,34 @@ def _check_size(path: str, offset: int, shape, dtype: np.dtype, what: str) -> No
 
 
 def _shape3(shape: Any, where: str) -> tuple[int, int, int]:
-    try:
-        s = tuple(int(v) for v in shape)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: shape must be three integers, got {shape!r}") from None
+    if isinstance(shape, (str, bytes)) or not all(_is_int(v) for v in _iter(shape)):
+        raise InputError(f"{where}: shape must be three integers, got {shape!r}")
+    s = tuple(int(v) for v in shape)
     if len(s) != 3 or min(s) < 1:
         raise InputError(f"{where}: shape must be three positive integers, got {list(s)}")
     return s  # type: ignore[return-value]
+
+
+def _iter(value: Any) -> list:
+    try:
+        return list(value)
+    except TypeError:
+        return [value]
+
+
+def _is_int(v: Any) -> bool:
+    """An integer (also a float with an integral value, as JSON may give), not a bool."""
+    if isinstance(v, bool):
+        return False
+    if isinstance(v, (int, np.integer)):
+        return True
+    return isinstance(v, float) and math.isfinite(v) and v == int(v)
+
+
+def _offset(value: Any, where: str) -> int:
+    if not _is_int(value) or int(value) < 0:
+        raise InputError(f"{where}: offset must be a non-negative integer, got {value!r}")
+    return int(value)
 
 
 def _check_axes(axes: Any, where: str) -> str:
@@ -259,7 +284,7 @@ def open_raw(path: str, meta: dict[str, Any] | None = None) -> Volume:
             raise InputError(f"{side}: volume sidecar has no {key!r}")
     shape = _shape3(meta["shape"], side)
     dt = check_dtype(meta["dtype"], side)
-    offset = int(meta.get("offset", 0))
+    offset = _offset(meta.get("offset", 0), side)
     if not os.path.isfile(path):
         raise InputError(f"{path}: no such file")
     _check_size(path, offset, shape, dt, "sidecar")

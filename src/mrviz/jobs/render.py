@@ -643,10 +643,14 @@ def open_input(input: Any, split_bytes: int | None = None, faces_per_split: int 
             raise InputError(f"{path}: no such file")
         if os.path.splitext(path)[1].lower() in MESH_EXTENSIONS:
             input = read_mesh(path)
+            if len(input.faces) == 0:  # an empty or garbled file: refused, as simplify does
+                raise InputError(f"{path}: the mesh has no triangles")
         else:
             from mrviz.io.soup import soup_info, soup_source
 
             info = soup_info(path)
+            if info.count == 0:
+                raise InputError(f"{path}: the soup has no triangles")
             src = soup_source(path, split_bytes=split_bytes)
             return RenderInput(src, info.count, info.bounds, info.scalar_range, info.scalar)
     if isinstance(input, Mesh):
