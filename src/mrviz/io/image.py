@@ -132,6 +132,7 @@ def write_png_strips(path: str, width: int, height: int, channels: int, strips) 
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         f.write(b"\x89PNG\r\n\x1a\n")
         chunk(f, b"IHDR", struct.pack(">IIBBBBB", width, height, 8, color_type, 0, 0, 0))
+        chunk(f, b"tEXt", b"Software\x00" + PNG_SOFTWARE.encode())  # io.atomic.output_kind
         for data, a, n in strips:
             idat += data
             while len(idat) >= IDAT_BYTES:  # chunk boundaries independent of the strips
