@@ -32,6 +32,7 @@ import math
 import numbers
 import os
 import shutil
+import time
 import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -349,7 +350,10 @@ def iso_chunks(split: SlabSplit, params: IsoParams, memory: int,
         return
     values = params.unique[index]
     vol = split.volume
+    t = time.perf_counter()
     slab, zoff = split.read()
+    if ctx is not None:
+        ctx.count("read_time", time.perf_counter() - t)
     rec_bytes = params.value_dtype.itemsize
     budget = max(1 << 20, memory // 4)
     # start with a few layers (the output of a layer can be tens of times its
