@@ -64,9 +64,13 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    require_file(args.volume)
+    if args.engine == "local":
+        from mrviz.engines.local import prestart
+
+        prestart()  # the pool loads while this process imports, opens and plans
     from mrviz.jobs.isosurface import parse_count, parse_levels
 
-    require_file(args.volume)
     levels = parse_levels(args.levels) if args.levels is not None else None
     count = parse_count(args.count) if args.count is not None else None
     if args.output is None and args.render is None:

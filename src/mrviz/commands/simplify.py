@@ -30,9 +30,13 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    require_file(args.input)
+    if args.engine == "local":
+        from mrviz.engines.local import prestart
+
+        prestart()  # the pool loads while this process imports and converts the input
     from mrviz.jobs.simplify import simplify
 
-    require_file(args.input)
     grid = None
     if args.grid is not None:
         if len(args.grid) not in (1, 3):

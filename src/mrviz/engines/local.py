@@ -97,6 +97,16 @@ class _Worker:
         self.proc.join(timeout=5)
 
 
+def prestart() -> None:
+    """Start the pool's fork server now: it imports numpy, numba and the task
+    code (about 0.7 s of CPU) while the caller still opens its input and plans
+    its job, instead of after. A no-op when it already runs."""
+    from multiprocessing import forkserver
+
+    mp.get_context("forkserver").set_forkserver_preload(["mrviz.engines.warm"])
+    forkserver.ensure_running()
+
+
 class LocalDriver(FileDriver):
     """Runs tasks on a pool of ``settings.workers`` processes."""
 
