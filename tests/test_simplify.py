@@ -377,3 +377,35 @@ def test_against_vtk_quadric_clustering(tmp_path, data_dir, name, divisions):
     a = _distance_to_surface(_surface_samples(ours.vertices.astype(float), ours.faces), vv, vf)
     b = _distance_to_surface(_surface_samples(vv, vf), ours.vertices.astype(float), ours.faces)
     assert max(a.max(), b.max()) <= diag
+
+
+def test_publish_joins_parts_without_holding_the_mesh(tmp_path):
+    """The reducers' and step 3's parts are joined by copying file ranges: the
+    driver holds neither the vertices nor the faces (tracemalloc sees numpy's
+    allocations), and the PLY is the parts' blocks in part order."""
+    import tracemalloc
+
+    from mrviz.io.meshes import PLY_FACE_DTYPE, read_ply
+    from mrviz.jobs.simplify import _publish
+
+    rng = np.random.default_rng(5)
+    verts, faces = [], []
+    for p, (nv, nf) in enumerate([(300_000, 500_000), (0, 0), (200_000, 400_000)]):
+        v = rng.random((nv, 3), dtype=np.float32)
+        f = np.empty(nf, PLY_FACE_DTYPE)
+        f["n"] = 3
+        f["i"] = rng.integers(0, 500_000, (nf, 3))
+        v.tofile(tmp_path / f"part-{p:05d}.v")
+        f.tofile(tmp_path / f"part-{p:05d}.f")
+        verts.append(v)
+        faces.append(f["i"])
+    out = str(tmp_path / "out.ply")
+    _publish(str(tmp_path), str(tmp_path / "warm.ply"), None)  # imports outside the trace
+    tracemalloc.start()
+    _publish(str(tmp_path), out, None)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 1 << 20  # the mesh is 18 MB
+    m = read_ply(out)
+    np.testing.assert_array_equal(m.vertices, np.concatenate(verts))
+    np.testing.assert_array_equal(m.faces, np.concatenate(faces))

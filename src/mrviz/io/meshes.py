@@ -80,6 +80,32 @@ def ply_header(n_vertices: int, n_faces: int, normals: bool) -> bytes:
     return (head + comment + " " * pad + tail).encode("ascii")
 
 
+def copy_range(src: str, dst, offset: int, nbytes: int) -> None:
+    """Append ``nbytes`` of file ``src`` from ``offset`` to the open file ``dst``
+    (in the kernel where it can: ``copy_file_range``)."""
+    dst.flush()
+    with open(src, "rb") as s:
+        left = nbytes
+        try:
+            while left > 0:
+                n = os.copy_file_range(s.fileno(), dst.fileno(), min(left, 1 << 30),
+                                       offset + nbytes - left)
+                if n == 0:
+                    raise OSError(f"{src}: shorter than its part tables say")
+                left -= n
+        except (AttributeError, OSError) as e:
+            if isinstance(e, OSError) and "shorter" in str(e):
+                raise
+            s.seek(offset + nbytes - left)
+            while left > 0:
+                data = s.read(min(16 << 20, left))
+                if not data:
+                    raise OSError(f"{src}: shorter than its part tables say") from None
+                dst.write(data)
+                left -= len(data)
+    dst.seek(0, os.SEEK_END)
+
+
 def write_ply(
     path: str,
     vertices: np.ndarray,

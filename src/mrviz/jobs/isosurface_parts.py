@@ -34,7 +34,13 @@ import re
 
 import numpy as np
 
-from mrviz.io.meshes import PLY_FACE_DTYPE, PLY_HEADER_BYTES, ply_header, ply_vertex_dtype
+from mrviz.io.meshes import (
+    PLY_FACE_DTYPE,
+    PLY_HEADER_BYTES,
+    copy_range,
+    ply_header,
+    ply_vertex_dtype,
+)
 from mrviz.kernels.marching_cubes import (
     CENTRE_ID_BIT,
     weld_stream,
@@ -179,32 +185,6 @@ def level_parts(tmp_dir: str) -> dict[int, list[tuple[int, str]]]:
             lv, slab = int(m.group(1)), int(m.group(2))
             out.setdefault(lv, set()).add((slab, os.path.join(tmp_dir, part_stem(lv, slab))))
     return {k: sorted(v) for k, v in out.items()}
-
-
-def copy_range(src: str, dst, offset: int, nbytes: int) -> None:
-    """Append ``nbytes`` of file ``src`` from ``offset`` to the open file ``dst``
-    (in the kernel where it can: ``copy_file_range``)."""
-    dst.flush()
-    with open(src, "rb") as s:
-        left = nbytes
-        try:
-            while left > 0:
-                n = os.copy_file_range(s.fileno(), dst.fileno(), min(left, 1 << 30),
-                                       offset + nbytes - left)
-                if n == 0:
-                    raise OSError(f"{src}: shorter than its part tables say")
-                left -= n
-        except (AttributeError, OSError) as e:
-            if isinstance(e, OSError) and "shorter" in str(e):
-                raise
-            s.seek(offset + nbytes - left)
-            while left > 0:
-                data = s.read(min(16 << 20, left))
-                if not data:
-                    raise OSError(f"{src}: shorter than its part tables say") from None
-                dst.write(data)
-                left -= len(data)
-    dst.seek(0, os.SEEK_END)
 
 
 def merge_soups(paths: list[str], final: str) -> int:

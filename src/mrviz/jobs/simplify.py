@@ -99,7 +99,16 @@ from typing import Any
 import numpy as np
 
 from mrviz.errors import InputError
-from mrviz.job import Batch, Job, PlanInfo, RangePartitioner, Step, TaskContext, choose_reducers
+from mrviz.job import (
+    Batch,
+    Job,
+    PlanInfo,
+    RangePartitioner,
+    Step,
+    TaskContext,
+    choose_reducers,
+    map_only_step,
+)
 
 #: Records of step 1's map and combine: a quadric about the cell centre (Q, 9 float32:
 #: A and b) or a cell triple (T, its 3 uint64 cells in the bytes of q[:6]).
@@ -109,9 +118,8 @@ CLUSTER_DTYPE = np.dtype([("q", "<f4", (9,)), ("kind", "u1")])
 ASSEMBLE_DTYPE = np.dtype([("w", "<u8", (3,)), ("kind", "u1")])
 KIND_Q, KIND_T, KIND_V, KIND_R = 0, 1, 2, 3
 
-#: Part files written by step 2's reducers.
-VERTEX_PART_DTYPE = np.dtype([("cell", "<u8"), ("xyz", "<f8", (3,))])
-FACE_PART_DTYPE = np.dtype([("cells", "<u8", (3,))])
+#: Step 2's output record: one per part, its vertex and face counts.
+PART_DTYPE = np.dtype([("vertices", "<i8"), ("faces", "<i8")])
 
 MAP_CHUNK_BYTES = 4 << 20
 MAX_CELLS = 1 << 62
@@ -207,12 +215,37 @@ def make_grid(bounds: np.ndarray, grid: int | Iterable[int] | None = None,
 # --------------------------------------------------------------------------- step 1: cluster
 
 
+def soup_chunks(split, ctx: TaskContext | None, chunk_bytes: int) -> Iterator[np.ndarray]:
+    """The triangles of a soup byte range, ``(k, 9)`` float32 per chunk, read into
+    one reused buffer (the kernels copy what they keep): no allocation and no
+    fresh pages per chunk."""
+    rec = split.dtype.itemsize
+    per = max(1, chunk_bytes // rec)
+    buf = np.empty(min(per, max(1, split.count)), split.dtype)
+    with open(split.path, "rb", buffering=0) as f:
+        f.seek(split.offset)
+        for start in range(0, split.count, per):
+            n = min(per, split.count - start)
+            view = memoryview(buf[:n].view(np.uint8))
+            got = 0
+            while got < len(view):
+                k = f.readinto(view[got:])
+                if not k:
+                    raise OSError(f"{split.path}: file is shorter than expected "
+                                  "(truncated while reading)")
+                got += k
+            if ctx is not None:
+                ctx.advance(n * rec)
+            v = buf[:n]
+            yield v.view(np.float32).reshape(n, 9) if rec == 36 else \
+                np.ascontiguousarray(v["v"]).reshape(n, 9)
+
+
 def _cluster_map(split, ctx: TaskContext, grid: Grid) -> Iterator[Batch]:
     from mrviz.kernels.quadrics import cluster_triangles, localize_quadrics
 
     origin, step, inv, dims, ref = grid.arrays()
-    for rec in split.chunks(ctx, chunk_bytes=MAP_CHUNK_BYTES):
-        tris = np.ascontiguousarray(rec["v"]).reshape(-1, 9)
+    for tris in soup_chunks(split, ctx, MAP_CHUNK_BYTES):
         cells, quads, triples, skipped = cluster_triangles(tris, ref, origin, inv, dims)
         ctx.count("triangles_in", len(tris))
         if skipped:
@@ -316,68 +349,109 @@ def _assemble_combine(batch: Batch) -> Batch:
 
 
 def _assemble_reduce(chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
+    """Write this cell range's part: ``.v`` its referenced vertices as PLY vertex
+    records (cell order), ``.cells`` their cells, ``.tri`` its triangles as cell
+    triples; yields one record (vertex and face counts) for step 3."""
     from mrviz.kernels.quadrics import referenced_mask
 
-    base = os.path.join(ctx.output_dir, f"part-{ctx.task:05d}")
+    base = os.path.join(ctx.output_dir, part_name(ctx.task))
     tmp = f".tmp-{ctx.attempt}-{os.getpid()}"
     nv = nf = 0
-    with open(base + ".vert" + tmp, "wb") as fv, open(base + ".face" + tmp, "wb") as ff:
+    names = (".v", ".cells", ".tri")
+    files = [open(base + ext + tmp, "wb") for ext in names]
+    try:
+        fv, fc, ft = files
         for chunk in chunks:
             kind = chunk.values["kind"]
             is_v = kind == KIND_V
             used = referenced_mask(chunk.keys, is_v)
-            vert = np.empty(int(used.sum()), VERTEX_PART_DTYPE)
-            vert["cell"] = chunk.keys[used]
-            vert["xyz"] = chunk.values["w"][used].view(np.float64)
-            vert.tofile(fv)
+            chunk.values["w"][used].view(np.float64).astype("<f4").tofile(fv)
+            chunk.keys[used].tofile(fc)
             faces = np.ascontiguousarray(chunk.values["w"][kind == KIND_T])
-            faces.tofile(ff)
-            nv += len(vert)
+            faces.tofile(ft)
+            k = int(used.sum())
+            nv += k
             nf += len(faces)
-            ctx.count("cells_unreferenced", int(is_v.sum()) - len(vert))
-    os.replace(base + ".vert" + tmp, base + ".vert")
-    os.replace(base + ".face" + tmp, base + ".face")
+            ctx.count("cells_unreferenced", int(is_v.sum()) - k)
+    finally:
+        for f in files:
+            f.close()
+    for ext in names:
+        os.replace(base + ext + tmp, base + ext)
     ctx.count("vertices_out", nv)
+    out = np.zeros(1, PART_DTYPE)
+    out["vertices"], out["faces"] = nv, nf
+    yield Batch(np.array([ctx.task], np.uint64), out)
+
+
+def part_name(part: int) -> str:
+    return f"part-{part:05d}"
+
+
+def _index_map(split, ctx: TaskContext) -> Iterator[Batch]:
+    """Step 3 (map-only), one task per part: the part's cell triples as PLY face
+    records (``.f``), indices global: a vertex's index is its rank among all
+    vertices, which are in cell order across the parts."""
+    from mrviz.io.atomic import atomic_path
+    from mrviz.io.meshes import PLY_FACE_DTYPE
+
+    for _ in split.batches():  # the counts; the part is named by the split
+        pass
+    cells = np.concatenate([np.fromfile(p, np.uint64) for p in
+                            sorted(glob.glob(os.path.join(ctx.output_dir, "part-*.cells")))]
+                           or [np.empty(0, np.uint64)])
+    base = os.path.join(ctx.output_dir, part_name(split.index))
+    per = 1 << 20
+    with atomic_path(base + ".f") as tmp, open(tmp, "wb") as out, \
+            open(base + ".tri", "rb") as src:
+        while True:
+            tri = np.fromfile(src, np.uint64, 3 * per).reshape(-1, 3)
+            if len(tri) == 0:
+                break
+            idx = np.searchsorted(cells, tri)
+            if idx.max() >= len(cells) or np.any(cells[idx] != tri):
+                raise RuntimeError("simplify: a triangle references a cell without a vertex")
+            f = np.empty(len(tri), PLY_FACE_DTYPE)
+            f["n"] = 3
+            f["i"] = idx
+            f.tofile(out)
     return iter(())
 
 
-def assemble_parts(parts_dir: str) -> tuple[np.ndarray, np.ndarray]:
-    """Read step 2's parts: the simplified mesh as vertices and index faces.
-
-    Returns
-    -------
-    vertices : numpy.ndarray, shape (n, 3), float64
-        Sorted by cell.
-    faces : numpy.ndarray, shape (m, 3), int32 (int64 beyond 2**31 vertices)
-    """
-    verts = [np.fromfile(p, VERTEX_PART_DTYPE)
-             for p in sorted(glob.glob(os.path.join(parts_dir, "part-*.vert")))]
-    faces = [np.fromfile(p, FACE_PART_DTYPE)
-             for p in sorted(glob.glob(os.path.join(parts_dir, "part-*.face")))]
-    vert = np.concatenate(verts) if verts else np.empty(0, VERTEX_PART_DTYPE)
-    tri = (np.concatenate(faces)["cells"] if faces else np.empty((0, 3), np.uint64))
-    cells = vert["cell"]
-    if len(cells) > 1 and not np.all(cells[1:] > cells[:-1]):
-        order = np.argsort(cells, kind="stable")
-        vert, cells = vert[order], cells[order]
-    idx = np.searchsorted(cells, tri)
-    if len(tri) and (idx.max() >= len(cells) or np.any(cells[np.minimum(idx, len(cells) - 1)]
-                                                       != tri)):
-        raise RuntimeError("simplify: a triangle references a cell without a vertex")
-    return vert["xyz"], idx.astype(np.int32 if len(cells) < 2**31 else np.int64)
-
-
 def _publish(tmp_dir: str, final: str, result: Any, soup: str | None = None) -> None:
-    from mrviz.io.meshes import write_ply
-    from mrviz.io.soup import write_soup
+    """Join the parts (vertex blocks, then face blocks, in part order) into the
+    PLY, copied by the kernel; a soup is streamed from the joined PLY."""
+    from mrviz.io.atomic import atomic_path
+    from mrviz.io.meshes import PLY_FACE_DTYPE, PLY_HEADER_BYTES, copy_range, ply_header
 
-    vertices, faces = assemble_parts(tmp_dir)
-    if final.lower().endswith(".ply"):
-        write_ply(final, vertices.astype(np.float32), faces)
-    else:
-        write_soup(final, vertices.astype(np.float32)[faces].reshape(-1, 3, 3))
-    if soup:
-        write_soup(soup, vertices.astype(np.float32)[faces].reshape(-1, 3, 3))
+    stems = sorted(p[:-2] for p in glob.glob(os.path.join(tmp_dir, "part-*.v")))
+    nv = sum(os.path.getsize(s + ".v") for s in stems) // 12
+    nf = sum(os.path.getsize(s + ".f") for s in stems) // PLY_FACE_DTYPE.itemsize
+    is_ply = final.lower().endswith(".ply")
+    ply = final if is_ply else os.path.join(tmp_dir, "joined.ply")
+    with atomic_path(ply) as tmp:
+        with open(tmp, "wb") as out:
+            out.write(ply_header(nv, nf, False))
+            for ext in (".v", ".f"):
+                for s in stems:
+                    copy_range(s + ext, out, 0, os.path.getsize(s + ext))
+        for target in ([] if is_ply else [final]) + ([soup] if soup else []):
+            _ply_to_soup(tmp, target, PLY_HEADER_BYTES, nv, nf)
+
+
+def _ply_to_soup(ply: str, soup: str, offset: int, nv: int, nf: int,
+                 chunk: int = 1 << 20) -> None:
+    """Stream the triangles of a PLY written by :func:`_publish` into a soup."""
+    from mrviz.io.meshes import PLY_FACE_DTYPE
+    from mrviz.io.soup import SoupWriter
+
+    verts = np.memmap(ply, np.float32, "r", offset, (nv, 3)) if nv else np.empty((0, 3))
+    faces = np.memmap(ply, PLY_FACE_DTYPE, "r", offset + 12 * nv, (nf,)) if nf else \
+        np.empty(0, PLY_FACE_DTYPE)
+    with SoupWriter(soup) as w:
+        for a in range(0, nf, chunk):
+            w.write(verts[faces["i"][a:a + chunk]])
+    del verts, faces
 
 
 # --------------------------------------------------------------------------- the job
@@ -443,9 +517,11 @@ def simplify_job(source, grid: Grid, output: str, soup: str | None = None) -> Jo
         value_dtype=ASSEMBLE_DTYPE,
         partitioner=partial(_range_partitioner, ncells=n),
         reduce=_assemble_reduce,
+        out_dtype=PART_DTYPE,
         combine=_assemble_combine,
     )
-    return Job("simplify", source, [cluster, assemble], output=output,
+    index = map_only_step("index", _index_map, PART_DTYPE)
+    return Job("simplify", source, [cluster, assemble, index], output=output,
                publish=partial(_publish, soup=soup))
 
 
