@@ -45,23 +45,51 @@ def torus_knot(p: int = 2, q: int = 3, n: int = 720, m: int = 48, tube: float = 
 
 
 def find_bunny() -> str | None:
-    here = os.path.dirname(os.path.abspath(__file__))
-    candidates = [os.environ.get("MRVIZ_DATA", ""),
-                  os.path.join(here, "..", "..", "..", "..", "shared", "data"),
-                  "/work/shared/data"]
-    for d in candidates:
-        p = os.path.join(d, "bunny.obj") if d else ""
-        if p and os.path.isfile(p):
-            return os.path.abspath(p)
-    return None
+    """``bunny.obj`` in ``$MRVIZ_DATA``, or None (the packaged bunny comes next)."""
+    d = os.environ.get("MRVIZ_DATA")
+    p = os.path.join(d, "bunny.obj") if d else ""
+    return os.path.abspath(p) if p and os.path.isfile(p) else None
+
+
+def demo_mesh(path: str | None):
+    """The demo's mesh: ``path``, else ``$MRVIZ_DATA/bunny.obj``, else the
+    bunny packaged with mrviz, else ``bunny.obj`` of ``shared/data`` beside a
+    checkout, else a generated torus knot.
+
+    Returns
+    -------
+    mesh : mrviz.io.meshes.Mesh
+    what : str
+        What it is, for the user.
+    bunny : bool
+        Whether it is the (z-up) bunny.
+    path : str or None
+        The file it was read from.
+    """
+    from mrviz.data import checkout_data_dir, packaged_bunny
+    from mrviz.io.meshes import Mesh, read_mesh
+
+    if path is not None:
+        return read_mesh(path), path, False, path
+    found = find_bunny()
+    if found:
+        return read_mesh(found), found, True, found
+    packaged = packaged_bunny()
+    if packaged is not None:
+        return Mesh(*packaged), "the Stanford bunny (packaged with mrviz)", True, None
+    shared = checkout_data_dir()
+    if shared and os.path.isfile(os.path.join(shared, "bunny.obj")):
+        p = os.path.join(shared, "bunny.obj")
+        return read_mesh(p), p, True, p
+    return Mesh(*torus_knot()), "a generated (2, 3) torus knot", False, None
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "demo", help="render a demo picture (the Stanford bunny, or a torus knot)",
-        description="Render the Stanford bunny (bunny.obj from $MRVIZ_DATA or ../shared/data) "
-                    "or, without it, a generated torus knot, as a MapReduce render job on the "
-                    "local engine, and print where the PNG is.")
+        "demo", help="render a demo picture (the Stanford bunny)",
+        description="Render the Stanford bunny (bunny.obj from $MRVIZ_DATA, else the copy "
+                    "packaged with mrviz) as a MapReduce render job on the local engine, and "
+                    "print where the PNG is.")
     p.add_argument("-o", "--output", default="mrviz-demo.png", help="PNG to write")
     p.add_argument("--mesh", default=None, help="render this mesh instead")
     p.add_argument("--size", default="960x720", help="image size WxH (default 960x720)")
@@ -72,7 +100,6 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from mrviz.commands.render import parse_image_size, summary, write_job_report
     from mrviz.io.atomic import image_outputs
-    from mrviz.io.meshes import Mesh, read_mesh
     from mrviz.jobs.render import render
 
     try:
@@ -81,18 +108,13 @@ def run(args: argparse.Namespace) -> int:
         from mrviz.errors import InputError
 
         raise InputError(f"--size: {e}") from None
-    path = args.mesh or find_bunny()
+    mesh, what, bunny, path = demo_mesh(args.mesh)
     view = {"supersample": 2, "background": (250, 250, 247), "color": (222, 200, 160)}
-    if path is not None:
-        mesh = read_mesh(path)
-        what = path
-        # bunny.obj is z-up; other meshes are shown y-up
-        up = "z" if os.path.basename(path) == "bunny.obj" and args.mesh is None else "y"
-        view.update(up=up, azimuth=215.0, elevation=12.0, zoom=1.35)
+    if bunny:  # the bunny is z-up
+        view.update(up="z", azimuth=215.0, elevation=12.0, zoom=1.35)
+    elif args.mesh is not None:
+        view.update(up="y", azimuth=215.0, elevation=12.0, zoom=1.35)
     else:
-        v, f = torus_knot()
-        mesh = Mesh(v, f)
-        what = "a generated (2, 3) torus knot"
         view.update(up="y", azimuth=0.0, elevation=35.0, zoom=1.2, color=(120, 170, 220))
     kw = engine_kwargs(args)
     check_report(args, report_path(args, args.output), [path] if path else [],
