@@ -39,6 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     interrupted, 143 terminated)."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    from mrviz.kernels.compile_notice import enable
+
+    enable()  # "compiling kernels" once on stderr when numba's cache is cold
     try:
         with terminate_as_interrupt():
             return int(args.func(args) or 0)
