@@ -348,3 +348,20 @@ def test_show_displays_png_inline_and_dzi_in_an_iframe(rendered):
     status, body = _get(port, "/")
     assert status == 200 and b"bunny.dzi" in body
     assert mrviz.show(str(rendered / "bunny.dzi")).src == frame.src  # one server per output
+
+
+def test_index_html_leaves_a_page_that_is_not_mrviz_s(tmp_path):
+    from mrviz.io.image import write_dzi
+
+    img = np.zeros((40, 60, 4), np.uint8)
+    write_dzi(str(tmp_path / "a.dzi"), img, tile=16)
+    assert "a.dzi" in (tmp_path / "index.html").read_text()
+    write_dzi(str(tmp_path / "b.dzi"), img, tile=16)  # ours: rewritten, b first, a listed
+    page = (tmp_path / "index.html").read_text()
+    assert page.index('"b.dzi"') < page.index('"a.dzi"')
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "index.html").write_text("<p>my own page</p>")
+    write_dzi(str(mine / "c.dzi"), img, tile=16)
+    assert (mine / "index.html").read_text() == "<p>my own page</p>"
+    assert not (mine / "openseadragon").exists()

@@ -18,6 +18,7 @@ from importlib import resources
 
 OSD_VERSION = "6.1.1"
 OSD_DIR = "openseadragon"  # the vendored OpenSeadragon, beside the page
+PAGE_MARK = "mrviz Deep Zoom viewer"  # in page.html's first comment: the page is ours
 
 
 @dataclass(frozen=True)
@@ -111,21 +112,35 @@ def copy_openseadragon(folder: str) -> None:
         raise
 
 
-def write_index(dzi_path: str) -> str:
+def write_index(dzi_path: str) -> str | None:
     """Write ``index.html`` (and ``openseadragon/``) beside a published DZI so
-    its folder opens from any static web server; returns the page's path.
+    its folder opens from any static web server; returns the page's path, or
+    None when an ``index.html`` or ``openseadragon/`` there is not mrviz's.
 
     The page lists every image of the folder, ``dzi_path`` first."""
     from mrviz.io.atomic import atomic_path
 
     folder = os.path.dirname(os.path.abspath(dzi_path))
+    path = os.path.join(folder, "index.html")
+    if not _ours(path, PAGE_MARK) or not _ours(os.path.join(folder, OSD_DIR, "VENDORED.md"),
+                                               "mrviz's Deep Zoom viewer"):
+        return None  # someone else's index.html or openseadragon/: leave them be
     copy_openseadragon(folder)
     images = images_in(folder, first=dzi_path, report_to_come=True)
     page = page_html(images, os.path.basename(dzi_path))
-    path = os.path.join(folder, "index.html")
     with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
         f.write(page)
     return path
+
+
+def _ours(path: str, mark: str) -> bool:
+    """Whether ``path`` is absent or a file mrviz wrote (it holds ``mark``)."""
+    if not os.path.lexists(path):
+        return True
+    try:
+        return os.path.isfile(path) and mark in _read(path)
+    except (OSError, UnicodeDecodeError):
+        return False
 
 
 def _read(path: str) -> str:
