@@ -153,3 +153,60 @@ def test_unknown_extension_and_missing(tmp_path):
         read_mesh(str(tmp_path / "a.xyz"))
     with pytest.raises(InputError, match="no such file"):
         read_mesh(str(tmp_path / "a.ply"))
+
+
+@needs_data
+def test_obj_streamed_in_small_blocks_is_the_same_mesh():
+    from mrviz.io.mesh_text import read_obj_arrays
+
+    whole = read_obj_arrays(f"{DATA}/bunny.obj")
+    small = read_obj_arrays(f"{DATA}/bunny.obj", block=4096)  # ~1500 blocks, cut mid-file
+    np.testing.assert_array_equal(whole[0], small[0])
+    np.testing.assert_array_equal(whole[1], small[1])
+
+
+def test_obj_blocks_lines_longer_than_a_block_and_no_final_newline(tmp_path):
+    from mrviz.io.mesh_text import read_obj_arrays
+
+    p = tmp_path / "long.obj"
+    ring = " ".join(str(i) for i in range(1, 41))  # one 40-gon, longer than the block
+    p.write_text("".join(f"v {np.cos(t):.6f} {np.sin(t):.6f} 0.5 1.0\n"
+                         for t in np.linspace(0, 6, 40)) + f"f {ring}")
+    v, f = read_obj_arrays(str(p), block=64)
+    assert v.shape == (40, 3) and np.all(v[:, 2] == 0.5)
+    assert f.tolist() == [[0, k, k + 1] for k in range(1, 39)]
+
+
+@pytest.mark.parametrize("text, what", [
+    ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 x 3\n", "bad face line in OBJ file \\(line 4\\)"),
+    ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0 1 2\n", "bad face line"),
+    ("v 0 0 0\nv 1 0\nf 1 2 1\n", "bad vertex line in OBJ file \\(line 2\\)"),
+    ("v 0 0 0\nv 1 0 nan-ish\nv 0 1 0\nf 1 2 3\n", "bad vertex line"),
+    ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n", "does not exist"),
+    ("v 0 0 0\nf 1 -2 1\n", "does not exist"),
+])
+def test_bad_obj(tmp_path, text, what):
+    p = tmp_path / "bad.obj"
+    p.write_text(text)
+    with pytest.raises(InputError, match=what):
+        read_mesh(str(p))
+
+
+def test_ascii_stl_streamed_in_small_blocks_and_bad_facets(tmp_path):
+    from mrviz.io.mesh_text import iter_ascii_stl
+
+    tris = TET_V[TET_F]
+    p = str(tmp_path / "t.stl")
+    meshio.write(p, meshio.Mesh(TET_V, [("triangle", TET_F)]), file_format="stl", binary=False)
+    got = np.concatenate(list(iter_ascii_stl(p, block=50)))  # facets cut across blocks
+    np.testing.assert_allclose(got, tris, atol=1e-6)
+    text = open(p).read()
+    bad = tmp_path / "bad.stl"
+    lines = text.splitlines()
+    first = next(i for i, ln in enumerate(lines) if ln.strip().startswith("vertex"))
+    bad.write_text("\n".join(lines[:first] + ["vertex 1 2 zz"] + lines[first + 1:]) + "\n")
+    with pytest.raises(InputError, match="bad vertex line in ASCII STL"):
+        read_mesh(str(bad))
+    bad.write_text("\n".join(lines[:first] + lines[first + 1:]) + "\n")
+    with pytest.raises(InputError, match="facet without three vertices"):
+        read_mesh(str(bad))

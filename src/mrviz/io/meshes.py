@@ -10,7 +10,6 @@ the mesh.
 from __future__ import annotations
 
 import os
-import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -409,35 +408,11 @@ def _check_faces(path: str, faces: np.ndarray, n: int) -> None:
 
 
 def read_obj(path: str) -> Mesh:
-    """Read the vertices and faces of a Wavefront OBJ file (other records ignored)."""
-    with open(path, encoding="utf-8", errors="replace") as f:
-        lines = f.read().splitlines()
-    vlines = [ln[2:] for ln in lines if ln.startswith("v ")]
-    try:
-        toks = [ln.split() for ln in vlines]
-        verts = np.array([t[:3] for t in toks], dtype=np.float32).reshape(-1, 3)
-    except ValueError:
-        raise InputError(f"{path}: bad vertex line in OBJ file") from None
-    flines = [ln for ln in lines if ln.startswith("f ")]
-    negative = any("-" in ln for ln in flines)
-    polys: dict[int, list] = {}
-    try:
-        if negative:
-            nv = 0
-            for ln in lines:
-                if ln.startswith("v "):
-                    nv += 1
-                elif ln.startswith("f "):
-                    ids = [int(t.split("/", 1)[0]) for t in ln.split()[1:]]
-                    ids = [i - 1 if i > 0 else nv + i for i in ids]
-                    polys.setdefault(len(ids), []).append(ids)
-        else:
-            for ln in flines:
-                ids = [int(t.split("/", 1)[0]) - 1 for t in ln.split()[1:]]
-                polys.setdefault(len(ids), []).append(ids)
-    except ValueError:
-        raise InputError(f"{path}: bad face line in OBJ file") from None
-    faces = _fan([np.array(p, np.int64) for k, p in sorted(polys.items()) if k >= 3])
+    """Read the vertices and faces of a Wavefront OBJ file (other records
+    ignored), streamed by :mod:`mrviz.io.mesh_text`."""
+    from mrviz.io.mesh_text import read_obj_arrays
+
+    verts, faces = read_obj_arrays(path)
     _check_faces(path, faces, len(verts))
     return Mesh(verts, faces)
 
@@ -470,16 +445,9 @@ def iter_stl(path: str, chunk: int = 1 << 20) -> Iterator[np.ndarray]:
                 rec = np.fromfile(f, dtype=_STL_DTYPE, count=chunk)
                 yield np.ascontiguousarray(rec["v"])
         return
-    with open(path, encoding="ascii", errors="replace") as f:
-        text = f.read()
-    nums = re.findall(r"vertex\s+(\S+)\s+(\S+)\s+(\S+)", text)
-    try:
-        pts = np.array(nums, dtype=np.float32).reshape(-1, 3)
-    except ValueError:
-        raise InputError(f"{path}: bad vertex line in ASCII STL") from None
-    if len(pts) % 3:
-        raise InputError(f"{path}: ASCII STL has a facet without three vertices")
-    yield pts.reshape(-1, 3, 3)
+    from mrviz.io.mesh_text import iter_ascii_stl
+
+    yield from iter_ascii_stl(path)
 
 
 def read_stl(path: str) -> Mesh:
