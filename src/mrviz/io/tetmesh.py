@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -233,6 +234,35 @@ def _point_scalar(mesh, name: str | None, path: str) -> tuple[np.ndarray, str]:
     return a, name
 
 
+#: Count declarations of the formats meshio reads for us: VTK legacy section
+#: headers, VTU attributes, Gmsh section sizes (the line after ``$Nodes`` ...).
+_COUNTS = re.compile(
+    rb"(?:^|\n)(?:POINTS|CELLS|CELL_TYPES|OFFSETS|CONNECTIVITY|POINT_DATA|CELL_DATA"
+    rb"|POLYGONS|LINES|VERTICES|TRIANGLE_STRIPS)[ \t]+(\d+)"
+    rb"|Number(?:OfPoints|OfCells|OfComponents|OfTuples)=\"(\d+)\""
+    rb"|\$(?:Nodes|Elements|NOD|ELM)[ \t]*\r?\n[ \t]*(\d+)(?:[ \t]+(\d+))?(?:[ \t]+(\d+))?")
+
+
+def _check_declared_counts(path: str) -> None:
+    """Refuse, before meshio allocates anything, a file that declares more
+    points, cells or values than it can hold: each takes at least one byte
+    (zlib-compressed VTU data at least 1/1032 of a byte)."""
+    import mmap
+
+    size = os.path.getsize(path)
+    if size == 0:
+        raise InputError(f"{path}: empty file")
+    with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
+        compressed = m.find(b"compressor=") >= 0
+        limit = size * (1032 if compressed else 1)
+        for match in _COUNTS.finditer(m):
+            for g in match.groups():
+                if g is not None and int(g) > limit:
+                    raise InputError(f"{path}: declares {int(g):,} items in "
+                                     f"{match.group(0).split()[0].decode('latin-1')!r} but the "
+                                     f"file has {size:,} bytes (corrupt file?)")
+
+
 def read_tetmesh(path: str, scalar: str | None = None) -> TetMesh:
     """Read a volume mesh and its point scalar ``scalar``.
 
@@ -255,6 +285,7 @@ def read_tetmesh(path: str, scalar: str | None = None) -> TetMesh:
     path = os.fspath(path)
     if not os.path.exists(path):
         raise InputError(f"{path}: no such file")
+    _check_declared_counts(path)
     try:
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
             mesh = meshio.read(path)

@@ -230,19 +230,12 @@ def _check_size(path: str, offset: int, shape, dtype: np.dtype, what: str) -> No
 
 
 def _shape3(shape: Any, where: str) -> tuple[int, int, int]:
-    if isinstance(shape, (str, bytes)) or not all(_is_int(v) for v in _iter(shape)):
+    if not isinstance(shape, (list, tuple)) or not all(_is_int(v) for v in shape):
         raise InputError(f"{where}: shape must be three integers, got {shape!r}")
     s = tuple(int(v) for v in shape)
     if len(s) != 3 or min(s) < 1:
         raise InputError(f"{where}: shape must be three positive integers, got {list(s)}")
     return s  # type: ignore[return-value]
-
-
-def _iter(value: Any) -> list:
-    try:
-        return list(value)
-    except TypeError:
-        return [value]
 
 
 def _is_int(v: Any) -> bool:
@@ -305,13 +298,23 @@ def open_npy(path: str, spacing=None, origin=None) -> Volume:
     try:
         with open(path, "rb") as f:
             version = np.lib.format.read_magic(f)
+            if version not in ((1, 0), (2, 0), (3, 0)):
+                raise ValueError(f"unknown .npy format version {version}")
+            head = f.read(4 if version != (1, 0) else 2)
+            hlen = int.from_bytes(head, "little")
+            if len(head) < 2 or f.tell() + hlen > os.fstat(f.fileno()).st_size:
+                raise ValueError(f"header of {hlen} bytes is longer than the file")
+            f.seek(-len(head), os.SEEK_CUR)
             if version == (1, 0):
                 shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
             else:
                 shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
             offset = f.tell()
-    except (ValueError, OSError) as e:
-        raise InputError(f"{path}: not a readable .npy file ({e})") from None
+    except Exception as e:  # noqa: BLE001
+        # numpy parses the header as a Python literal: a garbled one gives
+        # ValueError, SyntaxError, tokenize.TokenError, TypeError, ...
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise InputError(f"{path}: not a readable .npy file ({msg})") from None
     if len(shape) != 3:
         raise InputError(f"{path}: volume must be 3-D, the array has shape {list(shape)}")
     dt = check_dtype(dtype, path)
