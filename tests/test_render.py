@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 import pytest
+from PIL import Image
 
 import mrviz
 from mrviz.blobs import unpack_blobs
@@ -241,6 +242,32 @@ def test_dzi_full_resolution_equals_png_and_pyramid_is_complete(tmp_path):
         assert n == (-(-lw // 32)) * (-(-lh // 32))
     assert res.counters["tiles_written"] > 0
     assert not [f for f in os.listdir(tmp_path) if f.startswith(".")]
+
+
+def test_jpeg_dzi_tiles_match_the_png_within_jpeg_error(tmp_path):
+    src = _scene(tmp_path)
+    kw = dict(size=(300, 200), azimuth=10, engine="inline", tile=64, background="#203040")
+    render(src, str(tmp_path / "p.png"), **kw)
+    render(src, str(tmp_path / "j.dzi"), **kw, reducers=2, tile_format="jpeg")
+    assert read_dzi_descriptor(str(tmp_path / "j.dzi"))["format"] == "jpg"
+    files = files_dir(str(tmp_path / "j.dzi"))
+    top = max_level(300, 200)
+    png = read_png(str(tmp_path / "p.png")).astype(np.int64)
+    full = np.zeros_like(png)
+    for name in os.listdir(os.path.join(files, str(top))):
+        assert name.endswith(".jpg")
+        with Image.open(os.path.join(files, str(top), name)) as im:
+            assert im.format == "JPEG"
+            t = np.asarray(im.convert("RGBA"))
+        c, r = (int(v) for v in name[:-4].split("_"))
+        full[r * 64:r * 64 + t.shape[0], c * 64:c * 64 + t.shape[1]] = t
+    err = np.abs(full[..., :3] - png[..., :3])
+    assert err.mean() < 4 and np.quantile(err, 0.99) < 60  # lossy, but the same picture
+    for level in range(top + 1):
+        lw, lh = level_size(300, 200, level)
+        names = os.listdir(os.path.join(files, str(level)))
+        assert len(names) == (-(-lw // 64)) * (-(-lh // 64))
+        assert all(n.endswith(".jpg") for n in names)
 
 
 def _raycast_depth(cam, tris, xs, ys):

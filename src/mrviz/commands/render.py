@@ -73,6 +73,13 @@ def register(subparsers) -> None:
     p.add_argument("input", help="triangle soup (with its .json sidecar) or .ply/.obj/.stl mesh")
     p.add_argument("-o", "--output", required=True, help="OUT.png or OUT.dzi")
     add_view_args(p)
+    g = p.add_argument_group("shuffle and output")
+    g.add_argument("--shuffle", choices=["tiles", "fragments"], default="tiles",
+                   help="unit through the shuffle: a sparse block per tile and map task "
+                        "(default), or the paper's record per covered sample")
+    g.add_argument("--tile-format", choices=["png", "jpeg"], default="png",
+                   help="DZI tile files (default png; jpeg tiles are drawn over the "
+                        "background, black unless --background is given)")
     add_view_option(p)
     add_engine_args(p)
     p.set_defaults(func=run)
@@ -104,7 +111,8 @@ def run(args: argparse.Namespace) -> int:
     if args.supersample < 1:
         raise InputError(f"--supersample: must be at least 1, got {args.supersample}")
     check_report(args, report_path(args, args.output), [args.input], image_outputs(args.output))
-    result = render(args.input, args.output, **view_kwargs(args), **engine_kwargs(args))
+    result = render(args.input, args.output, **view_kwargs(args), shuffle=args.shuffle,
+                    tile_format=args.tile_format, **engine_kwargs(args))
     skipped = int(result.counters.get("triangles_skipped", 0))
     print(summary(result, args.output))
     if skipped:

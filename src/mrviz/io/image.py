@@ -1,6 +1,7 @@
 """PNG images and Deep Zoom (DZI) tile pyramids.
 
-A DZI pyramid is a descriptor ``NAME.dzi`` plus ``NAME_files/LEVEL/COL_ROW.png``.
+A DZI pyramid is a descriptor ``NAME.dzi`` plus ``NAME_files/LEVEL/COL_ROW.png``
+(or ``.jpg``).
 Level ``max_level = ceil(log2(max(w, h)))`` is the full resolution; each level
 below halves the size (rounding up) down to 1 x 1 at level 0. Tiles here have
 no overlap, so a tile of level ``l - 1`` is made from (at most) the 2 x 2 tiles
@@ -223,10 +224,12 @@ def dzi_xml(width: int, height: int, tile: int, overlap: int = 0, fmt: str = "pn
     )
 
 
-def write_dzi_descriptor(path: str, width: int, height: int, tile: int) -> None:
-    """Write the ``.dzi`` XML descriptor atomically."""
+def write_dzi_descriptor(path: str, width: int, height: int, tile: int, fmt: str = "png"
+                         ) -> None:
+    """Write the ``.dzi`` XML descriptor atomically (``fmt``: tile file
+    extension, ``png`` or ``jpg``)."""
     with atomic_path(path) as tmp, open(tmp, "w") as f:
-        f.write(dzi_xml(width, height, tile))
+        f.write(dzi_xml(width, height, tile, fmt=fmt))
 
 
 def read_dzi_descriptor(path: str) -> dict:
@@ -277,7 +280,7 @@ class TileStore:
             raise ValueError(f"tile {level}/{col}_{row} has shape {tile.shape[:2]}, want {want}")
         p = self.path(level, col, row)
         os.makedirs(os.path.dirname(p), exist_ok=True)
-        _write_tile_file(p, to_straight_uint8(tile))
+        _write_tile_file(p, to_straight_uint8(tile), self.fmt)
 
     def read(self, level: int, col: int, row: int) -> np.ndarray | None:
         """A tile as uint8 RGBA, or None when its file is missing (= transparent)."""
@@ -294,7 +297,7 @@ class TileStore:
         src = self._empty.get(shape)
         if src is None:
             src = os.path.join(self.files, f".empty_{shape[1]}x{shape[0]}.{self.fmt}")
-            _write_tile_file(src, self.empty_tile(shape))
+            _write_tile_file(src, self.empty_tile(shape), self.fmt)
             self._empty[shape] = src
         try:
             os.link(src, p)
@@ -390,20 +393,34 @@ def _parent_from(kids, shape, tile, kid_shapes) -> np.ndarray:
     return block.reshape(h, 2, w, 2, 4).mean(axis=(1, 3), dtype=np.float32)
 
 
-def _write_tile_file(path: str, rgba: np.ndarray) -> None:
+#: Tile file formats of a DZI pyramid (the descriptor's ``Format``, the tiles' extension).
+TILE_FORMATS = ("png", "jpg")
+#: JPEG quality of ``jpg`` tiles.
+JPEG_QUALITY = 90
+
+
+def _write_tile_file(path: str, rgba: np.ndarray, fmt: str = "png") -> None:
+    """One tile file; ``jpg`` drops the alpha (its tiles are drawn over an
+    opaque background)."""
     from PIL import Image
 
     tmp = path + ".tmp"
-    Image.fromarray(np.ascontiguousarray(rgba), "RGBA").save(tmp, format="PNG", compress_level=1)
+    a = np.ascontiguousarray(rgba)
+    if fmt == "jpg":
+        Image.fromarray(np.ascontiguousarray(a[..., :3]), "RGB").save(
+            tmp, format="JPEG", quality=JPEG_QUALITY)
+    else:
+        Image.fromarray(a, "RGBA").save(tmp, format="PNG", compress_level=1)
     os.replace(tmp, path)
 
 
-def publish_dzi(tmp_files: str, dzi_path: str, width: int, height: int, tile: int) -> None:
+def publish_dzi(tmp_files: str, dzi_path: str, width: int, height: int, tile: int,
+                fmt: str = "png") -> None:
     """Move a finished ``_files`` directory into place and write the descriptor last."""
     from mrviz.io.atomic import publish
 
     publish(tmp_files, files_dir(dzi_path))
-    write_dzi_descriptor(dzi_path, width, height, tile)
+    write_dzi_descriptor(dzi_path, width, height, tile, fmt)
     _write_viewer_page(dzi_path)
 
 
@@ -415,12 +432,12 @@ def _write_viewer_page(dzi_path: str) -> None:
 
 
 def build_pyramid(tmp_files: str, width: int, height: int, tile: int, from_level: int | None = None,
-                  empty: tuple = (0, 0, 0, 0)) -> None:
+                  empty: tuple = (0, 0, 0, 0), fmt: str = "png") -> None:
     """Complete a pyramid whose levels ``from_level`` (default: the full
     resolution) and above exist except for empty tiles: write the missing tiles
     of those levels as ``empty`` and build every coarser level from
     ``from_level``."""
-    store = TileStore(tmp_files, width, height, tile, empty=empty)
+    store = TileStore(tmp_files, width, height, tile, fmt=fmt, empty=empty)
     start = store.top if from_level is None else from_level
     for level in range(store.top, start - 1, -1):
         store.fill_missing(level)

@@ -267,7 +267,8 @@ class DziBlockWriter:
 
         self.plan = plan
         self.store = TileStore(os.path.join(output_dir, "files"), plan.width, plan.height,
-                               plan.tile_px, empty=empty_rgba(plan.background))
+                               plan.tile_px, fmt=tile_format(plan),
+                               empty=empty_rgba(plan.background))
         self.levels = int(round(math.log2(plan.block)))
         self.cache: dict[tuple[int, int, int], np.ndarray] = {}
         self.block_row = -1
@@ -314,6 +315,11 @@ class DziBlockWriter:
         self._flush()
 
 
+def tile_format(plan: Any) -> str:
+    """The DZI tile file format of a plan (``png`` unless it says ``jpg``)."""
+    return getattr(plan, "tile_format", "png")
+
+
 def empty_rgba(background: tuple | None) -> tuple[int, int, int, int]:
     """The colour of an empty tile: transparent, or the opaque background."""
     return (0, 0, 0, 0) if background is None else (*background, 255)
@@ -338,8 +344,8 @@ class TilePublish:
             os.makedirs(files, exist_ok=True)
             start = max_level(p.width, p.height) - int(round(math.log2(p.block)))
             build_pyramid(files, p.width, p.height, p.tile_px, from_level=max(0, start),
-                          empty=empty_rgba(p.background))
-            publish_dzi(files, final, p.width, p.height, p.tile_px)
+                          empty=empty_rgba(p.background), fmt=tile_format(p))
+            publish_dzi(files, final, p.width, p.height, p.tile_px, tile_format(p))
             return
         from mrviz.io.image import encode_png_strip, write_png_strips
 

@@ -34,6 +34,7 @@ import numpy as np
 from mrviz.blobs import blob_dtype, pack_blobs, unpack_blobs
 from mrviz.camera import Camera
 from mrviz.errors import InputError
+from mrviz.io.image import TILE_FORMATS
 from mrviz.job import Batch, ByteRangeSplit, Job, Step, TaskContext
 from mrviz.jobs.image_tiles import (
     TilePartitionerFactory,
@@ -101,6 +102,8 @@ class RenderPlan:
     shuffle : {"tiles", "fragments"}
         The unit through the shuffle: one sparse tile block per (tile, map
         task), or one record per covered sample (the paper's).
+    tile_format : {"png", "jpg"}
+        File format of DZI tiles.
     """
 
     width: int
@@ -120,6 +123,7 @@ class RenderPlan:
     camera: dict = field(default_factory=dict)
     fragment_alpha: bool = False
     shuffle: str = "tiles"
+    tile_format: str = "png"
 
     @property
     def W(self) -> int:  # noqa: N802 - samples
@@ -736,6 +740,7 @@ def build_render_job(
     split_bytes: int | None = None,
     window_samples: int | None = None,
     shuffle: str = "tiles",
+    tile_format: str = "png",
     overwrite: bool = False,
     inputs: Any = None,
 ) -> tuple[Job, RenderPlan]:
@@ -771,6 +776,9 @@ def build_render_job(
     if shuffle not in SHUFFLE_UNITS:
         raise InputError(f"--shuffle: unknown unit {shuffle!r} (choose from "
                          f"{', '.join(SHUFFLE_UNITS)})")
+    tile_format = {"jpeg": "jpg"}.get(str(tile_format).lower(), str(tile_format).lower())
+    if tile_format not in TILE_FORMATS:
+        raise InputError(f"--tile-format: unknown format {tile_format!r} (choose png or jpeg)")
     if tile is not None and not (8 <= int(tile) <= 4096):
         raise InputError(f"--tile: must be 8..4096 pixels, got {tile}")
     ext = os.path.splitext(str(output))[1].lower()
@@ -783,6 +791,8 @@ def build_render_job(
     check_outputs(image_outputs(output), input_files(input) if inputs is None else inputs,
                   overwrite)
     bg = parse_background(background)
+    if tile_format == "jpg" and bg is None:
+        bg = (0, 0, 0)  # JPEG has no alpha: tiles over an opaque background, black by default
 
     inp = open_input(input, split_bytes=split_bytes)
     if inp.count == 0 and inp.bounds is None and bounds is None and camera is None \
@@ -827,7 +837,7 @@ def build_render_job(
                                                     mem, tile, reducers)
     plan = RenderPlan(w, h, ss, tile_px, camera.matrix(), shading, effect, float(opacity),
                       int(kbuffer or 0), kind, block, nred, bg, window_samples,
-                      camera.to_dict(), shuffle=shuffle)
+                      camera.to_dict(), shuffle=shuffle, tile_format=tile_format)
     if shuffle == "tiles":
         step = Step("render", RenderMap(plan), TILE_BLOB,
                     TilePartitionerFactory(plan, tile_keys=True), RenderReduce(plan),
@@ -926,7 +936,7 @@ def render(
     result.report["render"] = {
         "size": [plan.width, plan.height], "supersample": plan.ss, "tile": plan.tile_px,
         "block": plan.block, "effect": plan.effect, "kind": plan.kind,
-        "shuffle": plan.shuffle,
+        "shuffle": plan.shuffle, "tile_format": plan.tile_format,
         "estimated_fragments": job.estimate["fragments"],  # type: ignore[attr-defined]
         "camera": plan.camera,
     }
