@@ -4,23 +4,27 @@ from __future__ import annotations
 
 import argparse
 
-from mrviz.commands._common import require_file
+from mrviz.commands._common import add_engine_args, engine_kwargs, require_file
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "convert", help="convert a PLY/OBJ/STL mesh into a triangle soup",
         description="Write the triangles of a mesh as a triangle soup (36-byte records, or "
-                    "48 bytes with a per-vertex scalar) plus its JSON sidecar, streaming.")
-    p.add_argument("input", help="mesh file (.ply, .obj, .stl)")
+                    "48 bytes with a per-vertex scalar) plus its JSON sidecar, streaming. "
+                    "With --order, sort a mesh or a soup along a space-filling curve of the "
+                    "triangle centroids (an out-of-core MapReduce sort on the chosen engine), "
+                    "so each split of the soup covers a compact part of the screen.")
+    p.add_argument("input", help="mesh file (.ply, .obj, .stl), or a soup with --order")
     p.add_argument("-o", "--output", required=True, help="soup file (sidecar: OUTPUT.json)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--scalar", dest="scalar", action="store_true", default=None,
                    help="write the per-vertex scalar (48-byte records); error if there is none")
     g.add_argument("--no-scalar", dest="scalar", action="store_false",
                    help="drop the per-vertex scalar (36-byte records)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace whatever is at OUTPUT (default: only a previous soup)")
+    p.add_argument("--order", choices=["morton"], default=None,
+                   help="sort the triangles by the Morton code of their centroids")
+    add_engine_args(p)
     p.set_defaults(func=run)
 
 
@@ -30,6 +34,8 @@ def run(args: argparse.Namespace) -> int:
     from mrviz.io.soup import sidecar_path, soup_info
 
     require_file(args.input)
+    if args.order:
+        return _reorder(args)
     check_outputs([(args.output, "soup"), (sidecar_path(args.output), "soup-sidecar")],
                   input_files(args.input), args.overwrite)
     n = mesh_to_soup(args.input, args.output, scalar=args.scalar)
@@ -38,4 +44,20 @@ def run(args: argparse.Namespace) -> int:
     where = "no finite vertices" if b is None else (
         "bounds " + " .. ".join("(" + ", ".join(f"{v:.4g}" for v in c) + ")" for c in b))
     print(f"wrote {args.output}: {n:,} triangles, {info.dtype.itemsize}-byte records, {where}")
+    return 0
+
+
+def _reorder(args: argparse.Namespace) -> int:
+    from mrviz.commands._common import check_report, report_path
+    from mrviz.engines.report import write_report
+    from mrviz.io.soup import sidecar_path
+    from mrviz.jobs.reorder import reorder
+
+    report = check_report(args, report_path(args, args.output), [args.input],
+                          [args.output, sidecar_path(args.output)])
+    result = reorder(args.input, args.output, args.order, scalar=args.scalar,
+                     **engine_kwargs(args))
+    write_report(result.report, report)
+    print(f"wrote {args.output}: {int(result.counters.get('triangles', 0)):,} triangles in "
+          f"{args.order} order, {result.report.get('wall', 0):.2f} s; report: {report}")
     return 0
