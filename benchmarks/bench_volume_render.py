@@ -76,7 +76,11 @@ def run_mrviz(inp, out, size, workers, **kw) -> dict:
                         background="black", **kw)
     wall = time.perf_counter() - t
     c = res.counters
+    st = res.report["steps"][0]
     return {"wall": wall, "job_wall": res.report.get("wall"),
+            "map_wall": st["map"]["wall"], "map_cpu": st["map"]["cpu"],
+            "reduce_wall": st["reduce"]["wall"], "method": res.report["volume_render"]["method"],
+            "ray_samples": int(c.get("ray_samples", 0)),
             "fragments": int(c.get("fragments_generated", 0)),
             "rays": int(c.get("rays", 0)), "partials": int(c.get("partials", 0)),
             "faces": int(c.get("faces", 0)), "peak_rss": res.report.get("peak_rss")}
@@ -110,13 +114,24 @@ def _vtk_props(res, unit: float = 1.0):
     return prop
 
 
-def run_vtk(data, mapper_name: str, cam, res, repeat: int = 2) -> tuple[float, np.ndarray]:
-    """Seconds per ``Render()`` and the (h, w, 3) uint8 image."""
+def run_vtk(data, mapper_name: str, cam, res, repeat: int = 2, step: float | None = None
+            ) -> tuple[float, np.ndarray]:
+    """Seconds per ``Render()`` and the (h, w, 3) uint8 image.
+
+    ``step``: the ray casters' sampling distance (world units), fixed (no
+    automatic adjustment), so they take the samples mrviz takes.
+    """
     import vtk
     from vtk.util import numpy_support as ns
 
     mapper = getattr(vtk, mapper_name)()
     mapper.SetInputData(data)
+    if step is not None and hasattr(mapper, "SetSampleDistance"):
+        mapper.SetSampleDistance(step)
+        if hasattr(mapper, "AutoAdjustSampleDistancesOff"):
+            mapper.AutoAdjustSampleDistancesOff()
+        if hasattr(mapper, "SetImageSampleDistance"):
+            mapper.SetImageSampleDistance(1.0)
     vol = vtk.vtkVolume()
     vol.SetMapper(mapper)
     vol.SetProperty(_vtk_props(res))
@@ -138,9 +153,11 @@ def run_vtk(data, mapper_name: str, cam, res, repeat: int = 2) -> tuple[float, n
     ren.ResetCameraClippingRange()
     win.Render()  # warm-up: uploads, sorting structures
     t = time.perf_counter()
+    c = time.process_time()
     for _ in range(repeat):
         win.Render()
     sec = (time.perf_counter() - t) / repeat
+    run_vtk.cpu = (time.process_time() - c) / repeat  # all of VTK's threads
     w2i = vtk.vtkWindowToImageFilter()
     w2i.SetInput(win)
     w2i.ReadFrontBufferOff()
@@ -230,42 +247,57 @@ def bench_tets(name, mesh, sizes, tmp, rows, use_vtk, tf, vtk_max_work=VTK_MAX_W
 def bench_grid(npy, values, size, tmp, rows, use_vtk, tf, faces_too=True):
     from mrviz.jobs.volume_render import build_volume_job
 
-    n = values.shape[0]
     walls = {}
-    for method in ("bricks", "faces") if faces_too else ("bricks",):
+    volume_render_warm(npy, tmp, tf)
+    for method in ("rays", "bricks", "faces") if faces_too else ("rays", "bricks"):
         out = os.path.join(tmp, f"grid_{method}.png")
         r1 = run_mrviz(npy, out, size, 1, method=method, tf=tf)
         r2 = run_mrviz(npy, out, size, 2, method=method, tf=tf)
         walls[method] = r1["wall"]
-        row = {"input": f"grid {n}^3", "method": method, "cells": (n - 1) ** 3,
+        row = {"input": "grid " + "x".join(map(str, values.shape[::-1])), "method": method,
+               "cells": int(np.prod(np.array(values.shape) - 1)),
                "size": list(size), "mrviz_w1": r1, "mrviz_w2": r2,
-               "cells_per_s_w1": (n - 1) ** 3 / r1["wall"],
+               "cells_per_s_w1": float(np.prod(np.array(values.shape) - 1)) / r1["wall"],
                "w2_over_w1": r1["wall"] / r2["wall"]}
-        if method == "bricks":
+        if method in ("bricks", "rays"):
             row["rays_per_s_w1"] = r1["rays"] / r1["wall"]
         else:
             row["fragments_per_s_w1"] = r1["fragments"] / r1["wall"]
-        if use_vtk and method == "bricks":
+        if use_vtk and method == "rays":
             _, plan = build_volume_job(npy, out, size=size, tf=tf)
             from mrviz.kernels import transfer as TFN
 
             res = TFN.get(tf).resolve((float(values.min()), float(values.max())),
-                                      float(np.sqrt(3) * (n - 1)))
+                                      float(np.linalg.norm(np.array(values.shape) - 1)))
             img_data = vtk_image(values)
             for mp in ("vtkFixedPointVolumeRayCastMapper", "vtkSmartVolumeMapper"):
                 try:
-                    sec, img = run_vtk(img_data, mp, plan.camera, res)
-                    row[mp] = {"seconds": sec, "mean_abs_rgb_diff": _diff(out, img)}
+                    sec, img = run_vtk(img_data, mp, plan.camera, res, step=plan.step)
+                    row[mp] = {"seconds": sec, "cpu": run_vtk.cpu,
+                               "mean_abs_rgb_diff": _diff(out, img)}
                 except Exception as e:
                     row[mp] = {"error": str(e)[:200]}
             best = min((v["seconds"] for k, v in row.items() if k.startswith("vtk")
                         and "seconds" in v), default=None)
             row["vtk_best_over_mrviz_w1"] = best and best / r1["wall"]
+            row["vtk_best_over_mrviz_w2"] = best and best / r2["wall"]
         rows.append(row)
         _print_row(row)
+    if "rays" in walls and "bricks" in walls:
+        print(f"  rays speed-up over bricks (1 worker): {walls['bricks'] / walls['rays']:.1f}x")
     if "faces" in walls:
         print(f"  bricks speed-up over faces (1 worker): {walls['faces'] / walls['bricks']:.1f}x")
         rows.append({"bricks_over_faces": walls["faces"] / walls["bricks"]})
+
+
+def volume_render_warm(inp, tmp, tf):
+    """One small untimed render per method (numba's cache and the page cache),
+    as the VTK mappers get a warm-up render."""
+    from mrviz.jobs.volume_render import volume_render
+
+    for method in ("rays", "bricks"):
+        volume_render(inp, os.path.join(tmp, "warm.png"), size=(32, 32), engine="inline",
+                      method=method, tf=tf)
 
 
 def _resolved(tf, mesh):
@@ -283,13 +315,20 @@ def _print_row(row):
     line = (f"{row['input']:>14} {row['method']:>6} {row['size'][0]:>5}^2  "
             f"w1 {r1['wall']:7.2f}s  w2 {r2['wall']:7.2f}s  w2/w1 {row['w2_over_w1']:.2f}x  "
             f"{row['cells_per_s_w1'] / 1e6:.2f} Mcells/s  {rate}")
+    line += (f"\n{'':>22}mrviz w2: map {r2['map_wall']:.2f}s wall, {r2['map_cpu']:.2f}s cpu "
+             f"(all tasks), reduce {r2['reduce_wall']:.2f}s wall, method {r2['method']}")
+    if r2.get("ray_samples"):
+        line += f", {r2['ray_samples'] / 1e6:.0f}M samples"
     for k, v in row.items():
         if k.startswith("vtk") and isinstance(v, dict):
-            line += (f"\n{'':>22}{k}: " + (f"{v['seconds']:.2f}s, mean |RGB diff| "
-                                           f"{v['mean_abs_rgb_diff']:.1f}/255"
+            line += (f"\n{'':>22}{k}: " + (f"{v['seconds']:.2f}s"
+                                           + (f" ({v['cpu']:.2f}s cpu)" if "cpu" in v else "")
+                                           + f", mean |RGB diff| {v['mean_abs_rgb_diff']:.1f}/255"
                                            if "seconds" in v else v["error"]))
     if row.get("vtk_best_over_mrviz_w1"):
         line += f"\n{'':>22}fastest VTK / mrviz w1 = {row['vtk_best_over_mrviz_w1']:.2f}x"
+    if row.get("vtk_best_over_mrviz_w2"):
+        line += f"\n{'':>22}fastest VTK / mrviz w2 = {row['vtk_best_over_mrviz_w2']:.2f}x"
     print(line, flush=True)
 
 
@@ -305,6 +344,10 @@ def main(argv=None) -> int:
                     help="image sides for the tet meshes (default 1024 4096)")
     ap.add_argument("--grid", type=int, default=None, help="grid side (default 512)")
     ap.add_argument("--no-tets", action="store_true", help="only the structured grid")
+    ap.add_argument("--no-grid-faces", action="store_true",
+                    help="skip the grid's voxels-as-faces runs (the paper's slow path)")
+    ap.add_argument("--grid-only", default=None, metavar="VOLUME",
+                    help="a volume file (e.g. a NIfTI MRI) instead of the synthetic grid")
     ap.add_argument("--vtk-max-work", type=float, default=VTK_MAX_WORK,
                     help="skip the VTK tet mappers above cells x pixels (default 6e12: "
                          "5.3M tets at 1024^2 runs, at 4096^2 it does not)")
@@ -332,10 +375,19 @@ def main(argv=None) -> int:
             bench_tets(f"synthetic {nsyn}^3", syn, tet_sizes, tmp, rows, use_vtk, args.tf,
                        args.vtk_max_work)
             del syn
-        values = field(ngrid)
-        npy = os.path.join(tmp, "grid.npy")
-        np.save(npy, values)
-        bench_grid(npy, values, gsize, tmp, rows, use_vtk, args.tf)
+        if args.grid_only:
+            from mrviz.io.volume import open_volume
+
+            vol = open_volume(args.grid_only)
+            values = vol.read_slab(0, vol.shape[0]).astype(np.float32)
+            npy = os.path.join(tmp, "grid.npy")  # VTK and mrviz see the same float32 samples
+            np.save(npy, values)
+        else:
+            values = field(ngrid)
+            npy = os.path.join(tmp, "grid.npy")
+            np.save(npy, values)
+        bench_grid(npy, values, gsize, tmp, rows, use_vtk, args.tf,
+                   faces_too=not args.no_grid_faces)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(rows, f, indent=1, default=float)

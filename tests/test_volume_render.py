@@ -20,7 +20,7 @@ from mrviz.io.tetmesh import grid_to_tets, read_tetmesh
 from mrviz.jobs.volume_render import build_volume_job, volume_render
 from mrviz.kernels import transfer as TF
 
-KINDS = ["tets", "bricks", "voxel-faces"]
+KINDS = ["tets", "bricks", "rays", "voxel-faces"]
 
 
 def face_on(w=16, h=16, ortho=True):
@@ -35,7 +35,7 @@ def render(kind, values, tmp_path, name="o.png", **kw):
     if kind == "tets":
         inp, method = grid_to_tets(values), None
     else:
-        inp, method = values, ("bricks" if kind == "bricks" else "faces")
+        inp, method = values, {"voxel-faces": "faces"}.get(kind, kind)
     res = volume_render(inp, out, method=method, **kw)
     return read_png(out), res
 
@@ -68,7 +68,7 @@ def test_constant_cube_face_on_alpha_is_one_minus_exp_tau_l(kind, tmp_path):
     assert (np.abs(img[inside][:, :3].astype(int) - [255, 153, 51]) <= 1).all()
 
 
-@pytest.mark.parametrize("kind", ["tets", "bricks"])
+@pytest.mark.parametrize("kind", ["tets", "bricks", "rays"])
 def test_constant_cube_in_perspective_follows_each_rays_chord(kind, tmp_path):
     sigma = 0.7
     cam = face_on(24, 24, ortho=False)
@@ -97,7 +97,7 @@ def test_linear_ramp_along_the_ray_gives_the_linear_closed_form(kind, tmp_path):
     assert (np.abs(px[:, :3] - 255 * premult / (1 - tr)) <= 1).all()
 
 
-@pytest.mark.parametrize("kind", ["tets", "bricks"])
+@pytest.mark.parametrize("kind", ["tets", "bricks", "rays"])
 def test_supersampled_edge_pixels_average_their_samples(kind, tmp_path):
     # shift the view by half a pixel: the cube's left and bottom edges cut pixel
     # columns / rows in half, so with 2 x 2 samples half of each edge pixel is covered
@@ -152,7 +152,7 @@ SMOOTH_TF = TF.from_points([[-1, 0.1, 0.2, 0.9, 0.05], [0, 0.9, 0.9, 0.2, 0.4],
                             [1, 1, 0.2, 0.1, 0.8], [2, 1, 1, 1, 0.1]])
 
 
-@pytest.mark.parametrize("method", ["bricks", "faces"])
+@pytest.mark.parametrize("method", ["bricks", "rays", "faces"])
 def test_grid_matches_a_trilinear_ray_march(method, tmp_path):
     """Tolerance 3/255 per channel, 0.5/255 on average (bricks: trilinear at
     half-voxel steps; faces: the scalar taken linear between a voxel's faces)."""
@@ -177,7 +177,7 @@ def test_tets_of_voxels_and_the_structured_renderers_agree(tmp_path):
     imgs = {k: render(k, lin, tmp_path, f"{k}.png", tf=tf, brick=3, **opts)[0].astype(int)
             for k in KINDS}
     assert imgs["tets"][..., 3].max() > 100
-    for k in ("bricks", "voxel-faces"):
+    for k in ("bricks", "rays", "voxel-faces"):
         assert np.abs(imgs[k] - imgs["tets"]).max() <= 1
     # a smooth field: linear-in-tets vs trilinear differ a little
     v = smooth_field()
@@ -193,7 +193,9 @@ def test_same_bytes_on_every_engine(engine, data_dir, tmp_path):
     m = read_tetmesh(os.path.join(data_dir, "reactor_tets.vtu"), "Temp")
     grid = smooth_field()
     for name, inp, kw in [("tets", m, {"faces_per_split": 50000}),
-                          ("grid", grid, {"brick": 4, "layers_per_split": 4})]:
+                          ("bricks", grid, {"brick": 4, "layers_per_split": 4,
+                                            "method": "bricks"}),
+                          ("rays", grid, {"method": "rays"})]:
         ref = str(tmp_path / f"{name}_inline.png")
         out = str(tmp_path / f"{name}_{engine}.png")
         opts = dict(size=(24, 16), azimuth=20, elevation=15, reducers=2, **kw)
@@ -218,6 +220,97 @@ def test_same_image_for_one_and_many_tasks(data_dir, tmp_path):
     # another brick size is another decomposition: same image up to rounding
     volume_render(v, b3, brick=5, **opts)
     assert np.abs(read_png(b1).astype(int) - read_png(b3).astype(int)).max() <= 1
+
+
+# --------------------------------------------------------------------------- fast grid paths
+
+
+TENT = TF.preset("tent")
+
+
+@pytest.mark.parametrize("tf,scale,lookup", [(SMOOTH_TF, 1, "bilinear"), (TENT, 1, "bilinear"),
+                                             (TF.preset("viridis"), 6, "nearest")],
+                         ids=["smooth", "tent", "viridis-fine"])
+def test_pre_integrated_table_agrees_with_the_exact_integrator(tf, scale, lookup, tmp_path):
+    """The oracle is today's exact integrator on the same samples: within 1/255
+    (steep transfer functions at coarse steps read the table bilinearly, smooth
+    ones at fine steps at the nearest nodes)."""
+    v = smooth_field()
+    if scale > 1:  # a finer grid of the same field: small opacity per step
+        z, y, x = np.mgrid[0:8 * scale, 0:9 * scale, 0:10 * scale].astype(float) / scale
+        v = np.sin(x / 3.0) * np.cos(y / 4.0) + z / 8.0
+    opts = dict(tf=tf, size=(40, 32), azimuth=30, elevation=25, background="black",
+                engine="inline", method="rays")
+    a, b = str(tmp_path / "table.png"), str(tmp_path / "exact.png")
+    ra = volume_render(v, a, **opts)
+    rb = volume_render(v, b, exact=True, **opts)
+    assert ra.report["volume_render"]["integration"] == f"pre-integrated table, {lookup}"
+    assert rb.report["volume_render"]["integration"] == "exact"
+    ia, ib = read_png(a).astype(int), read_png(b).astype(int)
+    assert ib[..., :3].max() > 100
+    assert np.abs(ia - ib).max() <= 1
+
+
+def hollow_field(n=24):
+    """Zero in an outer shell and a ball of 1 in the middle (of the cube 0..n-1)."""
+    z, y, x = np.mgrid[0:n, 0:n, 0:n].astype(float)
+    r = np.sqrt((x - n / 2) ** 2 + (y - n / 2) ** 2 + (z - n / 2) ** 2)
+    return np.clip((n / 4 - r) / 2.0, 0.0, 1.0)
+
+
+HOLLOW_TF = TF.from_points([[0, 1, 1, 1, 0.0], [0.2, 1, 1, 1, 0.0], [1, 1, 0.5, 0.2, 0.6]])
+
+
+@pytest.mark.parametrize("method", ["rays", "bricks"])
+def test_empty_space_is_skipped_and_the_image_is_the_reference(method, tmp_path):
+    v = hollow_field()
+    out = str(tmp_path / "h.png")
+    opts = dict(tf=HOLLOW_TF, size=(24, 24), azimuth=20, elevation=10, background="black")
+    res = volume_render(v, out, method=method, brick=4, engine="inline", **opts)
+    _, plan = build_volume_job(v, out, **opts)
+    n = v.shape[0]
+    ref = render_grid(plan.camera, v, HOLLOW_TF.resolve(None, 1.0), np.array([[0] * 3,
+                                                                                [n - 1] * 3]))
+    diff = np.abs(read_png(out)[..., :3] / 255.0 - np.clip(ref[..., :3], 0, 1)) * 255
+    assert ref[..., 3].max() > 0.5
+    assert diff.max() <= 3.0 and diff.mean() <= 0.5
+    # samples taken: far fewer than the rays' chords through the whole box need
+    chords = box_lengths(plan.camera, (0, 0, 0), (n - 1,) * 3).sum()
+    c = res.counters
+    assert c["ray_samples"] < 0.5 * chords / plan.step
+    est = res.report["volume_render"]["estimate"]
+    assert 0 < est["blocks_transparent"] < est["blocks"]
+    if method == "bricks":  # wholly transparent bricks are never read
+        assert c["bricks_empty"] > 0
+
+
+def test_rays_end_early_once_opaque(tmp_path):
+    # a dense constant cube: every ray stops after ~ln(1/TMIN)/sigma of its chord
+    sigma = 40.0
+    res = volume_render(np.full((33, 33, 33), 1.0), str(tmp_path / "d.png"),
+                        tf=TF.constant((1, 1, 1), sigma), size=(16, 16), method="rays",
+                        camera=Camera(eye=(16, 16, 100), target=(16, 16, 0), up=(0, 1, 0),
+                                      width=16, height=16, ortho=True, ortho_height=64,
+                                      near=1, far=200), engine="inline")
+    c = res.counters
+    # 8 x 8 rays see the cube; each needs ln(1e4) / 40 / 0.5 ~ 0.5 samples, not 64
+    assert c["rays"] == 256 and c["ray_samples"] <= 64 * 3
+
+
+def test_the_report_says_which_split_and_why(tmp_path):
+    v = smooth_field()
+    out = str(tmp_path / "c.png")
+    r = volume_render(v, out, size=(16, 16), engine="inline")
+    vr = r.report["volume_render"]
+    assert vr["method"] == "rays" and "image space" in vr["method_choice"]
+    # the rule: image space while the volume is at most RAYS_MAX_BUDGETS task budgets
+    from mrviz.jobs.volume_render import RAYS_MAX_BUDGETS, Grid, _choose_method, _Input
+
+    g = Grid((512, 512, 512), (1, 1, 1), (0, 0, 0), (0, 1, 2))
+    budget = int(512**3 * 4 / RAYS_MAX_BUDGETS)
+    assert _choose_method(_Input("grid", grid=g), budget)[0] == "rays"
+    method, why = _choose_method(_Input("grid", grid=g), budget - 1)
+    assert method == "bricks" and "sort-last" in why
 
 
 def test_dzi_output_holds_the_same_pixels_as_png(tmp_path):

@@ -23,18 +23,26 @@ def register(subparsers) -> None:
         description="Emission-absorption volume rendering as a MapReduce job. Tetrahedral "
                     "meshes (.vtu, .vtk, .msh): map = rasterise every cell face into "
                     "fragments, reduce = sort each pixel's fragments and integrate the cells "
-                    "between them. Volumes (.nii, .nii.gz, .npy, raw + .json): map = ray-cast "
-                    "bricks into partial images, reduce = composite them in depth order "
-                    "(--method faces renders voxels as faces instead, as in the paper).")
+                    "between them. Volumes (.nii, .nii.gz, .npy, raw + .json): map = cast the "
+                    "rays of image tiles through the volume with a pre-integrated transfer "
+                    "function, skipping empty space (rays), or ray-cast bricks into partial "
+                    "images composited in depth order in the reduce (bricks, for volumes too "
+                    "large for one task); --method faces renders voxels as faces, as in the "
+                    "paper.")
     p.add_argument("input", help="volume mesh (.vtu/.vtk/.msh) or volume (.nii[.gz]/.npy/raw)")
     p.add_argument("-o", "--output", required=True, help="OUT.png or OUT.dzi")
     p.add_argument("--scalar", default=None, help="point scalar of a mesh to render")
     p.add_argument("--tf", default="viridis",
                    help=f"transfer function: a preset ({', '.join(PRESETS)}) or a JSON file "
                         "(default viridis)")
-    p.add_argument("--method", choices=["faces", "bricks"], default=None,
-                   help="faces (meshes; voxels as faces for volumes) or bricks (volumes; "
-                        "default for them)")
+    p.add_argument("--method", choices=["faces", "bricks", "rays"], default=None,
+                   help="faces (meshes; voxels as faces for volumes), rays (volumes, image "
+                        "space) or bricks (volumes, sort-last); default: faces for meshes, "
+                        "for volumes chosen from the volume's size and --memory (the job "
+                        "report says which and why)")
+    p.add_argument("--exact", action="store_true",
+                   help="volumes: integrate every ray segment exactly instead of the "
+                        "pre-integrated table (slower; the reference)")
     g = p.add_argument_group("image and camera")
     g.add_argument("--size", type=parse_image_size, default=(512, 512),
                    help="image size WxH in pixels (default 512x512)")
@@ -50,7 +58,7 @@ def register(subparsers) -> None:
                    help="background colour R,G,B or #rrggbb (default transparent)")
     g.add_argument("--tile", type=int, default=None, help="tile size in pixels")
     g.add_argument("--step", type=float, default=None,
-                   help="bricks: sampling step in world units (default half a voxel)")
+                   help="volumes: sampling step in world units (default half a voxel)")
     g.add_argument("--brick", type=int, default=32, help="bricks: brick side in voxels (32)")
     add_view_option(p)
     add_engine_args(p)
@@ -69,13 +77,16 @@ def run(args: argparse.Namespace) -> int:
         size=args.size, supersample=args.supersample, azimuth=args.azimuth,
         elevation=args.elevation, zoom=args.zoom, ortho=args.ortho, up=args.up,
         background=args.background, tile=args.tile, step=args.step, brick=args.brick,
-        **engine_kwargs(args))
+        exact=args.exact, **engine_kwargs(args))
     c = result.counters
     if result.report["volume_render"]["method"] == "faces":
         what = (f"{int(c.get('faces', 0)):,} faces, {int(c.get('fragments_generated', 0)):,} "
                 "fragments")
-    else:
+    elif result.report["volume_render"]["method"] == "bricks":
         what = f"{int(c.get('bricks', 0)):,} bricks, {int(c.get('rays', 0)):,} rays"
+    else:
+        what = (f"{int(c.get('rays', 0)):,} rays, {int(c.get('ray_samples', 0)):,} samples "
+                "(image space)")
     print(f"wrote {args.output}: {what}, {result.report.get('wall', 0):.2f} s")
     print(f"report: {write_job_report(result, args, args.output)}")
     view_if_asked(args, args.output)

@@ -38,14 +38,23 @@ from mrviz.errors import InputError
 from mrviz.job import Batch, Job, ListSource, Step, TaskContext
 from mrviz.jobs import image_tiles
 from mrviz.jobs import render as RJ
+from mrviz.kernels import preintegrate as PI
 from mrviz.kernels import raster as R
+from mrviz.kernels import raycast as RC
 from mrviz.kernels import tet_faces as TFK
 from mrviz.kernels import transfer as TFN
 from mrviz.kernels import volume_integrate as VI
 
-METHODS = ("faces", "bricks")
+METHODS = ("faces", "bricks", "rays")
 DEFAULT_BRICK = 32
 FACE_CHUNK = 1 << 15
+#: Side in voxels of the blocks whose scalar range decides empty-space skipping.
+SKIP_CELL = 8
+#: ``rays`` (image space) is chosen for volumes of at most this many task
+#: budgets: every task may map the whole volume (shared page cache).
+RAYS_MAX_BUDGETS = 2.0
+#: Image-space map tasks per worker (tiles dealt round-robin: load balance).
+RAY_TASKS_PER_WORKER = 4
 
 
 # --------------------------------------------------------------------------- grids
@@ -78,9 +87,55 @@ class Grid:
 
     def read_planes(self, k0: int, k1: int) -> np.ndarray:
         """Sample planes ``k0 .. k1 - 1`` of axis 0 as float64, shape (k1 - k0, n1, n2)."""
+        return np.asarray(self.read_raw(k0, k1), np.float64)
+
+    def read_raw(self, k0: int, k1: int) -> np.ndarray:
+        """Sample planes ``k0 .. k1 - 1`` in the volume's value dtype (scaled)."""
         if self.array is not None:
-            return np.asarray(self.array[k0:k1], np.float64)
-        return self.volume.read_slab(k0, k1).astype(np.float64)
+            return np.asarray(self.array[k0:k1])
+        return self.volume.read_slab(k0, k1)
+
+    def samples(self) -> tuple[np.ndarray, float, float]:
+        """All samples as the ray casters read them: ``(data, a, b)``, values
+        ``a * data + b``, ``data`` shape ``(n0, n1, n2)`` — a read-only memory
+        map of the file when it can be one (pages are read as rays reach
+        them), else the samples in memory."""
+        if self.array is not None:
+            a = np.ascontiguousarray(self.array)
+            return (a if a.dtype.kind == "f" else a.astype(np.float32)), 1.0, 0.0
+        v = self.volume
+        if np.dtype(v.dtype).isnative:
+            a, b = v.scale if v.scale is not None else (1.0, 0.0)
+            return np.asarray(v.memmap()), float(a), float(b)
+        return v.read_slab(0, v.shape[0]).astype(np.float32), 1.0, 0.0
+
+    def scan_blocks(self, where: str, cell: int = 8) -> tuple[np.ndarray, np.ndarray]:
+        """Scalar range of every block of ``cell`` voxels per side, in one pass.
+
+        Returns
+        -------
+        bmin, bmax : numpy.ndarray, shape (nbz, nby, nbx), float32
+
+        Raises
+        ------
+        InputError
+            NaN or infinite samples.
+        """
+        n0, n1, n2 = self.shape
+        nb = [max(1, -(-(n - 1) // cell)) for n in (n0, n1, n2)]
+        bmin = np.full(nb, np.inf, np.float32)
+        bmax = np.full(nb, -np.inf, np.float32)
+        # layers of blocks, at least ~32 MB a read
+        per = cell * max(1, (32 << 20) // max(1, cell * n1 * n2 * 4))
+        for z in range(0, max(1, n0 - 1), per):
+            z1 = min(n0, z + per + 1)
+            planes = self.read_raw(z, z1)
+            bad = PI.block_minmax(planes, z, cell, bmin, bmax,
+                                  z1 - z if z1 == n0 else z1 - z - 1)
+            if bad:
+                raise InputError(f"{where}: the volume has {bad} NaN or infinite samples "
+                                 f"(in slices {z}..{z1 - 1})")
+        return bmin, bmax
 
     @property
     def axis_world(self) -> np.ndarray:
@@ -114,19 +169,6 @@ class Grid:
         hi = lo + np.asarray(self.spacing) * np.array([n2 - 1, n1 - 1, n0 - 1])
         box = np.array([self.world(lo), self.world(hi)])
         return np.array([box.min(0), box.max(0)])
-
-    def scan_range(self, where: str) -> tuple[float, float]:
-        """Scalar range; :class:`InputError` on NaN or infinite samples."""
-        n0, n1, n2 = self.shape
-        step = max(1, (32 << 20) // max(1, 8 * n1 * n2))
-        lo, hi = np.inf, -np.inf
-        for z in range(0, n0, step):
-            s = self.read_planes(z, min(n0, z + step))
-            if not np.isfinite(s).all():
-                raise InputError(f"{where}: the volume has {int((~np.isfinite(s)).sum())} NaN "
-                                 f"or infinite samples (in slices {z}..{min(n0, z + step) - 1})")
-            lo, hi = min(lo, float(s.min())), max(hi, float(s.max()))
-        return lo, hi
 
 
 def open_grid(input: Any, spacing=None, origin=None) -> Grid:
@@ -165,9 +207,15 @@ class VolumePlan:
     cam : numpy.ndarray, shape (17,)
         ``eye, s, u, f, ortho, tan_v, aspect, ortho_height, near``.
     step : float
-        Bricks: sampling step in world units.
+        Grids: sampling step in world units.
     tmin : float
         Early-termination transmittance.
+    table : mrviz.kernels.preintegrate.PreTable or None
+        Grids (bricks, rays): the pre-integration table for ``step``.
+    exact : bool
+        Integrate every ray segment exactly (the oracle) instead of the table.
+    opaque : numpy.ndarray or None, shape (nbz, nby, nbx), uint8
+        Grids: blocks of ``SKIP_CELL`` voxels that may emit or absorb.
     """
 
     render: RJ.RenderPlan
@@ -178,6 +226,15 @@ class VolumePlan:
     cam: np.ndarray
     step: float = 0.0
     tmin: float = VI.TMIN
+    table: Any = None
+    exact: bool = False
+    opaque: Any = None
+
+    def cast_args(self) -> tuple:
+        """The transfer-function arguments the ray casters take, in order."""
+        t = self.table
+        return (self.step, t.table, t.lo, t.inv_h, t.nearest, self.exact, self.xs, self.rgb,
+                self.sigma, self.tmin, self.opaque, SKIP_CELL)
 
     @property
     def value_dtype(self) -> np.dtype:
@@ -201,6 +258,20 @@ class FaceSplit:
     @property
     def nbytes(self) -> int:
         return int(self.faces.nbytes + self.cells.nbytes)
+
+
+@dataclass
+class RaySplit:
+    """Image tiles ``(tx, ty)`` whose rays a map task casts through the whole grid."""
+
+    index: int
+    grid: Grid
+    tiles: np.ndarray
+    share: int = 0
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.share)
 
 
 @dataclass
@@ -253,10 +324,34 @@ class VolumeMap:
             ctx.advance(split.nbytes)
             yield from _frag_batches(self.plan, split.points, split.scalar, split.faces,
                                      split.cells, ctx)
+        elif isinstance(split, RaySplit):
+            yield from self._rays(split, ctx)
         elif self.plan.method == "faces":
             yield from self._voxel_faces(split, ctx)
         else:
             yield from self._bricks(split, ctx)
+
+    def _rays(self, split: RaySplit, ctx: TaskContext) -> Iterator[Batch]:
+        p = self.plan
+        rp = p.render
+        g = split.grid
+        data, a, b = g.samples()
+        n0, n1, n2 = data.shape
+        keys, rgba, taken = RC.cast_rays(
+            data.reshape(-1), n2, n1, n0, n1 * n2, a, b, p.cam, g.axis_world,
+            1.0 / np.asarray(g.spacing, np.float64), np.asarray(g.origin, np.float64),
+            split.tiles, rp.T, rp.ntx, rp.W, rp.H, *p.cast_args())
+        ctx.advance(split.nbytes)
+        ntiles = len(split.tiles)
+        ctx.count("rays", sum(min(rp.T, rp.W - tx * rp.T) * min(rp.T, rp.H - ty * rp.T)
+                              for tx, ty in split.tiles.tolist()) if ntiles else 0)
+        ctx.count("ray_samples", taken)
+        ctx.count("partials", len(keys))
+        if len(keys):
+            v = np.empty(len(keys), VI.PARTIAL_DTYPE)
+            v["depth"] = 0.0
+            v["rgba"] = rgba
+            yield Batch(keys, v)
 
     def _voxel_faces(self, split: SlabSplit, ctx: TaskContext) -> Iterator[Batch]:
         g = split.grid
@@ -281,26 +376,33 @@ class VolumeMap:
         axis_world = g.axis_world
         inv_sp = 1.0 / np.asarray(g.spacing, np.float64)
         org = np.asarray(g.origin, np.float64)
+        top = np.array([n2 - 1, n1 - 1, n0 - 1], np.float64)
+        data, a, b = g.samples()
+        C = SKIP_CELL
         for kb in range(split.k0, split.k1, B):
             ke = min(kb + B, split.k1)
-            # one brick layer at a time (its B + 1 sample planes) bounds the memory
-            data = g.read_planes(kb, ke + 1).astype(np.float32)
-            ctx.advance(data.nbytes)
             for jb in range(0, n1 - 1, B):
                 je = min(jb + B, n1 - 1)
                 for ib in range(0, n2 - 1, B):
                     ie = min(ib + B, n2 - 1)
+                    ctx.count("bricks", 1)
+                    if not p.opaque[kb // C:-(-ke // C), jb // C:-(-je // C),
+                                    ib // C:-(-ie // C)].any():
+                        ctx.count("bricks_empty", 1)  # never read
+                        continue
                     box_lo = np.array([ib, jb, kb], np.float64)
                     box_hi = np.array([ie, je, ke], np.float64)
                     rect = _screen_rect(cam, g, box_lo, box_hi, rp)
-                    ctx.count("bricks", 1)
                     if rect[0] >= rect[1] or rect[2] >= rect[3]:
                         continue
-                    sub = np.ascontiguousarray(data[:, jb:je + 1, ib:ie + 1])
-                    keys, dep, rgba = VI.cast_brick(
-                        sub, box_lo, box_lo, box_hi, p.cam, axis_world, inv_sp, org, rect,
-                        rp.W, rp.H, rp.T, rp.ntx, p.step, p.xs, p.rgb, p.sigma, p.tmin)
+                    # the brick's own samples, by byte range (a memory map's pages)
+                    sub = np.ascontiguousarray(data[kb:ke + 1, jb:je + 1, ib:ie + 1])
+                    ctx.advance(sub.nbytes)
+                    keys, dep, rgba, taken = RC.cast_brick(
+                        sub, box_lo, a, b, box_lo, box_hi, top, p.cam, axis_world, inv_sp, org,
+                        rect, rp.W, rp.H, rp.T, rp.ntx, *p.cast_args())
                     ctx.count("rays", int((rect[1] - rect[0]) * (rect[3] - rect[2])))
+                    ctx.count("ray_samples", taken)
                     ctx.count("partials", len(keys))
                     if len(keys):
                         v = np.empty(len(keys), VI.PARTIAL_DTYPE)
@@ -379,6 +481,7 @@ class _Input:
     bounds: np.ndarray | None = None
     scalar_range: tuple | None = None
     name: str = ""
+    blocks: tuple | None = None  # grids: (bmin, bmax) per SKIP_CELL block
 
 
 def _open(input: Any, scalar: str | None, spacing, origin) -> _Input:
@@ -397,8 +500,10 @@ def _open(input: Any, scalar: str | None, spacing, origin) -> _Input:
         if min(g.shape) < 2:
             raise InputError(f"{name}: a volume needs at least 2 samples along every axis, "
                              f"got shape {list(g.shape)}")
-        return _Input("grid", grid=g, bounds=g.bounds, scalar_range=g.scan_range(name),
-                      name=name)
+        bmin, bmax = g.scan_blocks(name, SKIP_CELL)
+        return _Input("grid", grid=g, bounds=g.bounds,
+                      scalar_range=(float(bmin.min()), float(bmax.max())), name=name,
+                      blocks=(bmin, bmax))
     else:
         raise InputError(f"volume_render: cannot render a {type(input).__name__}")
     name = mesh.source or "tetrahedral mesh"
@@ -433,6 +538,29 @@ def _grid_splits(g: Grid, brick: int, layers_per_split: int) -> list[SlabSplit]:
             for i, k in enumerate(range(0, nl, per))]
 
 
+def _choose_method(inp: _Input, memory: int) -> tuple[str, str]:
+    """Default method and why: faces for meshes; for grids image space (rays)
+    while the volume is at most :data:`RAYS_MAX_BUDGETS` task budgets, else
+    sort-last bricks (each brick read once)."""
+    if inp.kind == "tets":
+        return "faces", "tetrahedral mesh"
+    vbytes = float(np.prod(inp.grid.shape)) * 4
+    if vbytes <= RAYS_MAX_BUDGETS * memory:
+        return "rays", (f"image space: the volume ({vbytes / 2**20:.0f} MiB as float32) is "
+                        f"at most {RAYS_MAX_BUDGETS:g} task budgets ({memory / 2**20:.0f} MiB)")
+    return "bricks", (f"sort-last bricks: the volume ({vbytes / 2**20:.0f} MiB as float32) "
+                      f"is more than {RAYS_MAX_BUDGETS:g} task budgets "
+                      f"({memory / 2**20:.0f} MiB)")
+
+
+def _ray_splits(g: Grid, rp: RJ.RenderPlan, workers: int) -> list[RaySplit]:
+    """Image tiles dealt round-robin to ``RAY_TASKS_PER_WORKER * workers`` tasks."""
+    tiles = np.array([(tx, ty) for ty in range(rp.nty) for tx in range(rp.ntx)], np.int64)
+    n = max(1, min(len(tiles), RAY_TASKS_PER_WORKER * max(1, workers)))
+    vbytes = int(np.prod(g.shape)) * 4
+    return [RaySplit(i, g, np.ascontiguousarray(tiles[i::n]), vbytes // n) for i in range(n)]
+
+
 def build_volume_job(
     input: Any,
     output: str,
@@ -453,6 +581,7 @@ def build_volume_job(
     tile: int | None = None,
     step: float | None = None,
     brick: int = DEFAULT_BRICK,
+    exact: bool = False,
     faces_per_split: int | None = None,
     layers_per_split: int | None = None,
     spacing: Any = None,
@@ -502,10 +631,15 @@ def build_volume_job(
         raise InputError(f"--tf: {e}") from None
 
     inp = _open(input, scalar, spacing, origin)
+    if workers is None:
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+    mem = int(memory or (512 << 20))
+    choice = "given"
     if method is None:
-        method = "faces" if inp.kind == "tets" else "bricks"
-    if method == "bricks" and inp.kind == "tets":
-        raise InputError(f"{inp.name}: the bricks method needs a structured volume; "
+        method, choice = _choose_method(inp, mem)
+    if method in ("bricks", "rays") and inp.kind == "tets":
+        raise InputError(f"{inp.name}: the {method} method needs a structured volume; "
                          "tetrahedral meshes use --method faces")
     b = inp.bounds
     diag = float(np.linalg.norm(b[1] - b[0]))
@@ -518,11 +652,7 @@ def build_volume_job(
     else:
         camera = camera.resized(w, h)
 
-    if workers is None:
-        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
-            os.cpu_count() or 1)
-    mem = int(memory or (512 << 20))
-    estimate: dict[str, float] = {}
+    estimate: dict[str, Any] = {"method_choice": choice}
     if inp.kind == "tets":
         faces, cells, degenerate = inp.mesh.faces()
         pts = np.ascontiguousarray(inp.mesh.points, np.float64)
@@ -548,6 +678,10 @@ def build_volume_job(
             est = float(w * h * ss * ss) * max(1.0, nb ** (1.0 / 3.0))
             est_bytes = est * (8 + VI.PARTIAL_DTYPE.itemsize)
             estimate.update(partials=est, bricks=nb)
+        elif method == "rays":
+            est = float(w * h * ss * ss)
+            est_bytes = est * (8 + VI.PARTIAL_DTYPE.itemsize)
+            estimate.update(partials=est)
         else:
             splits = _grid_splits(g, int(brick), int(layers_per_split or
                                                      max(1, -(-nl // (4 * workers)))))
@@ -563,7 +697,14 @@ def build_volume_job(
     rp = RJ.RenderPlan(w, h, ss, tile_px, camera.matrix(), shading, "volume", 0.0, 0, kind,
                        block, nred, bg, None, camera.to_dict())
     plan = VolumePlan(rp, method, res.xs, res.rgb, res.sigma, _camera_array(camera),
-                      float(step))
+                      float(step), exact=bool(exact))
+    if inp.kind == "grid":
+        plan.table = PI.build_table(res.xs, res.rgb, res.sigma, float(step))
+        plan.opaque = PI.opaque_cells(inp.blocks[0], inp.blocks[1], res.xs, res.rgb, res.sigma)
+        estimate["blocks_transparent"] = int((plan.opaque == 0).sum())
+        estimate["blocks"] = int(plan.opaque.size)
+        if method == "rays":
+            splits = _ray_splits(inp.grid, rp, workers)
     st = Step("volume-render", VolumeMap(plan), plan.value_dtype,
               image_tiles.TilePartitionerFactory(rp), VolumeReduce(plan))
     job = Job("volume-render", ListSource(splits), [st], output=str(output),
@@ -609,8 +750,15 @@ def volume_render(
         Point scalar of a mesh (may be omitted when it has just one).
     tf : str or TransferFunction
         A preset (:data:`mrviz.kernels.transfer.PRESETS`) or a JSON file.
-    method : {"faces", "bricks"}, optional
-        Default: ``faces`` for meshes, ``bricks`` for grids.
+    method : {"faces", "bricks", "rays"}, optional
+        ``faces``: cell faces as fragments, sorted per pixel in the reduce (the
+        paper's method; voxels as faces for grids); ``bricks`` (grids,
+        sort-last): each map task ray-casts its bricks into partial images
+        composited in the reduce; ``rays`` (grids, sort-first): each map task
+        casts the rays of its image tiles through the whole volume. Default:
+        ``faces`` for meshes; for grids ``rays`` unless the volume is larger
+        than :data:`RAYS_MAX_BUDGETS` task budgets, then ``bricks`` (the
+        report says which and why).
     size, supersample, azimuth, elevation, zoom, ortho
         As for :func:`mrviz.render`.
     engine, workers, reducers, memory, spark_master, max_attempts, progress
@@ -619,9 +767,10 @@ def volume_render(
         ``fov``, ``up``, ``camera``, ``background``, ``tile`` (as for
         :func:`mrviz.render`); ``step`` (bricks: sampling step in world units,
         default half the smallest spacing); ``brick`` (brick side in voxels,
-        default 32); ``faces_per_split``, ``layers_per_split`` (map task
-        sizes); ``spacing``, ``origin`` (of a volume array or file);
-        ``overwrite`` (replace whatever is at ``output``).
+        default 32); ``exact`` (grids: integrate every ray segment exactly
+        instead of the pre-integrated table; the oracle); ``faces_per_split``,
+        ``layers_per_split`` (map task sizes); ``spacing``, ``origin`` (of a
+        volume array or file); ``overwrite`` (replace whatever is at ``output``).
 
     Returns
     -------
@@ -640,7 +789,11 @@ def volume_render(
     rp = plan.render
     result.report["volume_render"] = {
         "size": [rp.width, rp.height], "supersample": rp.ss, "tile": rp.tile_px,
-        "method": plan.method, "kind": rp.kind, "camera": rp.camera,
+        "method": plan.method, "method_choice": job.estimate["method_choice"],  # type: ignore
+        "integration": ("exact" if plan.exact or plan.table is None else
+                        "pre-integrated table, " + ("nearest" if plan.table.nearest
+                                                    else "bilinear")),
+        "kind": rp.kind, "camera": rp.camera,
         "estimate": job.estimate,  # type: ignore[attr-defined]
     }
     return result
