@@ -320,3 +320,18 @@ def test_weld_merges_shared_edges_into_a_sphere():
 def test_slab_of_wrong_shape_rejected():
     with pytest.raises(ValueError, match="cell range"):
         marching_cubes_slab(np.zeros((4, 4, 4)), np.array([0.0]), cells=(0, 4))
+
+
+def test_stored_tables_are_the_built_tables():
+    """mc_tables.npz (loaded at import, to spare every process the 0.3 s build)
+    holds exactly what the table construction makes."""
+    from mrviz.kernels import mc_tables
+
+    built = mc_tables._build()
+    stored = (mc_tables.TRI_TABLE, mc_tables.NTRI, mc_tables.EDGE_MASK, mc_tables.CENTRE_MASK,
+              mc_tables.AMBIGUOUS_FACES)
+    with np.load(mc_tables.TABLES_FILE) as z:
+        assert len(z.files) == 5
+    for a, b in zip(stored, built, strict=True):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(a, b)

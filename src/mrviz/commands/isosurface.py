@@ -68,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
     if args.engine == "local":
         from mrviz.engines.local import prestart
 
-        prestart()  # the pool loads while this process imports, opens and plans
+        # the pool loads while this process imports, opens and plans
+        prestart(("mrviz.jobs.isosurface", "mrviz.jobs.isosurface_parts"))
     from mrviz.jobs.isosurface import parse_count, parse_levels
 
     levels = parse_levels(args.levels) if args.levels is not None else None

@@ -34,7 +34,8 @@ def run(args: argparse.Namespace) -> int:
     if args.engine == "local":
         from mrviz.engines.local import prestart
 
-        prestart()  # the pool loads while this process imports and converts the input
+        # the pool loads while this process imports and converts the input
+        prestart(("mrviz.jobs.simplify", "mrviz.kernels.quadrics"))
     from mrviz.jobs.simplify import simplify
 
     grid = None

@@ -97,13 +97,14 @@ class _Worker:
         self.proc.join(timeout=5)
 
 
-def prestart() -> None:
+def prestart(modules: tuple[str, ...] = ()) -> None:
     """Start the pool's fork server now: it imports numpy, numba and the task
-    code (about 0.7 s of CPU) while the caller still opens its input and plans
-    its job, instead of after. A no-op when it already runs."""
+    code (about 0.7 s of CPU), and ``modules`` (the job's, so that workers do
+    not import them when they unpickle the steps), while the caller still opens
+    its input and plans its job, instead of after. A no-op when it already runs."""
     from multiprocessing import forkserver
 
-    mp.get_context("forkserver").set_forkserver_preload(["mrviz.engines.warm"])
+    mp.get_context("forkserver").set_forkserver_preload(["mrviz.engines.warm", *modules])
     forkserver.ensure_running()
 
 

@@ -255,14 +255,15 @@ def join_plys(stems: list[str], final: str, normals: bool, chunk: int = 1 << 20)
                     i, j = np.searchsorted(ml, [a, a + len(v)])
                     keep[ml[i:j] - a] = False
                     v[keep].tofile(out)
-        for s, (_, nf), (base_idx, ml, gm) in zip(stems, counts, maps, strict=True):
+        for s, (nv, nf), (base_idx, ml, gm) in zip(stems, counts, maps, strict=True):
             if base_idx == 0 and len(ml) == 0:  # indices are global already
                 copy_range(s + ".f", out, 0, nf * PLY_FACE_DTYPE.itemsize)
                 continue
+            remap = _to_global(np.arange(nv, dtype=np.int64), base_idx, ml, gm).astype("<i4")
             with open(s + ".f", "rb") as src:
                 for a in range(0, nf, chunk):
                     f = np.fromfile(src, PLY_FACE_DTYPE, min(chunk, nf - a))
-                    f["i"] = _to_global(f["i"].astype(np.int64), base_idx, ml, gm)
+                    f["i"] = remap[f["i"]]
                     f.tofile(out)
         out.seek(0)
         out.write(header)

@@ -51,6 +51,7 @@ to the below side (towards decreasing values, scikit-image's "descent").
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
@@ -298,7 +299,28 @@ def _build() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 #: whose crossings the centre vertex averages. ``AMBIGUOUS_FACES[case]``: bit ``f`` set
 #: when face ``f`` needs the decider. Only ``face_bits`` that are subsets of
 #: ``AMBIGUOUS_FACES[case]`` are filled.
-TRI_TABLE, NTRI, EDGE_MASK, CENTRE_MASK, AMBIGUOUS_FACES = _build()
+#: The tables as :func:`_build` makes them, stored beside this module: building
+#: them takes about 0.3 s, paid by every process (the driver and each worker)
+#: that imports the kernels. ``tests/test_marching_cubes.py`` checks the file
+#: against :func:`_build`; :func:`write_tables` rewrites it after a change.
+TABLES_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "mc_tables.npz")
+_NAMES = ("tri_table", "ntri", "edge_mask", "centre_mask", "ambiguous_faces")
+
+
+def write_tables(path: str = TABLES_FILE) -> None:
+    """Store :func:`_build`'s tables in ``path``."""
+    np.savez_compressed(path, **dict(zip(_NAMES, _build(), strict=True)))
+
+
+def _load() -> tuple[np.ndarray, ...]:
+    try:
+        with np.load(TABLES_FILE) as z:
+            return tuple(z[n] for n in _NAMES)
+    except (OSError, KeyError, ValueError):
+        return _build()
+
+
+TRI_TABLE, NTRI, EDGE_MASK, CENTRE_MASK, AMBIGUOUS_FACES = _load()
 MAX_TRIANGLES = TRI_TABLE.shape[2] // 3
 
 
