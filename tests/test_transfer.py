@@ -12,6 +12,7 @@ from scipy.integrate import quad
 
 from mrviz.kernels import transfer as TF
 from mrviz.kernels import volume_integrate as VI
+from mrviz.kernels.composite import blend_premultiplied
 
 
 def integrate(tf, s0, s1, length, acc=None):
@@ -96,12 +97,12 @@ def test_opaque_segment_terminates_at_tmin_or_better():
     assert acc[0] == pytest.approx(1.0, abs=1e-9)
 
 
-def test_composite_over_two_partials_in_depth_order():
+def test_partials_blend_over_in_depth_order():
     # front: (0.2, 0, 0, a=0.5), back: (0, 0.3, 0, a=0.6), given back first
     local = np.array([3, 3], np.int64)
     depth = np.array([2.0, 1.0], np.float32)
     rgba = np.array([[0, 0.3, 0, 0.6], [0.2, 0, 0, 0.5]], np.float32)
-    out = VI.composite_over(local, depth, rgba, 4, 0.0)
+    out = blend_premultiplied(local, depth, rgba, 4, 0.0)
     np.testing.assert_allclose(out[3], [0.2, 0.5 * 0.3, 0, 1 - 0.5 * 0.4], rtol=1e-6)
     assert (out[:3] == 0).all()
 

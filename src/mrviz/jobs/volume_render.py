@@ -33,17 +33,21 @@ from typing import Any
 
 import numpy as np
 
+from mrviz.blobs import blob_dtype, pack_blobs
 from mrviz.camera import Camera
 from mrviz.errors import InputError
 from mrviz.job import Batch, Job, ListSource, Step, TaskContext
 from mrviz.jobs import image_tiles
 from mrviz.jobs import render as RJ
+from mrviz.kernels import composite
 from mrviz.kernels import preintegrate as PI
 from mrviz.kernels import raster as R
 from mrviz.kernels import raycast as RC
 from mrviz.kernels import tet_faces as TFK
+from mrviz.kernels import tileblock as TB
 from mrviz.kernels import transfer as TFN
 from mrviz.kernels import volume_integrate as VI
+from mrviz.kernels.sort import argsort_keys
 
 METHODS = ("faces", "bricks", "rays")
 DEFAULT_BRICK = 32
@@ -238,7 +242,7 @@ class VolumePlan:
 
     @property
     def value_dtype(self) -> np.dtype:
-        return TFK.FRAG_DTYPE if self.method == "faces" else VI.PARTIAL_DTYPE
+        return TFK.FRAG_DTYPE if self.method == "faces" else PARTIAL_BLOB
 
     @property
     def camera(self) -> Camera:
@@ -313,6 +317,27 @@ def _frag_batches(plan: VolumePlan, points, scalar, faces, cells, ctx: TaskConte
             yield Batch(k, v)
 
 
+#: Words of one partial-image layer in a tile block: premultiplied RGBA and the
+#: depth where the partial starts along the ray (float32 each).
+PARTIAL_WORDS = 5
+PARTIAL_BLOB = blob_dtype()
+
+
+def partial_blocks(rp: RJ.RenderPlan, keys: np.ndarray, depth: np.ndarray | None,
+                   rgba: np.ndarray) -> Batch:
+    """Partial images (sample keys, start depths, premultiplied RGBA) as one
+    sparse tile block per tile (:mod:`mrviz.kernels.tileblock`), keyed by tile."""
+    keys, order = argsort_keys(keys)
+    layers = np.empty((len(keys), PARTIAL_WORDS), np.float32)
+    layers[:, :4] = rgba[order]
+    layers[:, 4] = 0.0 if depth is None else depth[order]
+    S = np.uint64(rp.T * rp.T)
+    tiles, words, offsets = TB.encode_layers((keys // S).astype(np.int64),
+                                             (keys % S).astype(np.int64),
+                                             layers.view(np.uint32), int(S))
+    return pack_blobs(tiles.astype(np.uint64), words.view(np.uint8), offsets * 4, PARTIAL_BLOB)
+
+
 class VolumeMap:
     """``map(split, ctx)`` of the volume render step (picklable)."""
 
@@ -348,10 +373,7 @@ class VolumeMap:
         ctx.count("ray_samples", taken)
         ctx.count("partials", len(keys))
         if len(keys):
-            v = np.empty(len(keys), VI.PARTIAL_DTYPE)
-            v["depth"] = 0.0
-            v["rgba"] = rgba
-            yield Batch(keys, v)
+            yield partial_blocks(rp, keys, None, rgba)
 
     def _voxel_faces(self, split: SlabSplit, ctx: TaskContext) -> Iterator[Batch]:
         g = split.grid
@@ -381,6 +403,7 @@ class VolumeMap:
         C = SKIP_CELL
         for kb in range(split.k0, split.k1, B):
             ke = min(kb + B, split.k1)
+            layer: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
             for jb in range(0, n1 - 1, B):
                 je = min(jb + B, n1 - 1)
                 for ib in range(0, n2 - 1, B):
@@ -405,10 +428,11 @@ class VolumeMap:
                     ctx.count("ray_samples", taken)
                     ctx.count("partials", len(keys))
                     if len(keys):
-                        v = np.empty(len(keys), VI.PARTIAL_DTYPE)
-                        v["depth"] = dep
-                        v["rgba"] = rgba
-                        yield Batch(keys, v)
+                        layer.append((keys, dep, rgba))
+            if layer:  # one block per tile for the brick layer
+                yield partial_blocks(rp, np.concatenate([k for k, _, _ in layer]),
+                                     np.concatenate([d for _, d, _ in layer]),
+                                     np.concatenate([r for _, _, r in layer]))
 
 
 def _screen_rect(cam: Camera, g: Grid, box_lo: np.ndarray, box_hi: np.ndarray,
@@ -439,23 +463,38 @@ class VolumeReduce:
         self.plan = plan
 
     def resolve(self, tid: int, parts: list[Batch]) -> np.ndarray:
-        """Premultiplied RGBA of tile ``tid``, shape (th, tw, 4) float32 (pixels)."""
+        """Premultiplied RGBA of tile ``tid`` from its fragments (faces), shape
+        (th, tw, 4) float32 (pixels)."""
         p = self.plan
         rp = p.render
         T = rp.T
         b = Batch.concat(parts, p.value_dtype)
         local = (b.keys - np.uint64(tid * T * T)).astype(np.int64)
         tx, ty = tid % rp.ntx, tid // rp.ntx
-        if p.method == "faces":
-            v = b.values
-            cam = p.cam
-            rgba = VI.composite_fragments(
-                local, np.ascontiguousarray(v["depth"]), np.ascontiguousarray(v["scalar"]),
-                np.ascontiguousarray(v["cell"]), T, tx * T, ty * T, rp.W, rp.H, cam[13],
-                cam[14], bool(cam[12]), p.xs, p.rgb, p.sigma, p.tmin)
-        else:
-            rgba = VI.composite_over(local, np.ascontiguousarray(b.values["depth"]),
-                                     np.ascontiguousarray(b.values["rgba"]), T * T, p.tmin)
+        v = b.values
+        cam = p.cam
+        rgba = VI.composite_fragments(
+            local, np.ascontiguousarray(v["depth"]), np.ascontiguousarray(v["scalar"]),
+            np.ascontiguousarray(v["cell"]), T, tx * T, ty * T, rp.W, rp.H, cam[13],
+            cam[14], bool(cam[12]), p.xs, p.rgb, p.sigma, p.tmin)
+        return self._pixels(tid, rgba)
+
+    def resolve_blocks(self, tid: int, words: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+        """Premultiplied RGBA of tile ``tid`` from its partial-image blocks:
+        every sample's partials "over" in depth order (:mod:`mrviz.kernels.composite`)."""
+        p = self.plan
+        S = p.render.T * p.render.T
+        local, layers = TB.decode_layers(words, offsets)
+        order = composite.group_by_sample(local, S)
+        lay = layers[order].view(np.float32)
+        rgba = composite.blend_premultiplied(local[order], np.ascontiguousarray(lay[:, 4]),
+                                             np.ascontiguousarray(lay[:, :4]), S, p.tmin)
+        return self._pixels(tid, rgba)
+
+    def _pixels(self, tid: int, rgba: np.ndarray) -> np.ndarray:
+        rp = self.plan.render
+        T = rp.T
+        tx, ty = tid % rp.ntx, tid // rp.ntx
         th = min(rp.tile_px, rp.height - ty * rp.tile_px)
         tw = min(rp.tile_px, rp.width - tx * rp.tile_px)
         img = rgba.reshape(T, T, 4)[:th * rp.ss, :tw * rp.ss]
@@ -464,8 +503,12 @@ class VolumeReduce:
     def __call__(self, chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
         rp = self.plan.render
         writer = image_tiles.TileWriter(rp, ctx.output_dir)
-        for tid, parts in image_tiles.tile_segments(chunks, rp.T * rp.T, ctx):
-            writer.add(tid, RJ.finish_pixels(rp, self.resolve(tid, parts)))
+        if self.plan.method == "faces":
+            for tid, parts in image_tiles.tile_segments(chunks, rp.T * rp.T, ctx):
+                writer.add(tid, RJ.finish_pixels(rp, self.resolve(tid, parts)))
+        else:
+            for tid, words, offsets in image_tiles.tile_blocks(chunks, ctx):
+                writer.add(tid, RJ.finish_pixels(rp, self.resolve_blocks(tid, words, offsets)))
         writer.close(ctx)
         return iter(())
 
@@ -676,11 +719,11 @@ def build_volume_job(
             splits = _grid_splits(g, B, group)
             nb = slabs * -(-(g.shape[1] - 1) // B) * -(-(g.shape[2] - 1) // B)
             est = float(w * h * ss * ss) * max(1.0, nb ** (1.0 / 3.0))
-            est_bytes = est * (8 + VI.PARTIAL_DTYPE.itemsize)
+            est_bytes = est * 4 * PARTIAL_WORDS
             estimate.update(partials=est, bricks=nb)
         elif method == "rays":
             est = float(w * h * ss * ss)
-            est_bytes = est * (8 + VI.PARTIAL_DTYPE.itemsize)
+            est_bytes = est * 4 * PARTIAL_WORDS
             estimate.update(partials=est)
         else:
             splits = _grid_splits(g, int(brick), int(layers_per_split or
@@ -706,7 +749,8 @@ def build_volume_job(
         if method == "rays":
             splits = _ray_splits(inp.grid, rp, workers)
     st = Step("volume-render", VolumeMap(plan), plan.value_dtype,
-              image_tiles.TilePartitionerFactory(rp), VolumeReduce(plan))
+              image_tiles.TilePartitionerFactory(rp, tile_keys=method != "faces"),
+              VolumeReduce(plan))
     job = Job("volume-render", ListSource(splits), [st], output=str(output),
               publish=image_tiles.TilePublish(rp), output_kind=kind, overwrite=overwrite)
     job.estimate = estimate  # type: ignore[attr-defined]

@@ -48,8 +48,6 @@ _GL_X = np.array([-0.9061798459386640, -0.5384693101056831, 0.0,
 _GL_W = np.array([0.2369268850561891, 0.4786286704993665, 0.5688888888888889,
                   0.4786286704993665, 0.2369268850561891])
 
-#: Value of a partial image record (brick ray casting): entry distance + RGBA.
-PARTIAL_DTYPE = np.dtype([("depth", "<f4"), ("rgba", "<f4", (4,))])
 
 
 @njit(cache=True, inline="always")
@@ -281,56 +279,5 @@ def composite_fragments(local, depth, scalar, cell, tile, x0, y0, width, height,
         out[li, 1] = acc[1]
         out[li, 2] = acc[2]
         out[li, 3] = 1.0 - acc[3]
-        i = j
-    return out
-
-
-@njit(cache=True)
-def composite_over(local, depth, rgba, npix, tmin):
-    """Sort-last compositing: the partial images of each sample in depth
-    order with the "over" operator (stable on ties).
-
-    Parameters
-    ----------
-    local : numpy.ndarray, shape (n,), int64, sorted
-    depth : numpy.ndarray, shape (n,), float32
-    rgba : numpy.ndarray, shape (n, 4), float32
-        Premultiplied partials.
-
-    Returns
-    -------
-    numpy.ndarray, shape (npix, 4), float32
-    """
-    out = np.zeros((npix, 4), np.float32)
-    n = local.shape[0]
-    buf = np.empty(64, np.int64)
-    i = 0
-    while i < n:
-        j = i + 1
-        while j < n and local[j] == local[i]:
-            j += 1
-        if j - i > buf.shape[0]:
-            buf = np.empty(2 * (j - i), np.int64)
-        idx = buf[:j - i]
-        for q in range(j - i):
-            idx[q] = i + q
-        _stable_sort_by(idx, depth)
-        r = 0.0
-        g = 0.0
-        b = 0.0
-        tr = 1.0
-        for q in range(j - i):
-            f = idx[q]
-            r += tr * rgba[f, 0]
-            g += tr * rgba[f, 1]
-            b += tr * rgba[f, 2]
-            tr *= 1.0 - rgba[f, 3]
-            if tr < tmin:
-                break
-        li = local[i]
-        out[li, 0] = r
-        out[li, 1] = g
-        out[li, 2] = b
-        out[li, 3] = 1.0 - tr
         i = j
     return out
