@@ -212,3 +212,108 @@ def test_python_calls_work_from_any_main_module(tmp_path, how):
                        cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.split() == ["ok", "True"]
+
+
+# --------------------------------------------------------------------------- a full disk
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 4 MiB tmpfs mounted for the test (needs root; skipped, saying so, where
+    mounting is impossible)."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mnt)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip() or 'not root'}): "
+                    "the full-disk cases did not run")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+def test_baseline_input_that_cannot_fit_is_refused_before_writing(tmp_path, small_disk):
+    r = _cli(["baseline", "--size", "3M", "-o", "b", "--engine", "inline"], tmp_path,
+             env={"MRVIZ_TMPDIR": str(small_disk)})
+    assert r.returncode == 2, r.stderr
+    assert "needs 6 MiB there" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert os.listdir(small_disk) == [] and not (tmp_path / "b").exists()
+
+
+def test_map_output_that_cannot_fit_is_refused_before_the_job(tmp_path, small_disk):
+    from mrviz.jobs.baseline import generate
+
+    generate(str(tmp_path / "in.bin"), 6 << 20)
+    r = _cli(["baseline", "--input", "in.bin", "-o", "b", "--engine", "local"], tmp_path,
+             env={"MRVIZ_TMPDIR": str(small_disk)})
+    assert r.returncode == 2, r.stderr
+    assert "map output needs about 6.0 MiB" in r.stderr
+    assert os.listdir(small_disk) == [] and not (tmp_path / "b").exists()
+
+
+def test_disk_filling_up_mid_job_fails_it_and_leaves_nothing(tmp_path, small_disk):
+    """The estimate passes (scratch elsewhere) but the output's disk fills in
+    the reduce tasks: one line, exit 1, no partial output and no temporary."""
+    from mrviz.jobs.baseline import generate
+
+    generate(str(tmp_path / "in.bin"), 6 << 20)
+    out = small_disk / "b"
+    r = _cli(["baseline", "--input", "in.bin", "-o", str(out), "--engine", "local",
+              "--workers", "2", "--max-attempts", "2", "--no-progress"], tmp_path)
+    assert r.returncode == 1, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("mrviz: job failed:")
+    assert "No space left on device" in r.stderr and "Traceback" not in r.stderr
+    assert os.listdir(small_disk) == []
+    assert os.listdir(tmp_path / "tmp") == [] if (tmp_path / "tmp").exists() else True
+
+
+# --------------------------------------------------------------------------- Spark
+
+
+def test_spark_failed_job_and_unreachable_master_are_one_line(tmp_path):
+    runner = textwrap.dedent("""
+        import sys, mrviz, jobs_for_tests as J
+        from mrviz.errors import JobFailed
+        try:
+            mrviz.run(J.identity_job(J.splits(fail_dir=sys.argv[1], fail_mode="always")),
+                      engine="spark", workers=2, max_attempts=2)
+        except JobFailed as e:
+            print("mrviz: job failed:", e, file=sys.stderr)
+            sys.exit(1)
+    """)
+    (tmp_path / "f").mkdir()
+    r = subprocess.run([sys.executable, "-c", runner, str(tmp_path / "f")], env=_env(tmp_path),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1
+    assert r.stderr.strip() == "mrviz: job failed: RuntimeError: injected failure in split " \
+        + r.stderr.strip()[-1], r.stderr
+    # the task directories of the failed attempts are gone, Spark's own too
+    assert sorted(os.listdir(tmp_path)) == ["f"]
+    t0 = time.monotonic()
+    r = _cli(["baseline", "--size", "1M", "-o", "b", "--engine", "spark",
+              "--spark-master", "spark://127.0.0.1:9"], tmp_path)
+    assert r.returncode == 2
+    assert r.stderr.strip() == ("mrviz: error: --spark-master spark://127.0.0.1:9: cannot "
+                                "connect (Connection refused)")
+    assert time.monotonic() - t0 < 60
+
+
+def test_spark_cluster_command_errors_and_remembered_ports(tmp_path):
+    r = _cli(["spark-cluster", "run", "--", "/missing-command"], tmp_path)
+    assert r.returncode == 2 and "/missing-command: no such command" in r.stderr
+    state = str(tmp_path / "state")
+    r = _cli(["spark-cluster", "--webui-port", "0", "--port", "0", "--state-dir", state,
+              "--workers", "1", "start"], tmp_path, timeout=200)
+    try:
+        assert r.returncode == 0, r.stdout + r.stderr
+        url = r.stdout.split(":", 3)
+        url = r.stdout.split()[0].rstrip(":")
+        s = _cli(["spark-cluster", "--state-dir", state, "status"], tmp_path)
+        assert s.returncode == 0 and s.stdout.strip() == f"{url}: 1 workers alive", s.stdout
+    finally:
+        st = _cli(["spark-cluster", "--state-dir", state, "stop"], tmp_path)
+    assert st.returncode == 0 and st.stdout.strip() == f"{url}: stopped"
+    s = _cli(["spark-cluster", "--state-dir", state, "status"], tmp_path)
+    assert s.returncode == 1

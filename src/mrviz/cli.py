@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
 
@@ -52,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mrviz: error: {e}", file=sys.stderr)
         return 2
     except JobFailed as e:
+        if e.detail and os.environ.get("MRVIZ_VERBOSE"):
+            print(e.detail.rstrip(), file=sys.stderr)
         print(f"mrviz: job failed: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

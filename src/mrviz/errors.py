@@ -22,10 +22,24 @@ class InputError(MrvizError, ValueError):
 class JobFailed(MrvizError, RuntimeError):
     """A task failed on every attempt; ``message`` is the task's own error."""
 
-    def __init__(self, message: str, *, task: str = "", attempts: int = 0):
+    def __init__(self, message: str, *, task: str = "", attempts: int = 0, detail: str = ""):
         super().__init__(message)
         self.task = task
         self.attempts = attempts
+        self.detail = detail  # the full trace (printed with --verbose)
+
+
+def describe(e: BaseException) -> str:
+    """A task's exception as one line (``Type: message``); numpy's short-write
+    error, which has no errno, is said for what it almost always is."""
+    import re
+
+    text = str(e).strip().splitlines()[0] if str(e).strip() else ""
+    m = re.fullmatch(r"(\d+) requested and (\d+) written", text)
+    if isinstance(e, OSError) and m:
+        text = (f"No space left on device? only {int(m.group(2)):,} of {int(m.group(1)):,} "
+                "bytes could be written")
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
 
 
 class Terminated(KeyboardInterrupt):

@@ -50,6 +50,8 @@ def add_engine_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.add_argument("--report", default=None,
                    help="where to write the JSON job report (default: next to the output)")
+    g.add_argument("--verbose", action="store_true",
+                   help="a failed job prints its task's full trace; Spark's own log shows")
     g.add_argument("--overwrite", action="store_true",
                    help="replace whatever is at the output paths (default: only a previous "
                         "mrviz output of the same kind; inputs are never replaced)")
@@ -61,6 +63,10 @@ def engine_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     from mrviz.engines.settings import check_limits
 
     check_limits(args.engine, args.workers, args.memory, args.spark_master)
+    if args.verbose:
+        import os
+
+        os.environ["MRVIZ_VERBOSE"] = "1"
     return {
         "engine": args.engine,
         "workers": args.workers,

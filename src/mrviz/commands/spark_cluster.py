@@ -32,8 +32,10 @@ def _add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=positive_int, default=2, help="worker processes (2)")
     p.add_argument("--cores", type=positive_int, default=1, help="cores per worker (1)")
     p.add_argument("--worker-memory", default="3g", help="memory per worker (3g)")
-    p.add_argument("--port", type=int, default=7077, help="master port (7077)")
-    p.add_argument("--webui-port", type=int, default=8080, help="master web UI port (8080)")
+    p.add_argument("--port", type=int, default=None,
+                   help="master port (7077; 0: a free one; status/stop: the one start used)")
+    p.add_argument("--webui-port", type=int, default=None,
+                   help="master web UI port (8080; 0: a free one; status/stop: as start)")
     p.add_argument("--state-dir", default=DEFAULT_STATE, help="pids and logs")
 
 
@@ -50,7 +52,17 @@ def run(args: argparse.Namespace) -> int:
         cmd = cmd[cut + 1:]
     elif args.action != "run" and cmd:
         raise InputError(f"spark-cluster {args.action}: unexpected arguments {' '.join(cmd)}")
-    c = Cluster(args.state_dir, port=args.port, webui_port=args.webui_port)
+    if args.action in ("start", "run"):
+        c = Cluster(args.state_dir, port=7077 if args.port is None else args.port,
+                    webui_port=8080 if args.webui_port is None else args.webui_port)
+    else:
+        c = Cluster.remembered(args.state_dir, args.port, args.webui_port)
+    if args.action == "run" and cmd:
+        import shutil
+
+        if shutil.which(cmd[0]) is None:
+            raise InputError(f"spark-cluster run: {cmd[0]}: no such command (or not "
+                             "executable)")
     if args.action == "start":
         c.start(args.workers, args.cores, args.worker_memory)
         print(f"{c.master_url}: master and {c.alive_workers()} workers up (logs in {c.state_dir})")

@@ -24,7 +24,13 @@ from mrviz.engines.localfs import (
     reduce_output_paths,
 )
 from mrviz.engines.memory import PeakRSS
-from mrviz.engines.outputs import check_job_output, finish_report, make_output_tmp, publish_output
+from mrviz.engines.outputs import (
+    check_free_space,
+    check_job_output,
+    finish_report,
+    make_output_tmp,
+    publish_output,
+)
 from mrviz.engines.progress import Progress
 from mrviz.engines.report import JobResult, StepReport
 from mrviz.engines.settings import Settings
@@ -54,6 +60,7 @@ class FileDriver:
         s = self.settings
         t0 = time.perf_counter()
         check_job_output(job)
+        check_free_space(job, s)
         work = tempfile.mkdtemp(prefix=f"mrviz-{job.name}-", dir=s.tmp_dir or None)
         output_tmp = None
         reports: list[StepReport] = []

@@ -22,7 +22,7 @@ from multiprocessing.connection import wait
 
 from mrviz.engines.driver import FileDriver
 from mrviz.engines.localfs import TaskSpec, execute
-from mrviz.errors import InputError, JobFailed
+from mrviz.errors import InputError, JobFailed, describe
 
 
 def _worker_main(conn, steps_blob: bytes) -> None:
@@ -52,7 +52,7 @@ def _serve(conn, steps) -> None:
         except InputError as e:
             conn.send(("input_error", str(e), ""))
         except BaseException as e:  # noqa: BLE001 - reported to the driver
-            conn.send(("error", f"{type(e).__name__}: {e}", traceback.format_exc()))
+            conn.send(("error", describe(e), traceback.format_exc()))
         else:
             conn.send(("done", result))
 
@@ -206,6 +206,6 @@ class LocalDriver(FileDriver):
             print(tb)
         if spec.attempt >= max_attempts:
             raise JobFailed(f"{spec.name} failed after {spec.attempt} attempts: {why}",
-                            task=spec.name, attempts=spec.attempt)
+                            task=spec.name, attempts=spec.attempt, detail=tb)
         spec.attempt += 1
         queue.append(spec)

@@ -30,6 +30,39 @@ def check_job_output(job: Job) -> None:
         check_outputs([(job.output, output_kind(job))], overwrite=job.overwrite)
 
 
+def map_output_estimate(job: Job) -> int:
+    """The job's own estimate of its map output in bytes (``job.estimate
+    ["map_output_bytes"]``), else its input size when a step shuffles, else 0."""
+    est = getattr(job, "estimate", None)
+    if isinstance(est, dict) and est.get("map_output_bytes") is not None:
+        return int(est["map_output_bytes"])
+    if any(not getattr(st, "map_only", False) for st in job.steps):
+        return int(getattr(job.source, "nbytes", 0) or 0)
+    return 0
+
+
+def check_free_space(job: Job, settings: Settings, need: int | None = None) -> None:
+    """Refuse a job whose map output will not fit under the temporary
+    directory, before it starts (:class:`~mrviz.errors.InputError`)."""
+    import shutil
+
+    from mrviz.errors import InputError
+
+    if settings.engine == "spark" and settings.spark_master and \
+            not settings.spark_master.startswith("local"):
+        return  # shuffle files live on the cluster's workers
+    need = map_output_estimate(job) if need is None else need
+    tmp = settings.tmp_dir or tempfile.gettempdir()
+    free = shutil.disk_usage(tmp).free
+    if need > free:
+        raise InputError(f"{tmp}: {_mib(free)} free, but the {job.name} job's map output "
+                         f"needs about {_mib(need)}; set MRVIZ_TMPDIR to a larger disk")
+
+
+def _mib(n: int) -> str:
+    return f"{n / (1 << 20):,.1f} MiB"
+
+
 def make_output_tmp(job: Job, scratch: str | None) -> str:
     """The directory reduce tasks write into: a hidden sibling of the output
     (so publishing is a rename), or a scratch directory for a job without one."""

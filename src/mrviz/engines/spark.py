@@ -15,6 +15,7 @@ Counters travel in an accumulator; progress comes from the status tracker.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import sys
@@ -22,10 +23,17 @@ import tempfile
 import threading
 import time
 import uuid
+from dataclasses import replace
 
 import numpy as np
 
-from mrviz.engines.outputs import check_job_output, finish_report, make_output_tmp, publish_output
+from mrviz.engines.outputs import (
+    check_free_space,
+    check_job_output,
+    finish_report,
+    make_output_tmp,
+    publish_output,
+)
 from mrviz.engines.progress import Progress
 from mrviz.engines.report import JobResult, StepReport, new_stats
 from mrviz.engines.settings import Settings
@@ -42,10 +50,25 @@ from mrviz.io.atomic import remove
 from mrviz.job import Batch, BatchSplit, Job, PlanInfo, TaskContext
 
 _LOCK = threading.Lock()
+_STOP_AT_EXIT: list = []
+
+
+def _stop_active_context() -> None:
+    from pyspark import SparkContext
+
+    sc = SparkContext._active_spark_context
+    if sc is not None:
+        with contextlib.suppress(Exception):
+            sc.stop()
 
 
 def spark_context(settings: Settings):
     """The process's SparkContext for ``settings.spark_master`` (created once)."""
+    import warnings
+
+    # pyspark's note about the pandas version, whenever it imports its test utils
+    warnings.filterwarnings("ignore", message="PySpark does not yet fully support pandas",
+                            category=FutureWarning)
     try:
         from pyspark import SparkConf, SparkContext
     except ImportError:
@@ -54,12 +77,15 @@ def spark_context(settings: Settings):
         ) from None
     master = (settings.spark_master or os.environ.get("MRVIZ_SPARK_MASTER")
               or f"local[{settings.workers},{settings.max_attempts}]")
+    local_dir = settings.tmp_dir or tempfile.gettempdir()
     with _LOCK:
         sc = SparkContext._active_spark_context
-        if sc is not None and sc.master == master:
+        if sc is not None and sc.master == master and \
+                sc.getConf().get("spark.local.dir") == local_dir:
             return sc
         if sc is not None:
             sc.stop()
+        check_master_reachable(master)
         os.environ.setdefault("PYSPARK_PYTHON", sys.executable)
         os.environ.setdefault("PYSPARK_DRIVER_PYTHON", sys.executable)
         conf = (
@@ -75,13 +101,76 @@ def spark_context(settings: Settings):
             .set("spark.executorEnv.PYSPARK_PYTHON", sys.executable)
             .set("spark.driver.memory", os.environ.get("MRVIZ_SPARK_DRIVER_MEMORY", "2g"))
             .set("spark.executor.memory", os.environ.get("MRVIZ_SPARK_EXECUTOR_MEMORY", "2g"))
+            # shuffle files and spills follow $MRVIZ_TMPDIR (a cluster's workers
+            # use their own SPARK_LOCAL_DIRS)
+            .set("spark.local.dir", local_dir)
+            .set("spark.driver.extraJavaOptions", _log_options())
+            # a master that went away: fail in seconds, not after minutes of retries
+            .set("spark.deploy.maxExecutorRetries", "2")
         )
         numba_cache = os.environ.get("NUMBA_CACHE_DIR")
         if numba_cache:
             conf.set("spark.executorEnv.NUMBA_CACHE_DIR", numba_cache)
-        sc = SparkContext(conf=conf)
-        sc.setLogLevel("ERROR")
+        try:
+            with _jvm_stderr_quiet():
+                sc = SparkContext(conf=conf)
+        except Exception as e:  # noqa: BLE001 - no JVM, bad conf: one line
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise InputError(f"Spark did not start on {master}: {first} (is Java 17 "
+                             "installed? --verbose shows Spark's own log)") from None
+        sc.setLogLevel("WARN" if os.environ.get("MRVIZ_VERBOSE") else "OFF")
+        if not _STOP_AT_EXIT:
+            import atexit
+
+            # stopped cleanly, Spark removes its directories under spark.local.dir
+            atexit.register(_stop_active_context)
+            _STOP_AT_EXIT.append(True)
         return sc
+
+
+@contextlib.contextmanager
+def _jvm_stderr_quiet():
+    """The driver JVM starts with its standard error on /dev/null (it prints
+    start-up notes before any log configuration applies; with its log off it
+    has nothing else to say), unless ``MRVIZ_VERBOSE`` is set."""
+    if os.environ.get("MRVIZ_VERBOSE"):
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    null = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 2)
+    try:
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
+
+
+def _log_options() -> str:
+    """JVM options: Spark's log through mrviz's log4j2 configuration (silent
+    unless ``MRVIZ_VERBOSE`` is set, as ``--verbose`` does)."""
+    conf = os.path.join(os.path.dirname(os.path.abspath(__file__)), "log4j2.properties")
+    level = "warn" if os.environ.get("MRVIZ_VERBOSE") else "off"
+    return f"-Dlog4j2.configurationFile=file:{conf} -Dmrviz.log.level={level}"
+
+
+def check_master_reachable(master: str, timeout: float = 3.0) -> None:
+    """Raise :class:`InputError` naming the master when a ``spark://HOST:PORT``
+    master does not accept connections (else Spark retries for a minute)."""
+    import socket
+
+    if not master.startswith("spark://"):
+        return
+    for hostport in master[len("spark://"):].split(","):
+        host, _, port = hostport.rpartition(":")
+        try:
+            with socket.create_connection((host, int(port)), timeout=timeout):
+                return
+        except (OSError, ValueError) as e:
+            why = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+    raise InputError(f"--spark-master {master}: cannot connect ({why})")
 
 
 # --------------------------------------------------------------------------- accumulator
@@ -127,7 +216,11 @@ def _task_record(prefix: str, stats: dict, counters: dict, start: float) -> dict
 
 
 def _scratch(root: str | None) -> str:
-    return tempfile.mkdtemp(prefix="mrviz-task-", dir=root)
+    # under the job's own scratch directory when this executor shares the
+    # driver's disk (the driver removes it even after a killed executor),
+    # else in this machine's temporary directory
+    return tempfile.mkdtemp(prefix="mrviz-task-", dir=root if root and os.path.isdir(root)
+                            else None)
 
 
 class _MapTask:
@@ -286,10 +379,15 @@ class SparkDriver:
     def run(self, job: Job) -> JobResult:
         s = self.settings
         check_job_output(job)
+        check_free_space(job, s)
         t_ctx = time.perf_counter()
         sc = spark_context(s)
         t0 = time.perf_counter()
         output_tmp = make_output_tmp(job, s.tmp_dir)
+        # tasks' scratch directories go under the job's own, removed at the end
+        # (a SIGKILLed executor cannot remove its own)
+        work = tempfile.mkdtemp(prefix=f"mrviz-{job.name}-", dir=s.tmp_dir)
+        ts = replace(s, tmp_dir=work)
         acc = sc.accumulator({}, _accumulator_param())
         group = f"mrviz-{job.name}-{uuid.uuid4().hex[:8]}"
         sc.setJobGroup(group, f"mrviz {job.name}")
@@ -312,11 +410,11 @@ class SparkDriver:
                 P = 0 if partitioner is None else partitioner.num_partitions
                 reports.append(StepReport(step.name, maps, P))
                 rdd = rdd.mapPartitionsWithIndex(
-                    _MapTask(job.steps, i, partitioner, s, output_tmp, acc, first=i == 0))
+                    _MapTask(job.steps, i, partitioner, ts, output_tmp, acc, first=i == 0))
                 if partitioner is not None:  # a map-only step's map output is its output
                     shuffled = rdd.partitionBy(P, _identity)
                     rdd = shuffled.mapPartitionsWithIndex(
-                        _ReduceTask(job.steps, i, s, output_tmp, acc))
+                        _ReduceTask(job.steps, i, ts, output_tmp, acc))
                     maps = P
                 if i + 1 < len(job.steps):
                     # the next step plans from this step's output size, as on the
@@ -327,7 +425,7 @@ class SparkDriver:
                     try:
                         input_bytes = int(rdd.map(_record_bytes).sum())
                     except Exception as e:
-                        raise JobFailed(_task_error(e)) from None
+                        raise JobFailed(_task_error(e), detail=str(e)) from None
             try:
                 if job.collect:
                     rows = rdd.collect()
@@ -335,7 +433,7 @@ class SparkDriver:
                     rdd.foreachPartition(_drain)
                     rows = []
             except Exception as e:  # Py4JJavaError and friends
-                raise JobFailed(_task_error(e)) from None
+                raise JobFailed(_task_error(e), detail=str(e)) from None
             counters, outputs = self._finish(job, acc.value, reports, rows)
             result = JobResult(outputs, counters, {}, job.output)
             publish_output(job, output_tmp, result, counters)
@@ -345,6 +443,7 @@ class SparkDriver:
             watcher.join()
             progress.finish() if progress.enabled else None
             sc.setLocalProperty("spark.jobGroup.id", None)
+            shutil.rmtree(work, ignore_errors=True)
             if not ok or not job.output:
                 remove(output_tmp)
         return finish_report(result, job, "spark", s, reports, counters,

@@ -18,7 +18,7 @@ import time
 import urllib.request
 from dataclasses import dataclass
 
-from mrviz.errors import InputError
+from mrviz.errors import InputError, JobFailed
 
 
 def spark_home() -> str:
@@ -42,6 +42,23 @@ class Cluster:
     def master_url(self) -> str:
         return f"spark://{self.host}:{self.port}"
 
+    def _state_file(self) -> str:
+        return os.path.join(self.state_dir, "cluster.json")
+
+    @classmethod
+    def remembered(cls, state_dir: str, port: int | None = None,
+                   webui_port: int | None = None) -> Cluster:
+        """The cluster ``start`` left in ``state_dir`` (its ports), unless the
+        ports are given; the defaults when nothing was started there."""
+        try:
+            with open(os.path.join(state_dir, "cluster.json")) as f:
+                saved = json.load(f)
+        except (OSError, ValueError):
+            saved = {}
+        return cls(state_dir, saved.get("host", "127.0.0.1"),
+                   port if port is not None else int(saved.get("port", 7077)),
+                   webui_port if webui_port is not None else int(saved.get("webui_port", 8080)))
+
     def _pidfile(self, name: str) -> str:
         return os.path.join(self.state_dir, f"{name}.pid")
 
@@ -58,10 +75,18 @@ class Cluster:
 
     def start(self, workers: int = 2, cores: int = 1, memory: str = "3g",
               timeout: float = 90.0) -> None:
-        """Start the master and ``workers`` workers; return when all registered."""
+        """Start the master and ``workers`` workers; return when all registered.
+        Port 0 means a free port, chosen here; the ports are remembered in the
+        state directory for ``status`` and ``stop``."""
         os.makedirs(self.state_dir, exist_ok=True)
+        if self.port == 0:
+            self.port = _free_port(self.host)
+        if self.webui_port == 0:
+            self.webui_port = _free_port(self.host)
         if _port_open(self.host, self.port):
             raise InputError(f"{self.master_url}: something is already listening there")
+        with open(self._state_file(), "w") as f:
+            json.dump({"host": self.host, "port": self.port, "webui_port": self.webui_port}, f)
         self._launch("master", ["org.apache.spark.deploy.master.Master", "--host", self.host,
                                 "--port", str(self.port), "--webui-port", str(self.webui_port)])
         deadline = time.time() + timeout
@@ -80,7 +105,7 @@ class Cluster:
         if time.time() > deadline:
             self.stop()
             log = os.path.join(self.state_dir, f"{name}.log")
-            raise RuntimeError(f"Spark {name} did not come up in time; see {log}")
+            raise JobFailed(f"Spark {name} did not come up in time; see {log}")
         time.sleep(0.25)
 
     def alive_workers(self) -> int:
@@ -104,6 +129,14 @@ class Cluster:
                 pid = int(f.read().strip() or 0)
             _kill_group(pid)
             os.remove(path)
+        if os.path.exists(self._state_file()):
+            os.remove(self._state_file())
+
+
+def _free_port(host: str) -> int:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
 
 
 def _port_open(host: str, port: int) -> bool:

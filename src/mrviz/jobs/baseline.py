@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import glob
 import os
+import shutil
 from dataclasses import dataclass
 from typing import Any
 
@@ -226,8 +227,17 @@ def baseline(input: str | None = None, output: str = "baseline-out", size: int |
         if not size:
             raise InputError("baseline: give --input FILE or --size SIZE")
         tmp_dir = engine.get("tmp_dir") or os.environ.get("MRVIZ_TMPDIR") or tempfile.gettempdir()
+        free = shutil.disk_usage(tmp_dir).free
+        if 2 * size > free:  # the generated input, then the job's map output as large
+            raise InputError(f"{tmp_dir}: {free >> 20} MiB free, but a {size >> 20} MiB "
+                             f"baseline needs {2 * size >> 20} MiB there (input and map "
+                             "output); set MRVIZ_TMPDIR to a larger disk")
         generated = os.path.join(tmp_dir, f"mrviz-baseline-{os.getpid()}-{size}.bin")
-        generate(generated, size, seed)
+        try:
+            generate(generated, size, seed)
+        except OSError as e:  # the disk filled up meanwhile (atomic_path removed the rest)
+            raise InputError(f"{tmp_dir}: cannot write the baseline input "
+                             f"({e.strerror or e})") from None
         input = generated
     try:
         job = baseline_job(input, output, engine.pop("split_bytes", None))
