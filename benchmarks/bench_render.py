@@ -102,7 +102,32 @@ def load_projected(path: str, cam, limit: int | None = None):
     return tris, pr
 
 
-def bench_datashader(pr: np.ndarray, size: int, use_dask: bool) -> dict:
+def bench_kernel(tris: np.ndarray, soup: str, size: int, repeat: int, cull: str = "none") -> dict:
+    """mrviz's rasteriser alone: one z-buffer of the whole image in memory, in
+    this process (1 core), best of ``repeat``; what datashader's trimesh returns."""
+    from mrviz.jobs.render import build_render_job
+    from mrviz.kernels import raster as R
+
+    _, plan = build_render_job(soup, os.path.join(tempfile.gettempdir(), "x.png"),
+                               size=(size, size), azimuth=30, elevation=20)
+    sh = plan.shading
+    if cull != "none":
+        sh.cull = cull
+    R.zbuffer_window(tris[:1000], plan.mvp, size, size, sh)  # compile / load the cache
+    best = np.inf
+    zb = np.empty(size * size, np.float32)
+    cb = np.empty(size * size, np.uint32)
+    for _ in range(repeat):
+        zb.fill(np.inf)
+        t = time.perf_counter()
+        _, _, nfrag, _ = R.zbuffer_window(tris, plan.mvp, size, size, sh, zb=zb, cb=cb)
+        best = min(best, time.perf_counter() - t)
+    covered = int(np.isfinite(zb).sum())
+    del zb, cb
+    return {"wall": best, "fragments": nfrag, "covered": covered}
+
+
+def bench_datashader(pr: np.ndarray, size: int, use_dask: bool, repeat: int = 1) -> dict:
     import datashader as ds
     import datashader.utils as du
     import pandas as pd
@@ -126,12 +151,16 @@ def bench_datashader(pr: np.ndarray, size: int, use_dask: bool) -> dict:
     with ctx:
         cvs.trimesh(verts, simp, mesh=mesh.head(3000) if not use_dask else mesh,
                     agg=ds.min("z"))  # compile
-        t = time.perf_counter()
-        agg = cvs.trimesh(verts, simp, mesh=mesh, agg=ds.min("z"))
-        if use_dask:
-            agg = agg.compute() if hasattr(agg, "compute") else agg
-        wall = time.perf_counter() - t
-    return {"wall": wall, "covered": int(np.isfinite(np.asarray(agg.values)).sum())}
+        wall = np.inf
+        for _ in range(repeat):
+            t = time.perf_counter()
+            agg = cvs.trimesh(verts, simp, mesh=mesh, agg=ds.min("z"))
+            if use_dask:
+                agg = agg.compute() if hasattr(agg, "compute") else agg
+            wall = min(wall, time.perf_counter() - t)
+            covered = int(np.isfinite(np.asarray(agg.values)).sum())
+            del agg
+    return {"wall": wall, "covered": covered}
 
 
 def bench_vtk(tris: np.ndarray, cam, size: int) -> dict:
@@ -181,6 +210,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", default=None, help="comma-separated image sides")
     ap.add_argument("--workers", default="1,2")
     ap.add_argument("--workdir", default=os.path.join(tempfile.gettempdir(), "mrviz-bench"))
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="kernel-alone timings (mrviz and datashader numpy) are best of this")
+    ap.add_argument("--kernel-only", action="store_true",
+                    help="only the kernels alone (mrviz's z-buffer, datashader's trimesh); "
+                         "no whole jobs, no dask, no VTK")
+    ap.add_argument("--no-cull", action="store_true",
+                    help="skip the mrviz kernel run with back faces culled")
+    ap.add_argument("--no-jobs", action="store_true", help="skip the whole-job runs")
     ap.add_argument("--no-datashader", action="store_true")
     ap.add_argument("--no-dask", action="store_true")
     ap.add_argument("--no-vtk", action="store_true")
@@ -188,18 +225,21 @@ def main(argv: list[str] | None = None) -> int:
                     help="skip VTK above this side (here its first Render() at 8192^2 of "
                          "13M triangles had not returned after 10 minutes)")
     args = ap.parse_args(argv)
+    if args.kernel_only:
+        args.no_jobs = args.no_dask = args.no_vtk = True
     tri_target = args.triangles or (1_000_000 if args.quick else 10_000_000)
     sizes = [int(s) for s in (args.sizes or ("512,1024,2048" if args.quick
                                              else "1024,4096,8192,16384")).split(",")]
-    workers = [int(w) for w in args.workers.split(",")]
+    workers = [] if args.no_jobs else [int(w) for w in args.workers.split(",")]
     os.makedirs(args.workdir, exist_ok=True)
     soup = os.path.join(args.workdir, f"bunny_tiled_{tri_target}.soup")
     n = make_soup(soup, tri_target)
     print(f"mesh: {soup}: {n:,} triangles (bunny scan tiled)")
     print(f"paper: {PAPER_TRI_PER_CORE_S:,.0f} triangles per core-second")
-    # fill numba's cache and the page cache first, as the peers get a compile
-    # call and a loaded mesh before they are timed
-    bench_mrviz(soup, 256, workers[-1], args.workdir)
+    if workers:
+        # fill numba's cache and the page cache first, as the peers get a compile
+        # call and a loaded mesh before they are timed
+        bench_mrviz(soup, 256, workers[-1], args.workdir)
     rows = []
     for size in sizes:
         cam = camera_for(soup, size)
@@ -207,11 +247,13 @@ def main(argv: list[str] | None = None) -> int:
         for w in workers:
             row[f"mrviz{w}"] = bench_mrviz(soup, size, w, args.workdir)
         use_vtk = not args.no_vtk and size <= args.vtk_max_size
-        need_tris = not (args.no_datashader and not use_vtk)
-        tris, pr = load_projected(soup, cam) if need_tris else (None, None)
+        tris, pr = load_projected(soup, cam)
+        row["kernel"] = bench_kernel(tris, soup, size, args.repeat)
+        if not args.no_cull:
+            row["kernel_cull"] = bench_kernel(tris, soup, size, args.repeat, cull="back")
         if not args.no_datashader:
             try:
-                row["ds"] = bench_datashader(pr, size, use_dask=False)
+                row["ds"] = bench_datashader(pr, size, use_dask=False, repeat=args.repeat)
                 if not args.no_dask:
                     row["ds_dask"] = bench_datashader(pr, size, use_dask=True)
             except (ImportError, MemoryError) as e:
@@ -225,26 +267,40 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
         _print_row(row, n, workers)
         sys.stdout.flush()
+    _print_summary(rows)
     return 0
 
 
 def _print_row(row: dict, n: int, workers: list[int]) -> None:
     size = row["size"]
     print(f"\n== {size} x {size} ({n:,} triangles)")
-    for name in [f"mrviz{w}" for w in workers] + ["ds", "ds_dask", "vtk"]:
+    names = [f"mrviz{w}" for w in workers] + ["kernel", "kernel_cull", "ds", "ds_dask", "vtk"]
+    for name in names:
         r = row.get(name)
         if r is None:
             continue
         extra = ""
-        if "fragments" in r:
+        if "shuffled" in r:
             extra = (f"  {r['fragments'] / r['wall'] / 1e6:6.1f} M fragments/s, "
                      f"{r['shuffled']:,} shuffled, cpu {r['cpu']:.2f} s, "
                      f"peak RSS {(r['peak_rss'] or 0) / 2**20:.0f} MiB")
-        print(f"  {name:8s} {r['wall']:8.3f} s  {n / r['wall'] / 1e6:7.2f} M triangles/s  "
+        elif "fragments" in r:
+            extra = (f"  {r['fragments'] / r['wall'] / 1e6:6.1f} M fragments/s "
+                     f"({r['fragments']:,})")
+        print(f"  {name:11s} {r['wall']:8.3f} s  {n / r['wall'] / 1e6:7.2f} M triangles/s  "
               f"covered {r['covered']:,}{extra}")
-    m1, m2 = row.get(f"mrviz{workers[0]}"), row.get(f"mrviz{workers[-1]}")
+    m1 = row.get(f"mrviz{workers[0]}") if workers else None
+    m2 = row.get(f"mrviz{workers[-1]}") if workers else None
     if m1 and m2 and m1 is not m2:
         print(f"  scaling {workers[0]} -> {workers[-1]} workers: {m1['wall'] / m2['wall']:.2f}x")
+    if "ds" in row:
+        ds = row["ds"]["wall"]
+        print(f"  kernel alone, mrviz / datashader numpy (1 core each): "
+              f"{ds / row['kernel']['wall']:.2f}x (mrviz draws both windings, "
+              f"datashader only the first triangle's)")
+        if "kernel_cull" in row:
+            print(f"  kernel alone, mrviz --cull back / datashader numpy (same faces drawn): "
+                  f"{ds / row['kernel_cull']['wall']:.2f}x")
     if m1 and "ds" in row:
         print(f"  mrviz {workers[0]} worker / datashader numpy: "
               f"{row['ds']['wall'] / m1['wall']:.2f}x")
@@ -258,6 +314,20 @@ def _print_row(row: dict, n: int, workers: list[int]) -> None:
         per_core = n / m1["wall"]
         print(f"  mrviz per core: {per_core:,.0f} triangles/s = "
               f"{per_core / PAPER_TRI_PER_CORE_S:,.0f}x the paper's per-core rate")
+
+
+def _print_summary(rows: list[dict]) -> None:
+    if not any("ds" in r for r in rows):
+        return
+    print("\nkernel alone, 1 core each, best of N (target: mrviz >= 2x datashader)")
+    print(f"  {'size':>6s} {'mrviz s':>8s} {'cull s':>8s} {'ds s':>8s} {'ratio':>6s} "
+          f"{'cull ratio':>10s}")
+    for r in rows:
+        if "ds" not in r:
+            continue
+        k, ds = r["kernel"]["wall"], r["ds"]["wall"]
+        kc = r.get("kernel_cull", {}).get("wall", float("nan"))
+        print(f"  {r['size']:6d} {k:8.3f} {kc:8.3f} {ds:8.3f} {ds / k:6.2f} {ds / kc:10.2f}")
 
 
 if __name__ == "__main__":

@@ -303,3 +303,60 @@ def test_fused_resolve_equals_numpy_average_then_convert(k, bg):
     got = R.resolve_uint8(pm, side, k, th, tw, np.asarray(bg or (0, 0, 0), np.float64),
                           bg is not None)
     np.testing.assert_array_equal(got, ref)
+
+
+def test_back_face_culling_follows_the_normal_towards_the_eye():
+    # counter-clockwise seen from +z: normal (b - a) x (c - a) = +z points at the eye
+    cam = Camera(eye=(0, 0, 5), target=(0, 0, 0), up=(0, 1, 0), width=16, height=16, fov=40,
+                 near=0.1, far=20)
+    front = np.array([[(-1, -1, 0), (1, -1, 0), (0, 1, 0)]], np.float32)
+    back = front[:, ::-1].copy()
+    drawn = {}
+    for cull in ("none", "back", "front"):
+        sh = R.Shading(cam.eye, cam.forward, cull=cull)
+        for name, tris in (("front", front), ("back", back)):
+            zb, _, nf, _ = R.zbuffer_window(tris, cam.matrix(), 16, 16, sh)
+            keys, _, _, _ = R.rasterize(tris, cam.matrix(), 16, 16, sh)
+            assert len(keys) == nf == np.isfinite(zb).sum()
+            drawn[cull, name] = nf
+    assert drawn["none", "front"] == drawn["none", "back"] > 20
+    assert drawn["back", "front"] == drawn["none", "front"] and drawn["back", "back"] == 0
+    assert drawn["front", "back"] == drawn["none", "back"] and drawn["front", "front"] == 0
+    with pytest.raises(ValueError):
+        R.Shading(cam.eye, cam.forward, cull="sideways")
+
+
+def test_hierarchical_z_rejects_nothing_that_would_show():
+    # eight layers, each a mesh of small triangles over several 64 x 64 depth
+    # tiles with jittered depths, drawn in random, far-to-near and near-to-far
+    # order: the z-buffer (which skips triangles behind a tile's farthest depth)
+    # equals the nearest of all emitted fragments
+    w, h = 150, 140
+    rng = np.random.default_rng(7)
+    tris = []
+    for layer in range(8):
+        g = np.arange(-4.0, w + 8, 4.0)
+        gy = np.arange(-4.0, h + 8, 4.0)
+        vx, vy = np.meshgrid(g, gy)
+        vz = 10.0 + 10 * layer + rng.uniform(-4, 4, vx.shape)
+        v = np.stack([vx, vy, vz], -1)
+        a, b, c, d = v[:-1, :-1], v[:-1, 1:], v[1:, 1:], v[1:, :-1]
+        tris += [np.stack([a, b, c], -2).reshape(-1, 3, 3),
+                 np.stack([a, c, d], -2).reshape(-1, 3, 3)]
+    tris = np.concatenate(tris).astype(np.float32)
+    mvp = pixel_mvp(w, h)
+    sh = R.Shading(eye=(0, 0, 0), forward=(0, 0, 1), ortho=True, ambient=0.2)
+    keys, d, col, _ = R.rasterize(tris, mvp, w, h, sh)
+    o = np.lexsort((col, d, keys))
+    keys, d, col = keys[o], d[o], col[o]
+    first = np.r_[True, keys[1:] != keys[:-1]]
+    ref_z = np.full(w * h, np.inf, np.float32)
+    ref_c = np.zeros(w * h, np.uint32)
+    ref_z[keys[first].astype(np.int64)] = d[first]
+    ref_c[keys[first].astype(np.int64)] = col[first]
+    zmean = tris[:, :, 2].mean(1)
+    for order in (rng.permutation(len(tris)), np.argsort(-zmean), np.argsort(zmean)):
+        z, cc, nf, _ = R.zbuffer_window(tris[order], mvp, w, h, sh)
+        np.testing.assert_array_equal(z, ref_z)
+        np.testing.assert_array_equal(cc, ref_c)
+    assert nf < 0.5 * len(keys)  # near to far: most hidden triangles were skipped

@@ -65,117 +65,28 @@ def unpack_rgba(c: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- rasteriser
 
 
-@njit(cache=True, inline="always")
-def _color(depth, inten, s, smode, lut, base, smin, sinv):
-    if smode == COLOR_BASE:
-        r, g, b = base[0], base[1], base[2]
-    else:
-        v = s if smode == COLOR_SCALAR else depth
-        t = (v - smin) * sinv
-        if not (t > 0.0):  # also catches NaN
-            t = 0.0
-        elif t > 1.0:
-            t = 1.0
-        i = int(t * (lut.shape[0] - 1) + 0.5)
-        r, g, b = float(lut[i, 0]), float(lut[i, 1]), float(lut[i, 2])
+@njit(cache=True, inline="always", error_model="numpy")
+def _lut_index(v, smin, sinv, nlut):
+    """Row of the colour table for value ``v`` (range ``smin .. smin + 1/sinv``)."""
+    t = (v - smin) * sinv
+    if not (t > 0.0):  # also catches NaN
+        t = 0.0
+    elif t > 1.0:
+        t = 1.0
+    return int(t * (nlut - 1) + 0.5)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _pack(r, g, b, inten):
+    """Opaque packed colour of ``(r, g, b) * inten`` (scalars only: no array
+    arguments, which would cost reference counting in hot loops)."""
     ri = min(255, int(r * inten + 0.5))
     gi = min(255, int(g * inten + 0.5))
     bi = min(255, int(b * inten + 0.5))
     return np.uint32(ri | (gi << 8) | (bi << 16) | (255 << 24))
 
 
-@njit(cache=True, inline="always")
-def _fill(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx, width,
-          smode, lut, base, smin, sinv, flat, cflat):
-    """Rasterise one snapped screen triangle along exact spans; returns the new
-    fragment count.
-
-    ``sx, sy``: (3,) int64 fixed-point vertices; ``att``: (3, 4) float64
-    ``[1/w, d/w, I/w, s/w]`` per vertex. With ``flat`` every fragment has the
-    colour ``cflat``. Attributes are interpolated perspective-correctly from
-    the exact integer edge values: ``a = sum(e_i a_i / w_i) / sum(e_i / w_i)``.
-    """
-    (area, xlo, xhi, ylo, yhi, c0, c1, c2, ex0, ex1, ex2, ey0, ey1, ey2,
-     b0, b1, b2) = E.triangle_setup(sx[0], sy[0], sx[1], sy[1], sx[2], sy[2],
-                                    win[0], win[1], win[2], win[3])
-    if area == 0 or xlo > xhi or ylo > yhi:
-        return n
-    i1, i2 = (1, 2) if area > 0 else (2, 1)
-    q0, q1, q2 = att[0, 0], att[i1, 0], att[i2, 0]
-    d0, d1, d2 = att[0, 1], att[i1, 1], att[i2, 1]
-    c0_, c1_, c2_ = att[0, 2], att[i1, 2], att[i2, 2]
-    s0, s1, s2 = att[0, 3], att[i1, 3], att[i2, 3]
-    v0, v1, v2 = E.inv_step(ex0), E.inv_step(ex1), E.inv_step(ex2)
-    nx = xhi - xlo + 1
-    wx0 = win[0]
-    wy0 = win[1]
-    ww = win[2] - win[0]
-    for y in range(ylo, yhi + 1):
-        a, b = E.row_span(c0, c1, c2, ex0, ex1, ex2, v0, v1, v2, nx)
-        for i in range(a, b):
-            x = xlo + i
-            l0 = float(c0 - b0 + i * ex0)
-            l1 = float(c1 - b1 + i * ex1)
-            l2 = float(c2 - b2 + i * ex2)
-            if flat:
-                fd = np.float32((l0 * d0 + l1 * d1 + l2 * d2) / (l0 * q0 + l1 * q1 + l2 * q2))
-                c = cflat
-            else:
-                iq = 1.0 / (l0 * q0 + l1 * q1 + l2 * q2)
-                depth = (l0 * d0 + l1 * d1 + l2 * d2) * iq
-                inten = (l0 * c0_ + l1 * c1_ + l2 * c2_) * iq
-                s = (l0 * s0 + l1 * s1 + l2 * s2) * iq if smode == COLOR_SCALAR else 0.0
-                c = _color(depth, inten, s, smode, lut, base, smin, sinv)
-                fd = np.float32(depth)
-            if mode == MODE_ZBUF:
-                li = (y - wy0) * ww + (x - wx0)
-                if fd < zb[li] or (fd == zb[li] and c < cb[li]):
-                    zb[li] = fd
-                    cb[li] = c
-            else:
-                if tile > 0:
-                    tx = x // tile
-                    ty = y // tile
-                    k = ((ty * ntx + tx) * tile + (y - ty * tile)) * tile + (x - tx * tile)
-                else:
-                    k = y * width + x
-                keys[n] = np.uint64(k)
-                dep[n] = fd
-                col[n] = c
-            n += 1
-        c0 += ey0
-        c1 += ey1
-        c2 += ey2
-    return n
-
-
-@njit(cache=True)
-def _fill_call(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx, width,
-               smode, lut, base, smin, sinv, flat, cflat):
-    """:func:`_fill` as a real call (keeps :func:`_raster` small and quick to load)."""
-    return _fill(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx, width,
-                 smode, lut, base, smin, sinv, flat, cflat)
-
-
-@njit(cache=True, inline="always")
-def _reserve(tsx, tsy, win, keys, dep, col, n):
-    """Grow the fragment arrays to hold the triangle's bounding box."""
-    bw = max(tsx[0], max(tsx[1], tsx[2])) - min(tsx[0], min(tsx[1], tsx[2]))
-    bh = max(tsy[0], max(tsy[1], tsy[2])) - min(tsy[0], min(tsy[1], tsy[2]))
-    bound = min(bw // SUB + 2, win[2] - win[0]) * min(bh // SUB + 2, win[3] - win[1])
-    if n + bound <= keys.shape[0]:
-        return keys, dep, col
-    newcap = max(2 * keys.shape[0], n + bound)
-    k2 = np.empty(newcap, np.uint64)
-    d2 = np.empty(newcap, np.float32)
-    c2 = np.empty(newcap, np.uint32)
-    k2[:n] = keys[:n]
-    d2[:n] = dep[:n]
-    c2[:n] = col[:n]
-    return k2, d2, c2
-
-
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _shade(v, t, vnorm, has_vn, nx, ny, nz, nn, eye, fwd, ortho, ambient, out):
     """Headlight intensity of the three vertices of triangle ``t`` into ``out[i, 5]``."""
     lx, ly, lz = -fwd[0], -fwd[1], -fwd[2]
@@ -207,9 +118,330 @@ def _shade(v, t, vnorm, has_vn, nx, ny, nz, nn, eye, fwd, ortho, ambient, out):
         out[i, 5] = ambient + (1.0 - ambient) * lam
 
 
-@njit(cache=True)
+HZ_BITS = 6  # hierarchical-z tiles of 64 x 64 samples
+CULL_NONE, CULL_BACK, CULL_FRONT = 0, 1, 2
+CULL_MODES = {"none": CULL_NONE, "back": CULL_BACK, "front": CULL_FRONT}
+SPAN_MIN = 8  # rows at least this wide are walked as exact spans, narrower ones tested
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _plane3(a0, a1, a2, fx1, fy1, fx2, fy2, inv_d, ox, oy):
+    """Screen-affine plane through the values ``a_k`` at the snapped vertices:
+    ``(value at the reference sample, step per sample in x, in y)``.
+
+    ``fx_k, fy_k``: vertex ``k`` minus vertex 0 (fixed point); ``inv_d``: one
+    over twice the signed area; ``ox, oy``: the reference sample's centre
+    minus vertex 0 (fixed point).
+    """
+    gx = ((a1 - a0) * fy2 - (a2 - a0) * fy1) * inv_d
+    gy = ((a2 - a0) * fx1 - (a1 - a0) * fx2) * inv_d
+    return a0 + gx * ox + gy * oy, gx * SUB, gy * SUB
+
+
+# a staged triangle: float planes and depth range, integer vertices and box
+NRF = 14  # q, p, i, s planes (value at the reference sample, d/dx, d/dy); zlo, zhi
+NRI = 9  # X0, Y0, X1, Y1, X2, Y2, reference sample x, y, flat colour
+RCAP = 4096  # staged triangles per flush
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _planes(X0, Y0, X1, Y1, X2, Y2, q0, q1, q2, p0, p1, p2, i0, i1, i2, s0, s1, s2):
+    """Screen-affine planes of a snapped triangle (non-zero area): reference
+    sample ``xr, yr`` and, for ``q, p, i, s``, (value there, d/dx, d/dy).
+
+    Per vertex: ``q = 1/w``, ``p = depth/w``, ``i = intensity/w``, ``s = scalar/w``,
+    all affine in screen space; a sample's depth is ``p / q`` (perspective-correct),
+    its attributes ``i / q``, ``s / q``. The planes depend on the triangle only,
+    not on the window, so a sample gets the same bytes in every window and split.
+    """
+    area = (X1 - X0) * (Y2 - Y0) - (Y1 - Y0) * (X2 - X0)
+    xr = X0 >> SUB_BITS
+    yr = Y0 >> SUB_BITS
+    fx1, fy1 = float(X1 - X0), float(Y1 - Y0)
+    fx2, fy2 = float(X2 - X0), float(Y2 - Y0)
+    inv_d = 1.0 / float(area)
+    ox = float(xr * SUB + HALF - X0)
+    oy = float(yr * SUB + HALF - Y0)
+    return (xr, yr, _plane3(q0, q1, q2, fx1, fy1, fx2, fy2, inv_d, ox, oy),
+            _plane3(p0, p1, p2, fx1, fy1, fx2, fy2, inv_d, ox, oy),
+            _plane3(i0, i1, i2, fx1, fy1, fx2, fy2, inv_d, ox, oy),
+            _plane3(s0, s1, s2, fx1, fy1, fx2, fy2, inv_d, ox, oy))
+
+
+@njit(cache=True, error_model="numpy")
+def _record(rf, ri, r, X0, Y0, X1, Y1, X2, Y2, q0, q1, q2, p0, p1, p2, i0, i1, i2, s0, s1, s2,
+            cflat, zlo, zhi):
+    """Stage snapped triangle ``r`` (a real call: for clipped triangles, rare)."""
+    xr, yr, pq, pp, pi, ps = _planes(X0, Y0, X1, Y1, X2, Y2, q0, q1, q2, p0, p1, p2, i0, i1, i2,
+                                     s0, s1, s2)
+    rf[r, 0], rf[r, 1], rf[r, 2] = pq
+    rf[r, 3], rf[r, 4], rf[r, 5] = pp
+    rf[r, 6], rf[r, 7], rf[r, 8] = pi
+    rf[r, 9], rf[r, 10], rf[r, 11] = ps
+    rf[r, 12] = zlo
+    rf[r, 13] = zhi
+    ri[r, 0], ri[r, 1], ri[r, 2], ri[r, 3], ri[r, 4], ri[r, 5] = X0, Y0, X1, Y1, X2, Y2
+    ri[r, 6] = xr
+    ri[r, 7] = yr
+    ri[r, 8] = cflat
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _reserve(box_w, box_h, keys, dep, col, n):
+    """Grow the fragment arrays to hold ``box_w * box_h`` more fragments."""
+    bound = box_w * box_h
+    if n + bound <= keys.shape[0]:
+        return keys, dep, col
+    newcap = max(2 * keys.shape[0], n + bound)
+    k2 = np.empty(newcap, np.uint64)
+    d2 = np.empty(newcap, np.float32)
+    c2 = np.empty(newcap, np.uint32)
+    k2[:n] = keys[:n]
+    d2[:n] = dep[:n]
+    c2[:n] = col[:n]
+    return k2, d2, c2
+
+
+@njit(cache=True, error_model="numpy")
+def _refresh_tile(zb, win, t, nhx):
+    """Farthest depth in hierarchical-z tile ``t`` (``inf`` if a sample is empty)."""
+    wx0, wy0, wx1, wy1 = win[0], win[1], win[2], win[3]
+    ww = wx1 - wx0
+    x0 = (t % nhx) << HZ_BITS
+    y0 = (t // nhx) << HZ_BITS
+    x1 = min(x0 + (1 << HZ_BITS), ww)
+    y1 = min(y0 + (1 << HZ_BITS), wy1 - wy0)
+    m = np.float32(-np.inf)
+    for y in range(y0, y1):
+        row = y * ww
+        for x in range(x0, x1):
+            m = max(m, zb[row + x])
+    return m
+
+
+@njit(cache=True, error_model="numpy")
+def _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n, tile, ntx, width, flat, smode,
+           lut, base, smin, sinv, hz, hzn, nhx):
+    """Rasterise ``nrec`` staged triangles over the window; returns the
+    fragment arrays and count.
+
+    A sample's depth is clamped to the vertices' float32 range. Rows of at least
+    ``SPAN_MIN`` candidates are walked as exact spans; narrower ones test their
+    few samples. MODE_ZBUF z-buffers into ``zb, cb`` and skips a triangle that
+    lies in one hierarchical-z tile whose farthest depth ``hz`` is nearer than
+    its nearest vertex; MODE_EMIT appends fragments. (One tight loop with no
+    calls that take arrays: such calls cost reference counting per triangle.)
+    """
+    for r in range(nrec):
+        if mode == MODE_EMIT:
+            bw = max(ri[r, 0], max(ri[r, 2], ri[r, 4])) - min(ri[r, 0], min(ri[r, 2], ri[r, 4]))
+            bh = max(ri[r, 1], max(ri[r, 3], ri[r, 5])) - min(ri[r, 1], min(ri[r, 3], ri[r, 5]))
+            keys, dep, col = _reserve(min(bw // SUB + 2, win[2] - win[0]),
+                                      min(bh // SUB + 2, win[3] - win[1]), keys, dep, col, n)
+        (area, xlo, xhi, ylo, yhi, c0, c1, c2, ex0, ex1, ex2, ey0, ey1, ey2,
+         b0, b1, b2) = E.triangle_setup(ri[r, 0], ri[r, 1], ri[r, 2], ri[r, 3], ri[r, 4], ri[r, 5],
+                                        win[0], win[1], win[2], win[3])
+        if area == 0 or xlo > xhi or ylo > yhi:
+            continue
+        wx0 = win[0]
+        wy0 = win[1]
+        ww = win[2] - win[0]
+        flo = np.float32(rf[r, 12])
+        fhi = np.float32(rf[r, 13])
+        ht = -1
+        if mode == MODE_ZBUF:
+            tx = (xlo - wx0) >> HZ_BITS
+            ty = (ylo - wy0) >> HZ_BITS
+            if tx == (xhi - wx0) >> HZ_BITS and ty == (yhi - wy0) >> HZ_BITS:
+                ht = ty * nhx + tx
+                if flo > hz[ht]:
+                    continue  # behind every sample of its tile
+        xr = ri[r, 6]
+        yr = ri[r, 7]
+        cflat = np.uint32(ri[r, 8])
+        qr, qx, qy = rf[r, 0], rf[r, 1], rf[r, 2]
+        pr, px, py = rf[r, 3], rf[r, 4], rf[r, 5]
+        ir, ix, iy, sr, sx, sy = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        if not flat:
+            ir, ix, iy = rf[r, 6], rf[r, 7], rf[r, 8]
+            sr, sx, sy = rf[r, 9], rf[r, 10], rf[r, 11]
+        nx = xhi - xlo + 1
+        wide = nx >= SPAN_MIN
+        v0, v1, v2 = 0.0, 0.0, 0.0
+        if wide:
+            v0, v1, v2 = E.inv_step(ex0), E.inv_step(ex1), E.inv_step(ex2)
+        n0 = n
+        for y in range(ylo, yhi + 1):
+            if wide:
+                a, b = E.row_span(c0, c1, c2, ex0, ex1, ex2, v0, v1, v2, nx)
+            else:  # test the few samples, stopping at the end of the run
+                e0, e1, e2 = c0, c1, c2
+                a = 0
+                while a < nx and (e0 | e1 | e2) < 0:
+                    e0 += ex0
+                    e1 += ex1
+                    e2 += ex2
+                    a += 1
+                b = a
+                while b < nx and (e0 | e1 | e2) >= 0:
+                    e0 += ex0
+                    e1 += ex1
+                    e2 += ex2
+                    b += 1
+            c0 += ey0
+            c1 += ey1
+            c2 += ey2
+            if a >= b:
+                continue
+            fy = float(y - yr)
+            qrow = qr + qy * fy
+            prow = pr + py * fy
+            row = (y - wy0) * ww - wx0
+            if mode == MODE_ZBUF and flat:
+                for x in range(xlo + a, xlo + b):
+                    fx = float(x - xr)
+                    fd = min(max(np.float32((prow + px * fx) / (qrow + qx * fx)), flo), fhi)
+                    li = row + x
+                    z = zb[li]
+                    if fd < z or (fd == z and cflat < cb[li]):
+                        zb[li] = fd
+                        cb[li] = cflat
+                n += b - a
+                continue
+            irow = ir + iy * fy
+            srow = sr + sy * fy
+            for x in range(xlo + a, xlo + b):
+                fx = float(x - xr)
+                qv = qrow + qx * fx
+                fd = min(max(np.float32((prow + px * fx) / qv), flo), fhi)
+                if flat:
+                    c = cflat
+                else:
+                    iq = 1.0 / qv
+                    if smode == COLOR_BASE:
+                        cr, cg, cb_ = base[0], base[1], base[2]
+                    else:
+                        li = _lut_index((srow + sx * fx) * iq if smode == COLOR_SCALAR
+                                        else float(fd), smin, sinv, lut.shape[0])
+                        cr, cg, cb_ = float(lut[li, 0]), float(lut[li, 1]), float(lut[li, 2])
+                    c = _pack(cr, cg, cb_, (irow + ix * fx) * iq)
+                if mode == MODE_ZBUF:
+                    li = row + x
+                    z = zb[li]
+                    if fd < z or (fd == z and c < cb[li]):
+                        zb[li] = fd
+                        cb[li] = c
+                else:
+                    if tile > 0:
+                        tx = x // tile
+                        ty = y // tile
+                        k = ((ty * ntx + tx) * tile + (y - ty * tile)) * tile + (x - tx * tile)
+                    else:
+                        k = y * width + x
+                    keys[n] = np.uint64(k)
+                    dep[n] = fd
+                    col[n] = c
+                n += 1
+        if ht >= 0:
+            # refresh the tile's farthest depth once it has seen as many fragments
+            # as it has samples (at most one extra read per fragment)
+            hzn[ht] += n - n0
+            if hzn[ht] >= (1 << (2 * HZ_BITS)):
+                hz[ht] = _refresh_tile(zb, win, ht, nhx)
+                hzn[ht] = 0
+    return keys, dep, col, n
+
+
+VCH = 1024  # triangles per vertex batch (vectorised transform and rejection)
+
+
+@njit(cache=True, error_model="numpy")
+def _vertex_batch(tris, order, o0, m, mvp, g, hw, hh, wx0, wy0, wx1, wy1, W, C, S):
+    """Transform, snap and box-test triangles ``order[o0:o0 + m]`` (loops that
+    vectorise).
+
+    ``W`` (9, VCH): world coordinates; ``C`` (12, VCH): clip ``x, y, z + w, w``
+    of the three vertices; ``S`` (6, VCH): snapped screen ``x, y`` as floats
+    (whole numbers in fixed point). Returns ``state`` (VCH,) int8: 0 = nothing
+    to draw, 1 = inside the guard band with candidate samples, 2 = needs
+    clipping, 3 = non-finite coordinates.
+    """
+    for k in range(m):
+        t = order[o0 + k]
+        for j in range(9):
+            W[j, k] = tris[t, j // 3, j % 3]
+    m00, m01, m02, m03 = mvp[0, 0], mvp[0, 1], mvp[0, 2], mvp[0, 3]
+    m10, m11, m12, m13 = mvp[1, 0], mvp[1, 1], mvp[1, 2], mvp[1, 3]
+    m20, m21, m22, m23 = mvp[2, 0], mvp[2, 1], mvp[2, 2], mvp[2, 3]
+    m30, m31, m32, m33 = mvp[3, 0], mvp[3, 1], mvp[3, 2], mvp[3, 3]
+    for j in range(3):
+        for k in range(m):
+            x, y, z = W[3 * j, k], W[3 * j + 1, k], W[3 * j + 2, k]
+            cx = m00 * x + m01 * y + m02 * z + m03
+            cy = m10 * x + m11 * y + m12 * z + m13
+            cz = m20 * x + m21 * y + m22 * z + m23
+            cw = m30 * x + m31 * y + m32 * z + m33
+            C[4 * j, k] = cx
+            C[4 * j + 1, k] = cy
+            C[4 * j + 2, k] = cz + cw
+            C[4 * j + 3, k] = cw
+            iw = 1.0 / cw
+            S[2 * j, k] = np.rint((cx * iw + 1.0) * hw)
+            S[2 * j + 1, k] = np.rint((1.0 - cy * iw) * hh)
+    state = np.empty(m, np.int8)
+    inv = 1.0 / SUB
+    for k in range(m):
+        fin = np.isfinite(W[0, k] + W[1, k] + W[2, k] + W[3, k] + W[4, k] + W[5, k] + W[6, k]
+                          + W[7, k] + W[8, k])
+        # outcodes of the three vertices: near plane, guard band
+        k0 = _outcode(C[0, k], C[1, k], C[2, k], C[3, k], g)
+        k1 = _outcode(C[4, k], C[5, k], C[6, k], C[7, k], g)
+        k2 = _outcode(C[8, k], C[9, k], C[10, k], C[11, k], g)
+        out_all = (k0 & k1 & k2) != 0
+        inside = (k0 | k1 | k2) == 0
+        minx = min(S[0, k], min(S[2, k], S[4, k]))
+        maxx = max(S[0, k], max(S[2, k], S[4, k]))
+        miny = min(S[1, k], min(S[3, k], S[5, k]))
+        maxy = max(S[1, k], max(S[3, k], S[5, k]))
+        # first and last sample centre in the box, as E.bbox_samples (exact: whole numbers)
+        xlo = max(float(wx0), np.ceil((minx - HALF) * inv))
+        xhi = min(float(wx1 - 1), np.floor((maxx - HALF) * inv))
+        ylo = max(float(wy0), np.ceil((miny - HALF) * inv))
+        yhi = min(float(wy1 - 1), np.floor((maxy - HALF) * inv))
+        boxed = xlo <= xhi and ylo <= yhi
+        st = 0
+        if not fin:
+            st = 3
+        elif out_all:
+            st = 0
+        elif not inside:
+            st = 2
+        elif boxed:
+            st = 1
+        state[k] = st
+    return state
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _outcode(cx, cy, cn, cw, g):
+    """Bit set of the clip planes a vertex is outside: near (``cn = z + w``), guard band."""
+    k = 0
+    if cn < 0.0:
+        k |= 1
+    if g * cw - cx < 0.0:
+        k |= 2
+    if g * cw + cx < 0.0:
+        k |= 4
+    if g * cw - cy < 0.0:
+        k |= 8
+    if g * cw + cy < 0.0:
+        k |= 16
+    return k
+
+
+@njit(cache=True, error_model="numpy")
 def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
-            ambient, base, lut, smode, smin, smax, mode, zb, cb, tile, ntx, cap):
+            ambient, base, lut, smode, smin, smax, mode, zb, cb, tile, ntx, cap, cull):
     cap = max(cap, 16) if mode == MODE_EMIT else 0
     keys = np.empty(cap, np.uint64)
     dep = np.empty(cap, np.float32)
@@ -220,167 +452,157 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
     sinv = 1.0 / (smax - smin) if smax > smin else 0.0
     has_vn = vnorm.shape[0] == tris.shape[0] and tris.shape[0] > 0
     has_s = scal.shape[0] == tris.shape[0] and tris.shape[0] > 0
+    flat = smode == COLOR_BASE and not has_vn
     v = np.empty((3, 3))
     poly = np.empty((9, NATTR))
     tmp = np.empty((9, NATTR))
-    sx = np.empty(9, np.int64)
-    sy = np.empty(9, np.int64)
-    att = np.empty((9, 4))
-    tsx = np.empty(3, np.int64)
-    tsy = np.empty(3, np.int64)
-    tat = np.empty((3, 4))
-    stage = 2048
-    st_x = np.empty((stage, 3), np.int64)
-    st_y = np.empty((stage, 3), np.int64)
-    st_a = np.zeros((stage, 3, 4))
-    st_c = np.empty(stage, np.uint32)
-    ns = 0
+    csx = np.empty(9, np.int64)
+    csy = np.empty(9, np.int64)
+    rf = np.zeros((RCAP, NRF))
+    ri = np.empty((RCAP, NRI), np.int64)
+    nrec = 0
+    W = np.empty((9, VCH))
+    C = np.empty((12, VCH))
+    S = np.empty((6, VCH))
+    wx0, wy0, wx1, wy1 = win[0], win[1], win[2], win[3]
+    nhx = max(1, (wx1 - wx0 + (1 << HZ_BITS) - 1) >> HZ_BITS)
+    nhy = max(1, (wy1 - wy0 + (1 << HZ_BITS) - 1) >> HZ_BITS)
+    if mode == MODE_ZBUF:
+        hz = np.full(nhx * nhy, np.inf, np.float32)
+        hzn = np.zeros(nhx * nhy, np.int64)
+    else:
+        hz = np.empty(0, np.float32)
+        hzn = np.empty(0, np.int64)
     hw = 0.5 * width * SUB
     hh = 0.5 * height * SUB
-    wx0, wy0, wx1, wy1 = win[0], win[1], win[2], win[3]
-    for oi in range(order.shape[0]):
-        t = order[oi]
-        ok = True
-        for i in range(3):
-            for j in range(3):
-                v[i, j] = tris[t, i, j]
-            if not (np.isfinite(v[i, 0]) and np.isfinite(v[i, 1]) and np.isfinite(v[i, 2])):
-                ok = False
-        if not ok:
-            nskip += 1
-            continue
-        # clip coordinates and outcodes (near plane, guard band)
-        inside_all = True
-        and_code = 31
-        for i in range(3):
-            row = poly[i]
-            for r in range(4):
-                row[r] = (mvp[r, 0] * v[i, 0] + mvp[r, 1] * v[i, 1] + mvp[r, 2] * v[i, 2]
-                          + mvp[r, 3])
-            x, y, z, w = row[0], row[1], row[2], row[3]
-            code = 0
-            if z + w < 0.0:
-                code |= 1
-            if g * w - x < 0.0:
-                code |= 2
-            if g * w + x < 0.0:
-                code |= 4
-            if g * w - y < 0.0:
-                code |= 8
-            if g * w + y < 0.0:
-                code |= 16
-            if code != 0:
-                inside_all = False
-            and_code &= code
-        if and_code != 0:
-            continue  # wholly outside one plane
-        if inside_all:
-            # fast rejection of triangles that cover no sample centre of the window
-            minx = np.inf
-            maxx = -np.inf
-            miny = np.inf
-            maxy = -np.inf
-            for i in range(3):
-                iw = 1.0 / poly[i, 3]
-                att[i, 0] = iw
-                px = np.rint((poly[i, 0] * iw + 1.0) * hw)
-                py = np.rint((1.0 - poly[i, 1] * iw) * hh)
-                sx[i] = np.int64(px)
-                sy[i] = np.int64(py)
-                minx = min(minx, px)
-                maxx = max(maxx, px)
-                miny = min(miny, py)
-                maxy = max(maxy, py)
-            xlo = max(wx0, -((HALF - np.int64(minx)) >> SUB_BITS))
-            xhi = min(wx1 - 1, (np.int64(maxx) - HALF) >> SUB_BITS)
-            if xlo > xhi:
+    ex, ey, ez = eye[0], eye[1], eye[2]
+    fx, fy, fz = fwd[0], fwd[1], fwd[2]
+    base0, base1, base2 = base[0], base[1], base[2]
+    for o0 in range(0, order.shape[0], VCH):
+        m = min(VCH, order.shape[0] - o0)
+        state = _vertex_batch(tris, order, o0, m, mvp, g, hw, hh, wx0, wy0, wx1, wy1, W, C, S)
+        for k in range(m):
+            st = state[k]
+            if st == 0:
                 continue
-            ylo = max(wy0, -((HALF - np.int64(miny)) >> SUB_BITS))
-            yhi = min(wy1 - 1, (np.int64(maxy) - HALF) >> SUB_BITS)
-            if ylo > yhi:
+            if st == 3:
+                nskip += 1
                 continue
-            if xlo == xhi and ylo == yhi and not E.covers(sx[0], sy[0], sx[1], sy[1], sx[2], sy[2],
-                                                            xlo, ylo):
-                continue  # the one candidate sample is outside (common for tiny triangles)
-        ex, ey, ez = v[1, 0] - v[0, 0], v[1, 1] - v[0, 1], v[1, 2] - v[0, 2]
-        fx, fy, fz = v[2, 0] - v[0, 0], v[2, 1] - v[0, 1], v[2, 2] - v[0, 2]
-        nx = ey * fz - ez * fy
-        ny = ez * fx - ex * fz
-        nz = ex * fy - ey * fx
-        nn = nx * nx + ny * ny + nz * nz
-        if nn == 0.0:
-            continue
-        for i in range(3):
-            poly[i, 4] = ((v[i, 0] - eye[0]) * fwd[0] + (v[i, 1] - eye[1]) * fwd[1]
-                          + (v[i, 2] - eye[2]) * fwd[2])
-            poly[i, 6] = scal[t, i] if has_s else 0.0
-        _shade(v, t, vnorm, has_vn, nx, ny, nz, nn, eye, fwd, ortho, ambient, poly)
-        flat = smode == COLOR_BASE and not has_vn
-        cflat = _color(0.0, poly[0, 5], 0.0, COLOR_BASE, lut, base, smin, sinv)
-        m = 3
-        if not inside_all:
-            m = E.clip_polygon(poly, m, tmp, g)
-            if m < 3:
+            t = order[o0 + k]
+            one = False
+            xlo = xhi = ylo = yhi = 0
+            if st == 1:
+                X0, Y0 = np.int64(S[0, k]), np.int64(S[1, k])
+                X1, Y1 = np.int64(S[2, k]), np.int64(S[3, k])
+                X2, Y2 = np.int64(S[4, k]), np.int64(S[5, k])
+                area = (X1 - X0) * (Y2 - Y0) - (Y1 - Y0) * (X2 - X0)
+                if area == 0 or (cull == CULL_BACK and area > 0) or (cull == CULL_FRONT
+                                                                     and area < 0):
+                    continue
+                xlo, xhi = E.bbox_samples(min(X0, min(X1, X2)), max(X0, max(X1, X2)), wx0, wx1)
+                ylo, yhi = E.bbox_samples(min(Y0, min(Y1, Y2)), max(Y0, max(Y1, Y2)), wy0, wy1)
+                one = xlo == xhi and ylo == yhi
+                if one and not E.covers(X0, Y0, X1, Y1, X2, Y2, xlo, ylo):
+                    continue  # the one candidate sample is outside (common for tiny triangles)
+            x0, y0, z0 = W[0, k], W[1, k], W[2, k]
+            x1, y1, z1 = W[3, k], W[4, k], W[5, k]
+            x2, y2, z2 = W[6, k], W[7, k], W[8, k]
+            # face normal, eye depths, headlight
+            ax, ay, az = x1 - x0, y1 - y0, z1 - z0
+            bx, by, bz = x2 - x0, y2 - y0, z2 - z0
+            nx = ay * bz - az * by
+            ny = az * bx - ax * bz
+            nz = ax * by - ay * bx
+            nn = nx * nx + ny * ny + nz * nz
+            if nn == 0.0:
                 continue
-            for i in range(m):
-                iw = 1.0 / poly[i, 3]
-                att[i, 0] = iw
-                sx[i] = E.snap_x(poly[i, 0], iw, hw)
-                sy[i] = E.snap_y(poly[i, 1], iw, hh)
-        for i in range(m):
-            iw = att[i, 0]
-            att[i, 1] = poly[i, 4] * iw
-            att[i, 2] = poly[i, 5] * iw
-            att[i, 3] = poly[i, 6] * iw
-        if m == 3 and flat and mode == MODE_ZBUF:
-            # stage it: a tight loop over staged triangles rasterises much faster
-            for i in range(3):
-                st_x[ns, i] = sx[i]
-                st_y[ns, i] = sy[i]
-                st_a[ns, i, 0] = att[i, 0]
-                st_a[ns, i, 1] = att[i, 1]
-            st_c[ns] = cflat
-            ns += 1
-            if ns == st_c.shape[0]:
-                n = _fill_staged(st_x, st_y, st_a, st_c, ns, win, zb, cb, n, lut, base)
-                ns = 0
-            continue
-        if m == 3:
-            if mode == MODE_EMIT:
-                keys, dep, col = _reserve(sx, sy, win, keys, dep, col, n)
-            n = _fill_call(sx, sy, att, win, mode, zb, cb, keys, dep, col, n, tile, ntx,
-                           width, smode, lut, base, smin, sinv, flat, cflat)
-            continue
-        for k in range(1, m - 1):
-            for j in range(3):
-                src = 0 if j == 0 else k + j - 1
-                tsx[j] = sx[src]
-                tsy[j] = sy[src]
-                tat[j, :] = att[src, :]
-            if mode == MODE_EMIT:
-                keys, dep, col = _reserve(tsx, tsy, win, keys, dep, col, n)
-            n = _fill_call(tsx, tsy, tat, win, mode, zb, cb, keys, dep, col, n, tile, ntx,
-                           width, smode, lut, base, smin, sinv, flat, cflat)
-    if ns:
-        n = _fill_staged(st_x, st_y, st_a, st_c, ns, win, zb, cb, n, lut, base)
+            d0 = (x0 - ex) * fx + (y0 - ey) * fy + (z0 - ez) * fz
+            d1 = (x1 - ex) * fx + (y1 - ey) * fy + (z1 - ez) * fz
+            d2 = (x2 - ex) * fx + (y2 - ey) * fy + (z2 - ez) * fz
+            if has_vn:
+                v[0, 0], v[0, 1], v[0, 2] = x0, y0, z0
+                v[1, 0], v[1, 1], v[1, 2] = x1, y1, z1
+                v[2, 0], v[2, 1], v[2, 2] = x2, y2, z2
+                _shade(v, t, vnorm, has_vn, nx, ny, nz, nn, eye, fwd, ortho, ambient, poly)
+                i0, i1, i2 = poly[0, 5], poly[1, 5], poly[2, 5]
+            else:  # headlight on the face normal (as _shade), inline: no array arguments
+                lx, ly, lz = -fx, -fy, -fz
+                if not ortho:  # one light direction per face: from its centroid
+                    lx = ex - (x0 + x1 + x2) / 3.0
+                    ly = ey - (y0 + y1 + y2) / 3.0
+                    lz = ez - (z0 + z1 + z2) / 3.0
+                ll2 = lx * lx + ly * ly + lz * lz
+                lam = abs(nx * lx + ny * ly + nz * lz) / np.sqrt(nn * ll2) if ll2 > 0.0 else 1.0
+                i0 = ambient + (1.0 - ambient) * lam
+                i1 = i0
+                i2 = i0
+            poly[0, 5], poly[1, 5], poly[2, 5] = i0, i1, i2
+            cflat = _pack(base0, base1, base2, i0)
+            s0 = scal[t, 0] if has_s else 0.0
+            s1 = scal[t, 1] if has_s else 0.0
+            s2 = scal[t, 2] if has_s else 0.0
+            zlo = float(np.float32(min(d0, min(d1, d2))))
+            zhi = float(np.float32(max(d0, max(d1, d2))))
+            if st == 1:
+                q0, q1, q2 = 1.0 / C[3, k], 1.0 / C[7, k], 1.0 / C[11, k]
+                xr, yr, pq, pp, pi, ps = _planes(X0, Y0, X1, Y1, X2, Y2, q0, q1, q2, d0 * q0,
+                                                 d1 * q1, d2 * q2, i0 * q0, i1 * q1, i2 * q2,
+                                                 s0 * q0, s1 * q1, s2 * q2)
+                rf[nrec, 0], rf[nrec, 1], rf[nrec, 2] = pq
+                rf[nrec, 3], rf[nrec, 4], rf[nrec, 5] = pp
+                rf[nrec, 6], rf[nrec, 7], rf[nrec, 8] = pi
+                rf[nrec, 9], rf[nrec, 10], rf[nrec, 11] = ps
+                rf[nrec, 12] = zlo
+                rf[nrec, 13] = zhi
+                ri[nrec, 0], ri[nrec, 1], ri[nrec, 2] = X0, Y0, X1
+                ri[nrec, 3], ri[nrec, 4], ri[nrec, 5] = Y1, X2, Y2
+                ri[nrec, 6] = xr
+                ri[nrec, 7] = yr
+                ri[nrec, 8] = cflat
+                nrec += 1
+            else:
+                for i in range(3):
+                    for a in range(4):
+                        poly[i, a] = C[4 * i + a, k]
+                    poly[i, 2] -= poly[i, 3]  # back to clip z
+                poly[0, 4], poly[1, 4], poly[2, 4] = d0, d1, d2
+                poly[0, 6], poly[1, 6], poly[2, 6] = s0, s1, s2
+                mm = E.clip_polygon(poly, 3, tmp, g)
+                for i in range(mm):
+                    iw = 1.0 / poly[i, 3]
+                    csx[i] = E.snap_x(poly[i, 0], iw, hw)
+                    csy[i] = E.snap_y(poly[i, 1], iw, hh)
+                    poly[i, 3] = iw
+                for j in range(1, mm - 1):
+                    a, b = j, j + 1
+                    ar = ((csx[a] - csx[0]) * (csy[b] - csy[0])
+                          - (csy[a] - csy[0]) * (csx[b] - csx[0]))
+                    if ar == 0 or (cull == CULL_BACK and ar > 0) or (cull == CULL_FRONT
+                                                                     and ar < 0):
+                        continue
+                    _record(rf, ri, nrec, csx[0], csy[0], csx[a], csy[a], csx[b], csy[b],
+                            poly[0, 3], poly[a, 3], poly[b, 3],
+                            poly[0, 4] * poly[0, 3], poly[a, 4] * poly[a, 3],
+                            poly[b, 4] * poly[b, 3],
+                            poly[0, 5] * poly[0, 3], poly[a, 5] * poly[a, 3],
+                            poly[b, 5] * poly[b, 3],
+                            poly[0, 6] * poly[0, 3], poly[a, 6] * poly[a, 3],
+                            poly[b, 6] * poly[b, 3], cflat, zlo, zhi)
+                    nrec += 1
+            if nrec > RCAP - 8:
+                keys, dep, col, n = _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n,
+                                           tile, ntx, width, flat, smode, lut, base, smin, sinv,
+                                           hz, hzn, nhx)
+                nrec = 0
+    if nrec:
+        keys, dep, col, n = _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n, tile,
+                                   ntx, width, flat, smode, lut, base, smin, sinv, hz, hzn, nhx)
     if mode == MODE_EMIT:
         return keys[:n], dep[:n], col[:n], n, nskip
     return keys, dep, col, n, nskip
 
 
-@njit(cache=True)
-def _fill_staged(st_x, st_y, st_a, st_c, ns, win, zb, cb, n, lut, base):
-    """Z-buffer ``ns`` staged flat-coloured triangles."""
-    empty_k = np.empty(0, np.uint64)
-    empty_d = np.empty(0, np.float32)
-    empty_c = np.empty(0, np.uint32)
-    for t in range(ns):
-        n = _fill(st_x[t], st_y[t], st_a[t], win, MODE_ZBUF, zb, cb, empty_k, empty_d,
-                  empty_c, n, 0, 0, 0, COLOR_BASE, lut, base, 0.0, 0.0, True, st_c[t])
-    return n
-
-
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def triangle_tile_ranges(tris, mvp, width, height, tile):
     """Conservative tile range of every triangle.
 
@@ -444,7 +666,7 @@ def triangle_tile_ranges(tris, mvp, width, height, tile):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def bin_by_window(ranges, wtiles_x, wtiles_y, nwx, nwy):
     """Group triangle indices by the windows (blocks of ``wtiles_x x wtiles_y``
     tiles, ``nwx x nwy`` of them) their tile ranges overlap.
@@ -478,7 +700,7 @@ def bin_by_window(ranges, wtiles_x, wtiles_y, nwx, nwy):
     return starts, index
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def emit_window(zb, cb, win, tile, ntx, width):
     """The covered samples of a dense window z-buffer as fragments in key order.
 
@@ -532,7 +754,7 @@ def emit_window(zb, cb, win, tile, ntx, width):
     return keys, dep, col
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def mark_dirty(ranges, index, wt, dirty):
     """Flag the tiles of window ``wt = (tx0, ty0, tx1, ty1)`` (tile units,
     half-open) that triangles ``index`` may touch; ``dirty`` is
@@ -547,7 +769,7 @@ def mark_dirty(ranges, index, wt, dirty):
                 dirty[(ty - wt[1]) * nx + (tx - wt[0])] = 1
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def emit_dirty_tiles(zb, cb, win, wt, tile, ntx, dirty, ty_lo=-1, ty_hi=-1):
     """Fragments of the flagged tiles of a dense window z-buffer, in key order,
     clearing those tiles (depth back to ``inf``) and their flags.
@@ -608,7 +830,7 @@ def emit_dirty_tiles(zb, cb, win, wt, tile, ntx, dirty, ty_lo=-1, ty_hi=-1):
     return keys, dep, col
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def strictly_increasing(keys):
     """True when ``keys`` has no equal or descending neighbours."""
     for i in range(1, keys.shape[0]):
@@ -654,10 +876,13 @@ class Shading:
     color_mode : int
     vmin, vmax : float
         Range mapped onto the table.
+    cull : {"none", "back", "front"}
+        Skip triangles that face away from the eye ("back": clockwise on
+        screen; front faces are counter-clockwise, as in OpenGL) or towards it.
     """
 
     def __init__(self, eye, forward, ortho=False, ambient=0.25, base=(200, 200, 200),
-                 lut=None, color_mode=COLOR_BASE, vmin=0.0, vmax=1.0):
+                 lut=None, color_mode=COLOR_BASE, vmin=0.0, vmax=1.0, cull="none"):
         self.eye = np.asarray(eye, np.float64).reshape(3)
         self.forward = np.asarray(forward, np.float64).reshape(3)
         self.ortho = bool(ortho)
@@ -667,6 +892,9 @@ class Shading:
         self.color_mode = int(color_mode)
         self.vmin = float(vmin)
         self.vmax = float(vmax)
+        if cull not in CULL_MODES:
+            raise ValueError(f"cull: one of {sorted(CULL_MODES)}, got {cull!r}")
+        self.cull = cull
 
 
 def rasterize(tris, mvp, width, height, shading: Shading, normals=None, scalars=None,
@@ -711,7 +939,7 @@ def rasterize(tris, mvp, width, height, shading: Shading, normals=None, scalars=
         tris, vn, sc, order, np.asarray(mvp, np.float64), shading.eye, shading.forward,
         shading.ortho, int(width), int(height), win, shading.ambient, base, lut,
         shading.color_mode, shading.vmin, shading.vmax, MODE_EMIT, z, c, int(tile), ntx,
-        max(1024, 4 * len(order)))
+        max(1024, 4 * len(order)), CULL_MODES[shading.cull])
     return keys, dep, col, int(skipped)
 
 
@@ -746,19 +974,20 @@ def zbuffer_window(tris, mvp, width, height, shading: Shading, normals=None, sca
     _, _, _, nfrag, skipped = _raster(
         tris, vn, sc, order, np.asarray(mvp, np.float64), shading.eye, shading.forward,
         shading.ortho, int(width), int(height), win, shading.ambient, base, lut,
-        shading.color_mode, shading.vmin, shading.vmax, MODE_ZBUF, zb, cb, 0, 0, 0)
+        shading.color_mode, shading.vmin, shading.vmax, MODE_ZBUF, zb, cb, 0, 0, 0,
+        CULL_MODES[shading.cull])
     return zb, cb, int(nfrag), int(skipped)
 
 
 # --------------------------------------------------------------------------- combine / reduce
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _less(d1, c1, d2, c2):
     return d1 < d2 or (d1 == d2 and c1 < c2)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def nearest_per_key(keys, depth, color):
     """Z-buffer combine: index of the nearest fragment of every run of equal keys.
 
@@ -816,7 +1045,7 @@ def knearest_per_key(keys, depth, color, k):
     return out[:m]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def zbuffer_scatter(local, depth, color, zb, cb):
     """Z-buffer fragments at sample indices ``local`` into ``zb``/``cb`` in place."""
     for i in range(local.shape[0]):
@@ -826,7 +1055,7 @@ def zbuffer_scatter(local, depth, color, zb, cb):
             cb[li] = color[i]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def opaque_rgba(zb, cb):
     """Premultiplied RGBA (0..1) of a z-buffer, shape (n,) -> (n, 4) float32;
     empty samples are transparent."""
