@@ -3,7 +3,8 @@
 Inputs are triangle soups made from the Stanford bunny (``../shared/data/bunny.obj``,
 84,818 triangles) by splitting every triangle into ``n * n`` (n-fold edge
 subdivision; the surface is unchanged, so every size simplifies to the same
-mesh): n = 7, 11, 19 give about 4.2M, 10.3M and 30.6M triangles. For each soup and
+mesh): n = 7, 11, 19 give about 4.2M, 10.3M and 30.6M triangles (``--folds``; 11 by
+default). For each soup and
 grid (64^3, 256^3, 1024^3) it runs
 
 * mrviz on the local engine with 1 and 2 workers, as the ``mrviz simplify``
@@ -25,12 +26,18 @@ engine's fixed start-up cost (a worker process importing numpy/numba and
 loading the compiled kernels, 1-2 s). Then it reproduces the paper's Figure 8
 table (job 1 and job 2 times and output size against grid size, 8^3 .. 1024^3)
 on one soup and renders Figure 9's sequence of simplified meshes with
-``mrviz.render``.
+``mrviz.render`` (``--figures``). Each mrviz run also prints its phase split
+(start-up = process wall minus job wall; each step's map, shuffle bytes and
+reduce; publish).
+
+Default (10.3M triangles at 64^3, 256^3, 1024^3; ~5 minutes on 2 cores)::
+
+    python benchmarks/bench_simplify.py
 
 Full scale (one to two hours on 2 cores; needs ~6 GB of disk, 8 GB of RAM for VTK at
 30M triangles, and the peers)::
 
-    python benchmarks/bench_simplify.py --out bench_simplify_results
+    python benchmarks/bench_simplify.py --folds 7 11 19 --figures --out bench_simplify_results
 
 Quick check of the whole pipeline at a reduced size (0.34M and 0.76M triangles)::
 
@@ -50,7 +57,9 @@ import time
 
 import numpy as np
 
-BUNNY = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "bunny.obj")
+BUNNY = os.path.join(os.environ.get("MRVIZ_DATA") or next(
+    (d for d in (os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data"),
+                 "/work/shared/data") if os.path.isdir(d)), "."), "bunny.obj")
 VTK_BYTES_PER_CELL = 88
 
 
@@ -189,7 +198,8 @@ def run_mrviz(path: str, grid: int, workers: int, out_dir: str, engine: str = "l
     out = os.path.join(out_dir, f"simplified-{grid}.ply")
     rep = os.path.join(out_dir, f"simplified-{grid}.report.json")
     cmd = [sys.executable, "-m", "mrviz.cli", "simplify", path, "--grid", str(grid), "-o", out,
-           "--engine", engine, "--workers", str(workers), "--report", rep, "--no-progress"]
+           "--engine", engine, "--workers", str(workers), "--report", rep, "--no-progress",
+           "--overwrite"]
     t = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     process_wall = time.perf_counter() - t
@@ -199,8 +209,16 @@ def run_mrviz(path: str, grid: int, workers: int, out_dir: str, engine: str = "l
         r = json.load(f)
     steps = {s["name"]: s["map"]["wall"] + s["reduce"]["wall"] for s in r["steps"]}
     info = r["simplify"]
+    phases = {"startup": process_wall - r["wall"],
+              "publish": r["counters"].get("publish_time", 0.0)}
+    for st in r["steps"]:
+        phases[f"{st['name']} map"] = st["map"]["wall"]
+        phases[f"{st['name']} shuffle MB"] = st["map"]["disk_written"] / 1e6
+        if st["reducers"]:
+            phases[f"{st['name']} reduce"] = st["reduce"]["wall"]
     return {"wall": r["wall"], "process_wall": process_wall, "job1": steps["cluster"],
-            "job2": steps["assemble"], "triangles": info["input_triangles"],
+            "job2": steps["assemble"] + steps.get("index", 0.0), "phases": phases,
+            "triangles": info["input_triangles"],
             "maps": r["steps"][0]["maps"], "reducers": r["steps"][0]["reducers"],
             "out_vertices": info["output_vertices"], "out_triangles": info["output_triangles"],
             "out_bytes": os.path.getsize(out), "peak_rss": r.get("peak_rss") or 0,
@@ -226,7 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--grids", type=int, nargs="+", default=[64, 256, 1024])
     ap.add_argument("--fig-grids", type=int, nargs="+",
                     default=[8, 16, 32, 64, 128, 256, 512, 1024])
-    ap.add_argument("--no-figures", action="store_true")
+    ap.add_argument("--figures", action="store_true",
+                    help="also Figure 8's table and Figure 9's renders")
     ap.add_argument("--out", default=None, help="keep results, meshes and figures here")
     ap.add_argument("--workdir", default=None, help="where the soups are written (temporary)")
     ap.add_argument("--peer", nargs=3, metavar=("NAME", "SOUP", "DIVISIONS"),
@@ -239,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(res))
         return 0
 
-    folds = args.folds or ([2, 3] if args.quick else [7, 11, 19])
+    folds = args.folds or ([2, 3] if args.quick else [11])
     work = tempfile.mkdtemp(prefix="bench-simplify-", dir=args.workdir)
     out_dir = args.out or os.path.join(work, "results")
     os.makedirs(out_dir, exist_ok=True)
@@ -254,9 +273,13 @@ def main(argv: list[str] | None = None) -> int:
                   f"({time.perf_counter() - t:.1f} s to write)", flush=True)
             soups.append((path, count))
         run_mrviz(soups[0][0], 8, 1, work)  # fill numba's cache before timing
-        print("\n| triangles | grid | mrviz 1w | mrviz 2w | 2w/1w | peak RSS 1w | mrviz inline | "
-              "VTK | mrviz/VTK per core | Open3D | out triangles (mrviz / VTK) |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|")
+        print(f"\nload: {open('/proc/loadavg').read().split()[:3]}")
+        print("\nseconds; mrviz 1w/2w = the whole `mrviz simplify` command (process wall), job = "
+              "its job report's wall; VTK = vtkQuadricClustering.Update() in memory")
+        print("\n| triangles | grid | mrviz 1w | job 1w | VTK | VTK/mrviz 1w (command) | "
+              "VTK/job 1w | mrviz 2w | 1w/2w (command) | peak RSS 1w / 2w | mrviz inline | "
+              "Open3D | out triangles (mrviz / VTK) |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for path, count in soups:
             for g in args.grids:
                 m1 = run_mrviz(path, g, 1, work)
@@ -268,17 +291,23 @@ def main(argv: list[str] | None = None) -> int:
                        "mrviz_1": m1, "mrviz_2": m2, "mrviz_inline": mi, "vtk": v, "open3d": o}
                 rows.append(row)
 
-                def rate(r, count=count):
-                    return f"{count / r['wall'] / 1e6:.2f} M/s" if "wall" in r else (
+                def sec(r):
+                    return f"{r['wall']:.2f}" if "wall" in r else (
                         r.get("skipped") or r.get("failed"))
 
-                ratio = f"{v['wall'] / m1['wall']:.2f}x" if "wall" in v else "-"
+                cmd_ratio = f"{v['wall'] / m1['process_wall']:.2f}x" if "wall" in v else "-"
+                job_ratio = f"{v['wall'] / m1['wall']:.2f}x" if "wall" in v else "-"
                 vt = v.get("out_triangles", "-")
-                print(f"| {count / 1e6:.2f}M | {g}^3 | {rate(m1)} | {rate(m2)} | "
-                      f"{m1['wall'] / m2['wall']:.2f}x | {mb(m1['peak_rss'])} | {rate(mi)} | "
-                      f"{rate(v)} | "
-                      f"{ratio} | {rate(o)} | {m1['out_triangles']:,} / {vt} |", flush=True)
-        if not args.no_figures:
+                print(f"| {count / 1e6:.2f}M | {g}^3 | {m1['process_wall']:.2f} | "
+                      f"{m1['wall']:.2f} | {sec(v)} | {cmd_ratio} | {job_ratio} | "
+                      f"{m2['process_wall']:.2f} | "
+                      f"{m1['process_wall'] / m2['process_wall']:.2f}x | "
+                      f"{mb(m1['peak_rss'])} / {mb(m2['peak_rss'])} | {mi['process_wall']:.2f} | "
+                      f"{sec(o)} | {m1['out_triangles']:,} / {vt} |", flush=True)
+                for label, m in (("1w", m1), ("2w", m2)):
+                    print("|   | phases " + label + " | " + ", ".join(
+                        f"{k} {x:.2f}" for k, x in m["phases"].items()) + " |", flush=True)
+        if args.figures:
             figures(soups[-1], args.fig_grids, out_dir, work, rows)
         with open(os.path.join(out_dir, "bench_simplify.json"), "w") as f:
             json.dump(rows, f, indent=1, default=str)

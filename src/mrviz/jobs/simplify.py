@@ -53,13 +53,20 @@ Step 2, ``assemble``
 (``R``: cell -> nothing) to its second and third cell. *combine* keeps one
 ``R`` per cell. *reduce* (a range of cells): a cell's vertex is output when a
 triangle references it (a ``T`` keyed by it or an ``R``), so vertices of cells
-whose triangles all collapsed are dropped; the triangles are written as cell
-triples. Each reducer writes its part (vertices sorted by cell, triangles)
-into the job's temporary output directory. *publish* (driver, once every task
-succeeded) concatenates the parts in partition order -- the vertex cells are
-then globally sorted -- turns each triangle's cells into vertex indices by
-binary search and writes the indexed PLY (or soup) atomically. The driver
-holds the output mesh only, never the input.
+whose triangles all collapsed are dropped. Each reducer writes its part into
+the job's temporary output directory: ``.v`` its vertices as PLY vertex
+records (in cell order), ``.cells`` their cells, ``.tri`` its triangles as
+cell triples.
+
+Step 3, ``index`` (map-only)
+----------------------------
+One task per part: the part's cell triples become PLY face records (``.f``)
+whose indices are global -- a vertex's index is its rank among all vertices,
+which are in cell order across the parts (partitions are cell ranges).
+*publish* (driver, once every task succeeded) writes the PLY header and joins
+the vertex blocks, then the face blocks, in part order by kernel file copies
+(``copy_file_range``); a soup output is streamed from the joined PLY. The
+driver never holds the output mesh.
 
 Memory: a map task holds one chunk and its hash tables (bounded by the chunk
 size); combine and reduce work on the engine's memory-bounded buffers and

@@ -56,6 +56,19 @@ Representative vertex
    the vertex outside the cell and is not the constrained optimum.
 
 So every representative vertex lies in its own (closed) cell.
+
+What the job uses, and what only the tests use
+-----------------------------------------------
+The simplify job (:mod:`mrviz.jobs.simplify`) calls :func:`cluster_triangles`,
+:func:`localize_quadrics`, :func:`merge_sorted_records`,
+:func:`solve_local_vertices` and :func:`referenced_mask`. The others are
+**reference implementations kept for the tests** (``tests/test_quadrics.py``),
+plain and separately written versions of the same arithmetic that the fused
+kernels are checked against: :func:`triangle_quadrics` (one quadric per
+triangle), :func:`quadric_error`, :func:`cell_ids`, :func:`sum_quadrics`,
+:func:`unique_triples` and :func:`solve_vertices` (the global-frame solve that
+:func:`solve_local_vertices` must match). They stay here because they share
+the kernels' private helpers (``_plane_quadric``, ``_solve_cell``).
 """
 
 from __future__ import annotations
@@ -110,6 +123,8 @@ def _plane_quadric(x0, y0, z0, x1, y1, z1, x2, y2, z2, out):
 def triangle_quadrics(tris, ref):
     """Area-weighted plane quadric of every triangle.
 
+    Reference for the tests only: the job does not call it.
+
     Parameters
     ----------
     tris : numpy.ndarray, shape (n, 9), float32 or float64
@@ -136,6 +151,8 @@ def triangle_quadrics(tris, ref):
 
 def quadric_error(q: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Evaluate quadrics at points: ``E(x) = x^T A x + 2 b^T x + c``.
+
+    Reference for the tests only: the job does not call it.
 
     Parameters
     ----------
@@ -180,6 +197,8 @@ def _cell_key(x, y, z, origin, inv_step, dims):
 @njit(cache=True)
 def cell_ids(points, origin, inv_step, dims):
     """Linear cell key of every point.
+
+    Reference for the tests only: the job does not call it.
 
     Parameters
     ----------
@@ -374,6 +393,8 @@ def cluster_triangles(tris, ref, origin, inv_step, dims):
 def sum_quadrics(sorted_keys: np.ndarray, quadrics: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Sum quadrics per cell.
 
+    Reference for the tests only: the job does not call it.
+
     Parameters
     ----------
     sorted_keys : numpy.ndarray, shape (n,), uint64
@@ -397,6 +418,8 @@ def sum_quadrics(sorted_keys: np.ndarray, quadrics: np.ndarray) -> tuple[np.ndar
 
 def unique_triples(triples: np.ndarray) -> np.ndarray:
     """Indices of the first occurrence of each cell triangle, in canonical order.
+
+    Reference for the tests only: the job does not call it.
 
     Two triples are the same triangle when they hold the same three cells (in
     either orientation); the first one in input order is kept, so the
@@ -728,6 +751,8 @@ def _solve_cell(q, centre, half, threshold, out, A, W, V, w, r, d):
 @njit(cache=True)
 def solve_vertices(cells, quadrics, ref, origin, step, dims, threshold=SV_THRESHOLD):
     """Representative vertex of every cell.
+
+    Reference for the tests only: the job does not call it.
 
     Parameters
     ----------
