@@ -29,18 +29,24 @@ DATA = os.environ.get("MRVIZ_DATA", os.path.join(HERE, "..", "..", "shared", "da
 CHILD = r"""
 import json, resource, sys, time
 path, reader = sys.argv[1], sys.argv[2]
-t = time.perf_counter()
-if reader == "mrviz":
-    from mrviz.io.meshes import read_mesh
-    m = read_mesh(path)
-    nv, nf = len(m.vertices), len(m.faces)
-else:
-    import meshio
-    m = meshio.read(path)
-    nv, nf = len(m.points), sum(len(c.data) for c in m.cells)
-wall = time.perf_counter() - t
-print(json.dumps({"wall": wall, "rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
-                  "vertices": nv, "faces": nf}))
+walls = []
+for _ in range(2):  # the first read pays the imports (numba's start and cache loads)
+    t = time.perf_counter()
+    if reader == "mrviz":
+        from mrviz.io.meshes import read_mesh
+        m = read_mesh(path)
+        nv, nf = len(m.vertices), len(m.faces)
+    else:
+        import meshio
+        m = meshio.read(path)
+        nv, nf = len(m.points), sum(len(c.data) for c in m.cells)
+    walls.append(time.perf_counter() - t)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    del m
+    if len(walls) == 1 and reader == "meshio" and walls[0] > 60:
+        break  # a slow peer is timed once
+print(json.dumps({"wall": walls[0], "again": walls[-1], "rss": rss, "vertices": nv,
+                  "faces": nf}))
 """
 
 
@@ -88,7 +94,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--small", type=int, default=300_000, help="triangles of the small case")
     ap.add_argument("--big", type=int, default=10_000_000, help="triangles of the big OBJ")
-    ap.add_argument("--meshio-max", type=int, default=10_000_000,
+    ap.add_argument("--meshio-max", type=int, default=20_000_000,
                     help="run meshio only up to this many triangles")
     ap.add_argument("--workdir", default=os.path.join(tempfile.gettempdir(), "mrviz-bench-text"))
     args = ap.parse_args(argv)
@@ -96,9 +102,9 @@ def main(argv=None) -> int:
     sys.path.insert(0, SRC)
     cases = [("obj", args.small), ("stl", args.small), ("obj", args.big)]
     read_in_child(os.path.join(DATA, "bunny.obj"), "mrviz")  # numba cache warm
-    print(f"{'file':34s} {'MiB':>6s} {'triangles':>11s} {'reader':>7s} {'wall s':>8s} "
-          f"{'peak RSS MiB':>13s} {'meshio/mrviz':>13s}", flush=True)
-    for kind, n in cases:
+    print(f"{'file':28s} {'MiB':>5s} {'triangles':>11s} {'reader':>7s} {'1st read s':>11s} "
+          f"{'2nd read s':>11s} {'peak RSS MiB':>13s} {'meshio/mrviz 1st, 2nd':>22s}", flush=True)
+    for case, (kind, n) in enumerate(cases):
         path = os.path.join(args.workdir, f"bunny_tiled_{n}.{kind}")
         t = time.perf_counter()
         n = make_tiled(kind, path, n)
@@ -111,11 +117,13 @@ def main(argv=None) -> int:
             rows["meshio"] = read_in_child(path, "meshio")
         for name, r in rows.items():
             assert r["faces"] == n, (name, r)
-            ratio = (f"{rows['meshio']['wall'] / rows['mrviz']['wall']:13.1f}"
+            a, b = rows["mrviz"], rows.get("meshio")
+            ratio = (f"{b['wall'] / a['wall']:10.1f}, {b['again'] / a['again']:.1f}"
                      if name == "meshio" else "")
-            print(f"{os.path.basename(path):34s} {size:6.0f} {n:11,d} {name:>7s} "
-                  f"{r['wall']:8.2f} {r['rss'] / 2**20:13.0f} {ratio}", flush=True)
-        if kind == "obj" and n == cases[-1][1]:
+            print(f"{os.path.basename(path):28s} {size:5.0f} {n:11,d} {name:>7s} "
+                  f"{r['wall']:11.2f} {r['again']:11.2f} {r['rss'] / 2**20:13.0f} {ratio}",
+                  flush=True)
+        if case == len(cases) - 1:
             soup = os.path.join(args.workdir, "convert.soup")
             env = dict(os.environ,
                        PYTHONPATH=os.pathsep.join([SRC, os.environ.get("PYTHONPATH", "")]))

@@ -57,7 +57,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def one_run(browser, cmd: list[str], url_of, deepest: int) -> dict:
+def one_run(browser, cmd: list[str], url_of, deepest: int, shot: str | None = None) -> dict:
     """Start ``cmd``, open the viewer, zoom to full resolution; times in seconds."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([SRC, os.environ.get("PYTHONPATH", "")]))
     t0 = time.perf_counter()
@@ -81,6 +81,8 @@ def one_run(browser, cmd: list[str], url_of, deepest: int) -> dict:
         page.goto(url)
         page.evaluate(ZOOM_IN)
         t_full = time.perf_counter()
+        if shot:
+            page.screenshot(path=shot)
         page.close()
         return {"url": t_url - t0, "first_tile": first[0] - t0 if first else float("nan"),
                 "full_view": t_full - t0, "tiles": len(deep)}
@@ -100,6 +102,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("dzi")
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--screenshot", default=None, help="save the full-resolution view here")
     args = ap.parse_args(argv)
     from playwright.sync_api import sync_playwright
 
@@ -119,10 +122,10 @@ def main(argv=None) -> int:
         print(f"browser: Chromium {browser.version} (headless), Playwright "
               f"{_version('playwright')}")
         rows = {"mrviz view": [], "python -m http.server + index.html": []}
-        for _ in range(args.runs):
+        for run in range(args.runs):
             rows["mrviz view"].append(one_run(
                 browser, [sys.executable, "-m", "mrviz.cli", "view", args.dzi, "--no-browser"],
-                _mrviz_url, deepest))
+                _mrviz_url, deepest, args.screenshot if run == 0 else None))
             port = _free_port()
 
             def static_url(proc, port=port):
