@@ -318,7 +318,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-head", action="store_true", help="skip the head MRI")
     ap.add_argument("--no-kernels", action="store_true", help="skip the kernel table")
     ap.add_argument("--figure7", action="store_true",
-                    help="also the job time and bytes against 1..16 isovalues (paper Figure 7)")
+                    help="also the job time, bytes and peak RSS against 1..32 isovalues (paper "
+                         "Figure 7)")
     ap.add_argument("--json", default=None, help="write the results here")
     args = ap.parse_args(argv)
     repeat = args.repeat or (1 if args.quick else 3)
@@ -367,14 +368,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.figure7:
         name, path = [i for i in inputs if i[0].startswith("mix")][-1]
         print(f"\nFigure 7 shape ({name}, local engine, {args.workers} workers)")
-        print(f"{'isovalues':>9} {'seconds':>8} {'triangles':>12} {'written MB':>10}")
-        for k in (1, 2, 4, 8, 16):
+        print(f"{'isovalues':>9} {'seconds':>8} {'triangles':>12} {'written MB':>10} "
+              f"{'peak RSS MB':>11}")
+        for k in (1, 2, 4, 8, 16, 32):
             t, rep = run_mrviz(path, levels_for(name, k), work, args.workers, 1)
             fig7.append({"isovalues": k, "seconds": t,
                          "triangles": int(rep["counters"]["triangles"]),
-                         "written_bytes": int(rep["disk_written"])})
+                         "written_bytes": int(rep["disk_written"]),
+                         "peak_rss": rep.get("peak_rss") or 0})
             print(f"{k:>9} {t:>8.2f} {fig7[-1]['triangles']:>12,} "
-                  f"{fig7[-1]['written_bytes'] / 1e6:>10.1f}", flush=True)
+                  f"{fig7[-1]['written_bytes'] / 1e6:>10.1f} "
+                  f"{fig7[-1]['peak_rss'] / 1e6:>11.0f}", flush=True)
     print(f"load after: {uptime()}")
     if args.json:
         with open(args.json, "w") as f:
