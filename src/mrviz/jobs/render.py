@@ -614,6 +614,17 @@ def estimate_fragments(cam: Camera, ss: int, sample: np.ndarray, total: int) -> 
     return float(area.mean() * total)
 
 
+def estimate_sort_first_bytes(plan: RenderPlan, sample: np.ndarray, total: int) -> float:
+    """Shuffle bytes of the sort-first unit (a 44-byte record per triangle
+    and tile its bounding box overlaps), from a sample of triangles."""
+    if len(sample) == 0 or total == 0:
+        return 0.0
+    r = R.triangle_tile_ranges(np.ascontiguousarray(sample, np.float32), plan.mvp, plan.W,
+                               plan.H, plan.T)
+    n = np.where(r[:, 0] <= r[:, 2], (r[:, 2] - r[:, 0] + 1) * (r[:, 3] - r[:, 1] + 1), 0)
+    return float(n.mean() * total * 44)
+
+
 # --------------------------------------------------------------------------- inputs
 
 
@@ -827,7 +838,8 @@ def build_render_job(
             os.cpu_count() or 1)
     mem = int(memory or (512 << 20))
     count = inp.count or int(getattr(inp.source, "nbytes", 0) // 36)
-    est = estimate_fragments(camera, ss, _sample_triangles(inp.source), count)
+    sample = _sample_triangles(inp.source)
+    est = estimate_fragments(camera, ss, sample, count)
     nmaps = max(1, -(-int(getattr(inp.source, "nbytes", 0)) // int(split_bytes or (64 << 20))))
     if effect == "opaque":
         est = min(est, float(w * h * ss * ss) * nmaps)
@@ -853,7 +865,13 @@ def build_render_job(
                     RenderReduce(plan), combine=combine, combine_sorted=combine_sorted)
     job = Job("render", inp.source, [step], output=str(output), publish=TilePublish(plan),
               output_kind=kind, overwrite=overwrite)
-    job.estimate = {"fragments": est, "triangles": count}  # type: ignore[attr-defined]
+    job.estimate = {  # type: ignore[attr-defined]
+        "fragments": est, "triangles": count,
+        # the two units the issue weighs: sort-last (samples in tile blocks,
+        # ~8 bytes a covered sample) against sort-first (every triangle sent to
+        # each tile it overlaps, 36 bytes + key): not implemented, reported
+        "sort_last_bytes": est * 8.0,
+        "sort_first_bytes": estimate_sort_first_bytes(plan, sample, count)}
     return job, plan
 
 
@@ -938,6 +956,9 @@ def render(
         "block": plan.block, "effect": plan.effect, "kind": plan.kind,
         "shuffle": plan.shuffle, "tile_format": plan.tile_format,
         "estimated_fragments": job.estimate["fragments"],  # type: ignore[attr-defined]
+        "estimated_shuffle_bytes": {  # type: ignore[attr-defined]
+            "sort_last": job.estimate["sort_last_bytes"],
+            "sort_first": job.estimate["sort_first_bytes"]},
         "camera": plan.camera,
     }
     return result
