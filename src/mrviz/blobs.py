@@ -37,6 +37,7 @@ def blob_dtype(payload: int = DEFAULT_PAYLOAD) -> np.dtype:
 
 @njit(cache=True)
 def _pack(data, offsets, payload, head, size, out):
+    """Pieces into ``out`` (rows of whole records; payload from byte 8)."""
     r = 0
     for b in range(offsets.shape[0] - 1):
         lo, hi = offsets[b], offsets[b + 1]
@@ -45,11 +46,20 @@ def _pack(data, offsets, payload, head, size, out):
             n = min(payload, hi - lo)
             head[r] = 1 if first else 0
             size[r] = n
-            for j in range(n):
-                out[r, j] = data[lo + j]
+            out[r, 8:8 + n] = data[lo:lo + n]
             lo += n
             r += 1
             first = False
+
+
+@njit(cache=True)
+def _unpack(raw, size, out):
+    """Concatenate the used payload of every record row into ``out``."""
+    pos = 0
+    for r in range(raw.shape[0]):
+        n = size[r]
+        out[pos:pos + n] = raw[r, 8:8 + n]
+        pos += n
 
 
 def pack_blobs(keys: np.ndarray, data: np.ndarray, offsets: np.ndarray,
@@ -76,7 +86,7 @@ def pack_blobs(keys: np.ndarray, data: np.ndarray, offsets: np.ndarray,
     pieces = np.maximum(1, -(-lengths // payload))
     n = int(pieces.sum())
     values = np.zeros(n, dtype)
-    raw = values.view(np.uint8).reshape(n, dtype.itemsize)[:, 8:]
+    raw = values.view(np.uint8).reshape(n, dtype.itemsize)
     head = np.empty(n, np.uint32)
     size = np.empty(n, np.uint32)
     _pack(np.ascontiguousarray(data, np.uint8), offsets, payload, head, size, raw)
@@ -101,12 +111,10 @@ def unpack_blobs(batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if n == 0:
         return np.empty(0, np.uint64), np.empty(0, np.uint8), np.zeros(1, np.int64)
     item = v.dtype.itemsize
-    raw = np.ascontiguousarray(v).view(np.uint8).reshape(n, item)[:, 8:]
+    raw = np.ascontiguousarray(v).view(np.uint8).reshape(n, item)
     size = v["size"].astype(np.int64)
-    if int(size.min()) == raw.shape[1]:
-        data = raw.reshape(-1)
-    else:
-        data = raw[np.arange(raw.shape[1])[None, :] < size[:, None]]
+    data = np.empty(int(size.sum()), np.uint8)
+    _unpack(raw, size, data)
     starts = np.flatnonzero(v["head"])
     if len(starts) == 0 or starts[0] != 0:
         raise ValueError("blob pieces out of order: the first piece is not a head")

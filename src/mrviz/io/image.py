@@ -74,6 +74,18 @@ def adler32_combine(a1: int, a2: int, len2: int) -> int:
     return s1 | (s2 << 16)
 
 
+def sub_filter(rows: np.ndarray) -> np.ndarray:
+    """PNG rows ``(h, w, c)`` uint8 with the Sub filter: ``(h, 1 + w * c)``, each
+    row its filter byte (1) then each byte minus the byte one pixel left."""
+    h, w, c = rows.shape
+    flat = np.ascontiguousarray(rows).reshape(h, w * c)
+    filt = np.empty((h, 1 + w * c), np.uint8)
+    filt[:, 0] = 1
+    filt[:, 1:1 + c] = flat[:, :c]
+    np.subtract(flat[:, c:], flat[:, :-c], out=filt[:, 1 + c:])
+    return filt
+
+
 def encode_png_strip(rows: np.ndarray, level: int = 1) -> tuple[bytes, int, int]:
     """Compress rows of a PNG as independent pieces of its zlib stream (one
     per :data:`STRIP_ROWS` rows, so the bytes do not depend on where strips
@@ -95,12 +107,7 @@ def encode_png_strip(rows: np.ndarray, level: int = 1) -> tuple[bytes, int, int]
     """
     import zlib
 
-    h, w, c = rows.shape
-    filt = np.empty((h, 1 + w * c), np.uint8)
-    flat = np.ascontiguousarray(rows).reshape(h, w * c)
-    filt[:, 0] = 1  # the Sub filter: each byte minus the byte one pixel to the left
-    filt[:, 1:1 + c] = flat[:, :c]
-    np.subtract(flat[:, c:], flat[:, :-c], out=filt[:, 1 + c:])
+    filt = sub_filter(rows)
     raw = filt.tobytes()
     step = STRIP_ROWS * filt.shape[1]
     data = []
@@ -374,23 +381,21 @@ class TileStore:
 
 
 def _parent_from(kids, shape, tile, kid_shapes) -> np.ndarray:
-    """Average 2 x 2 children (some None = transparent) into a parent of ``shape``."""
+    """Average 2 x 2 children (some None = transparent) into a uint8 parent of ``shape``."""
+    from mrviz.kernels.downsample import halve_rgba
+
     h, w = shape
     eh = kid_shapes[0][0][0] + kid_shapes[1][0][0]
     ew = kid_shapes[0][0][1] + kid_shapes[0][1][1]
-    block = np.zeros((2 * h, 2 * w, 4), np.float32)
+    block = np.zeros((2 * h, 2 * w, 4), np.uint8)
     for r in range(2):
         for c in range(2):
             k = kids[r][c]
             if k is None:
                 continue
-            p = to_premultiplied(k)
-            block[r * tile:r * tile + p.shape[0], c * tile:c * tile + p.shape[1]] = p
-    if eh < 2 * h:
-        block[eh:] = block[eh - 1:eh]
-    if ew < 2 * w:
-        block[:, ew:] = block[:, ew - 1:ew]
-    return block.reshape(h, 2, w, 2, 4).mean(axis=(1, 3), dtype=np.float32)
+            k = to_straight_uint8(k)
+            block[r * tile:r * tile + k.shape[0], c * tile:c * tile + k.shape[1]] = k
+    return halve_rgba(block, eh, ew, h, w)
 
 
 #: Tile file formats of a DZI pyramid (the descriptor's ``Format``, the tiles' extension).
@@ -399,18 +404,36 @@ TILE_FORMATS = ("png", "jpg")
 JPEG_QUALITY = 90
 
 
+def png_bytes(rgba: np.ndarray, level: int = 1) -> bytes:
+    """A whole PNG file of ``rgba`` (h, w, 4) uint8: the Sub filter and zlib at
+    ``level`` (several times faster than Pillow's encoder at its fastest)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(
+            ">I", zlib.crc32(data, zlib.crc32(kind)))
+
+    h, w, c = rgba.shape
+    filt = sub_filter(rgba)
+    return (b"\x89PNG\r\n\x1a\n"
+            + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, {3: 2, 4: 6}[c], 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(filt.tobytes(), level)) + chunk(b"IEND", b""))
+
+
 def _write_tile_file(path: str, rgba: np.ndarray, fmt: str = "png") -> None:
     """One tile file; ``jpg`` drops the alpha (its tiles are drawn over an
     opaque background)."""
-    from PIL import Image
-
     tmp = path + ".tmp"
     a = np.ascontiguousarray(rgba)
     if fmt == "jpg":
+        from PIL import Image
+
         Image.fromarray(np.ascontiguousarray(a[..., :3]), "RGB").save(
             tmp, format="JPEG", quality=JPEG_QUALITY)
     else:
-        Image.fromarray(a, "RGBA").save(tmp, format="PNG", compress_level=1)
+        with open(tmp, "wb") as f:
+            f.write(png_bytes(a))
     os.replace(tmp, path)
 
 
