@@ -261,3 +261,54 @@ class TimedMap:
 def timed_job(log_dir: str, n_splits: int = 4) -> Job:
     step = Step("timed", TimedMap(log_dir), VAL, KeyRange(500, 2), identity_reduce, VAL)
     return Job("timed", ListSource(splits(n_splits, 100)), [step], collect=True)
+
+
+@dataclass(frozen=True)
+class Pause:
+    """The first task to reach ``phase`` writes ``flag_dir/PHASE`` (its pid) and
+    pauses ``seconds`` (time for a test to kill its process); every later
+    attempt passes straight through."""
+
+    phase: str
+    flag_dir: str
+    seconds: float = 20.0
+
+    def __call__(self, phase: str) -> None:
+        import time
+
+        flag = os.path.join(self.flag_dir, phase)
+        if phase != self.phase or os.path.exists(flag):
+            return
+        try:
+            fd = os.open(flag + ".tmp", os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            return
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+        os.replace(flag + ".tmp", flag)
+        time.sleep(self.seconds)
+
+
+@dataclass(frozen=True)
+class PauseMap:
+    pause: Pause
+
+    def __call__(self, split, ctx):
+        self.pause("map")
+        yield from map_records(split, ctx)
+
+
+@dataclass(frozen=True)
+class PauseReduce:
+    pause: Pause
+
+    def __call__(self, chunks, ctx):
+        self.pause("reduce")
+        yield from chunks
+
+
+def pause_job(phase: str, flag_dir: str, output: str | None = None, n: int = 20000) -> Job:
+    """identity_job over 4 splits whose first map (or reduce) task pauses."""
+    p = Pause(phase, flag_dir)
+    step = Step("identity", PauseMap(p), VAL, KeyRange(500, 2), PauseReduce(p), VAL)
+    return Job("identity", ListSource(splits(4, n)), [step], collect=True, output=output)

@@ -50,6 +50,9 @@ from mrviz.io.atomic import remove
 from mrviz.job import Batch, BatchSplit, Job, PlanInfo, TaskContext
 
 _LOCK = threading.Lock()
+
+#: Seconds a cluster job waits without any executor before it fails.
+EXECUTOR_WAIT = 30.0
 _STOP_AT_EXIT: list = []
 
 
@@ -393,6 +396,8 @@ class SparkDriver:
         sc.setJobGroup(group, f"mrviz {job.name}")
         progress = Progress(s.progress)
         stop = threading.Event()
+        self._lost: str | None = None
+        self._attempts: dict[tuple[int, int], int] = {}
         watcher = threading.Thread(target=self._watch, args=(sc, group, progress, stop),
                                    daemon=True)
         ok = False
@@ -425,7 +430,7 @@ class SparkDriver:
                     try:
                         input_bytes = int(rdd.map(_record_bytes).sum())
                     except Exception as e:
-                        raise JobFailed(_task_error(e), detail=str(e)) from None
+                        raise self._failure(e) from None
             try:
                 if job.collect:
                     rows = rdd.collect()
@@ -433,7 +438,8 @@ class SparkDriver:
                     rdd.foreachPartition(_drain)
                     rows = []
             except Exception as e:  # Py4JJavaError and friends
-                raise JobFailed(_task_error(e), detail=str(e)) from None
+                raise self._failure(e) from None
+            self._poll(sc, group)
             counters, outputs = self._finish(job, acc.value, reports, rows)
             result = JobResult(outputs, counters, {}, job.output)
             publish_output(job, output_tmp, result, counters)
@@ -441,6 +447,9 @@ class SparkDriver:
         finally:
             stop.set()
             watcher.join()
+            if not ok:  # failed or interrupted: stop what still runs of it
+                with contextlib.suppress(Exception):
+                    sc.cancelJobGroup(group)
             progress.finish() if progress.enabled else None
             sc.setLocalProperty("spark.jobGroup.id", None)
             shutil.rmtree(work, ignore_errors=True)
@@ -448,7 +457,10 @@ class SparkDriver:
                 remove(output_tmp)
         return finish_report(result, job, "spark", s, reports, counters,
                              time.perf_counter() - t0, None, spark_master=sc.master,
-                             spark_startup=round(t0 - t_ctx, 6))
+                             spark_startup=round(t0 - t_ctx, 6), spark_retries=self._retries())
+
+    def _failure(self, e: Exception) -> JobFailed:
+        return JobFailed(self._lost or _task_error(e), detail=str(e))
 
     def _finish(self, job: Job, acc: dict, reports: list[StepReport], rows):
         counters: dict[str, float] = {}
@@ -481,27 +493,54 @@ class SparkDriver:
                 outputs.append(Batch.concat(parts, dtype))
         return counters, outputs
 
-    @staticmethod
-    def _watch(sc, group: str, progress: Progress, stop: threading.Event) -> None:
-        tracker = sc.statusTracker()
+    def _watch(self, sc, group: str, progress: Progress, stop: threading.Event) -> None:
+        """Progress, attempts, and the executors of a cluster: when none is left
+        for :data:`EXECUTOR_WAIT` seconds the job is cancelled (Spark itself
+        would wait for new workers forever)."""
         progress.start("spark", 1000, 0)
+        remote = not sc.master.startswith("local")
+        wait = float(os.environ.get("MRVIZ_SPARK_EXECUTOR_WAIT", EXECUTOR_WAIT))
+        seen, had = time.monotonic(), False  # executors starting: four times as long
         while not stop.wait(0.25):
             try:
-                total = done = 0
-                for job_id in tracker.getJobIdsForGroup(group):
-                    info = tracker.getJobInfo(job_id)
-                    if info is None:
-                        continue
-                    for sid in info.stageIds:
-                        st = tracker.getStageInfo(sid)
-                        if st is not None:
-                            total += st.numTasks
-                            done += st.numCompletedTasks
+                total, done = self._poll(sc, group)
                 if total:
                     progress.tasks = total
                     progress.set_fraction(done / total, done)
-            except Exception:  # noqa: BLE001 - progress must never fail a job
+                if remote:
+                    if sc._jsc.sc().getExecutorMemoryStatus().size() > 1:  # + the driver
+                        seen, had = time.monotonic(), True
+                    elif time.monotonic() - seen > (wait if had else 4 * wait) \
+                            and self._lost is None:
+                        self._lost = (f"no Spark executor for {wait:.0f} s: the workers of "
+                                      f"{sc.master} are gone")
+                        sc.cancelJobGroup(group)
+            except Exception:  # noqa: BLE001 - watching must never fail a job
                 pass
+
+    def _poll(self, sc, group: str) -> tuple[int, int]:
+        """(tasks, completed tasks) of the job group; records failed task
+        attempts per stage attempt in ``self._attempts``."""
+        tracker = sc.statusTracker()
+        total = done = 0
+        for job_id in tracker.getJobIdsForGroup(group):
+            info = tracker.getJobInfo(job_id)
+            if info is None:
+                continue
+            for sid in info.stageIds:
+                st = tracker.getStageInfo(sid)
+                if st is not None:
+                    total += st.numTasks
+                    done += st.numCompletedTasks
+                    key = (sid, st.currentAttemptId)
+                    self._attempts[key] = max(self._attempts.get(key, 0), st.numFailedTasks)
+        return total, done
+
+    def _retries(self) -> dict:
+        """Failed task attempts (killed executors included) and re-run stage
+        attempts (lost shuffle output), as far as the status tracker saw them."""
+        return {"failed_task_attempts": sum(self._attempts.values()),
+                "stage_reattempts": sum(1 for (_sid, a) in self._attempts if a > 0)}
 
 
 def _record_bytes(row) -> int:
