@@ -118,6 +118,11 @@ def _shade(v, t, vnorm, has_vn, nx, ny, nz, nn, eye, fwd, ortho, ambient, out):
         out[i, 5] = ambient + (1.0 - ambient) * lam
 
 
+#: Profiling only (benchmarks/profile_raster_phases.py imports a copy of this
+#: module with a smaller value): 0 stops after the vertex batches, 1 after the
+#: per-triangle setup and staging, 2 after edge setup and spans (no per-sample
+#: work), 3 = everything. A compile-time constant: no cost.
+PROFILE_PHASE = 3
 HZ_BITS = 6  # hierarchical-z tiles of 64 x 64 samples
 CULL_NONE, CULL_BACK, CULL_FRONT = 0, 1, 2
 CULL_MODES = {"none": CULL_NONE, "back": CULL_BACK, "front": CULL_FRONT}
@@ -232,6 +237,8 @@ def _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n, tile, ntx, width,
     its nearest vertex; MODE_EMIT appends fragments. (One tight loop with no
     calls that take arrays: such calls cost reference counting per triangle.)
     """
+    if PROFILE_PHASE == 1:
+        return keys, dep, col, n + nrec
     for r in range(nrec):
         if mode == MODE_EMIT:
             bw = max(ri[r, 0], max(ri[r, 2], ri[r, 4])) - min(ri[r, 0], min(ri[r, 2], ri[r, 4]))
@@ -292,6 +299,9 @@ def _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n, tile, ntx, width,
             c1 += ey1
             c2 += ey2
             if a >= b:
+                continue
+            if PROFILE_PHASE == 2:
+                n += b - a
                 continue
             fy = float(y - yr)
             qrow = qr + qy * fy
@@ -483,6 +493,9 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
         state = _vertex_batch(tris, order, o0, m, mvp, g, hw, hh, wx0, wy0, wx1, wy1, W, C, S)
         for k in range(m):
             st = state[k]
+            if PROFILE_PHASE == 0:
+                n += st
+                continue
             if st == 0:
                 continue
             if st == 3:

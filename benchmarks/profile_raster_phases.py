@@ -1,0 +1,102 @@
+"""Where the rasteriser's time goes: the z-buffer kernel stopped after each phase.
+
+Phases (cumulative; ``mrviz.kernels.raster.PROFILE_PHASE``):
+
+0. vertex batches: gather, transform, snap, outcodes and box test (vectorised);
+1. + per-triangle setup of the survivors: area, culling, the one-sample
+   coverage test, eye depths, shading, depth planes, staging;
+2. + edge setup, hierarchical-z test and the exact spans of every row;
+3. + per-sample depth, z-test and write (the whole kernel).
+
+Each phase runs a copy of ``kernels/raster.py`` (in a temporary directory,
+with its own numba cache) whose ``PROFILE_PHASE`` constant is set, so the
+kernel that is measured is the real one with a constant-folded early exit.
+Input: the benchmark soup of ``bench_render.py`` (first ``--triangles``
+triangles), its camera; one process, best of ``--repeat``.
+
+Usage::
+
+    python benchmarks/profile_raster_phases.py --sizes 1024,4096 --triangles 3000000
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+
+def load_phase(phase: int, workdir: str):
+    """Import a copy of the raster module with ``PROFILE_PHASE = phase``."""
+    import mrviz.kernels.raster as R
+
+    src = open(R.__file__).read()
+    assert "\nPROFILE_PHASE = 3\n" in src
+    path = os.path.join(workdir, f"raster_phase{phase}.py")
+    with open(path, "w") as f:
+        f.write(src.replace("\nPROFILE_PHASE = 3\n", f"\nPROFILE_PHASE = {phase}\n"))
+    spec = importlib.util.spec_from_file_location(f"raster_phase{phase}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def main(argv: list[str] | None = None) -> int:
+    import bench_render as B
+
+    from mrviz.io.soup import read_soup
+    from mrviz.jobs.render import build_render_job
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", default="1024,4096,8192")
+    ap.add_argument("--triangles", type=int, default=3_000_000)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--cull", default="none")
+    ap.add_argument("--workdir", default=os.path.join(tempfile.gettempdir(), "mrviz-bench"))
+    args = ap.parse_args(argv)
+    os.makedirs(args.workdir, exist_ok=True)
+    soup = os.path.join(args.workdir, "bunny_tiled_10000000.soup")
+    B.make_soup(soup, 10_000_000)
+    tris, _ = read_soup(soup)
+    tris = np.ascontiguousarray(tris[:args.triangles])
+    n = len(tris)
+    mods = [load_phase(p, args.workdir) for p in range(4)]
+    names = ["vertex batches", "+ triangle setup", "+ edges, hi-z, spans", "+ samples (all)"]
+    print(f"{n:,} triangles of {soup}, cull {args.cull}, best of {args.repeat}")
+    for size in [int(s) for s in args.sizes.split(",")]:
+        _, plan = build_render_job(soup, os.path.join(args.workdir, "x.png"),
+                                   size=(size, size), azimuth=30, elevation=20)
+        sh = plan.shading
+        sh.cull = args.cull
+        zb = np.empty(size * size, np.float32)
+        cb = np.zeros(size * size, np.uint32)
+        best = []
+        for m in mods:
+            m.zbuffer_window(tris[:1000], plan.mvp, size, size, sh)  # compile / load
+            t_best = np.inf
+            for _ in range(args.repeat):
+                zb.fill(np.inf)
+                t = time.perf_counter()
+                m.zbuffer_window(tris, plan.mvp, size, size, sh, zb=zb, cb=cb)
+                t_best = min(t_best, time.perf_counter() - t)
+            best.append(t_best)
+        print(f"\n== {size} x {size}: {best[-1]:.3f} s, {n / best[-1] / 1e6:.1f} M triangles/s")
+        prev = 0.0
+        for name, t in zip(names, best, strict=True):
+            d = max(0.0, t - prev)
+            print(f"  {name:22s} {d:7.3f} s  {100 * d / best[-1]:5.1f} %  "
+                  f"{d / n * 1e9:6.1f} ns/triangle")
+            prev = t
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
