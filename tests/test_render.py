@@ -428,3 +428,39 @@ def test_cli_render_and_convert(tmp_path, data_dir, capsys):
 def test_public_api_name():
     assert mrviz.render is render
     assert R.FRAG_DTYPE.itemsize == 8
+
+
+def _uv_sphere(n=24):
+    """A closed sphere, every face wound counter-clockwise seen from outside."""
+    th = np.linspace(0, np.pi, n + 1)
+    ph = np.linspace(0, 2 * np.pi, 2 * n + 1)
+    p = np.stack([np.sin(th)[:, None] * np.cos(ph), np.cos(th)[:, None] + 0 * ph,
+                  np.sin(th)[:, None] * np.sin(ph)], -1)
+    tris = []
+    for i in range(n):
+        for j in range(2 * n):
+            a, b, c, d = p[i, j], p[i + 1, j], p[i + 1, j + 1], p[i, j + 1]
+            for t in ((a, b, c), (a, c, d)):
+                t = np.array(t)
+                cen = t.mean(0)
+                if np.linalg.norm(np.cross(t[1] - t[0], t[2] - t[0])) < 1e-12:
+                    continue
+                if np.dot(np.cross(t[1] - t[0], t[2] - t[0]), cen) < 0:
+                    t = t[[0, 2, 1]]
+                tris.append(t)
+    return np.array(tris, np.float32)
+
+
+def test_back_face_culling_keeps_the_picture_of_a_closed_mesh(tmp_path):
+    tris = _uv_sphere()
+    kw = dict(size=(80, 60), azimuth=20, elevation=30, engine="inline")
+    a = render(tris, str(tmp_path / "a.png"), **kw)
+    b = render(tris, str(tmp_path / "b.png"), cull="back", **kw)
+    np.testing.assert_array_equal(read_png(str(tmp_path / "a.png")),
+                                  read_png(str(tmp_path / "b.png")))
+    # about half the faces face away: far fewer fragments are even tested
+    assert b.counters["fragments_generated"] < 0.75 * a.counters["fragments_generated"]
+    render(tris, str(tmp_path / "c.png"), cull="front", **kw)  # only the inside: the far half
+    assert (read_png(str(tmp_path / "c.png"))[..., 3] > 0).sum() > 0
+    with pytest.raises(InputError, match="--cull"):
+        render(tris, str(tmp_path / "d.png"), cull="sideways", **kw)

@@ -77,6 +77,9 @@ def register(subparsers) -> None:
     g.add_argument("--shuffle", choices=["tiles", "fragments"], default="tiles",
                    help="unit through the shuffle: a sparse block per tile and map task "
                         "(default), or the paper's record per covered sample")
+    g.add_argument("--cull", choices=["none", "back", "front"], default="none",
+                   help="skip triangles facing away (back: wound clockwise on screen; for "
+                        "closed opaque meshes) or towards the camera (default none)")
     g.add_argument("--tile-format", choices=["png", "jpeg"], default="png",
                    help="DZI tile files (default png; jpeg tiles are drawn over the "
                         "background, black unless --background is given)")
@@ -112,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--supersample: must be at least 1, got {args.supersample}")
     check_report(args, report_path(args, args.output), [args.input], image_outputs(args.output))
     result = render(args.input, args.output, **view_kwargs(args), shuffle=args.shuffle,
-                    tile_format=args.tile_format, **engine_kwargs(args))
+                    tile_format=args.tile_format, cull=args.cull, **engine_kwargs(args))
     skipped = int(result.counters.get("triangles_skipped", 0))
     print(summary(result, args.output))
     if skipped:

@@ -60,6 +60,9 @@ DEFAULT_COLOR = (222, 214, 196)
 FRAG_BYTES = 8 + R.FRAG_DTYPE.itemsize
 #: Shuffle units: sparse tile blocks (default) or the paper's per-sample fragments.
 SHUFFLE_UNITS = ("tiles", "fragments")
+#: Face culling: none (default), or skip triangles wound clockwise ("back") or
+#: counter-clockwise ("front") on screen.
+CULL = ("none", "back", "front")
 #: Record dtype of tile-block pieces.
 TILE_BLOB = blob_dtype()
 
@@ -752,6 +755,7 @@ def build_render_job(
     window_samples: int | None = None,
     shuffle: str = "tiles",
     tile_format: str = "png",
+    cull: str = "none",
     overwrite: bool = False,
     inputs: Any = None,
 ) -> tuple[Job, RenderPlan]:
@@ -784,6 +788,8 @@ def build_render_job(
         raise InputError(f"--zoom: must be positive, got {zoom}")
     if kbuffer is not None and int(kbuffer) < 1:
         raise InputError(f"--kbuffer: must be at least 1, got {kbuffer}")
+    if cull not in CULL:
+        raise InputError(f"--cull: unknown mode {cull!r} (choose from {', '.join(CULL)})")
     if shuffle not in SHUFFLE_UNITS:
         raise InputError(f"--shuffle: unknown unit {shuffle!r} (choose from "
                          f"{', '.join(SHUFFLE_UNITS)})")
@@ -831,7 +837,8 @@ def build_render_job(
             mode = R.COLOR_DEPTH
             vmin, vmax = camera.depth_range(b)
     shading = R.Shading(camera.eye, camera.forward, ortho=camera.ortho, ambient=ambient,
-                        base=color, lut=table, color_mode=mode, vmin=vmin, vmax=vmax)
+                        base=color, lut=table, color_mode=mode, vmin=vmin, vmax=vmax,
+                        cull=cull)
 
     if workers is None:
         workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
