@@ -34,18 +34,23 @@ from bench_render import PAPER_TRI_PER_CORE_S, make_soup  # noqa: E402
 
 
 def run_render(soup: str, out: str, size: int, engine: str, workers: int,
-               memory: int | None) -> dict:
+               memory: int | None, tile_format: str = "png") -> dict:
     from mrviz.jobs.render import render
 
     t = time.perf_counter()
     res = render(soup, out, size=(size, size), azimuth=30, elevation=20, engine=engine,
-                 workers=workers, memory=memory)
+                 workers=workers, memory=memory, tile_format=tile_format,
+                 background=None if tile_format == "png" else (0, 0, 0), overwrite=True)
     wall = time.perf_counter() - t
     st = res.report["steps"][0]
     return {"wall": wall, "fragments": res.counters["fragments_generated"],
             "shuffled": res.counters["fragments_shuffled"],
             "maps": st["maps"], "reducers": st["reducers"],
             "map_wall": st["map"]["wall"], "reduce_wall": st["reduce"]["wall"],
+            "map_cpu": st["map"]["cpu"], "reduce_cpu": st["reduce"]["cpu"],
+            "shuffle_bytes": st["map"]["bytes_out"],
+            "publish": res.counters.get("publish_time", 0.0),
+            "sort_first_est": res.report["render"]["estimated_shuffle_bytes"]["sort_first"],
             "tile": res.report["render"]["tile"],
             "peak_rss": res.report.get("peak_rss"), "report": res.report}
 
@@ -67,7 +72,8 @@ def check_pyramid(dzi: str, size: int, soup: str) -> str:
     tiles = glob.glob(os.path.join(files, str(small_level), "*.png"))
     cov = sum(int((read_png(t)[..., 3] > 0).sum()) for t in tiles)
     ref = os.path.join(os.path.dirname(dzi), "ref_1024.png")
-    render(soup, ref, size=(1024, 1024), azimuth=30, elevation=20, engine="local")
+    render(soup, ref, size=(1024, 1024), azimuth=30, elevation=20, engine="local",
+           overwrite=True)
     cref = int((read_png(ref)[..., 3] > 0).sum())
     n_full = len(glob.glob(os.path.join(files, str(nlev - 1), "*.png")))
     return (f"{nlev} levels, {n_full:,} full-resolution tiles; level {small_level} "
@@ -80,8 +86,13 @@ def show(name: str, r: dict, n: int, size: int, cores: int) -> None:
     rss = (f"{r['peak_rss'] / 2**20:,.0f} MiB" if r["peak_rss"]
            else "n/a (Spark executors are not tracked)")
     print(f"{name}: {size} x {size} = {size * size / 1e9:.2f} GP, {n:,} triangles")
-    print(f"  wall {r['wall']:.1f} s (map {r['map_wall']:.1f} s, reduce {r['reduce_wall']:.1f} s)"
-          f", {r['maps']} maps, {r['reducers']} reducers, tile {r['tile']} px")
+    print(f"  wall {r['wall']:.1f} s (map {r['map_wall']:.1f} s wall / {r['map_cpu']:.1f} s CPU, "
+          f"reduce {r['reduce_wall']:.1f} s / {r['reduce_cpu']:.1f} s CPU, publish "
+          f"{r['publish']:.1f} s), {r['maps']} maps, {r['reducers']} reducers, tile "
+          f"{r['tile']} px")
+    print(f"  shuffle {r['shuffle_bytes'] / 2**30:.2f} GiB = {r['shuffle_bytes'] / size ** 2:.2f} "
+          f"bytes per pixel (tile blocks); sort-first would ship about "
+          f"{r['sort_first_est'] / 2**30:.2f} GiB (estimate from the planning sample)")
     print(f"  {n / r['wall'] / 1e6:.2f} M triangles/s, {r['fragments'] / r['wall'] / 1e6:.1f} M "
           f"fragments/s; fragments {r['fragments']:,}, shuffled {r['shuffled']:,}")
     print(f"  peak RSS (driver + workers) {rss}; image as RGBA would be "
@@ -102,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--spark-size", type=int, default=0,
                     help="also render this size on Spark local[2] (0: skip)")
     ap.add_argument("--workdir", default=os.path.join(tempfile.gettempdir(), "mrviz-bench"))
+    ap.add_argument("--tile-format", choices=["png", "jpeg"], default="png")
+    ap.add_argument("--no-check", action="store_true", help="skip the pyramid check")
     args = ap.parse_args(argv)
     os.makedirs(args.workdir, exist_ok=True)
     soup = os.path.join(args.workdir, f"bunny_tiled_{args.triangles}.soup")
@@ -110,9 +123,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"mesh: {soup}: {n:,} triangles, {os.path.getsize(soup) / 2**30:.1f} GiB "
           f"(made or found in {time.perf_counter() - t:.0f} s)")
     out = os.path.join(args.workdir, f"giga_{args.size}.dzi")
-    r = run_render(soup, out, args.size, "local", args.workers, args.memory)
-    show(f"local engine, {args.workers} workers", r, n, args.size, args.workers)
-    print("  check: " + check_pyramid(out, args.size, soup))
+    r = run_render(soup, out, args.size, "local", args.workers, args.memory, args.tile_format)
+    show(f"local engine, {args.workers} workers, {args.tile_format} tiles", r, n, args.size,
+         args.workers)
+    if not args.no_check and args.tile_format == "png":
+        print("  check: " + check_pyramid(out, args.size, soup))
     if args.spark_size:
         out = os.path.join(args.workdir, f"giga_spark_{args.spark_size}.dzi")
         r = run_render(soup, out, args.spark_size, "spark", 2, args.memory)

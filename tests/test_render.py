@@ -141,10 +141,11 @@ def test_same_bytes_on_every_engine(engine, tmp_path):
                                     dict(effect="glass", opacity=0.3),
                                     dict(effect="colormap-glass", opacity=0.25, kbuffer=2)])
 def test_tile_blocks_give_the_fragment_records_bytes(engine, tmp_path, effect):
-    """The paper's per-sample records are the oracle of the tile-block shuffle:
-    same bytes for opaque, glass with all layers and a k-buffer, with many
-    splits (several blocks per tile) and several windows (a tile emitted more
-    than once by one task, merged by the combine)."""
+    """The paper's per-sample records are the oracle of the tile-block and the
+    sort-first (triangles) shuffles: same bytes for opaque, glass with all
+    layers and a k-buffer, with many splits (several blocks per tile) and
+    several windows (a tile emitted more than once by one task, merged by the
+    combine)."""
     src = _scene(tmp_path)
     kw = dict(size=(90, 70), supersample=2, azimuth=25, elevation=15, tile=16, **effect)
     for i, extra in enumerate([dict(), dict(split_bytes=36 * 400, window_samples=32 * 32 * 2,
@@ -158,6 +159,12 @@ def test_tile_blocks_give_the_fragment_records_bytes(engine, tmp_path, effect):
         # the blocks carry the samples the records carry, in fewer, larger records
         assert r1.counters["fragments_shuffled"] == r0.counters["fragments_shuffled"]
         assert r1.counters["tile_blocks_shuffled"] < r1.counters["fragments_shuffled"]
+        out = str(tmp_path / f"tris{i}.png")
+        r2 = render(src, out, engine=engine, workers=2, shuffle="triangles", **kw, **extra)
+        assert open(out, "rb").read() == open(ref, "rb").read(), extra
+        assert r2.report["render"]["shuffle"] == "triangles"
+        # the reducers rasterise: every fragment the maps made, now made there
+        assert r2.counters["fragments_generated"] == r0.counters["fragments_generated"]
 
 
 @pytest.mark.parametrize("effect", [dict(effect="opaque"), dict(effect="glass"),
@@ -464,3 +471,17 @@ def test_back_face_culling_keeps_the_picture_of_a_closed_mesh(tmp_path):
     assert (read_png(str(tmp_path / "c.png"))[..., 3] > 0).sum() > 0
     with pytest.raises(InputError, match="--cull"):
         render(tris, str(tmp_path / "d.png"), cull="sideways", **kw)
+
+
+def test_auto_shuffle_sends_triangles_when_they_are_fewer_bytes_than_samples(tmp_path):
+    """Two triangles filling a 3000^2 image: 9 M covered samples (~72 MB as
+    tile blocks) against 2 triangles per tile: auto picks sort-first."""
+    quad = np.array(img_quad(0, 0, 3000, 3000, 0, 3000, 3000), np.float32)
+    res = render(quad, str(tmp_path / "q.png"), size=(3000, 3000), camera=pixel_camera(3000, 3000),
+                 engine="inline", color=(10, 20, 30), background="white")
+    assert res.report["render"]["shuffle"] == "triangles"
+    est = res.report["render"]["estimated_shuffle_bytes"]
+    assert est["sort_first"] < est["sort_last"]
+    img = read_png(str(tmp_path / "q.png"))
+    assert (img[..., :3] == (10, 20, 30)).all()
+    assert res.counters["fragments_generated"] == 3000 * 3000

@@ -74,9 +74,13 @@ def register(subparsers) -> None:
     p.add_argument("-o", "--output", required=True, help="OUT.png or OUT.dzi")
     add_view_args(p)
     g = p.add_argument_group("shuffle and output")
-    g.add_argument("--shuffle", choices=["tiles", "fragments"], default="tiles",
-                   help="unit through the shuffle: a sparse block per tile and map task "
-                        "(default), or the paper's record per covered sample")
+    g.add_argument("--shuffle", choices=["auto", "tiles", "triangles", "fragments"],
+                   default="auto",
+                   help="unit through the shuffle: tiles (a sparse block of samples per tile "
+                        "and map task, sort-last), triangles (each tile's triangles, "
+                        "rasterised by the reducers: sort-first), fragments (the paper's "
+                        "record per covered sample); auto (default): tiles or triangles, "
+                        "whichever the planning sample says is smaller (the report says which)")
     g.add_argument("--cull", choices=["none", "back", "front"], default="none",
                    help="skip triangles facing away (back: wound clockwise on screen; for "
                         "closed opaque meshes) or towards the camera (default none)")

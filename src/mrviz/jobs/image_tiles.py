@@ -154,7 +154,7 @@ def tile_segments(chunks: Iterable[Batch], tile_samples: int, ctx: TaskContext
         yield cur, parts
 
 
-def tile_blocks(chunks: Iterable[Batch], ctx: TaskContext
+def tile_blocks(chunks: Iterable[Batch], ctx: TaskContext, layers: bool = True
                 ) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
     """Group a key-sorted stream of tile-block pieces into ``(tile id, words,
     offsets)``: the tile's blocks (one per map task and emission) as uint32
@@ -165,7 +165,8 @@ def tile_blocks(chunks: Iterable[Batch], ctx: TaskContext
         for tid, data, offsets in blob_groups(b):
             words, woff = data.view(np.uint32), offsets // 4
             ctx.count("tile_blocks_shuffled", len(offsets) - 1)
-            ctx.count("fragments_shuffled", int(count_layers(words, woff)))
+            if layers:  # sample blocks (not sort-first triangle blocks)
+                ctx.count("fragments_shuffled", int(count_layers(words, woff)))
             yield tid, words, woff
 
 

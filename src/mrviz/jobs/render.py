@@ -58,8 +58,12 @@ MAX_PIXELS = 1 << 36
 MAX_SUPERSAMPLE = 8
 DEFAULT_COLOR = (222, 214, 196)
 FRAG_BYTES = 8 + R.FRAG_DTYPE.itemsize
-#: Shuffle units: sparse tile blocks (default) or the paper's per-sample fragments.
-SHUFFLE_UNITS = ("tiles", "fragments")
+#: Shuffle units: sparse tile blocks (sort-last), the triangles of each tile
+#: (sort-first: the reducers rasterise), the paper's per-sample fragments, or
+#: auto (the smaller of tiles and triangles by the planning estimate).
+SHUFFLE_UNITS = ("auto", "tiles", "triangles", "fragments")
+#: Below this estimated shuffle (bytes) ``shuffle="auto"`` keeps tile blocks.
+AUTO_MIN_SHUFFLE = 64 << 20
 #: Face culling: none (default), or skip triangles wound clockwise ("back") or
 #: counter-clockwise ("front") on screen.
 CULL = ("none", "back", "front")
@@ -102,9 +106,11 @@ class RenderPlan:
     fragment_alpha : bool
         Glass: every fragment's opacity is the alpha byte of its colour (set by
         the map, e.g. per surface) instead of ``opacity``.
-    shuffle : {"tiles", "fragments"}
+    shuffle : {"tiles", "triangles", "fragments"}
         The unit through the shuffle: one sparse tile block per (tile, map
-        task), or one record per covered sample (the paper's).
+        task) (sort-last), the triangles that overlap each tile (sort-first:
+        reducers rasterise their own tiles), or one record per covered sample
+        (the paper's).
     tile_format : {"png", "jpg"}
         File format of DZI tiles.
     """
@@ -238,6 +244,7 @@ class FragmentMapper:
         self.skipped = 0
         self.triangles = 0
         self.tiles = plan.shuffle == "tiles"
+        self.sort_first = plan.shuffle == "triangles"
         p = plan
         budget = p.window_samples or max(p.T * p.T, memory // 32)
         # emit at most ~memory/32 bytes of fragments (24 bytes each while built) at a time
@@ -290,6 +297,9 @@ class FragmentMapper:
         self.triangles += len(tris)
         if len(tris) == 0:
             return
+        if self.sort_first:
+            yield self._bin_triangles(tris, normals, scalars, alpha)
+            return
         if not p.opaque:
             yield from self._add_glass(tris, normals, scalars, alpha)
             return
@@ -317,6 +327,21 @@ class FragmentMapper:
                                            window=win, order=idx, zb=zb, cb=cb)
             self.generated += nf
             yield from self._emit(w)
+
+    def _bin_triangles(self, tris, normals, scalars, alpha) -> Batch:
+        """Sort-first: the chunk's triangles as one triangle block per tile
+        they may touch (the reducers rasterise them)."""
+        p = self.plan
+        ranges = R.triangle_tile_ranges(tris, p.mvp, p.W, p.H, p.T)
+        starts, index = R.bin_by_window(ranges, 1, 1, p.ntx, p.nty)
+        self.skipped += int((~np.isfinite(tris).all(axis=(1, 2))).sum())
+        none3 = np.empty((0, 3, 3), np.float32)
+        tiles, words, offsets = TB.pack_triangles(
+            starts, index, tris,
+            none3 if normals is None else np.ascontiguousarray(normals, np.float32),
+            np.empty((0, 3), np.float32) if scalars is None else
+            np.ascontiguousarray(scalars, np.float32), 256 if alpha is None else int(alpha))
+        return _block_batch(tiles, words, offsets)
 
     def _add_glass(self, tris, normals, scalars, alpha) -> Iterator[Batch]:
         p = self.plan
@@ -544,6 +569,54 @@ def resolve_blocks(plan: RenderPlan, tid: int, words: np.ndarray, offsets: np.nd
     return _finish_tile(p, tid, rgba)
 
 
+def resolve_triangles(plan: RenderPlan, tid: int, words: np.ndarray, offsets: np.ndarray
+                      ) -> tuple[np.ndarray, int]:
+    """Sort-first: rasterise the triangle blocks of tile ``tid`` into the tile.
+
+    Returns
+    -------
+    tile : numpy.ndarray, shape (th, tw, 4), uint8
+        As :func:`resolve_tile` (the same bytes as the other units).
+    fragments : int
+        Samples the triangles covered.
+    """
+    p = plan
+    T, S = p.T, p.T * p.T
+    tx, ty = tid % p.ntx, tid // p.ntx
+    win = np.array([tx * T, ty * T, min(p.W, (tx + 1) * T), min(p.H, (ty + 1) * T)], np.int64)
+    h, w = int(win[3] - win[1]), int(win[2] - win[0])
+    blocks = [TB.unpack_triangles(words[offsets[i]:offsets[i + 1]])
+              for i in range(len(offsets) - 1)]
+    nfrag = 0
+    if p.opaque:
+        zb = np.full(h * w, np.inf, np.float32)
+        cb = np.zeros(h * w, np.uint32)
+        for tris, normals, scalars, _ in blocks:
+            nfrag += R.zbuffer_window(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,
+                                      window=win, zb=zb, cb=cb)[2]
+        zt = np.full((T, T), np.inf, np.float32)
+        ct = np.zeros((T, T), np.uint32)
+        zt[:h, :w] = zb.reshape(h, w)
+        ct[:h, :w] = cb.reshape(h, w)
+        return _finish_tile(p, tid, R.opaque_rgba(zt.reshape(-1), ct.reshape(-1))), nfrag
+    local, depth, color = [], [], []
+    for tris, normals, scalars, alpha in blocks:
+        k, d, c, _ = R.rasterize(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,
+                                 window=win, tile=T)
+        if alpha is not None:
+            c = (c & np.uint32(0x00FFFFFF)) | np.uint32((alpha & 255) << 24)
+        local.append((k - np.uint64(tid * S)).astype(np.int64))
+        depth.append(d)
+        color.append(c)
+    loc = np.concatenate(local) if local else np.empty(0, np.int64)
+    nfrag = len(loc)
+    order = composite.group_by_sample(loc, S)
+    rgba = _blend(p, loc[order], np.concatenate(depth)[order] if depth else
+                  np.empty(0, np.float32), np.concatenate(color)[order] if color else
+                  np.empty(0, np.uint32))
+    return _finish_tile(p, tid, rgba), nfrag
+
+
 def finish_pixels(plan: RenderPlan, premult: np.ndarray) -> np.ndarray:
     """Premultiplied float RGBA ``(h, w, 4)`` to the output's uint8 RGBA (over
     the background). (Used by other jobs that resolve their own tiles.)"""
@@ -559,7 +632,14 @@ class RenderReduce:
     def __call__(self, chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
         p = self.plan
         writer = TileWriter(p, ctx.output_dir)
-        if p.shuffle == "tiles":
+        if p.shuffle == "triangles":
+            nfrag = 0
+            for tid, words, offsets in tile_blocks(chunks, ctx, layers=False):
+                tile, nf = resolve_triangles(p, tid, words, offsets)
+                writer.add(tid, tile)
+                nfrag += nf
+            ctx.count("fragments_generated", nfrag)
+        elif p.shuffle == "tiles":
             for tid, words, offsets in tile_blocks(chunks, ctx):
                 writer.add(tid, resolve_blocks(p, tid, words, offsets))
         else:
@@ -753,7 +833,7 @@ def build_render_job(
     memory: int | None = None,
     split_bytes: int | None = None,
     window_samples: int | None = None,
-    shuffle: str = "tiles",
+    shuffle: str = "auto",
     tile_format: str = "png",
     cull: str = "none",
     overwrite: bool = False,
@@ -854,10 +934,23 @@ def build_render_job(
         est = min(est, float(w * h * ss * ss) * nmaps * int(kbuffer))
     tile_px, block, nred = choose_tile_and_reducers(w, h, ss, kind, est * FRAG_BYTES, workers,
                                                     mem, tile, reducers)
+    probe = RenderPlan(w, h, ss, tile_px, camera.matrix(), shading)
+    sort_first = estimate_sort_first_bytes(probe, sample, count)
+    chosen = shuffle
+    if shuffle == "auto":
+        # the smaller shuffle, where the shuffle is large enough to matter, while
+        # one tile's triangles stay a small share of a task's memory
+        per_tile = sort_first / max(1, probe.ntx * probe.nty)
+        chosen = "triangles" if (len(sample) and sort_first < est * 8.0
+                                 and est * 8.0 > AUTO_MIN_SHUFFLE
+                                 and per_tile < mem / 16) else "tiles"
     plan = RenderPlan(w, h, ss, tile_px, camera.matrix(), shading, effect, float(opacity),
                       int(kbuffer or 0), kind, block, nred, bg, window_samples,
-                      camera.to_dict(), shuffle=shuffle, tile_format=tile_format)
-    if shuffle == "tiles":
+                      camera.to_dict(), shuffle=chosen, tile_format=tile_format)
+    if chosen == "triangles":
+        step = Step("render", RenderMap(plan), TILE_BLOB,
+                    TilePartitionerFactory(plan, tile_keys=True), RenderReduce(plan))
+    elif chosen == "tiles":
         step = Step("render", RenderMap(plan), TILE_BLOB,
                     TilePartitionerFactory(plan, tile_keys=True), RenderReduce(plan),
                     combine=CombineTileBlocks(plan), combine_sorted=True)
@@ -874,11 +967,10 @@ def build_render_job(
               output_kind=kind, overwrite=overwrite)
     job.estimate = {  # type: ignore[attr-defined]
         "fragments": est, "triangles": count,
-        # the two units the issue weighs: sort-last (samples in tile blocks,
-        # ~8 bytes a covered sample) against sort-first (every triangle sent to
-        # each tile it overlaps, 36 bytes + key): not implemented, reported
+        # sort-last (samples in tile blocks, ~8 bytes a covered sample, before
+        # occlusion) against sort-first (each triangle to every tile it may touch)
         "sort_last_bytes": est * 8.0,
-        "sort_first_bytes": estimate_sort_first_bytes(plan, sample, count)}
+        "sort_first_bytes": sort_first, "shuffle_asked": shuffle}
     return job, plan
 
 

@@ -309,3 +309,102 @@ def encode_zbuffer(zb: np.ndarray, cb: np.ndarray, tile: int) -> np.ndarray:
     dirty = np.ones(1, np.uint8)
     _, words, _ = encode_window(zb.copy(), cb, win, wt, tile, 1, dirty, 0, 1)
     return words
+
+
+# --------------------------------------------------------------------------- triangle blocks
+#
+# The sort-first unit: a tile's triangles instead of its samples. Layout, in
+# uint32 words: n, has_normals, has_scalars, alpha (0..255, or 256: none), then
+# n * 9 coordinates, [n * 9 normals], [n * 3 scalars], as float32 bits.
+
+TRI_HEADER = 4
+
+
+@njit(cache=True)
+def pack_triangles(starts, index, tris, normals, scalars, alpha):
+    """Triangle blocks of every tile that has triangles.
+
+    Parameters
+    ----------
+    starts, index : numpy.ndarray, int64
+        Triangles of tile ``t`` are ``index[starts[t]:starts[t + 1]]``
+        (:func:`mrviz.kernels.raster.bin_by_window` with one tile a window).
+    tris : numpy.ndarray, shape (n, 3, 3), float32
+    normals : numpy.ndarray, shape (n, 3, 3) or (0, 3, 3), float32
+    scalars : numpy.ndarray, shape (n, 3) or (0, 3), float32
+    alpha : int
+        Fragment alpha of these triangles (256: none).
+
+    Returns
+    -------
+    tiles, words, offsets
+        As :func:`encode_window`.
+    """
+    hn = normals.shape[0] > 0
+    hs = scalars.shape[0] > 0
+    per = 9 + (9 if hn else 0) + (3 if hs else 0)
+    nt = starts.shape[0] - 1
+    ntiles = 0
+    total = 0
+    for t in range(nt):
+        m = starts[t + 1] - starts[t]
+        if m:
+            ntiles += 1
+            total += TRI_HEADER + per * m
+    tiles = np.empty(ntiles, np.int64)
+    offsets = np.zeros(ntiles + 1, np.int64)
+    words = np.empty(total, np.uint32)
+    fw = words.view(np.float32)
+    k = 0
+    pos = 0
+    for t in range(nt):
+        m = starts[t + 1] - starts[t]
+        if m == 0:
+            continue
+        tiles[k] = t
+        words[pos] = m
+        words[pos + 1] = 1 if hn else 0
+        words[pos + 2] = 1 if hs else 0
+        words[pos + 3] = alpha
+        q = pos + TRI_HEADER
+        for i in range(starts[t], starts[t + 1]):
+            j = index[i]
+            for a in range(3):
+                for b in range(3):
+                    fw[q] = tris[j, a, b]
+                    q += 1
+        if hn:
+            for i in range(starts[t], starts[t + 1]):
+                j = index[i]
+                for a in range(3):
+                    for b in range(3):
+                        fw[q] = normals[j, a, b]
+                        q += 1
+        if hs:
+            for i in range(starts[t], starts[t + 1]):
+                j = index[i]
+                for a in range(3):
+                    fw[q] = scalars[j, a]
+                    q += 1
+        pos = q
+        k += 1
+        offsets[k] = pos
+    return tiles, words, offsets
+
+
+def unpack_triangles(words: np.ndarray) -> tuple[np.ndarray, np.ndarray | None,
+                                                 np.ndarray | None, int | None]:
+    """One triangle block: ``tris (n, 3, 3)``, ``normals (n, 3, 3)`` or None,
+    ``scalars (n, 3)`` or None (float32 views), and its alpha (None: none)."""
+    n, hn, hs, alpha = (int(v) for v in words[:TRI_HEADER])
+    f = words.view(np.float32)
+    q = TRI_HEADER
+    tris = f[q:q + 9 * n].reshape(n, 3, 3)
+    q += 9 * n
+    normals = scalars = None
+    if hn:
+        normals = f[q:q + 9 * n].reshape(n, 3, 3)
+        q += 9 * n
+    if hs:
+        scalars = f[q:q + 3 * n].reshape(n, 3)
+    return tris, normals, scalars, None if alpha > 255 else alpha
