@@ -190,9 +190,13 @@ def test_tets_of_voxels_and_the_structured_renderers_agree(tmp_path):
 
 
 def test_same_bytes_on_every_engine(engine, data_dir, tmp_path):
+    from mrviz.io.tets import write_tets
+
     m = read_tetmesh(os.path.join(data_dir, "reactor_tets.vtu"), "Temp")
     grid = smooth_field()
-    for name, inp, kw in [("tets", m, {"faces_per_split": 50000}),
+    kd = str(tmp_path / "reactor.tets")
+    write_tets(m, kd, 8000)
+    for name, inp, kw in [("tets", m, {"faces_per_split": 50000}), ("cells", kd, {}),
                           ("bricks", grid, {"brick": 4, "layers_per_split": 4,
                                             "method": "bricks"}),
                           ("rays", grid, {"method": "rays"})]:
@@ -372,3 +376,108 @@ def test_cli_renders_and_reports_user_errors(data_dir, tmp_path, capsys):
     np.save(npy, smooth_field().astype(np.float32))
     assert cli(["volume-render", npy, "-o", out, "--size", "16x12", "--engine", "inline",
                 "--method", "faces", "--no-progress"]) == 0
+
+
+def test_a_volume_file_is_read_through_a_memory_map_with_the_same_bytes(tmp_path):
+    v = smooth_field().astype(np.float32)
+    npy = str(tmp_path / "v.npy")
+    np.save(npy, v)
+    opts = dict(tf=SMOOTH_TF, size=(24, 20), azimuth=30, elevation=25, engine="inline")
+    for method in ("rays", "bricks"):
+        a, b = str(tmp_path / f"a_{method}.png"), str(tmp_path / f"b_{method}.png")
+        volume_render(v, a, method=method, brick=4, **opts)
+        volume_render(npy, b, method=method, brick=4, **opts)
+        assert (read_png(a) == read_png(b)).all(), method
+
+
+# --------------------------------------------------------------------------- .tets, cells
+
+
+def _reactor_tets(data_dir, tmp_path, leaf_cells):
+    from mrviz.io.tets import write_tets
+
+    m = read_tetmesh(os.path.join(data_dir, "reactor_tets.vtu"), "Temp")
+    path = str(tmp_path / f"reactor_{leaf_cells}.tets")
+    write_tets(m, path, leaf_cells)
+    return m, path
+
+
+def test_cells_of_kd_leaves_give_the_faces_oracles_image(data_dir, tmp_path):
+    """Leaves of 4000 cells: many rays cross split planes with cells straddling
+    them; the partials and passed-through fragments still give the exact image."""
+    m, path = _reactor_tets(data_dir, tmp_path, 4000)
+    opts = dict(size=(64, 48), azimuth=30, elevation=25, background="black", engine="inline")
+    a, b = str(tmp_path / "faces.png"), str(tmp_path / "cells.png")
+    volume_render(m, a, **opts)
+    res = volume_render(path, b, **opts)
+    assert res.report["volume_render"]["method"] == "cells"
+    c = res.counters
+    assert c["fragments_passed"] > 0 and c["partials"] > 0
+    assert c["fragments_shuffled"] < c["fragments_generated"] / 2
+    ia, ib = read_png(a).astype(int), read_png(b).astype(int)
+    assert ia[..., :3].max() > 60
+    assert np.abs(ia - ib).max() <= 1
+
+
+def test_cells_match_a_brute_force_ray_march(data_dir, tmp_path):
+    m, path = _reactor_tets(data_dir, tmp_path, 6000)
+    tf = TF.preset("viridis")
+    out = str(tmp_path / "c.png")
+    opts = dict(tf=tf, size=(16, 12), azimuth=30, elevation=25, background="black")
+    volume_render(path, out, engine="inline", **opts)
+    _, plan = build_volume_job(path, out, **opts)
+    res = _tf_res(tf, (m.scalar.min(), m.scalar.max()), m.bounds)
+    ref = render_tets(plan.camera, m.points, m.tets, m.scalar, res, m.bounds, n=2000)
+    diff = np.abs(read_png(out)[..., :3] / 255.0 - np.clip(ref[..., :3], 0, 1)) * 255
+    assert ref[..., 3].max() > 0.5
+    assert diff.max() <= 3.0 and diff.mean() <= 0.5
+
+
+def test_box_leaves_written_one_at_a_time_render_like_one_mesh(tmp_path):
+    # a grid's tets written leaf by leaf as sub-boxes (faces shared on the planes)
+    from mrviz.io.tets import TetsWriter
+
+    v = smooth_field()
+    whole = grid_to_tets(v)
+    w = TetsWriter(str(tmp_path / "boxes.tets"), "values")
+    nz, ny, nx = v.shape
+    for k0 in (0, 4):
+        for i0 in (0, 5):
+            sub = v[k0:min(nz, k0 + 5), :, i0:min(nx, i0 + 6)]
+            t = grid_to_tets(sub, origin=(i0, 0, k0))
+            kk, jj, ii = np.meshgrid(np.arange(sub.shape[0]) + k0, np.arange(ny),
+                                     np.arange(sub.shape[2]) + i0, indexing="ij")
+            gid = ((kk * ny + jj) * nx + ii).ravel()
+            assert (np.diff(gid) > 0).all()  # ascending global order, as the format wants
+            w.add_leaf(t.points, t.scalar, t.tets)
+    w.close()
+    opts = dict(tf=SMOOTH_TF, size=(40, 32), azimuth=35, elevation=20, engine="inline")
+    a, b = str(tmp_path / "whole.png"), str(tmp_path / "boxes.png")
+    volume_render(whole, a, **opts)
+    res = volume_render(str(tmp_path / "boxes.tets"), b, **opts)
+    assert res.counters["cells"] == len(whole.tets)
+    assert np.abs(read_png(a).astype(int) - read_png(b).astype(int)).max() <= 1
+
+
+def test_a_small_memory_budget_cuts_leaves_into_windows_with_the_same_image(data_dir, tmp_path):
+    _, path = _reactor_tets(data_dir, tmp_path, 1 << 20)
+    opts = dict(size=(256, 192), azimuth=30, elevation=25, engine="inline")
+    a, b = str(tmp_path / "big.png"), str(tmp_path / "small.png")
+    ra = volume_render(path, a, **opts)
+    rb = volume_render(path, b, memory=16 << 20, **opts)
+    assert rb.counters["leaf_windows"] > ra.counters["leaf_windows"] >= 1
+    assert (read_png(a) == read_png(b)).all()
+
+
+def test_tets_bad_input_is_one_clear_error(tmp_path):
+    from mrviz.io.tets import open_tets
+
+    with pytest.raises(InputError, match="no such .tets directory"):
+        open_tets(str(tmp_path / "none.tets"))
+    d = tmp_path / "bad.tets"
+    d.mkdir()
+    (d / "header.json").write_text("{\"format\": \"other\"}")
+    with pytest.raises(InputError, match="not a .tets header"):
+        volume_render(str(d), str(tmp_path / "o.png"), engine="inline")
+    with pytest.raises(InputError, match="cells method reads a .tets mesh"):
+        volume_render(smooth_field(), str(tmp_path / "o.png"), method="cells", engine="inline")

@@ -15,7 +15,8 @@ def register(subparsers) -> None:
                     "With --order, sort a mesh or a soup along a space-filling curve of the "
                     "triangle centroids (an out-of-core MapReduce sort on the chosen engine), "
                     "so each split of the soup covers a compact part of the screen.")
-    p.add_argument("input", help="mesh file (.ply, .obj, .stl), or a soup with --order")
+    p.add_argument("input", help="mesh file (.ply, .obj, .stl), or a soup with --order; a "
+                                 "volume mesh (.vtu, .vtk, .msh) with -o MESH.tets")
     p.add_argument("-o", "--output", required=True, help="soup file (sidecar: OUTPUT.json)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--scalar", dest="scalar", action="store_true", default=None,
@@ -24,6 +25,11 @@ def register(subparsers) -> None:
                    help="drop the per-vertex scalar (36-byte records)")
     p.add_argument("--order", choices=["morton"], default=None,
                    help="sort the triangles by the Morton code of their centroids")
+    t = p.add_argument_group("volume meshes (-o MESH.tets)")
+    t.add_argument("--point-scalar", dest="tets_scalar", default=None, metavar="NAME",
+                   help="point scalar to keep (may be omitted when there is one)")
+    t.add_argument("--leaf-cells", type=int, default=1 << 17, metavar="N",
+                   help="most cells in one k-d leaf, the unit a map task reads (131072)")
     add_engine_args(p)
     p.set_defaults(func=run)
 
@@ -36,6 +42,8 @@ def run(args: argparse.Namespace) -> int:
     require_file(args.input)
     if args.order:
         return _reorder(args)
+    if args.output.rstrip("/").lower().endswith(".tets"):  # volume meshes (issue 10)
+        return _tets(args)
     check_outputs([(args.output, "soup"), (sidecar_path(args.output), "soup-sidecar")],
                   input_files(args.input), args.overwrite)
     n = mesh_to_soup(args.input, args.output, scalar=args.scalar)
@@ -44,6 +52,18 @@ def run(args: argparse.Namespace) -> int:
     where = "no finite vertices" if b is None else (
         "bounds " + " .. ".join("(" + ", ".join(f"{v:.4g}" for v in c) + ")" for c in b))
     print(f"wrote {args.output}: {n:,} triangles, {info.dtype.itemsize}-byte records, {where}")
+    return 0
+
+
+def _tets(args: argparse.Namespace) -> int:
+    """A volume mesh (.vtu/.vtk/.msh) into the splittable .tets format."""
+    from mrviz.io.atomic import check_outputs, input_files
+    from mrviz.io.tets import convert_mesh
+
+    check_outputs([(args.output, "tets")], input_files(args.input), args.overwrite)
+    n = convert_mesh(args.input, args.output, args.tets_scalar, args.leaf_cells)
+    print(f"wrote {args.output}: {n:,} tetrahedra in k-d leaves of at most "
+          f"{args.leaf_cells:,} cells")
     return 0
 
 

@@ -43,13 +43,19 @@ from mrviz.kernels import composite
 from mrviz.kernels import preintegrate as PI
 from mrviz.kernels import raster as R
 from mrviz.kernels import raycast as RC
+from mrviz.kernels import tet_composite as TC
 from mrviz.kernels import tet_faces as TFK
 from mrviz.kernels import tileblock as TB
 from mrviz.kernels import transfer as TFN
 from mrviz.kernels import volume_integrate as VI
 from mrviz.kernels.sort import argsort_keys
 
-METHODS = ("faces", "bricks", "rays")
+METHODS = ("faces", "cells", "bricks", "rays")
+#: Share of the task budget for one window of a leaf's fragments (cells method).
+LEAF_WINDOW_SHARE = 0.25
+#: Bytes a fragment costs while a leaf is composited (raster output, sort order,
+#: gathered copy, output records).
+LEAF_FRAGMENT_BYTES = 72
 DEFAULT_BRICK = 32
 FACE_CHUNK = 1 << 15
 #: Side in voxels of the blocks whose scalar range decides empty-space skipping.
@@ -58,7 +64,7 @@ SKIP_CELL = 8
 #: budgets: every task may map the whole volume (shared page cache).
 RAYS_MAX_BUDGETS = 2.0
 #: Image-space map tasks per worker (tiles dealt round-robin: load balance).
-RAY_TASKS_PER_WORKER = 4
+RAY_TASKS_PER_WORKER = 2
 
 
 # --------------------------------------------------------------------------- grids
@@ -99,19 +105,32 @@ class Grid:
             return np.asarray(self.array[k0:k1])
         return self.volume.read_slab(k0, k1)
 
-    def samples(self) -> tuple[np.ndarray, float, float]:
+    def samples(self, populate: bool = False) -> tuple[np.ndarray, float, float]:
         """All samples as the ray casters read them: ``(data, a, b)``, values
         ``a * data + b``, ``data`` shape ``(n0, n1, n2)`` — a read-only memory
-        map of the file when it can be one (pages are read as rays reach
-        them), else the samples in memory."""
+        map of the file when it can be one (shared through the page cache),
+        else the samples in memory.
+
+        ``populate``: map every page at once (one sequential pass in the
+        kernel) rather than fault them in one by one as rays reach them, for
+        tasks that read most of the volume.
+        """
+        import mmap
+
         if self.array is not None:
             a = np.ascontiguousarray(self.array)
             return (a if a.dtype.kind == "f" else a.astype(np.float32)), 1.0, 0.0
         v = self.volume
-        if np.dtype(v.dtype).isnative:
-            a, b = v.scale if v.scale is not None else (1.0, 0.0)
-            return np.asarray(v.memmap()), float(a), float(b)
-        return v.read_slab(0, v.shape[0]).astype(np.float32), 1.0, 0.0
+        if not np.dtype(v.dtype).isnative:
+            return v.read_slab(0, v.shape[0]).astype(np.float32), 1.0, 0.0
+        a, b = v.scale if v.scale is not None else (1.0, 0.0)
+        start = v.offset // mmap.ALLOCATIONGRANULARITY * mmap.ALLOCATIONGRANULARITY
+        flags = mmap.MAP_SHARED | (getattr(mmap, "MAP_POPULATE", 0) if populate else 0)
+        with open(v.path, "rb") as f:
+            mm = mmap.mmap(f.fileno(), v.offset - start + v.nbytes, flags=flags,
+                           prot=mmap.PROT_READ, offset=start)
+        data = np.frombuffer(mm, np.dtype(v.dtype), int(np.prod(v.shape)), v.offset - start)
+        return data.reshape(v.shape), float(a), float(b)
 
     def scan_blocks(self, where: str, cell: int = 8) -> tuple[np.ndarray, np.ndarray]:
         """Scalar range of every block of ``cell`` voxels per side, in one pass.
@@ -242,7 +261,7 @@ class VolumePlan:
 
     @property
     def value_dtype(self) -> np.dtype:
-        return TFK.FRAG_DTYPE if self.method == "faces" else PARTIAL_BLOB
+        return {"faces": TFK.FRAG_DTYPE, "cells": TC.MIXED_DTYPE}.get(self.method, PARTIAL_BLOB)
 
     @property
     def camera(self) -> Camera:
@@ -262,6 +281,21 @@ class FaceSplit:
     @property
     def nbytes(self) -> int:
         return int(self.faces.nbytes + self.cells.nbytes)
+
+
+@dataclass
+class LeafSplit:
+    """Leaves of a ``.tets`` mesh (:mod:`mrviz.io.tets`), read by byte range in the task."""
+
+    index: int
+    tets: Any
+    leaves: list
+    memory: int = 512 << 20
+
+    @property
+    def nbytes(self) -> int:
+        return int(sum(self.tets.leaves[i].cells * 16 + self.tets.leaves[i].points * 32
+                       for i in self.leaves))
 
 
 @dataclass
@@ -351,16 +385,61 @@ class VolumeMap:
                                      split.cells, ctx)
         elif isinstance(split, RaySplit):
             yield from self._rays(split, ctx)
+        elif isinstance(split, LeafSplit):
+            yield from self._leaves(split, ctx)
         elif self.plan.method == "faces":
             yield from self._voxel_faces(split, ctx)
         else:
             yield from self._bricks(split, ctx)
 
+    def _leaves(self, split: LeafSplit, ctx: TaskContext) -> Iterator[Batch]:
+        """Each leaf alone: its faces rasterised; ``faces`` sends the fragments,
+        ``cells`` composites them here (:func:`mrviz.kernels.tet_composite.composite_leaf`)."""
+        from mrviz.io.tetmesh import tet_faces
+
+        p = self.plan
+        rp = p.render
+        tf = split.tets
+        boxes = tf.boxes
+        b = tf.bounds
+        eps = 1e-6 * float(np.linalg.norm(b[1] - b[0]) + 1.0)
+        mvp = np.asarray(rp.mvp, np.float64)
+        cam = p.cam
+        for li in split.leaves:
+            pts, sca, tets = tf.leaf(li)
+            ctx.advance(pts.nbytes + sca.nbytes + tets.size * 4)
+            faces, cells, degenerate = tet_faces(pts, tets)
+            ctx.count("cells", len(tets))
+            ctx.count("degenerate_cells", degenerate)
+            if p.method == "faces":
+                yield from _frag_batches(p, pts, sca, faces, cells, ctx)
+                continue
+            ob = TC.overlap_boxes(boxes, li, eps)
+            ctx.count("faces", len(faces))
+            for win in _leaf_windows(p, pts, faces, boxes[li], split.memory):
+                ctx.count("leaf_windows", 1)
+                k, d, sc, ce, edge = TFK.raster_faces(
+                    pts, sca, faces, cells, mvp, cam[0:3], cam[9:12], bool(cam[12]), rp.W,
+                    rp.H, win, rp.T, rp.ntx, 4 * len(faces))
+                ctx.count("fragments_generated", len(k))
+                if not len(k):
+                    continue
+                k, order = argsort_keys(k)
+                keys, od, oc, ov, passed = TC.composite_leaf(
+                    k, d[order], sc[order], ce[order], rp.T, rp.ntx, rp.W, rp.H, cam, ob, eps,
+                    p.xs, p.rgb, p.sigma, p.tmin)
+                vals = np.empty(len(keys), TC.MIXED_DTYPE)
+                vals["depth"], vals["cell"], vals["v"] = od, oc, ov
+                ctx.count("fragments_passed", passed)
+                ctx.count("partials", len(keys) - passed)
+                if len(keys):
+                    yield Batch(keys, vals)
+
     def _rays(self, split: RaySplit, ctx: TaskContext) -> Iterator[Batch]:
         p = self.plan
         rp = p.render
         g = split.grid
-        data, a, b = g.samples()
+        data, a, b = g.samples(populate=True)
         n0, n1, n2 = data.shape
         keys, rgba, taken = RC.cast_rays(
             data.reshape(-1), n2, n1, n0, n1 * n2, a, b, p.cam, g.axis_world,
@@ -435,6 +514,33 @@ class VolumeMap:
                                      np.concatenate([r for _, _, r in layer]))
 
 
+def _leaf_windows(p: VolumePlan, pts: np.ndarray, faces: np.ndarray, box: np.ndarray,
+                  memory: int) -> list[np.ndarray]:
+    """Sample windows ``(x0, y0, x1, y1)`` of a leaf's screen rectangle, bands
+    few enough fragments each to composite within the task budget."""
+    rp = p.render
+    cam = p.camera
+    corners = np.array([[box[a][0], box[b][1], box[c][2]] for a in (0, 1) for b in (0, 1)
+                        for c in (0, 1)])
+    pr = cam.project(corners, samples=rp.ss)
+    if (pr[:, 2] <= 0).any() and not cam.ortho:
+        x0, x1, y0, y1 = 0, rp.W, 0, rp.H
+    else:
+        x0 = int(max(0, math.floor(pr[:, 0].min() - 1)))
+        x1 = int(min(rp.W, math.ceil(pr[:, 0].max() + 1)))
+        y0 = int(max(0, math.floor(pr[:, 1].min() - 1)))
+        y1 = int(min(rp.H, math.ceil(pr[:, 1].max() + 1)))
+    if x0 >= x1 or y0 >= y1 or not len(faces):
+        return []
+    pick = faces[np.linspace(0, len(faces) - 1, min(len(faces), 2048)).astype(np.int64)]
+    est = RJ.estimate_fragments(cam, rp.ss, pts[pick].astype(np.float32), len(faces))
+    budget = max(1.0, LEAF_WINDOW_SHARE * memory / LEAF_FRAGMENT_BYTES)
+    bands = max(1, min(y1 - y0, math.ceil(est / budget)))
+    cuts = np.linspace(y0, y1, bands + 1).round().astype(np.int64)
+    return [np.array([x0, a, x1, c], np.int64) for a, c in zip(cuts[:-1], cuts[1:],
+                                                               strict=True) if c > a]
+
+
 def _screen_rect(cam: Camera, g: Grid, box_lo: np.ndarray, box_hi: np.ndarray,
                  rp: RJ.RenderPlan) -> np.ndarray:
     """Samples ``[x0, x1) x [y0, y1)`` whose rays may meet an index-space box."""
@@ -473,10 +579,16 @@ class VolumeReduce:
         tx, ty = tid % rp.ntx, tid // rp.ntx
         v = b.values
         cam = p.cam
-        rgba = VI.composite_fragments(
-            local, np.ascontiguousarray(v["depth"]), np.ascontiguousarray(v["scalar"]),
-            np.ascontiguousarray(v["cell"]), T, tx * T, ty * T, rp.W, rp.H, cam[13],
-            cam[14], bool(cam[12]), p.xs, p.rgb, p.sigma, p.tmin)
+        if p.method == "cells":
+            rgba = TC.composite_mixed(
+                local, np.ascontiguousarray(v["depth"]), np.ascontiguousarray(v["cell"]),
+                np.ascontiguousarray(v["v"]), T, tx * T, ty * T, rp.W, rp.H, cam[13],
+                cam[14], bool(cam[12]), p.xs, p.rgb, p.sigma, p.tmin)
+        else:
+            rgba = VI.composite_fragments(
+                local, np.ascontiguousarray(v["depth"]), np.ascontiguousarray(v["scalar"]),
+                np.ascontiguousarray(v["cell"]), T, tx * T, ty * T, rp.W, rp.H, cam[13],
+                cam[14], bool(cam[12]), p.xs, p.rgb, p.sigma, p.tmin)
         return self._pixels(tid, rgba)
 
     def resolve_blocks(self, tid: int, words: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -503,7 +615,7 @@ class VolumeReduce:
     def __call__(self, chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
         rp = self.plan.render
         writer = image_tiles.TileWriter(rp, ctx.output_dir)
-        if self.plan.method == "faces":
+        if self.plan.method in ("faces", "cells"):
             for tid, parts in image_tiles.tile_segments(chunks, rp.T * rp.T, ctx):
                 writer.add(tid, RJ.finish_pixels(rp, self.resolve(tid, parts)))
         else:
@@ -518,7 +630,8 @@ class VolumeReduce:
 
 @dataclass
 class _Input:
-    kind: str  # "tets" or "grid"
+    kind: str  # "tets", "tetsfile" or "grid"
+    tets: Any = None  # a mrviz.io.tets.TetsFile
     mesh: Any = None
     grid: Grid | None = None
     bounds: np.ndarray | None = None
@@ -529,8 +642,16 @@ class _Input:
 
 def _open(input: Any, scalar: str | None, spacing, origin) -> _Input:
     from mrviz.io.tetmesh import EXTENSIONS, TetMesh, read_tetmesh
+    from mrviz.io.tets import is_tets, open_tets
     from mrviz.io.volume import Volume
 
+    if is_tets(input):
+        tf = open_tets(os.fspath(input))
+        if scalar is not None and scalar != tf.scalar_name:
+            raise InputError(f"{tf.path}: holds the point scalar {tf.scalar_name!r}, not "
+                             f"{scalar!r} (convert again with --scalar {scalar})")
+        return _Input("tetsfile", tets=tf, bounds=tf.bounds, scalar_range=tf.scalar_range,
+                      name=tf.path)
     if isinstance(input, TetMesh):
         mesh = input
     elif isinstance(input, (str, os.PathLike)) and \
@@ -586,7 +707,9 @@ def _choose_method(inp: _Input, memory: int) -> tuple[str, str]:
     while the volume is at most :data:`RAYS_MAX_BUDGETS` task budgets, else
     sort-last bricks (each brick read once)."""
     if inp.kind == "tets":
-        return "faces", "tetrahedral mesh"
+        return "faces", "tetrahedral mesh (convert it to .tets for the cells method)"
+    if inp.kind == "tetsfile":
+        return "cells", ".tets mesh: leaves composited in the map"
     vbytes = float(np.prod(inp.grid.shape)) * 4
     if vbytes <= RAYS_MAX_BUDGETS * memory:
         return "rays", (f"image space: the volume ({vbytes / 2**20:.0f} MiB as float32) is "
@@ -681,9 +804,12 @@ def build_volume_job(
     choice = "given"
     if method is None:
         method, choice = _choose_method(inp, mem)
-    if method in ("bricks", "rays") and inp.kind == "tets":
+    if method in ("bricks", "rays") and inp.kind != "grid":
         raise InputError(f"{inp.name}: the {method} method needs a structured volume; "
-                         "tetrahedral meshes use --method faces")
+                         "tetrahedral meshes use --method faces or cells")
+    if method == "cells" and inp.kind != "tetsfile":
+        raise InputError(f"{inp.name}: the cells method reads a .tets mesh (mrviz convert "
+                         "MESH.vtu -o MESH.tets)")
     b = inp.bounds
     diag = float(np.linalg.norm(b[1] - b[0]))
     res = tfun.resolve(inp.scalar_range, diag)
@@ -696,7 +822,18 @@ def build_volume_job(
         camera = camera.resized(w, h)
 
     estimate: dict[str, Any] = {"method_choice": choice}
-    if inp.kind == "tets":
+    if inp.kind == "tetsfile":
+        tf = inp.tets
+        splits = [LeafSplit(i, tf, [i], mem) for i in range(len(tf.leaves))]
+        npix = float(w * h * ss * ss)
+        if method == "cells":
+            est = npix * max(1.0, len(tf.leaves) ** (1.0 / 3.0)) * 1.5
+            est_bytes = est * (8 + TC.MIXED_DTYPE.itemsize)
+        else:
+            est = npix * 4.0 * max(1.0, tf.cells ** (1.0 / 3.0))
+            est_bytes = est * (8 + TFK.FRAG_DTYPE.itemsize)
+        estimate.update(cells=tf.cells, leaves=len(tf.leaves), records=est)
+    elif inp.kind == "tets":
         faces, cells, degenerate = inp.mesh.faces()
         pts = np.ascontiguousarray(inp.mesh.points, np.float64)
         sca = np.ascontiguousarray(inp.mesh.scalar, np.float64)
@@ -749,7 +886,7 @@ def build_volume_job(
         if method == "rays":
             splits = _ray_splits(inp.grid, rp, workers)
     st = Step("volume-render", VolumeMap(plan), plan.value_dtype,
-              image_tiles.TilePartitionerFactory(rp, tile_keys=method != "faces"),
+              image_tiles.TilePartitionerFactory(rp, tile_keys=method in ("bricks", "rays")),
               VolumeReduce(plan))
     job = Job("volume-render", ListSource(splits), [st], output=str(output),
               publish=image_tiles.TilePublish(rp), output_kind=kind, overwrite=overwrite)

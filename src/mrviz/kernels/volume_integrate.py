@@ -40,6 +40,8 @@ import math
 import numpy as np
 from numba import njit
 
+from mrviz.kernels.composite import sort_segment
+
 #: Rays stop when the transmittance drops below this (error <= TMIN in alpha).
 TMIN = 1e-4
 
@@ -201,22 +203,6 @@ def sample_cosine(x, y, width, height, tan_v, aspect, ortho):
 
 
 @njit(cache=True)
-def _stable_sort_by(idx, depth):
-    m = idx.shape[0]
-    if m > 48:
-        o = np.argsort(depth[idx], kind="mergesort")
-        idx[:] = idx[o]
-        return
-    for a in range(1, m):
-        cur = idx[a]
-        b = a - 1
-        while b >= 0 and depth[idx[b]] > depth[cur]:
-            idx[b + 1] = idx[b]
-            b -= 1
-        idx[b + 1] = cur
-
-
-@njit(cache=True)
 def composite_fragments(local, depth, scalar, cell, tile, x0, y0, width, height, tan_v, aspect,
                         ortho, xs, rgb, sig, tmin):
     """Volume-render the fragments of one tile (faces method).
@@ -224,8 +210,8 @@ def composite_fragments(local, depth, scalar, cell, tile, x0, y0, width, height,
     Each fragment is a crossing of a cell face by a sample's ray; ``cell`` is
     the cell behind the face (the one the ray enters), ``-1`` when the ray
     leaves the mesh there. The stretch between consecutive fragments (by
-    depth, stable) lies inside ``cell`` of the first, where the scalar is
-    linear: it is integrated with :func:`segment`. Gaps add nothing.
+    depth, exits first at equal depth, then stable) lies inside ``cell`` of
+    the first, where the scalar is linear: it is integrated with :func:`segment`. Gaps add nothing.
 
     Parameters
     ----------
@@ -248,6 +234,11 @@ def composite_fragments(local, depth, scalar, cell, tile, x0, y0, width, height,
     acc = np.empty(4)
     n = local.shape[0]
     buf = np.empty(64, np.int64)
+    # at equal depth a fragment leaving the mesh comes first: two map tasks that
+    # both hold a face (a face between their cells) give one exit, one entry
+    tie = np.empty(n, np.uint32)
+    for q in range(n):
+        tie[q] = 1 if cell[q] >= 0 else 0
     i = 0
     while i < n:
         j = i + 1
@@ -259,7 +250,7 @@ def composite_fragments(local, depth, scalar, cell, tile, x0, y0, width, height,
         idx = buf[:j - i]
         for q in range(j - i):
             idx[q] = i + q
-        _stable_sort_by(idx, depth)
+        sort_segment(idx, depth, tie)
         cosv = sample_cosine(x0 + li % tile, y0 + li // tile, width, height, tan_v, aspect,
                              ortho)
         acc[0] = 0.0
