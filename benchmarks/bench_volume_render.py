@@ -210,38 +210,114 @@ def _diff(png: str, ref: np.ndarray) -> float:
     return float(np.abs(read_png(png)[..., :3].astype(int) - ref.astype(int)).mean())
 
 
-def bench_tets(name, mesh, sizes, tmp, rows, use_vtk, tf, vtk_max_work=VTK_MAX_WORK):
+def bench_tets(name, mesh, sizes, tmp, rows, use_vtk, tf, vtk_max_work=VTK_MAX_WORK,
+               faces_too=False):
+    """mrviz ``cells`` on the mesh converted to ``.tets`` (the conversion timed
+    apart, as VTK's data loading is), beside VTK's tet mappers; ``faces`` (the
+    oracle) too when asked: the mean difference to it is printed."""
+    from mrviz.io.tets import write_tets
     from mrviz.jobs.volume_render import build_volume_job
 
+    tets = os.path.join(tmp, f"{name.split()[0]}.tets")
+    t = time.perf_counter()
+    write_tets(mesh, tets)
+    convert = time.perf_counter() - t
+    print(f"  {name}: converted to .tets in {convert:.2f}s")
     ug = vtk_ugrid(mesh) if use_vtk else None
+    volume_render_warm(tets, tmp, tf, methods=("cells",))
     for size in sizes:
-        out = os.path.join(tmp, f"{name}_{size[0]}.png")
-        r1 = run_mrviz(mesh, out, size, 1, tf=tf)
-        r2 = run_mrviz(mesh, out, size, 2, tf=tf)
-        row = {"input": name, "method": "faces", "cells": len(mesh.tets), "size": list(size),
-               "mrviz_w1": r1, "mrviz_w2": r2,
+        out = os.path.join(tmp, f"{name.split()[0]}_{size[0]}.png")
+        r1 = run_mrviz(tets, out, size, 1, tf=tf)
+        r2 = run_mrviz(tets, out, size, 2, tf=tf)
+        row = {"input": name, "method": "cells", "cells": len(mesh.tets), "size": list(size),
+               "convert_seconds": convert, "mrviz_w1": r1, "mrviz_w2": r2,
                "cells_per_s_w1": len(mesh.tets) / r1["wall"],
                "fragments_per_s_w1": r1["fragments"] / r1["wall"],
                "w2_over_w1": r1["wall"] / r2["wall"]}
+        if faces_too:
+            ref = os.path.join(tmp, f"{name.split()[0]}_{size[0]}_faces.png")
+            rf = run_mrviz(mesh, ref, size, 2, tf=tf)
+            row["faces_w2"] = rf
+            row["cells_vs_faces_mean_abs_rgb_diff"] = _diff(out, _read_rgb(ref))
+            print(f"  faces (the oracle) w2 {rf['wall']:.2f}s; cells vs faces mean |RGB diff| "
+                  f"{row['cells_vs_faces_mean_abs_rgb_diff']:.3f}/255")
         work = len(mesh.tets) * size[0] * size[1]
         if use_vtk and work > vtk_max_work:
             row["vtk_skipped"] = (f"{len(mesh.tets):,} cells x {size[0]}^2 pixels is above "
                                   f"--vtk-max-work {vtk_max_work:.0e}")
             print(f"  VTK skipped: {row['vtk_skipped']}")
         elif use_vtk:
-            _, plan = build_volume_job(mesh, out, size=size, tf=tf)
+            _, plan = build_volume_job(tets, out, size=size, tf=tf)
             res = _resolved(tf, mesh)
             for mp in ("vtkProjectedTetrahedraMapper", "vtkUnstructuredGridVolumeRayCastMapper"):
                 try:
                     sec, img = run_vtk(ug, mp, plan.camera, res)
-                    row[mp] = {"seconds": sec, "mean_abs_rgb_diff": _diff(out, img)}
+                    row[mp] = {"seconds": sec, "cpu": run_vtk.cpu,
+                               "mean_abs_rgb_diff": _diff(out, img)}
                 except Exception as e:  # a peer failing is reported, not fatal
                     row[mp] = {"error": str(e)[:200]}
             best = min((v["seconds"] for k, v in row.items() if k.startswith("vtk")
                         and "seconds" in v), default=None)
             row["vtk_best_over_mrviz_w1"] = best and best / r1["wall"]
+            row["vtk_best_over_mrviz_w2"] = best and best / r2["wall"]
         rows.append(row)
         _print_row(row)
+
+
+def _read_rgb(png):
+    from mrviz.io.image import read_png
+
+    return read_png(png)[..., :3]
+
+
+def field_block(n, k0, k1, j0, j1, i0, i1):
+    """Samples ``[k0:k1, j0:j1, i0:i1]`` of :func:`field` (n) without the rest."""
+    t = np.linspace(0.0, 1.0, n, dtype=np.float32)
+    z, y, x = t[k0:k1, None, None], t[None, j0:j1, None], t[None, None, i0:i1]
+    return (np.sin(6 * x) * np.cos(5 * y) + 0.5 * np.sin(7 * z + 2 * x)).astype(np.float32)
+
+
+def write_synthetic_tets(path, n, leaf=32):
+    """The voxels of an ``n^3``-sample field as 6 tets each, written to ``.tets``
+    leaf by leaf (boxes of ``leaf^3`` voxels): the mesh is never whole in memory."""
+    from mrviz.io.tetmesh import grid_to_tets
+    from mrviz.io.tets import TetsWriter
+
+    w = TetsWriter(path, "s", f"synthetic {n}^3")
+    try:
+        for k0 in range(0, n - 1, leaf):
+            for j0 in range(0, n - 1, leaf):
+                for i0 in range(0, n - 1, leaf):
+                    k1, j1, i1 = (min(n, v + leaf + 1) for v in (k0, j0, i0))
+                    sub = field_block(n, k0, k1, j0, j1, i0, i1)
+                    t = grid_to_tets(sub, spacing=(1.0,) * 3, origin=(i0, j0, k0))
+                    w.add_leaf(t.points, t.scalar, t.tets)
+        return w.close()
+    except BaseException:
+        w.abort()
+        raise
+
+
+def bench_huge(n, size, tmp, rows, tf, workers=2, memory=None):
+    """A tet mesh larger than one task's memory, written to ``.tets`` leaf by
+    leaf and rendered from it; prints the whole job's peak RSS."""
+    path = os.path.join(tmp, f"synthetic_{n}.tets")
+    t = time.perf_counter()
+    cells = write_synthetic_tets(path, n)
+    gen = time.perf_counter() - t
+    nbytes = sum(os.path.getsize(os.path.join(path, f)) for f in os.listdir(path))
+    print(f"  synthetic {n}^3: {cells:,} tets, {nbytes / 2**30:.2f} GiB of .tets written in "
+          f"{gen:.1f}s")
+    out = os.path.join(tmp, f"huge_{size}.png")
+    kw = {"memory": memory} if memory else {}
+    r = run_mrviz(path, out, (size, size), workers, tf=tf, **kw)
+    row = {"input": f"synthetic {n}^3 .tets", "method": "cells", "cells": cells,
+           "tets_bytes": nbytes, "size": [size, size], "mrviz": r}
+    print(f"  rendered at {size}^2 with {workers} workers: {r['wall']:.1f}s, map "
+          f"{r['map_wall']:.1f}s ({r['map_cpu']:.1f}s cpu), peak RSS "
+          f"{(r['peak_rss'] or 0) / 2**20:.0f} MiB (all processes), "
+          f"{r['fragments']:,} fragments")
+    rows.append(row)
 
 
 def bench_grid(npy, values, size, tmp, rows, use_vtk, tf, faces_too=True):
@@ -290,12 +366,12 @@ def bench_grid(npy, values, size, tmp, rows, use_vtk, tf, faces_too=True):
         rows.append({"bricks_over_faces": walls["faces"] / walls["bricks"]})
 
 
-def volume_render_warm(inp, tmp, tf):
+def volume_render_warm(inp, tmp, tf, methods=("rays", "bricks")):
     """One small untimed render per method (numba's cache and the page cache),
     as the VTK mappers get a warm-up render."""
     from mrviz.jobs.volume_render import volume_render
 
-    for method in ("rays", "bricks"):
+    for method in methods:
         volume_render(inp, os.path.join(tmp, "warm.png"), size=(32, 32), engine="inline",
                       method=method, tf=tf)
 
@@ -344,6 +420,12 @@ def main(argv=None) -> int:
                     help="image sides for the tet meshes (default 1024 4096)")
     ap.add_argument("--grid", type=int, default=None, help="grid side (default 512)")
     ap.add_argument("--no-tets", action="store_true", help="only the structured grid")
+    ap.add_argument("--no-grid", action="store_true", help="skip the structured grid")
+    ap.add_argument("--huge", type=int, default=None, metavar="N",
+                    help="also a synthetic N^3-sample tet mesh (6 (N-1)^3 tets; 205: 50.9M) "
+                         "written as .tets leaf by leaf and rendered at --huge-size")
+    ap.add_argument("--huge-size", type=int, default=2048)
+    ap.add_argument("--huge-memory", default=None, help="--memory of the huge render")
     ap.add_argument("--no-grid-faces", action="store_true",
                     help="skip the grid's voxels-as-faces runs (the paper's slow path)")
     ap.add_argument("--grid-only", default=None, metavar="VOLUME",
@@ -369,13 +451,20 @@ def main(argv=None) -> int:
         if not args.no_tets:
             reactor = read_tetmesh(REACTOR, "Temp")
             bench_tets("reactor", reactor, tet_sizes, tmp, rows, use_vtk, args.tf,
-                       args.vtk_max_work)
+                       args.vtk_max_work, faces_too=True)
             syn = grid_to_tets(field(nsyn))
             print(f"synthetic mesh: {len(syn.tets):,} tets")
             bench_tets(f"synthetic {nsyn}^3", syn, tet_sizes, tmp, rows, use_vtk, args.tf,
                        args.vtk_max_work)
             del syn
-        if args.grid_only:
+        if args.huge:
+            from mrviz.commands._common import parse_size
+
+            bench_huge(args.huge, args.huge_size, tmp, rows, args.tf,
+                       memory=parse_size(args.huge_memory) if args.huge_memory else None)
+        if args.no_grid:
+            pass
+        elif args.grid_only:
             from mrviz.io.volume import open_volume
 
             vol = open_volume(args.grid_only)
@@ -386,8 +475,9 @@ def main(argv=None) -> int:
             values = field(ngrid)
             npy = os.path.join(tmp, "grid.npy")
             np.save(npy, values)
-        bench_grid(npy, values, gsize, tmp, rows, use_vtk, args.tf,
-                   faces_too=not args.no_grid_faces)
+        if not args.no_grid:
+            bench_grid(npy, values, gsize, tmp, rows, use_vtk, args.tf,
+                       faces_too=not args.no_grid_faces)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(rows, f, indent=1, default=float)

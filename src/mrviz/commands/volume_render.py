@@ -29,15 +29,17 @@ def register(subparsers) -> None:
                     "images composited in depth order in the reduce (bricks, for volumes too "
                     "large for one task); --method faces renders voxels as faces, as in the "
                     "paper.")
-    p.add_argument("input", help="volume mesh (.vtu/.vtk/.msh) or volume (.nii[.gz]/.npy/raw)")
+    p.add_argument("input", help="volume mesh (.vtu/.vtk/.msh/.tets) or volume "
+                                 "(.nii[.gz]/.npy/raw)")
     p.add_argument("-o", "--output", required=True, help="OUT.png or OUT.dzi")
     p.add_argument("--scalar", default=None, help="point scalar of a mesh to render")
     p.add_argument("--tf", default="viridis",
                    help=f"transfer function: a preset ({', '.join(PRESETS)}) or a JSON file "
                         "(default viridis)")
-    p.add_argument("--method", choices=["faces", "bricks", "rays"], default=None,
-                   help="faces (meshes; voxels as faces for volumes), rays (volumes, image "
-                        "space) or bricks (volumes, sort-last); default: faces for meshes, "
+    p.add_argument("--method", choices=["faces", "cells", "bricks", "rays"], default=None,
+                   help="faces (meshes; voxels as faces for volumes), cells (.tets meshes: "
+                        "leaves composited in the map), rays (volumes, image space) or bricks "
+                        "(volumes, sort-last); default: faces for meshes, cells for .tets, "
                         "for volumes chosen from the volume's size and --memory (the job "
                         "report says which and why)")
     p.add_argument("--exact", action="store_true",
@@ -67,9 +69,11 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mrviz.io.atomic import image_outputs
+    from mrviz.io.tets import is_tets
     from mrviz.jobs.volume_render import volume_render
 
-    require_file(args.input)
+    if not is_tets(args.input):  # a .tets is a directory; its header is checked on open
+        require_file(args.input)
     check_report(args, report_path(args, args.output), [args.input, args.tf],
                  image_outputs(args.output))
     result = volume_render(
@@ -79,7 +83,10 @@ def run(args: argparse.Namespace) -> int:
         background=args.background, tile=args.tile, step=args.step, brick=args.brick,
         exact=args.exact, **engine_kwargs(args))
     c = result.counters
-    if result.report["volume_render"]["method"] == "faces":
+    if result.report["volume_render"]["method"] == "cells":
+        what = (f"{int(c.get('cells', 0)):,} cells, {int(c.get('fragments_generated', 0)):,} "
+                f"fragments, {int(c.get('fragments_shuffled', 0)):,} records shuffled")
+    elif result.report["volume_render"]["method"] == "faces":
         what = (f"{int(c.get('faces', 0)):,} faces, {int(c.get('fragments_generated', 0)):,} "
                 "fragments")
     elif result.report["volume_render"]["method"] == "bricks":
