@@ -970,7 +970,10 @@ def build_render_job(
         # sort-last (samples in tile blocks, ~8 bytes a covered sample, before
         # occlusion) against sort-first (each triangle to every tile it may touch)
         "sort_last_bytes": est * 8.0,
-        "sort_first_bytes": sort_first, "shuffle_asked": shuffle}
+        "sort_first_bytes": sort_first, "shuffle_asked": shuffle,
+        # for the engine's free-space check (an upper bound: occlusion is ignored)
+        "map_output_bytes": {"triangles": sort_first, "tiles": est * 8.0}.get(
+            chosen, est * FRAG_BYTES)}
     return job, plan
 
 
