@@ -34,17 +34,18 @@ from bench_render import PAPER_TRI_PER_CORE_S, make_soup  # noqa: E402
 
 
 def run_render(soup: str, out: str, size: int, engine: str, workers: int,
-               memory: int | None, tile_format: str = "png") -> dict:
+               memory: int | None, tile_format: str = "png", shuffle: str = "auto") -> dict:
     from mrviz.jobs.render import render
 
     t = time.perf_counter()
     res = render(soup, out, size=(size, size), azimuth=30, elevation=20, engine=engine,
-                 workers=workers, memory=memory, tile_format=tile_format,
+                 workers=workers, memory=memory, tile_format=tile_format, shuffle=shuffle,
                  background=None if tile_format == "png" else (0, 0, 0), overwrite=True)
     wall = time.perf_counter() - t
     st = res.report["steps"][0]
     return {"wall": wall, "fragments": res.counters["fragments_generated"],
-            "shuffled": res.counters["fragments_shuffled"],
+            "shuffled": res.counters.get("fragments_shuffled", 0),
+            "unit": res.report["render"]["shuffle"],
             "maps": st["maps"], "reducers": st["reducers"],
             "map_wall": st["map"]["wall"], "reduce_wall": st["reduce"]["wall"],
             "map_cpu": st["map"]["cpu"], "reduce_cpu": st["reduce"]["cpu"],
@@ -90,11 +91,11 @@ def show(name: str, r: dict, n: int, size: int, cores: int) -> None:
           f"reduce {r['reduce_wall']:.1f} s / {r['reduce_cpu']:.1f} s CPU, publish "
           f"{r['publish']:.1f} s), {r['maps']} maps, {r['reducers']} reducers, tile "
           f"{r['tile']} px")
-    print(f"  shuffle {r['shuffle_bytes'] / 2**30:.2f} GiB = {r['shuffle_bytes'] / size ** 2:.2f} "
-          f"bytes per pixel (tile blocks); sort-first would ship about "
-          f"{r['sort_first_est'] / 2**30:.2f} GiB (estimate from the planning sample)")
+    print(f"  shuffle unit {r['unit']}: {r['shuffle_bytes'] / 2**30:.2f} GiB = "
+          f"{r['shuffle_bytes'] / size ** 2:.2f} bytes per pixel; estimated sort-first "
+          f"{r['sort_first_est'] / 2**30:.2f} GiB (from the planning sample)")
     print(f"  {n / r['wall'] / 1e6:.2f} M triangles/s, {r['fragments'] / r['wall'] / 1e6:.1f} M "
-          f"fragments/s; fragments {r['fragments']:,}, shuffled {r['shuffled']:,}")
+          f"fragments/s; fragments {r['fragments']:,}, samples shuffled {r['shuffled']:,}")
     print(f"  peak RSS (driver + workers) {rss}; image as RGBA would be "
           f"{size * size * 4 / 2**20:,.0f} MiB")
     per_core = n / r["wall"] / cores
@@ -114,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="also render this size on Spark local[2] (0: skip)")
     ap.add_argument("--workdir", default=os.path.join(tempfile.gettempdir(), "mrviz-bench"))
     ap.add_argument("--tile-format", choices=["png", "jpeg"], default="png")
+    ap.add_argument("--shuffle", choices=["auto", "tiles", "triangles", "fragments"],
+                    default="auto")
     ap.add_argument("--no-check", action="store_true", help="skip the pyramid check")
     args = ap.parse_args(argv)
     os.makedirs(args.workdir, exist_ok=True)
@@ -123,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"mesh: {soup}: {n:,} triangles, {os.path.getsize(soup) / 2**30:.1f} GiB "
           f"(made or found in {time.perf_counter() - t:.0f} s)")
     out = os.path.join(args.workdir, f"giga_{args.size}.dzi")
-    r = run_render(soup, out, args.size, "local", args.workers, args.memory, args.tile_format)
+    r = run_render(soup, out, args.size, "local", args.workers, args.memory, args.tile_format,
+                   args.shuffle)
     show(f"local engine, {args.workers} workers, {args.tile_format} tiles", r, n, args.size,
          args.workers)
     if not args.no_check and args.tile_format == "png":
