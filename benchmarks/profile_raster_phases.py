@@ -22,7 +22,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import importlib
 import os
 import sys
 import tempfile
@@ -41,11 +41,13 @@ def load_phase(phase: int, workdir: str):
     src = open(R.__file__).read()
     assert "\nPROFILE_PHASE = 3\n" in src
     path = os.path.join(workdir, f"raster_phase{phase}.py")
-    with open(path, "w") as f:
-        f.write(src.replace("\nPROFILE_PHASE = 3\n", f"\nPROFILE_PHASE = {phase}\n"))
-    spec = importlib.util.spec_from_file_location(f"raster_phase{phase}", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    text = src.replace("\nPROFILE_PHASE = 3\n", f"\nPROFILE_PHASE = {phase}\n")
+    if not os.path.exists(path) or open(path).read() != text:  # keep numba's cache valid
+        with open(path, "w") as f:
+            f.write(text)
+    if workdir not in sys.path:  # importable by name: numba's cache reloads it so
+        sys.path.insert(0, workdir)
+    mod = importlib.import_module(f"raster_phase{phase}")
     return mod
 
 
