@@ -65,6 +65,8 @@ SKIP_CELL = 8
 RAYS_MAX_BUDGETS = 2.0
 #: Image-space map tasks per worker (tiles dealt round-robin: load balance).
 RAY_TASKS_PER_WORKER = 2
+#: Sample rows in one band of an image-space task.
+RAY_BAND = 16
 
 
 # --------------------------------------------------------------------------- grids
@@ -300,11 +302,12 @@ class LeafSplit:
 
 @dataclass
 class RaySplit:
-    """Image tiles ``(tx, ty)`` whose rays a map task casts through the whole grid."""
+    """Sample rectangles ``(x0, x1, y0, y1)`` whose rays a map task casts
+    through the whole grid."""
 
     index: int
     grid: Grid
-    tiles: np.ndarray
+    rects: np.ndarray
     share: int = 0
 
     @property
@@ -444,11 +447,10 @@ class VolumeMap:
         keys, rgba, taken = RC.cast_rays(
             data.reshape(-1), n2, n1, n0, n1 * n2, a, b, p.cam, g.axis_world,
             1.0 / np.asarray(g.spacing, np.float64), np.asarray(g.origin, np.float64),
-            split.tiles, rp.T, rp.ntx, rp.W, rp.H, *p.cast_args())
+            split.rects, rp.T, rp.ntx, rp.W, rp.H, *p.cast_args())
         ctx.advance(split.nbytes)
-        ntiles = len(split.tiles)
-        ctx.count("rays", sum(min(rp.T, rp.W - tx * rp.T) * min(rp.T, rp.H - ty * rp.T)
-                              for tx, ty in split.tiles.tolist()) if ntiles else 0)
+        r = split.rects
+        ctx.count("rays", int(((r[:, 1] - r[:, 0]) * (r[:, 3] - r[:, 2])).sum()))
         ctx.count("ray_samples", taken)
         ctx.count("partials", len(keys))
         if len(keys):
@@ -720,11 +722,14 @@ def _choose_method(inp: _Input, memory: int) -> tuple[str, str]:
 
 
 def _ray_splits(g: Grid, rp: RJ.RenderPlan, workers: int) -> list[RaySplit]:
-    """Image tiles dealt round-robin to ``RAY_TASKS_PER_WORKER * workers`` tasks."""
-    tiles = np.array([(tx, ty) for ty in range(rp.nty) for tx in range(rp.ntx)], np.int64)
-    n = max(1, min(len(tiles), RAY_TASKS_PER_WORKER * max(1, workers)))
+    """Bands of :data:`RAY_BAND` sample rows dealt round-robin to
+    ``RAY_TASKS_PER_WORKER * workers`` tasks (any number of tasks, whatever
+    the output tiles; interleaved bands balance the load)."""
+    bands = np.array([(0, rp.W, y, min(rp.H, y + RAY_BAND)) for y in range(0, rp.H, RAY_BAND)],
+                     np.int64)
+    n = max(1, min(len(bands), RAY_TASKS_PER_WORKER * max(1, workers)))
     vbytes = int(np.prod(g.shape)) * 4
-    return [RaySplit(i, g, np.ascontiguousarray(tiles[i::n]), vbytes // n) for i in range(n)]
+    return [RaySplit(i, g, np.ascontiguousarray(bands[i::n]), vbytes // n) for i in range(n)]
 
 
 def build_volume_job(

@@ -286,7 +286,7 @@ def _march(flat, nx, ny, nz, nxy, lo, a, b, oi, di, t0, t1, dt, tab, tlo, tinv, 
 
 
 @njit(cache=True)
-def cast_rays(flat, nx, ny, nz, nxy, a, b, cam, axis_world, inv_sp, org, tiles, tile, ntx, width,
+def cast_rays(flat, nx, ny, nz, nxy, a, b, cam, axis_world, inv_sp, org, rects, tile, ntx, width,
               height, dt, tab, tlo, tinv, nearest, exact, xs, rgb, sig, tmin, opaque, cell):
     """Ray-cast whole image tiles through a whole grid (image-space split).
 
@@ -304,9 +304,10 @@ def cast_rays(flat, nx, ny, nz, nxy, a, b, cam, axis_world, inv_sp, org, tiles, 
         Values are ``a * flat + b``.
     cam : numpy.ndarray, shape (17,)
     axis_world, inv_sp, org : numpy.ndarray, shape (3,)
-    tiles : numpy.ndarray, shape (m, 2), int64
-        ``(tx, ty)`` of the tiles to cast (tile side ``tile`` samples,
-        ``ntx`` tiles per row; keys tile-major as :mod:`mrviz.kernels.raster`).
+    rects : numpy.ndarray, shape (m, 4), int64
+        Sample rectangles ``x0, x1, y0, y1`` (half-open) to cast; keys are
+        tile-major (tile side ``tile`` samples, ``ntx`` tiles per row, as
+        :mod:`mrviz.kernels.raster`).
     width, height : int
         Image size in samples.
     dt : float
@@ -323,7 +324,7 @@ def cast_rays(flat, nx, ny, nz, nxy, a, b, cam, axis_world, inv_sp, org, tiles, 
     Returns
     -------
     keys : numpy.ndarray, shape (n,), uint64
-        Samples with non-zero alpha, ascending within each tile.
+        Samples with non-zero alpha.
     rgba : numpy.ndarray, shape (n, 4), float32
         Premultiplied colour and alpha.
     samples : int
@@ -331,7 +332,9 @@ def cast_rays(flat, nx, ny, nz, nxy, a, b, cam, axis_world, inv_sp, org, tiles, 
     """
     top = np.array([nx - 1.0, ny - 1.0, nz - 1.0])
     zero = np.zeros(3)
-    cap = tiles.shape[0] * tile * tile
+    cap = 0
+    for q in range(rects.shape[0]):
+        cap += max(0, rects[q, 1] - rects[q, 0]) * max(0, rects[q, 3] - rects[q, 2])
     keys = np.empty(cap, np.uint64)
     out = np.empty((cap, 4), np.float32)
     acc = np.empty(4)
@@ -341,12 +344,12 @@ def cast_rays(flat, nx, ny, nz, nxy, a, b, cam, axis_world, inv_sp, org, tiles, 
     di = np.empty(3)
     m = 0
     taken = 0
-    for q in range(tiles.shape[0]):
-        tx = tiles[q, 0]
-        ty = tiles[q, 1]
-        base = (ty * ntx + tx) * tile * tile
-        for y in range(ty * tile, min((ty + 1) * tile, height)):
-            for x in range(tx * tile, min((tx + 1) * tile, width)):
+    for q in range(rects.shape[0]):
+        for y in range(rects[q, 2], rects[q, 3]):
+            ty = y // tile
+            for x in range(rects[q, 0], rects[q, 1]):
+                tx = x // tile
+                base = (ty * ntx + tx) * tile * tile
                 tn = _ray(cam, x, y, width, height, o, d)
                 t0, t1 = _clip_box(o, d, axis_world, inv_sp, org, zero, top, oi, di, tn)
                 if not (t1 > t0):
