@@ -456,7 +456,7 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
     keys = np.empty(cap, np.uint64)
     dep = np.empty(cap, np.float32)
     col = np.empty(cap, np.uint32)
-    n = 0
+    n = np.int64(0)
     nskip = 0
     g = E.guard_band(width, height)
     sinv = 1.0 / (smax - smin) if smax > smin else 0.0
@@ -470,7 +470,7 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
     csy = np.empty(9, np.int64)
     rf = np.zeros((RCAP, NRF))
     ri = np.empty((RCAP, NRI), np.int64)
-    nrec = 0
+    nrec = np.int64(0)
     W = np.empty((9, VCH))
     C = np.empty((12, VCH))
     S = np.empty((6, VCH))
@@ -606,7 +606,7 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
                 keys, dep, col, n = _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n,
                                            tile, ntx, width, flat, smode, lut, base, smin, sinv,
                                            hz, hzn, nhx)
-                nrec = 0
+                nrec = np.int64(0)
     if nrec:
         keys, dep, col, n = _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n, tile,
                                    ntx, width, flat, smode, lut, base, smin, sinv, hz, hzn, nhx)
