@@ -88,7 +88,8 @@ def bench_mrviz(path: str, size: int, workers: int, out_dir: str) -> dict:
     covered = int((read_png(out)[..., 3] > 0).sum()) if ext == ".png" else -1
     st = res.report["steps"][0]
     return {"wall": wall, "fragments": res.counters["fragments_generated"],
-            "shuffled": res.counters["fragments_shuffled"], "covered": covered,
+            "shuffled": res.counters.get("fragments_shuffled", 0), "covered": covered,
+            "unit": res.report["render"]["shuffle"],
             "cpu": st["map"]["cpu"] + st["reduce"]["cpu"], "peak_rss": res.report.get("peak_rss")}
 
 
@@ -282,7 +283,8 @@ def _print_row(row: dict, n: int, workers: list[int]) -> None:
         extra = ""
         if "shuffled" in r:
             extra = (f"  {r['fragments'] / r['wall'] / 1e6:6.1f} M fragments/s, "
-                     f"{r['shuffled']:,} shuffled, cpu {r['cpu']:.2f} s, "
+                     f"unit {r['unit']}, {r['shuffled']:,} samples shuffled, "
+                     f"cpu {r['cpu']:.2f} s, "
                      f"peak RSS {(r['peak_rss'] or 0) / 2**20:.0f} MiB")
         elif "fragments" in r:
             extra = (f"  {r['fragments'] / r['wall'] / 1e6:6.1f} M fragments/s "
