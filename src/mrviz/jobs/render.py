@@ -64,6 +64,9 @@ FRAG_BYTES = 8 + R.FRAG_DTYPE.itemsize
 SHUFFLE_UNITS = ("auto", "tiles", "triangles", "fragments")
 #: Below this estimated shuffle (bytes) ``shuffle="auto"`` keeps tile blocks.
 AUTO_MIN_SHUFFLE = 64 << 20
+#: ``auto`` takes triangles when their estimated bytes are below this share of
+#: the samples' estimate (measured sort-last shuffles were 1/4 of the estimate).
+AUTO_MARGIN = 0.25
 #: Face culling: none (default), or skip triangles wound clockwise ("back") or
 #: counter-clockwise ("front") on screen.
 CULL = ("none", "back", "front")
@@ -569,6 +572,24 @@ def resolve_blocks(plan: RenderPlan, tid: int, words: np.ndarray, offsets: np.nd
     return _finish_tile(p, tid, rgba)
 
 
+def _merge_triangle_blocks(blocks: list) -> list:
+    """Join consecutive triangle blocks with the same attributes and alpha, so a
+    tile's triangles are rasterised in one call (a call per map chunk costs
+    more than its triangles at large images)."""
+    out: list = []
+    for b in blocks:
+        if out and all((x is None) == (y is None) for x, y in zip(out[-1][1:3], b[1:3],
+                                                                 strict=True)) \
+                and out[-1][3] == b[3]:
+            t, n, s, a = out[-1]
+            out[-1] = (np.concatenate([t, b[0]]),
+                       None if n is None else np.concatenate([n, b[1]]),
+                       None if s is None else np.concatenate([s, b[2]]), a)
+        else:
+            out.append(b)
+    return out
+
+
 def resolve_triangles(plan: RenderPlan, tid: int, words: np.ndarray, offsets: np.ndarray
                       ) -> tuple[np.ndarray, int]:
     """Sort-first: rasterise the triangle blocks of tile ``tid`` into the tile.
@@ -585,8 +606,8 @@ def resolve_triangles(plan: RenderPlan, tid: int, words: np.ndarray, offsets: np
     tx, ty = tid % p.ntx, tid // p.ntx
     win = np.array([tx * T, ty * T, min(p.W, (tx + 1) * T), min(p.H, (ty + 1) * T)], np.int64)
     h, w = int(win[3] - win[1]), int(win[2] - win[0])
-    blocks = [TB.unpack_triangles(words[offsets[i]:offsets[i + 1]])
-              for i in range(len(offsets) - 1)]
+    blocks = _merge_triangle_blocks([TB.unpack_triangles(words[offsets[i]:offsets[i + 1]])
+                                     for i in range(len(offsets) - 1)])
     nfrag = 0
     if p.opaque:
         zb = np.full(h * w, np.inf, np.float32)
@@ -941,7 +962,9 @@ def build_render_job(
         # the smaller shuffle, where the shuffle is large enough to matter, while
         # one tile's triangles stay a small share of a task's memory
         per_tile = sort_first / max(1, probe.ntx * probe.nty)
-        chosen = "triangles" if (len(sample) and sort_first < est * 8.0
+        # (the sample estimate of sort-last ignores occlusion and overstates
+        # it several times over: triangles must win by a wide margin)
+        chosen = "triangles" if (len(sample) and sort_first < AUTO_MARGIN * est * 8.0
                                  and est * 8.0 > AUTO_MIN_SHUFFLE
                                  and per_tile < mem / 16) else "tiles"
     plan = RenderPlan(w, h, ss, tile_px, camera.matrix(), shading, effect, float(opacity),
