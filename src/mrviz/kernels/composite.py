@@ -48,6 +48,19 @@ def sort_segment(idx, depth, tie):
         idx[b + 1] = cur
 
 
+@njit(cache=True, inline="always")
+def _sorted_run(buf, i, j, depth, tie):
+    """Indices ``i .. j-1`` (one sample's layers) sorted by (depth, tie), in
+    ``buf`` (grown when the run is longer); returns ``(buf, run)``."""
+    if j - i > buf.shape[0]:
+        buf = np.empty(2 * (j - i), np.int64)
+    run = buf[:j - i]
+    for q in range(j - i):
+        run[q] = i + q
+    sort_segment(run, depth, tie)
+    return buf, run
+
+
 @njit(cache=True)
 def group_by_sample(local, nsamples):
     """Stable counting sort of layers by sample.
@@ -108,12 +121,7 @@ def blend_colors(local, depth, color, npix, opacity, k):
         j = i + 1
         while j < n and local[j] == local[i]:
             j += 1
-        if j - i > buf.shape[0]:
-            buf = np.empty(2 * (j - i), np.int64)
-        seg = buf[:j - i]
-        for q in range(j - i):
-            seg[q] = i + q
-        sort_segment(seg, depth, color)
+        buf, seg = _sorted_run(buf, i, j, depth, color)
         m = j - i if k <= 0 else min(k, j - i)
         trans = 1.0
         r = 0.0
@@ -168,12 +176,7 @@ def blend_premultiplied(local, depth, rgba, npix, tmin):
         j = i + 1
         while j < n and local[j] == local[i]:
             j += 1
-        if j - i > buf.shape[0]:
-            buf = np.empty(2 * (j - i), np.int64)
-        seg = buf[:j - i]
-        for q in range(j - i):
-            seg[q] = i + q
-        sort_segment(seg, depth, zero)
+        buf, seg = _sorted_run(buf, i, j, depth, zero)
         r = 0.0
         g = 0.0
         b = 0.0
