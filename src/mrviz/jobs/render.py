@@ -1,21 +1,29 @@
 """Surface rendering as one MapReduce step (paper section 4.1).
 
-* **map** rasterises the triangles of a split into fragments keyed by sample
-  (tile-major keys, see :mod:`mrviz.kernels.raster`). In the opaque mode it
-  z-buffers them at once into a dense buffer of an image *window* (the whole
-  image when it fits a share of the task memory, else blocks of tiles that
-  the triangles are binned into), so it emits at most one fragment per sample
-  per window pass, already in key order; in the glass modes it emits every
-  fragment.
-* **combine** is the per-task z-buffer (nearest fragment per key) or, for
-  glass with ``kbuffer=k``, the k nearest.
-* **partition**: keys go to reducers by image tile; reducers own whole blocks
-  of tiles (aligned to the supersampling, since a tile holds whole pixels).
-* **reduce** z-buffers (or sorts and blends front to back) each tile, averages
-  the supersamples and writes the tile: a raw tile for PNG output, or the
-  full-resolution DZI tile plus the coarser levels inside its block.
-* **publish** (driver) assembles the PNG, or completes the DZI pyramid from the
-  block-level tiles and moves it into place.
+The unit through the shuffle is chosen per render (``shuffle``; the report
+says which):
+
+* ``tiles`` (sort-last): the **map** rasterises the triangles of a split into
+  a dense z-buffer of an image *window* (the whole image when it fits a share
+  of the task memory, else blocks of tiles the triangles are binned into), or
+  into fragment lists for glass, and emits each touched tile as one sparse
+  **tile block** (:mod:`mrviz.kernels.tileblock`: coverage mask + packed
+  layers) carried as blob pieces keyed by tile id; the **combine** merges a
+  task's repeated blocks of a tile; the **reduce** z-buffers a tile's blocks
+  (nearest depth, ties to the smaller colour) or sorts and blends their layers
+  (:mod:`mrviz.kernels.composite`), with no per-sample sort;
+* ``triangles`` (sort-first): the map bins each chunk's triangles into one
+  triangle block per tile they may touch, and the reduce rasterises its own
+  tiles;
+* ``fragments`` (the paper's): one record per covered sample keyed by its
+  tile-major index, z-buffered or blended per tile in the reduce; the oracle
+  of the other two in the tests;
+* ``auto`` (default): triangles where the planning sample says they are far
+  fewer bytes than the samples, else tiles.
+
+Reducers own whole blocks of tiles (DZI) or tile rows (PNG), average the
+supersamples and write DZI tiles or PNG strips (:mod:`mrviz.jobs.image_tiles`);
+publish completes the pyramid above the blocks or joins the strips.
 
 :func:`render` is the public entry point; :class:`FragmentMapper` is the map
 over in-memory triangle arrays that other jobs (an isosurface map) can feed.
