@@ -1064,9 +1064,10 @@ def render(
         ``color`` (base RGB), ``ambient``, ``background`` (RGB, ``#rrggbb`` or
         None for transparent), ``kbuffer`` (glass: blend the k nearest layers,
         which also bounds the shuffle), ``tile`` (tile size in pixels),
-        ``split_bytes``, ``window_samples``, ``shuffle`` (``"tiles"``, the
-        default: one sparse tile block per tile and map task; ``"fragments"``:
-        the paper's record per covered sample);
+        ``split_bytes``, ``window_samples``, ``shuffle`` (``"auto"``, the
+        default; ``"tiles"``: one sparse tile block per tile and map task;
+        ``"triangles"``: sort-first, the reducers rasterise; ``"fragments"``:
+        the paper's record per covered sample), ``tile_format``, ``cull``;
         ``overwrite`` (replace whatever is at ``output``; by default only a
         previous mrviz image is replaced).
 
