@@ -1067,7 +1067,10 @@ def render(
         ``split_bytes``, ``window_samples``, ``shuffle`` (``"auto"``, the
         default; ``"tiles"``: one sparse tile block per tile and map task;
         ``"triangles"``: sort-first, the reducers rasterise; ``"fragments"``:
-        the paper's record per covered sample), ``tile_format``, ``cull``;
+        the paper's record per covered sample), ``tile_format`` (DZI tiles
+        ``"png"``, the default, or ``"jpeg"``, drawn over the background,
+        black unless given), ``cull`` (``"none"``; ``"back"`` skips triangles
+        wound clockwise on screen, as closed opaque meshes allow; ``"front"``);
         ``overwrite`` (replace whatever is at ``output``; by default only a
         previous mrviz image is replaced).
 
