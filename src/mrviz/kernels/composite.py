@@ -49,16 +49,37 @@ def sort_segment(idx, depth, tie):
 
 
 @njit(cache=True, inline="always")
-def _sorted_run(buf, i, j, depth, tie):
-    """Indices ``i .. j-1`` (one sample's layers) sorted by (depth, tie), in
-    ``buf`` (grown when the run is longer); returns ``(buf, run)``."""
+def sorted_run(buf, keys, i, depth, tie):
+    """The run of equal ``keys`` starting at ``i`` (one sample's layers), its
+    indices sorted by (depth, tie).
+
+    Parameters
+    ----------
+    buf : numpy.ndarray, int64
+        Scratch for the indices; a larger one is made when the run is longer.
+    keys : numpy.ndarray, shape (n,)
+        Sample of each layer, non-decreasing.
+
+    Returns
+    -------
+    buf : numpy.ndarray, int64
+        The scratch to pass next time.
+    run : numpy.ndarray, int64
+        A view of ``buf``: the run's indices in depth order.
+    j : int
+        The index after the run.
+    """
+    n = keys.shape[0]
+    j = i + 1
+    while j < n and keys[j] == keys[i]:
+        j += 1
     if j - i > buf.shape[0]:
         buf = np.empty(2 * (j - i), np.int64)
     run = buf[:j - i]
     for q in range(j - i):
         run[q] = i + q
     sort_segment(run, depth, tie)
-    return buf, run
+    return buf, run, j
 
 
 @njit(cache=True)
@@ -118,10 +139,7 @@ def blend_colors(local, depth, color, npix, opacity, k):
     buf = np.empty(64, np.int64)
     i = 0
     while i < n:
-        j = i + 1
-        while j < n and local[j] == local[i]:
-            j += 1
-        buf, seg = _sorted_run(buf, i, j, depth, color)
+        buf, seg, j = sorted_run(buf, local, i, depth, color)
         m = j - i if k <= 0 else min(k, j - i)
         trans = 1.0
         r = 0.0
@@ -173,10 +191,7 @@ def blend_premultiplied(local, depth, rgba, npix, tmin):
     zero = np.zeros(n, np.uint32)
     i = 0
     while i < n:
-        j = i + 1
-        while j < n and local[j] == local[i]:
-            j += 1
-        buf, seg = _sorted_run(buf, i, j, depth, zero)
+        buf, seg, j = sorted_run(buf, local, i, depth, zero)
         r = 0.0
         g = 0.0
         b = 0.0

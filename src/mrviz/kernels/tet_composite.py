@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from mrviz.kernels.composite import sort_segment
+from mrviz.kernels.composite import sorted_run
 from mrviz.kernels.raycast import _ray
 from mrviz.kernels.volume_integrate import _segment, sample_cosine
 
@@ -135,16 +135,8 @@ def composite_leaf(keys, depth, scalar, cell, tile, ntx, width, height, cam, box
     passed = 0
     i = 0
     while i < n:
-        j = i + 1
-        while j < n and keys[j] == keys[i]:
-            j += 1
+        buf, idx, j = sorted_run(buf, keys, i, depth, tie)
         cnt = j - i
-        if cnt > buf.shape[0]:
-            buf = np.empty(2 * cnt, np.int64)
-        idx = buf[:cnt]
-        for q in range(cnt):
-            idx[q] = i + q
-        sort_segment(idx, depth, tie)
         if m + 2 * cnt + 2 > ok.shape[0]:  # at most a fragment and a partial per stretch
             ok, od, oc, ov = _grow(ok, od, oc, ov, m, 2 * (m + 2 * cnt + 2))
         key = keys[i]
@@ -255,16 +247,8 @@ def composite_mixed(local, depth, cell, v, tile, x0, y0, width, height, tan_v, a
         tie[q] = rank(cell[q])
     i = 0
     while i < n:
-        j = i + 1
-        while j < n and local[j] == local[i]:
-            j += 1
+        buf, idx, j = sorted_run(buf, local, i, depth, tie)
         cnt = j - i
-        if cnt > buf.shape[0]:
-            buf = np.empty(2 * cnt, np.int64)
-        idx = buf[:cnt]
-        for q in range(cnt):
-            idx[q] = i + q
-        sort_segment(idx, depth, tie)
         li = local[i]
         cosv = sample_cosine(x0 + li % tile, y0 + li // tile, width, height, tan_v, aspect,
                              ortho)

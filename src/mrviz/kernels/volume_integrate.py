@@ -40,7 +40,7 @@ import math
 import numpy as np
 from numba import njit
 
-from mrviz.kernels.composite import sort_segment
+from mrviz.kernels.composite import sorted_run
 
 #: Rays stop when the transmittance drops below this (error <= TMIN in alpha).
 TMIN = 1e-4
@@ -241,16 +241,8 @@ def composite_fragments(local, depth, scalar, cell, tile, x0, y0, width, height,
         tie[q] = 1 if cell[q] >= 0 else 0
     i = 0
     while i < n:
-        j = i + 1
-        while j < n and local[j] == local[i]:
-            j += 1
+        buf, idx, j = sorted_run(buf, local, i, depth, tie)
         li = local[i]
-        if j - i > buf.shape[0]:
-            buf = np.empty(2 * (j - i), np.int64)
-        idx = buf[:j - i]
-        for q in range(j - i):
-            idx[q] = i + q
-        sort_segment(idx, depth, tie)
         cosv = sample_cosine(x0 + li % tile, y0 + li // tile, width, height, tan_v, aspect,
                              ortho)
         acc[0] = 0.0
