@@ -135,6 +135,19 @@ def encode_window(zb, cb, win, wt, tile, ntx, dirty, ty_lo, ty_hi):
     return tile_ids, words, offsets
 
 
+@njit(cache=True, inline="always")
+def _tile_run(tile_ids, local, i):
+    """End of the run of layers of tile ``tile_ids[i]`` and its covered samples."""
+    n = tile_ids.shape[0]
+    j = i
+    covered = 0
+    while j < n and tile_ids[j] == tile_ids[i]:
+        if j == i or local[j] != local[j - 1]:
+            covered += 1
+        j += 1
+    return j, covered
+
+
 @njit(cache=True)
 def encode_layers(tile_ids, local, layers, tile_samples):
     """Blocks from layers sorted by (tile, sample), several per sample allowed.
@@ -163,12 +176,7 @@ def encode_layers(tile_ids, local, layers, tile_samples):
     total = 0
     i = 0
     while i < n:
-        j = i
-        covered = 0
-        while j < n and tile_ids[j] == tile_ids[i]:
-            if j == i or local[j] != local[j - 1]:
-                covered += 1
-            j += 1
+        j, covered = _tile_run(tile_ids, local, i)
         ntiles += 1
         total += HEADER_WORDS + mw + covered + (j - i) * C
         i = j
@@ -179,12 +187,7 @@ def encode_layers(tile_ids, local, layers, tile_samples):
     pos = 0
     i = 0
     while i < n:
-        j = i
-        covered = 0
-        while j < n and tile_ids[j] == tile_ids[i]:
-            if j == i or local[j] != local[j - 1]:
-                covered += 1
-            j += 1
+        j, covered = _tile_run(tile_ids, local, i)
         tiles[k] = tile_ids[i]
         words[pos] = S
         words[pos + 1] = j - i
