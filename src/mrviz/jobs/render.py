@@ -500,13 +500,8 @@ class CombineTileBlocks:
         p = self.plan
         S = p.T * p.T
         if p.opaque:
-            zb = np.full(S, np.inf, np.float32)
-            cb = np.zeros(S, np.uint32)
-            TB.merge_nearest(words, offsets, zb, cb)
-            return TB.encode_zbuffer(zb, cb, p.T)
-        local, layers = TB.decode_layers(words, offsets)
-        order = composite.group_by_sample(local, S)
-        local, layers = local[order], layers[order]
+            return TB.encode_zbuffer(*_zbuffer_blocks(S, words, offsets), p.T)
+        local, layers = _layers_by_sample(S, words, offsets)
         if p.kbuffer:
             keep = R.knearest_per_key(local.astype(np.uint64),
                                       np.ascontiguousarray(layers[:, 0]).view(np.float32),
@@ -515,6 +510,25 @@ class CombineTileBlocks:
         _, w, _ = TB.encode_layers(np.full(len(local), tid, np.int64), local,
                                    np.ascontiguousarray(layers), S)
         return w
+
+
+def _zbuffer_blocks(S: int, words: np.ndarray, offsets: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest depth ``(S,)`` float32 and colour ``(S,)`` uint32 of a
+    tile's single-layer blocks."""
+    zb = np.full(S, np.inf, np.float32)
+    cb = np.zeros(S, np.uint32)
+    TB.merge_nearest(words, offsets, zb, cb)
+    return zb, cb
+
+
+def _layers_by_sample(S: int, words: np.ndarray, offsets: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Every layer of a tile's blocks grouped by sample (arrival order kept
+    within a sample): ``local (L,)`` int64 and ``layers (L, 2)`` uint32."""
+    local, layers = TB.decode_layers(words, offsets)
+    order = composite.group_by_sample(local, S)
+    return local[order], layers[order]
 
 
 # --------------------------------------------------------------------------- reduce
@@ -567,15 +581,10 @@ def resolve_blocks(plan: RenderPlan, tid: int, words: np.ndarray, offsets: np.nd
     p = plan
     S = p.T * p.T
     if p.opaque:
-        zb = np.full(S, np.inf, np.float32)
-        cb = np.zeros(S, np.uint32)
-        TB.merge_nearest(words, offsets, zb, cb)
-        rgba = R.opaque_rgba(zb, cb)
+        rgba = R.opaque_rgba(*_zbuffer_blocks(S, words, offsets))
     else:
-        local, layers = TB.decode_layers(words, offsets)
-        order = composite.group_by_sample(local, S)
-        layers = layers[order]
-        rgba = _blend(p, local[order], np.ascontiguousarray(layers[:, 0]).view(np.float32),
+        local, layers = _layers_by_sample(S, words, offsets)
+        rgba = _blend(p, local, np.ascontiguousarray(layers[:, 0]).view(np.float32),
                       np.ascontiguousarray(layers[:, 1]))
     return _finish_tile(p, tid, rgba)
 
