@@ -51,6 +51,24 @@ def snap_y(cy, iw, hh):
     return np.int64(np.rint((1.0 - cy * iw) * hh))
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def outcode(cx, cy, cn, cw, g):
+    """Bit set of the clip planes a clip-space vertex is outside: the near plane
+    (``cn = z + w < 0``) and the four guard-band planes ``|x|, |y| <= g * w``."""
+    k = 0
+    if cn < 0.0:
+        k |= 1
+    if g * cw - cx < 0.0:
+        k |= 2
+    if g * cw + cx < 0.0:
+        k |= 4
+    if g * cw - cy < 0.0:
+        k |= 8
+    if g * cw + cy < 0.0:
+        k |= 16
+    return k
+
+
 @njit(cache=True, error_model="numpy")
 def _plane(p, v, g):
     if p == 0:

@@ -404,9 +404,9 @@ def _vertex_batch(tris, order, o0, m, mvp, g, hw, hh, wx0, wy0, wx1, wy1, W, C, 
         fin = np.isfinite(W[0, k] + W[1, k] + W[2, k] + W[3, k] + W[4, k] + W[5, k] + W[6, k]
                           + W[7, k] + W[8, k])
         # outcodes of the three vertices: near plane, guard band
-        k0 = _outcode(C[0, k], C[1, k], C[2, k], C[3, k], g)
-        k1 = _outcode(C[4, k], C[5, k], C[6, k], C[7, k], g)
-        k2 = _outcode(C[8, k], C[9, k], C[10, k], C[11, k], g)
+        k0 = E.outcode(C[0, k], C[1, k], C[2, k], C[3, k], g)
+        k1 = E.outcode(C[4, k], C[5, k], C[6, k], C[7, k], g)
+        k2 = E.outcode(C[8, k], C[9, k], C[10, k], C[11, k], g)
         out_all = (k0 & k1 & k2) != 0
         inside = (k0 | k1 | k2) == 0
         minx = min(S[0, k], min(S[2, k], S[4, k]))
@@ -430,23 +430,6 @@ def _vertex_batch(tris, order, o0, m, mvp, g, hw, hh, wx0, wy0, wx1, wy1, W, C, 
             st = 1
         state[k] = st
     return state
-
-
-@njit(cache=True, inline="always", error_model="numpy")
-def _outcode(cx, cy, cn, cw, g):
-    """Bit set of the clip planes a vertex is outside: near (``cn = z + w``), guard band."""
-    k = 0
-    if cn < 0.0:
-        k |= 1
-    if g * cw - cx < 0.0:
-        k |= 2
-    if g * cw + cx < 0.0:
-        k |= 4
-    if g * cw - cy < 0.0:
-        k |= 8
-    if g * cw + cy < 0.0:
-        k |= 16
-    return k
 
 
 @njit(cache=True, error_model="numpy")

@@ -175,17 +175,7 @@ def raster_faces(points, pscal, faces, cells, mvp, eye, fwd, ortho, width, heigh
                 row[r] = (mvp[r, 0] * points[p, 0] + mvp[r, 1] * points[p, 1]
                           + mvp[r, 2] * points[p, 2] + mvp[r, 3])
             x, y, z, w = row[0], row[1], row[2], row[3]
-            code = 0
-            if z + w < 0.0:
-                code |= 1
-            if g * w - x < 0.0:
-                code |= 2
-            if g * w + x < 0.0:
-                code |= 4
-            if g * w - y < 0.0:
-                code |= 8
-            if g * w + y < 0.0:
-                code |= 16
+            code = E.outcode(x, y, z + w, w, g)
             if code != 0:
                 inside_all = False
             and_code &= code
