@@ -21,9 +21,10 @@ import sys
 import tempfile
 import time
 
+from _common import DATA
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 SRC = os.path.join(HERE, "..", "src")
-DATA = os.environ.get("MRVIZ_DATA", os.path.join(HERE, "..", "..", "shared", "data"))
 NOTICE = "compiling kernels"
 
 

@@ -27,15 +27,12 @@ import sys
 import tempfile
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
-
-from bench_render import PAPER_TRI_PER_CORE_S, make_soup  # noqa: E402
+from _common import PAPER_TRI_PER_CORE_S, tiled_bunny_soup
 
 
 def run_render(soup: str, out: str, size: int, engine: str, workers: int,
                memory: int | None, tile_format: str = "png", shuffle: str = "auto") -> dict:
-    from mrviz.jobs.render import render
+    from mrviz.api import render
 
     t = time.perf_counter()
     res = render(soup, out, size=(size, size), azimuth=30, elevation=20, engine=engine,
@@ -58,8 +55,8 @@ def run_render(soup: str, out: str, size: int, engine: str, workers: int,
 
 def check_pyramid(dzi: str, size: int, soup: str) -> str:
     """Every level present, top 1x1; a coarse level covers what a small PNG covers."""
+    from mrviz.api import render
     from mrviz.io.image import read_png
-    from mrviz.jobs.render import render
 
     files = dzi[:-4] + "_files"
     levels = sorted(int(os.path.basename(d)) for d in glob.glob(os.path.join(files, "*")))
@@ -122,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     os.makedirs(args.workdir, exist_ok=True)
     soup = os.path.join(args.workdir, f"bunny_tiled_{args.triangles}.soup")
     t = time.perf_counter()
-    n = make_soup(soup, args.triangles)
+    n = tiled_bunny_soup(soup, args.triangles)
     print(f"mesh: {soup}: {n:,} triangles, {os.path.getsize(soup) / 2**30:.1f} GiB "
           f"(made or found in {time.perf_counter() - t:.0f} s)")
     out = os.path.join(args.workdir, f"giga_{args.size}.dzi")

@@ -44,13 +44,11 @@ import tempfile
 import time
 
 import numpy as np
+from _common import data_file, uptime
 from numba import njit
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-DATA = os.environ.get("MRVIZ_DATA") or next(
-    (d for d in (os.path.join(HERE, "..", "..", "shared", "data"), "/work/shared/data")
-     if os.path.isdir(d)), os.path.join(HERE, "..", "..", "shared", "data"))
-HEAD = os.path.join(DATA, "t1_head_256.nii.gz")
+HEAD = data_file("t1_head_256.nii.gz")
 
 
 # --------------------------------------------------------------------------- inputs
@@ -297,10 +295,6 @@ def kernel_table(inputs, repeat: int) -> list[dict]:
 
 
 # --------------------------------------------------------------------------- main
-
-
-def uptime() -> str:
-    return open("/proc/loadavg").read().split(" ", 3)[:3].__str__()
 
 
 def main(argv: list[str] | None = None) -> int:

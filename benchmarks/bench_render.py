@@ -31,38 +31,7 @@ import tempfile
 import time
 
 import numpy as np
-
-HERE = os.path.dirname(os.path.abspath(__file__))
-DATA = os.environ.get("MRVIZ_DATA", os.path.join(HERE, "..", "..", "shared", "data"))
-PAPER_TRI_PER_CORE_S = 933e6 / (100 * 480)
-
-
-def make_soup(path: str, triangles: int) -> int:
-    """Tile the bunny scan into a soup of at least ``triangles`` triangles."""
-    from mrviz.io.meshes import read_mesh
-    from mrviz.io.soup import SoupWriter, soup_info
-
-    if os.path.exists(path) and os.path.exists(path + ".json"):
-        n = soup_info(path, scan=False).count
-        if n >= triangles:
-            return n
-    src = os.path.join(DATA, "bunny_scan.ply")
-    if os.path.exists(src):
-        m = read_mesh(src)
-        v, f = m.vertices, m.faces
-    else:
-        from mrviz.commands.demo import torus_knot
-
-        v, f = torus_knot(n=2000, m=50)
-    tris = v[f]
-    k = max(1, int(np.ceil((triangles / len(tris)) ** (1 / 3))))
-    ext = (v.max(0) - v.min(0)) * 1.05
-    with SoupWriter(path) as w:
-        for i in range(k):
-            for j in range(k):
-                for z in range(k):
-                    w.write(tris + np.array([i, j, z], np.float32) * ext)
-    return w.count
+from _common import PAPER_TRI_PER_CORE_S, tiled_bunny_soup
 
 
 def camera_for(path: str, size: int):
@@ -76,8 +45,8 @@ def camera_for(path: str, size: int):
 
 
 def bench_mrviz(path: str, size: int, workers: int, out_dir: str) -> dict:
+    from mrviz.api import render
     from mrviz.io.image import read_png
-    from mrviz.jobs.render import render
 
     ext = ".png" if size <= 8192 else ".dzi"
     out = os.path.join(out_dir, f"mrviz_{size}_{workers}{ext}")
@@ -234,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     workers = [] if args.no_jobs else [int(w) for w in args.workers.split(",")]
     os.makedirs(args.workdir, exist_ok=True)
     soup = os.path.join(args.workdir, f"bunny_tiled_{tri_target}.soup")
-    n = make_soup(soup, tri_target)
+    n = tiled_bunny_soup(soup, tri_target)
     print(f"mesh: {soup}: {n:,} triangles (bunny scan tiled)")
     print(f"paper: {PAPER_TRI_PER_CORE_S:,.0f} triangles per core-second")
     if workers:

@@ -56,10 +56,9 @@ import tempfile
 import time
 
 import numpy as np
+from _common import data_file, peak_rss
 
-BUNNY = os.path.join(os.environ.get("MRVIZ_DATA") or next(
-    (d for d in (os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data"),
-                 "/work/shared/data") if os.path.isdir(d)), "."), "bunny.obj")
+BUNNY = data_file("bunny.obj")
 VTK_BYTES_PER_CELL = 88
 
 
@@ -108,12 +107,6 @@ def _load_soup_points(path: str) -> np.ndarray:
     return tris.reshape(-1, 3)
 
 
-def _peak_rss() -> int:
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-
-
 def peer_vtk(path: str, divisions: int) -> dict:
     import vtk
     from vtk.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray
@@ -138,7 +131,7 @@ def peer_vtk(path: str, divisions: int) -> dict:
     wall = time.perf_counter() - t
     out = qc.GetOutput()
     return {"wall": wall, "triangles": n, "out_vertices": out.GetNumberOfPoints(),
-            "out_triangles": out.GetNumberOfPolys(), "peak_rss": _peak_rss()}
+            "out_triangles": out.GetNumberOfPolys(), "peak_rss": peak_rss()}
 
 
 def peer_open3d(path: str, divisions: int) -> dict:
@@ -156,7 +149,7 @@ def peer_open3d(path: str, divisions: int) -> dict:
         voxel_size=voxel, contraction=o3d.geometry.SimplificationContraction.Quadric)
     wall = time.perf_counter() - t
     return {"wall": wall, "triangles": n, "out_vertices": len(out.vertices),
-            "out_triangles": len(out.triangles), "peak_rss": _peak_rss()}
+            "out_triangles": len(out.triangles), "peak_rss": peak_rss()}
 
 
 def available_memory() -> int:

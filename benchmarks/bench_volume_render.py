@@ -50,9 +50,9 @@ import tempfile
 import time
 
 import numpy as np
+from _common import DATA
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-DATA = os.environ.get("MRVIZ_DATA", os.path.join(HERE, "..", "..", "shared", "data"))
 REACTOR = os.path.join(DATA, "reactor_tets.vtu")
 #: Default of --vtk-max-work: cells x pixels above which the VTK tet mappers are not run.
 VTK_MAX_WORK = 6e12
@@ -69,7 +69,7 @@ def field(n: int) -> np.ndarray:
 
 
 def run_mrviz(inp, out, size, workers, **kw) -> dict:
-    from mrviz.jobs.volume_render import volume_render
+    from mrviz.api import volume_render
 
     t = time.perf_counter()
     res = volume_render(inp, out, size=size, engine="local", workers=workers,
@@ -369,7 +369,7 @@ def bench_grid(npy, values, size, tmp, rows, use_vtk, tf, faces_too=True):
 def volume_render_warm(inp, tmp, tf, methods=("rays", "bricks")):
     """One small untimed render per method (numba's cache and the page cache),
     as the VTK mappers get a warm-up render."""
-    from mrviz.jobs.volume_render import volume_render
+    from mrviz.api import volume_render
 
     for method in methods:
         volume_render(inp, os.path.join(tmp, "warm.png"), size=(32, 32), engine="inline",

@@ -29,9 +29,7 @@ import tempfile
 import time
 
 import numpy as np
-
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
+from _common import tiled_bunny_soup
 
 
 def load_phase(phase: int, workdir: str):
@@ -52,7 +50,6 @@ def load_phase(phase: int, workdir: str):
 
 
 def main(argv: list[str] | None = None) -> int:
-    import bench_render as B
 
     from mrviz.io.soup import read_soup
     from mrviz.jobs.render import build_render_job
@@ -66,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     os.makedirs(args.workdir, exist_ok=True)
     soup = os.path.join(args.workdir, "bunny_tiled_10000000.soup")
-    B.make_soup(soup, 10_000_000)
+    tiled_bunny_soup(soup, 10_000_000)
     tris, _ = read_soup(soup)
     tris = np.ascontiguousarray(tris[:args.triangles])
     n = len(tris)

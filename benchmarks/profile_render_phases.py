@@ -20,7 +20,7 @@ KEEP = ("tasks", "wall", "task_wall", "cpu", "fetch_time", "sort_time", "reduce_
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mrviz.jobs.render import render
+    from mrviz.api import render
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("soup")

@@ -93,7 +93,7 @@ def test_cli_runs_prints_figure4_row_and_writes_report(tmp_path):
     assert p.returncode == 0, p.stderr
     assert "| 2 MiB | 1 | 2 |" in p.stdout
     assert "partitions sorted: True" in p.stdout
-    rep = json.loads((out / "_report.json").read_text())
+    rep = json.loads((tmp_path / "o.report.json").read_text())
     assert rep["verify"]["ok"] and rep["figure4"]["data_size"] == 2 << 20
 
 

@@ -187,7 +187,7 @@ def test_non_finite_camera_angles_are_refused(tmp_path, value, data_dir):
 SCRIPT = textwrap.dedent("""
     import mrviz
     out = mrviz.baseline(size=1 << 20, output="out", engine="local", workers=2)
-    print("ok", out["verify"]["ok"])
+    print("ok", out.report["verify"]["ok"])
 """)
 
 JUPYTER_LIKE = textwrap.dedent("""

@@ -309,8 +309,9 @@ def test_command_line(tmp_path, capsys):
 def test_render_chained_equals_rendering_the_written_surface(tmp_path):
     from PIL import Image
 
+    from mrviz.api import render_isosurface
     from mrviz.io.volume import open_volume
-    from mrviz.jobs.isosurface_render import render_isosurface, volume_bounds
+    from mrviz.jobs.isosurface_render import volume_bounds
 
     z, y, x = np.meshgrid(np.arange(20.0), np.arange(18.0), np.arange(16.0), indexing="ij")
     f = 6.5 - np.sqrt((x - 7.2) ** 2 + (y - 8.1) ** 2 + (z - 9.6) ** 2) + 0.4 * np.sin(x)
@@ -465,7 +466,7 @@ def test_glass_outer_makes_the_innermost_surface_opaque(tmp_path, capsys):
     sphere twice: alpha 1 - (1 - a)**2. Plain glass: 1 - (1 - a)**4 at the centre."""
     from PIL import Image
 
-    from mrviz.jobs.isosurface_render import render_isosurface
+    from mrviz.api import render_isosurface
     from mrviz.kernels.colormap import lut
 
     g = np.arange(40) - 19.5

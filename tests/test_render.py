@@ -9,6 +9,7 @@ import pytest
 from PIL import Image
 
 import mrviz
+from mrviz.api import render
 from mrviz.blobs import unpack_blobs
 from mrviz.camera import Camera
 from mrviz.cli import main as cli
@@ -22,7 +23,6 @@ from mrviz.jobs.render import (
     CombineTileBlocks,
     FragmentMapper,
     build_render_job,
-    render,
     resolve_blocks,
     resolve_tile,
 )

@@ -6,10 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from mrviz.api import render, reorder
 from mrviz.cli import main as cli
 from mrviz.io.soup import read_soup, soup_info, write_soup
-from mrviz.jobs.render import render
-from mrviz.jobs.reorder import reorder
 
 
 def morton_reference(c: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[int]:

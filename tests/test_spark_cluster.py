@@ -26,7 +26,7 @@ def test_baseline_on_a_standalone_cluster_with_two_workers(tmp_path):
         capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
     assert f"spark://127.0.0.1:{port}: master and 2 workers up" in p.stdout
-    rep = json.loads((out / "_report.json").read_text())
+    rep = json.loads((tmp_path / "out.report.json").read_text())
     assert rep["spark_master"] == f"spark://127.0.0.1:{port}"
     assert rep["verify"]["ok"] and rep["verify"]["records_out"] == (8 << 20) // 64
     with socket.socket() as s:  # the master is gone

@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 from volume_reference import render_grid, render_tets
 
+from mrviz.api import volume_render
 from mrviz.camera import Camera
 from mrviz.cli import main as cli
 from mrviz.errors import InputError
 from mrviz.io.image import files_dir, read_dzi_descriptor, read_png
 from mrviz.io.tetmesh import grid_to_tets, read_tetmesh
-from mrviz.jobs.volume_render import build_volume_job, volume_render
+from mrviz.jobs.volume_render import build_volume_job
 from mrviz.kernels import transfer as TF
 
 KINDS = ["tets", "bricks", "rays", "voxel-faces"]
@@ -308,9 +309,9 @@ def test_the_report_says_which_split_and_why(tmp_path):
     vr = r.report["volume_render"]
     assert vr["method"] == "rays" and "image space" in vr["method_choice"]
     # the rule: image space while the volume is at most RAYS_MAX_BUDGETS task budgets
-    from mrviz.jobs.volume_render import RAYS_MAX_BUDGETS, Grid, _choose_method, _Input
+    from mrviz.jobs.volume_render import RAYS_MAX_BUDGETS, GridVolume, _choose_method, _Input
 
-    g = Grid((512, 512, 512), (1, 1, 1), (0, 0, 0), (0, 1, 2))
+    g = GridVolume((512, 512, 512), (1, 1, 1), (0, 0, 0), (0, 1, 2))
     budget = int(512**3 * 4 / RAYS_MAX_BUDGETS)
     assert _choose_method(_Input("grid", grid=g), budget)[0] == "rays"
     method, why = _choose_method(_Input("grid", grid=g), budget - 1)

@@ -5,7 +5,10 @@ numba compilation, no pyspark import):
 
 * :func:`mrviz.run` runs a :class:`mrviz.job.Job` on an engine.
 * :func:`mrviz.baseline`, :func:`mrviz.render`, :func:`mrviz.isosurface`,
-  :func:`mrviz.simplify`, :func:`mrviz.volume_render` build and run the jobs.
+  :func:`mrviz.render_isosurface`, :func:`mrviz.simplify`,
+  :func:`mrviz.volume_render`, :func:`mrviz.reorder` build and run the jobs
+  (:mod:`mrviz.api`); each takes the same engine keywords and returns a
+  :class:`mrviz.JobResult`.
 * :func:`mrviz.show` displays a PNG or DZI output in a Jupyter notebook.
 """
 
@@ -22,11 +25,13 @@ _API = {
     "Job": "mrviz.job:Job",
     "Step": "mrviz.job:Step",
     "Batch": "mrviz.job:Batch",
-    "baseline": "mrviz.jobs.baseline:baseline",
-    "render": "mrviz.jobs.render:render",
-    "isosurface": "mrviz.jobs.isosurface:isosurface",
-    "simplify": "mrviz.jobs.simplify:simplify",
-    "volume_render": "mrviz.jobs.volume_render:volume_render",
+    "baseline": "mrviz.api:baseline",
+    "render": "mrviz.api:render",
+    "isosurface": "mrviz.api:isosurface",
+    "render_isosurface": "mrviz.api:render_isosurface",
+    "simplify": "mrviz.api:simplify",
+    "volume_render": "mrviz.api:volume_render",
+    "reorder": "mrviz.api:reorder",
     "show": "mrviz.viewer.notebook:show",
 }
 

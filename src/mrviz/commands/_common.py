@@ -57,9 +57,10 @@ def add_engine_args(p: argparse.ArgumentParser) -> None:
                         "mrviz output of the same kind; inputs are never replaced)")
 
 
-def engine_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    """The keyword arguments of :func:`mrviz.run` from parsed engine options
-    (worker count and memory budget checked against the machine first)."""
+def engine_kwargs(args: argparse.Namespace, report: str | None = None) -> dict[str, Any]:
+    """The engine keywords of every :mod:`mrviz.api` call from parsed engine
+    options (worker count and memory budget checked against the machine first),
+    with ``report`` the path of the job report to write."""
     from mrviz.engines.settings import check_limits
 
     check_limits(args.engine, args.workers, args.memory, args.spark_master)
@@ -76,29 +77,21 @@ def engine_kwargs(args: argparse.Namespace) -> dict[str, Any]:
         "max_attempts": args.max_attempts,
         "progress": None if not args.no_progress else False,
         "overwrite": args.overwrite,
+        "report": report,
     }
 
 
 def report_path(args: argparse.Namespace, output: str, directory: bool = False) -> str:
-    """``--report``, or the default beside ``output``: its name without the
-    extension (a directory output: its whole name) + ``.report.json``."""
+    """The one rule for where a command writes its job report: ``--report``, or
+    beside ``output``, its name without the extension (a ``directory`` output:
+    its whole name) + ``.report.json`` (``out.png`` -> ``out.report.json``,
+    ``surfaces`` -> ``surfaces.report.json``)."""
     import os
 
     if args.report:
         return args.report
     out = os.path.normpath(output)
     return (out if directory else os.path.splitext(out)[0]) + ".report.json"
-
-
-def check_report(args: argparse.Namespace, report: str, inputs: Any = (),
-                 outputs: Any = ()) -> str:
-    """Check, before the job runs, that ``report`` can be written and clashes
-    with no input and no other output (``outputs``: paths or (path, kind)); returns it."""
-    from mrviz.io.atomic import check_outputs, input_files
-
-    others = [o[0] if isinstance(o, tuple) else o for o in outputs]
-    check_outputs([(report, "report")], input_files(*inputs), args.overwrite, others=others)
-    return report
 
 
 def require_file(path: str) -> str:
@@ -112,3 +105,74 @@ def require_file(path: str) -> str:
     if not os.access(path, os.R_OK):
         raise InputError(f"{path}: not readable")
     return path
+
+
+def parse_image_size(text: str) -> tuple[int, int]:
+    """``WxH`` (or a single ``N`` for a square) -> (w, h)."""
+    m = re.fullmatch(r"\s*(\d+)\s*(?:[xX*]\s*(\d+))?\s*", text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"not an image size: {text!r} (use e.g. 1024x768)")
+    w = int(m.group(1))
+    h = int(m.group(2)) if m.group(2) else w
+    if w < 1 or h < 1:
+        raise argparse.ArgumentTypeError(f"image size must be positive: {text!r}")
+    return w, h
+
+
+CAMERA_OPTIONS = ("size", "supersample", "azimuth", "elevation", "zoom", "ortho", "up",
+                  "background", "tile")
+
+
+def add_camera_args(p: argparse.ArgumentParser, size: tuple[int, int] = (1024, 768)
+                    ) -> argparse._ArgumentGroup:
+    """The image and camera options of every command that renders; returns the
+    group so a command can add its own options to it."""
+    g = p.add_argument_group("image and camera")
+    g.add_argument("--size", type=parse_image_size, default=size,
+                   help=f"image size WxH in pixels (default {size[0]}x{size[1]})")
+    g.add_argument("--supersample", type=positive_int, default=1, metavar="K",
+                   help="render KxK samples per pixel and average them (default 1)")
+    g.add_argument("--azimuth", type=float, default=0.0, help="degrees around the up axis")
+    g.add_argument("--elevation", type=float, default=0.0, help="degrees above the horizon")
+    g.add_argument("--zoom", type=float, default=1.0, help="magnification (default 1)")
+    g.add_argument("--ortho", action="store_true", help="orthographic projection")
+    g.add_argument("--up", choices=["x", "y", "z"], default="y",
+                   help="world axis that points up in the image (default y)")
+    g.add_argument("--background", default=None,
+                   help="background colour R,G,B or #rrggbb (default transparent)")
+    g.add_argument("--tile", type=int, default=None,
+                   help="tile size in pixels (default: chosen from the image size)")
+    return g
+
+
+def camera_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """The keywords of :func:`add_camera_args`' options, for the API calls."""
+    return {k: getattr(args, k) for k in CAMERA_OPTIONS}
+
+
+SURFACE_OPTIONS = ("effect", "opacity", "kbuffer", "colormap")
+
+
+def add_surface_args(g: argparse._ArgumentGroup) -> None:
+    """The surface-shading options (``render``, ``demo``-like, ``isosurface --render``)."""
+    g.add_argument("--effect", choices=["opaque", "glass", "colormap-glass"], default="opaque")
+    g.add_argument("--opacity", type=float, default=0.3,
+                   help="opacity of each surface layer for the glass effects (default 0.3)")
+    g.add_argument("--kbuffer", type=int, default=None, metavar="K",
+                   help="glass: blend only the K nearest layers (also cuts the shuffle)")
+    g.add_argument("--colormap", default=None,
+                   help="colour by the per-vertex scalar, or by depth, through this colormap "
+                        "(viridis, magma, coolwarm, hot, gray)")
+
+
+def surface_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    return {k: getattr(args, k) for k in SURFACE_OPTIONS}
+
+
+def render_line(result: Any, output: str) -> str:
+    """The one-line summary of a surface render."""
+    c = result.counters
+    return (f"wrote {output}: {int(c.get('triangles', 0)):,} triangles, "
+            f"{int(c.get('fragments_generated', 0)):,} fragments generated, "
+            f"{int(c.get('fragments_shuffled', 0)):,} shuffled, "
+            f"{result.report.get('wall', 0):.2f} s")

@@ -11,9 +11,9 @@ import sys
 
 from mrviz.commands._common import (
     add_engine_args,
-    check_report,
     engine_kwargs,
     parse_size,
+    report_path,
     require_file,
 )
 from mrviz.errors import InputError
@@ -81,7 +81,7 @@ def markdown_table(rows: list[dict]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     import mrviz
-    from mrviz.engines.report import format_report, write_report
+    from mrviz.engines.report import format_report
 
     kw = engine_kwargs(args)
     if args.input:
@@ -89,14 +89,10 @@ def run(args: argparse.Namespace) -> int:
     if args.weak_scaling:
         return _weak_scaling(args, kw)
     size = None if args.input else (args.size or 256 << 20)
-    report_path = args.report or os.path.join(args.output, "_report.json")
-    if args.report:
-        check_report(args, args.report, [args.input] if args.input else [], [args.output])
-    out = mrviz.baseline(args.input, args.output, size=size, seed=args.seed,
-                         verify_output=not args.no_verify, **kw)
-    result, row, checks = out["result"], out["row"], out["verify"]
-    report = dict(result.report, figure4=row, verify=checks)
-    write_report(report, report_path)
+    report = report_path(args, args.output, directory=True)
+    result = mrviz.baseline(args.input, args.output, size=size, seed=args.seed,
+                            verify_output=not args.no_verify, **dict(kw, report=report))
+    row, checks = result.report["figure4"], result.report["verify"]
     print(format_report(result.report))
     print(markdown_table([row]), end="")
     if checks is not None:
@@ -106,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         if not checks["ok"]:
             print("mrviz: baseline check FAILED: output differs from input", file=sys.stderr)
             return 1
-    print(f"output: {args.output} (report {report_path})")
+    print(f"output: {args.output} (report {report})")
     return 0
 
 
@@ -118,7 +114,7 @@ def _weak_scaling(args: argparse.Namespace, kw: dict) -> int:
         raise InputError("--weak-scaling generates its own inputs; drop --input")
     if args.min_size > args.max_size:
         raise InputError("--min-size must not exceed --max-size")
-    settings = resolve(**{k: v for k, v in kw.items() if k != "overwrite"})
+    settings = resolve(**{k: v for k, v in kw.items() if k not in ("overwrite", "report")})
     check_outputs([(args.output, "baseline-weak-scaling")], overwrite=args.overwrite)
     tmp = temp_name(args.output)
     os.makedirs(tmp)
@@ -146,7 +142,7 @@ def _weak_scaling_into(out: str, args: argparse.Namespace, kw: dict, settings) -
         run_dir = os.path.join(out, f"run-{size >> 20}M")
         res = mrviz.baseline(None, run_dir, size=size, seed=args.seed,
                              verify_output=not args.no_verify, **kw, split_bytes=split)
-        row, checks = res["row"], res["verify"]
+        row, checks = res.report["figure4"], res.report["verify"]
         row["ok"] = None if checks is None else checks["ok"]
         rows.append(row)
         shutil.rmtree(run_dir, ignore_errors=True)

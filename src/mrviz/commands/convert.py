@@ -68,16 +68,12 @@ def _tets(args: argparse.Namespace) -> int:
 
 
 def _reorder(args: argparse.Namespace) -> int:
-    from mrviz.commands._common import check_report, report_path
-    from mrviz.engines.report import write_report
-    from mrviz.io.soup import sidecar_path
-    from mrviz.jobs.reorder import reorder
+    from mrviz.api import reorder
+    from mrviz.commands._common import report_path
 
-    report = check_report(args, report_path(args, args.output), [args.input],
-                          [args.output, sidecar_path(args.output)])
+    report = report_path(args, args.output)
     result = reorder(args.input, args.output, args.order, scalar=args.scalar,
-                     **engine_kwargs(args))
-    write_report(result.report, report)
+                     **engine_kwargs(args, report))
     print(f"wrote {args.output}: {int(result.counters.get('triangles', 0)):,} triangles in "
           f"{args.order} order, {result.report.get('wall', 0):.2f} s; report: {report}")
     return 0

@@ -7,7 +7,13 @@ import os
 
 import numpy as np
 
-from mrviz.commands._common import add_engine_args, check_report, engine_kwargs, report_path
+from mrviz.commands._common import (
+    add_engine_args,
+    engine_kwargs,
+    parse_image_size,
+    render_line,
+    report_path,
+)
 
 
 def torus_knot(p: int = 2, q: int = 3, n: int = 720, m: int = 48, tube: float = 0.28
@@ -98,9 +104,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mrviz.commands.render import parse_image_size, summary, write_job_report
-    from mrviz.io.atomic import image_outputs
-    from mrviz.jobs.render import render
+    from mrviz.api import render
 
     try:
         size = parse_image_size(args.size)
@@ -116,12 +120,10 @@ def run(args: argparse.Namespace) -> int:
         view.update(up="y", azimuth=215.0, elevation=12.0, zoom=1.35)
     else:
         view.update(up="y", azimuth=0.0, elevation=35.0, zoom=1.2, color=(120, 170, 220))
-    kw = engine_kwargs(args)
-    check_report(args, report_path(args, args.output), [path] if path else [],
-                 image_outputs(args.output))
-    result = render(mesh, args.output, size=size, **view, **kw)
+    report = report_path(args, args.output)
+    result = render(mesh, args.output, size=size, **view, **engine_kwargs(args, report))
     print(f"rendered {what}")
-    print(summary(result, args.output))
-    print(f"report: {write_job_report(result, args, args.output)}")
+    print(render_line(result, args.output))
+    print(f"report: {report}")
     print(f"picture: {os.path.abspath(args.output)}")
     return 0

@@ -6,13 +6,16 @@ import argparse
 import warnings
 
 from mrviz.commands._common import (
+    add_camera_args,
     add_engine_args,
+    add_surface_args,
+    camera_kwargs,
     engine_kwargs,
     positive_int,
     report_path,
     require_file,
+    surface_kwargs,
 )
-from mrviz.commands.render import add_view_args, view_kwargs
 from mrviz.errors import InputError
 from mrviz.viewer import add_view_option, view_if_asked
 
@@ -57,7 +60,7 @@ def register(subparsers) -> None:
                         "(--opacity); the innermost is the highest isovalue (high), the "
                         "lowest (low), or, by default (auto), the one farther from the values "
                         "of the first and last slices")
-    add_view_args(p)
+    add_surface_args(add_camera_args(p))
     add_view_option(p)
     add_engine_args(p)
     p.set_defaults(func=run)
@@ -107,23 +110,17 @@ def _check_outputs(args: argparse.Namespace) -> None:
     check_outputs(outs, input_files(args.volume), args.overwrite)
 
 
-def _report(args: argparse.Namespace, result, output: str) -> None:
-    from mrviz.engines.report import write_report
-
-    report = _report_path(args, output)
-    write_report(result.report, report)
-    print(f"report: {report}")
-
-
 def _extract(args: argparse.Namespace, levels, count) -> None:
-    from mrviz.jobs.isosurface import IsosurfaceWarning, isosurface
+    from mrviz.api import isosurface
+    from mrviz.jobs.isosurface import IsosurfaceWarning
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", IsosurfaceWarning)
         result = isosurface(args.volume, levels, args.output, ply=not args.soup_only,
                             normals=args.normals, count=count,
                             soup=args.soup or args.soup_only, slabs=args.slabs,
-                            spacing=args.spacing, **engine_kwargs(args))
+                            spacing=args.spacing,
+                            **engine_kwargs(args, _report_path(args, args.output)))
     for w in caught:
         if issubclass(w.category, IsosurfaceWarning):
             print(f"mrviz: warning: {w.message}")
@@ -139,20 +136,20 @@ def _extract(args: argparse.Namespace, levels, count) -> None:
     print(f"wrote {args.output}: {len(summary['levels'])} surfaces, {total:,} triangles, "
           f"{result.report.get('wall', 0):.2f} s"
           + (f", peak RSS {rss / 2**20:,.0f} MiB" if rss else ""))
-    _report(args, result, args.output)
+    print(f"report: {_report_path(args, args.output)}")
 
 
 def _render(args: argparse.Namespace, levels, count) -> None:
-    from mrviz.jobs.isosurface_render import render_isosurface
+    from mrviz.api import render_isosurface
 
-    view = view_kwargs(args)
+    view = dict(camera_kwargs(args), **surface_kwargs(args))
     view = {k: v for k, v in view.items() if v is not None}
     result = render_isosurface(args.volume, levels, args.render, count=count, slabs=args.slabs,
                                spacing=args.spacing, glass_outer=args.glass_outer or False,
-                               **view, **engine_kwargs(args))
+                               **view, **engine_kwargs(args, _report_path(args, args.render)))
     c = result.counters
     print(f"wrote {args.render}: {int(c.get('isosurface_triangles', 0)):,} isosurface triangles "
           f"rendered, {int(c.get('fragments_generated', 0)):,} fragments, "
           f"{result.report.get('wall', 0):.2f} s")
-    _report(args, result, args.render)
+    print(f"report: {_report_path(args, args.render)}")
     view_if_asked(args, args.render)

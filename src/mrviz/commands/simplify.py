@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
 
         # the pool loads while this process imports and converts the input
         prestart(("mrviz.jobs.simplify", "mrviz.kernels.quadrics"))
-    from mrviz.jobs.simplify import simplify
+    from mrviz.api import simplify
 
     grid = None
     if args.grid is not None:
@@ -44,9 +44,8 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--grid: give N or NX NY NZ, got {len(args.grid)} numbers")
         grid = args.grid[0] if len(args.grid) == 1 else tuple(args.grid)
     report = report_path(args, args.output)
-    # simplify checks the report with its other outputs before any work
     result = simplify(args.input, args.output, grid=grid, cell=args.cell, soup=args.soup,
-                      report=report, **engine_kwargs(args))
+                      **engine_kwargs(args, report))
     info = result.report["simplify"]
     dims = "x".join(str(d) for d in info["grid"]["dims"])
     print(f"wrote {args.output}: {info['output_vertices']:,} vertices, "

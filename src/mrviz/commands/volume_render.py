@@ -5,13 +5,13 @@ from __future__ import annotations
 import argparse
 
 from mrviz.commands._common import (
+    add_camera_args,
     add_engine_args,
-    check_report,
+    camera_kwargs,
     engine_kwargs,
     report_path,
     require_file,
 )
-from mrviz.commands.render import parse_image_size, write_job_report
 from mrviz.viewer import add_view_option, view_if_asked
 
 
@@ -45,20 +45,7 @@ def register(subparsers) -> None:
     p.add_argument("--exact", action="store_true",
                    help="volumes: integrate every ray segment exactly instead of the "
                         "pre-integrated table (slower; the reference)")
-    g = p.add_argument_group("image and camera")
-    g.add_argument("--size", type=parse_image_size, default=(512, 512),
-                   help="image size WxH in pixels (default 512x512)")
-    g.add_argument("--supersample", type=int, default=1, metavar="K",
-                   help="render KxK samples per pixel and average them (default 1)")
-    g.add_argument("--azimuth", type=float, default=0.0, help="degrees around the up axis")
-    g.add_argument("--elevation", type=float, default=0.0, help="degrees above the horizon")
-    g.add_argument("--zoom", type=float, default=1.0, help="magnification (default 1)")
-    g.add_argument("--ortho", action="store_true", help="orthographic projection")
-    g.add_argument("--up", choices=["x", "y", "z"], default="y",
-                   help="world axis that points up in the image (default y)")
-    g.add_argument("--background", default=None,
-                   help="background colour R,G,B or #rrggbb (default transparent)")
-    g.add_argument("--tile", type=int, default=None, help="tile size in pixels")
+    g = add_camera_args(p, size=(512, 512))
     g.add_argument("--step", type=float, default=None,
                    help="volumes: sampling step in world units (default half a voxel)")
     g.add_argument("--brick", type=int, default=32, help="bricks: brick side in voxels (32)")
@@ -68,20 +55,16 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mrviz.io.atomic import image_outputs
+    from mrviz.api import volume_render
     from mrviz.io.tets import is_tets
-    from mrviz.jobs.volume_render import volume_render
 
     if not is_tets(args.input):  # a .tets is a directory; its header is checked on open
         require_file(args.input)
-    check_report(args, report_path(args, args.output), [args.input, args.tf],
-                 image_outputs(args.output))
+    report = report_path(args, args.output)
     result = volume_render(
         args.input, args.output, scalar=args.scalar, tf=args.tf, method=args.method,
-        size=args.size, supersample=args.supersample, azimuth=args.azimuth,
-        elevation=args.elevation, zoom=args.zoom, ortho=args.ortho, up=args.up,
-        background=args.background, tile=args.tile, step=args.step, brick=args.brick,
-        exact=args.exact, **engine_kwargs(args))
+        **camera_kwargs(args), step=args.step, brick=args.brick, exact=args.exact,
+        **engine_kwargs(args, report))
     c = result.counters
     if result.report["volume_render"]["method"] == "cells":
         what = (f"{int(c.get('cells', 0)):,} cells, {int(c.get('fragments_generated', 0)):,} "
@@ -95,6 +78,6 @@ def run(args: argparse.Namespace) -> int:
         what = (f"{int(c.get('rays', 0)):,} rays, {int(c.get('ray_samples', 0)):,} samples "
                 "(image space)")
     print(f"wrote {args.output}: {what}, {result.report.get('wall', 0):.2f} s")
-    print(f"report: {write_job_report(result, args, args.output)}")
+    print(f"report: {report}")
     view_if_asked(args, args.output)
     return 0

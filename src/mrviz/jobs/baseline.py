@@ -17,12 +17,14 @@ from __future__ import annotations
 import glob
 import os
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from mrviz.io.atomic import atomic_path, check_outputs, input_files
+from mrviz.io.atomic import atomic_path
 from mrviz.job import (
     Batch,
     ByteRangeSplit,
@@ -195,57 +197,30 @@ def figure4_row(result, input_bytes: int) -> dict[str, Any]:
     }
 
 
-def baseline(input: str | None = None, output: str = "baseline-out", size: int | None = None,
-             seed: int = 0, verify_output: bool = True, **engine: Any) -> dict[str, Any]:
-    """Run the baseline job (generating ``size`` bytes of input if no ``input``).
-
-    Parameters
-    ----------
-    input : str, optional
-        A file of 64-byte records. If omitted, ``size`` bytes are generated in
-        the engine's temporary directory and removed afterwards.
-    output : str
-        Directory of the sorted partition files.
-    size : int, optional
-    engine : keyword arguments of :func:`mrviz.run`, and ``overwrite`` (replace
-        whatever is at ``output``; by default only a previous baseline output).
-
-    Returns
-    -------
-    dict
-        ``result`` (JobResult), ``row`` (Figure 4 row), ``verify`` (checks).
-    """
+@contextmanager
+def generated_input(size: int | None, seed: int, tmp_dir: str | None) -> Iterator[str]:
+    """A generated input file of ``size`` bytes of records in ``tmp_dir``
+    (default ``$MRVIZ_TMPDIR`` or the system's), removed on exit."""
     import tempfile
 
-    import mrviz
     from mrviz.errors import InputError
 
-    overwrite = bool(engine.pop("overwrite", False))
-    check_outputs([(output, "baseline")], input_files(input), overwrite)
-    generated = None
-    if input is None:
-        if not size:
-            raise InputError("baseline: give --input FILE or --size SIZE")
-        tmp_dir = engine.get("tmp_dir") or os.environ.get("MRVIZ_TMPDIR") or tempfile.gettempdir()
-        free = shutil.disk_usage(tmp_dir).free
-        if 2 * size > free:  # the generated input, then the job's map output as large
-            raise InputError(f"{tmp_dir}: {free >> 20} MiB free, but a {size >> 20} MiB "
-                             f"baseline needs {2 * size >> 20} MiB there (input and map "
-                             "output); set MRVIZ_TMPDIR to a larger disk")
-        generated = os.path.join(tmp_dir, f"mrviz-baseline-{os.getpid()}-{size}.bin")
+    if not size:
+        raise InputError("baseline: give --input FILE or --size SIZE")
+    tmp_dir = tmp_dir or os.environ.get("MRVIZ_TMPDIR") or tempfile.gettempdir()
+    free = shutil.disk_usage(tmp_dir).free
+    if 2 * size > free:  # the generated input, then the job's map output as large
+        raise InputError(f"{tmp_dir}: {free >> 20} MiB free, but a {size >> 20} MiB "
+                         f"baseline needs {2 * size >> 20} MiB there (input and map "
+                         "output); set MRVIZ_TMPDIR to a larger disk")
+    path = os.path.join(tmp_dir, f"mrviz-baseline-{os.getpid()}-{size}.bin")
+    try:
         try:
-            generate(generated, size, seed)
+            generate(path, size, seed)
         except OSError as e:  # the disk filled up meanwhile (atomic_path removed the rest)
             raise InputError(f"{tmp_dir}: cannot write the baseline input "
                              f"({e.strerror or e})") from None
-        input = generated
-    try:
-        job = baseline_job(input, output, engine.pop("split_bytes", None))
-        job.overwrite = overwrite
-        result = mrviz.run(job, **engine)
-        row = figure4_row(result, job.source.nbytes)
-        checks = verify(input, output) if verify_output else None
+        yield path
     finally:
-        if generated and os.path.exists(generated):
-            os.remove(generated)
-    return {"result": result, "row": row, "verify": checks}
+        if os.path.exists(path):
+            os.remove(path)

@@ -531,71 +531,29 @@ def build_isosurface_job(
                publish=IsoPublish(params, volume, data_range))
 
 
-def isosurface(
+def prepare_isosurface(
     volume: Any,
-    levels: Any = None,
-    output: str | None = None,
-    ply: bool = True,
-    normals: bool = False,
-    engine: str = "local",
-    workers: int | None = None,
-    reducers: int | None = None,
-    memory: int | None = None,
-    spark_master: str | None = None,
-    max_attempts: int = 4,
-    progress: bool | None = False,
+    levels: Any,
+    output: str | None,
     *,
     count: int | None = None,
+    ply: bool = True,
+    normals: bool = False,
+    soup: bool = False,
     slabs: int | None = None,
     spacing: tuple[float, float, float] | None = None,
     origin: tuple[float, float, float] | None = None,
-    soup: bool = False,
     overwrite: bool = False,
-):
-    """Extract isosurfaces of a volume as a MapReduce job.
-
-    Parameters
-    ----------
-    volume : str or Volume
-        ``.nii``/``.nii.gz``, ``.npy``, or raw data with a ``.json`` sidecar
-        (see :mod:`mrviz.io.volume`).
-    levels : float or sequence of float
-        The isovalues (``40`` is the isovalue 40). An isovalue outside the data
-        range (or any, on a constant volume) gives a warning and an empty surface.
-    output : str
-        Output directory: ``iso_NNN.ply`` per isovalue in the order given (and
-        ``iso_NNN.soup`` + ``.json`` sidecar with ``soup``), ``isosurface.json``.
-    ply : bool
-        Write each surface as an indexed binary PLY, welded at grid edges
-        (default; ``ply=False, soup=True`` writes the soups only).
-    normals : bool
-        Per-vertex normals from the volume gradient in the PLY (pointing to
-        lower values).
-    engine, workers, memory, spark_master, max_attempts, progress
-        As for :func:`mrviz.run`.
-    reducers
-        Accepted like every job's engine keywords; this job has no reduce.
-    count : int, optional
-        Instead of ``levels``: this many isovalues evenly spaced strictly
-        inside the data range.
-    slabs : int, optional
-        Number of slabs (default: from the memory budget and the workers);
-        never changes the result.
-    spacing, origin : (float, float, float), optional
-        Override the volume's (world ``x, y, z``).
-    soup : bool
-        Also write the triangle soups (default False).
-    overwrite : bool
-        Replace whatever is at ``output`` (by default only a previous
-        isosurface output directory is replaced).
+) -> tuple[Job, Volume, tuple[float, float] | None]:
+    """Check the outputs, open the volume, resolve the isovalues and build the job.
 
     Returns
     -------
-    mrviz.engines.report.JobResult
-        ``report["isosurface"]`` holds the summary written to ``isosurface.json``;
-        ``counters["triangles"]`` the total.
+    job : Job
+    volume : Volume
+    data_range : (float, float) or None
+        The volume's finite range, when it had to be read to resolve ``count``.
     """
-    from mrviz.engines import run
     from mrviz.io.atomic import check_outputs, input_files
 
     if output is None:
@@ -609,8 +567,13 @@ def isosurface(
     job = build_isosurface_job(vol, lv, output, ply=ply, normals=normals, soup=soup,
                                slabs=slabs, data_range=rng)
     job.overwrite = overwrite
-    result = run(job, engine=engine, workers=workers, reducers=reducers, memory=memory,
-                 spark_master=spark_master, max_attempts=max_attempts, progress=progress)
+    return job, vol, rng
+
+
+def isosurface_summary(output: str, vol: Volume, rng: tuple[float, float] | None,
+                       stacklevel: int = 3) -> dict[str, Any]:
+    """The written ``isosurface.json``, with a warning (also issued as an
+    :class:`IsosurfaceWarning`) for every isovalue that gave an empty surface."""
     with open(os.path.join(output, SUMMARY)) as f:
         summary = json.load(f)
     empty = [r for r in summary["levels"] if r["triangles"] == 0]
@@ -630,6 +593,5 @@ def isosurface(
             r["warning"] = why
             iso = "nan" if r["isovalue"] is None else f"{r['isovalue']:g}"
             warnings.warn(f"{vol.name}: isovalue {iso} gives an empty surface ({why})",
-                          IsosurfaceWarning, stacklevel=2)
-    result.report["isosurface"] = summary
-    return result
+                          IsosurfaceWarning, stacklevel=stacklevel)
+    return summary

@@ -12,7 +12,7 @@ import numpy as np
 
 from mrviz.errors import InputError
 from mrviz.io.volume import Volume, open_volume
-from mrviz.job import PlanInfo, TaskContext
+from mrviz.job import Job, PlanInfo, TaskContext
 from mrviz.jobs.isosurface import (
     IsoParams,
     SlabSource,
@@ -113,60 +113,33 @@ def volume_bounds(volume: Volume) -> np.ndarray:
     return np.array([np.minimum(lo, hi), np.maximum(lo, hi)])
 
 
-def render_isosurface(
+def build_isosurface_render_job(
     volume: Any,
-    levels: Any = None,
-    image: str | None = None,
+    levels: Any,
+    image: str | None,
     normals: bool = True,
-    engine: str = "local",
-    workers: int | None = None,
-    reducers: int | None = None,
-    memory: int | None = None,
-    spark_master: str | None = None,
-    max_attempts: int = 4,
-    progress: bool | None = False,
     *,
     count: int | None = None,
     slabs: int | None = None,
     spacing: tuple[float, float, float] | None = None,
     origin: tuple[float, float, float] | None = None,
     glass_outer: bool | str = False,
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
     **view: Any,
-):
-    """Render isosurfaces straight from the volume, without writing them.
-
-    The render job's map rasterises the triangles the isosurface map produces
-    for its slab (one job: map = marching cubes + rasterise, combine and reduce
-    = the render job's z-buffer or glass blending).
-
-    Parameters
-    ----------
-    volume, levels, count, slabs, spacing, origin
-        As for :func:`mrviz.jobs.isosurface.isosurface`.
-    image : str
-        ``OUT.png`` or ``OUT.dzi``.
-    normals : bool
-        Shade with the volume-gradient normals (default) instead of flat faces.
-    engine, workers, reducers, memory, spark_master, max_attempts, progress
-        As for :func:`mrviz.run`.
-    glass_outer : bool or {"auto", "high", "low"}
-        Every surface but the innermost is glass (opacity ``opacity``), the
-        innermost opaque; implies ``effect="glass"`` unless
-        ``"colormap-glass"`` is given. The innermost is the highest or lowest
-        isovalue (``True`` = ``"auto"``, see :func:`innermost_level`).
-    **view
-        Options of :func:`mrviz.jobs.render.render` (``size``, ``effect``,
-        ``opacity``, ``colormap``, ``azimuth``, ``elevation``, ``zoom``, ...).
-        With several isovalues every surface gets its own colour from the
-        colormap (``viridis`` unless given), low to high isovalue.
+) -> tuple[Job, Any, dict[str, Any]]:
+    """The render job whose map runs marching cubes and rasterises its triangles.
 
     Returns
     -------
-    mrviz.engines.report.JobResult
+    job : Job
+    plan : mrviz.jobs.render.RenderPlan
+    summary : dict
+        The ``isosurface`` section of the report (isovalues, volume, image).
     """
-    from mrviz.engines import run
     from mrviz.jobs.render import build_render_job
-    from mrviz.kernels import raster as R
+    from mrviz.kernels import raster
     from mrviz.kernels.colormap import lut
 
     vol = volume if isinstance(volume, Volume) else open_volume(
@@ -204,12 +177,9 @@ def render_isosurface(
         lo, hi = float(params.unique[0]), float(params.unique[-1])
         if hi <= lo:
             hi = lo + 1.0
-        plan.shading = R.Shading(sh.eye, sh.forward, ortho=sh.ortho, ambient=sh.ambient,
-                                 base=sh.base, lut=lut(cmap), color_mode=R.COLOR_SCALAR,
+        plan.shading = raster.Shading(sh.eye, sh.forward, ortho=sh.ortho, ambient=sh.ambient,
+                                 base=sh.base, lut=lut(cmap), color_mode=raster.COLOR_SCALAR,
                                  vmin=lo, vmax=hi)
-    result = run(job, engine=engine, workers=workers, reducers=reducers, memory=memory,
-                 split_bytes=view.get("split_bytes"), spark_master=spark_master,
-                 max_attempts=max_attempts, progress=progress)
-    result.report["isosurface"] = {"levels": [float(v) for v in params.levels],
-                                   "volume": vol.name, "rendered": str(image)}
-    return result
+    summary = {"levels": [float(v) for v in params.levels], "volume": vol.name,
+               "rendered": str(image)}
+    return job, plan, summary

@@ -53,9 +53,7 @@ from mrviz.jobs.image_tiles import (
     tile_pixel_shape,
     tile_segments,
 )
-from mrviz.kernels import composite
-from mrviz.kernels import raster as R
-from mrviz.kernels import tileblock as TB
+from mrviz.kernels import composite, raster, tileblock
 from mrviz.kernels.sort import argsort_keys, gather
 
 EFFECTS = ("opaque", "glass", "colormap-glass")
@@ -65,7 +63,7 @@ PNG_MAX_PIXELS = 16384 * 16384
 MAX_PIXELS = 1 << 36
 MAX_SUPERSAMPLE = 8
 DEFAULT_COLOR = (222, 214, 196)
-FRAG_BYTES = 8 + R.FRAG_DTYPE.itemsize
+FRAG_BYTES = 8 + raster.FRAG_DTYPE.itemsize
 #: Shuffle units: sparse tile blocks (sort-last), the triangles of each tile
 #: (sort-first: the reducers rasterise), the paper's per-sample fragments, or
 #: auto (the smaller of tiles and triangles by the planning estimate).
@@ -131,7 +129,7 @@ class RenderPlan:
     ss: int
     tile_px: int
     mvp: np.ndarray
-    shading: R.Shading
+    shading: raster.Shading
     effect: str = "opaque"
     opacity: float = 0.3
     kbuffer: int = 0
@@ -225,7 +223,7 @@ def split_triangles(split: Any, ctx: TaskContext | None, chunk: int
 
 
 def _frag_batch(keys: np.ndarray, depth: np.ndarray, color: np.ndarray) -> Batch:
-    v = np.empty(len(keys), R.FRAG_DTYPE)
+    v = np.empty(len(keys), raster.FRAG_DTYPE)
     v["depth"] = depth
     v["color"] = color
     return Batch(keys, v)
@@ -319,13 +317,13 @@ class FragmentMapper:
             wt, win = self._window(0)
             zb, cb, dirty = self._buffers(win)
             dirty[:] = 1
-            _, _, nf, sk = R.zbuffer_window(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,
+            _, _, nf, sk = raster.zbuffer_window(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,
                                             window=win, zb=zb, cb=cb)
             self.generated += nf
             self.skipped += sk
             return
-        ranges = R.triangle_tile_ranges(tris, p.mvp, p.W, p.H, p.T)
-        starts, index = R.bin_by_window(ranges, self.wtx, self.wty, self.nwx, self.nwy)
+        ranges = raster.triangle_tile_ranges(tris, p.mvp, p.W, p.H, p.T)
+        starts, index = raster.bin_by_window(ranges, self.wtx, self.wty, self.nwx, self.nwy)
         self.skipped += int((~np.isfinite(tris).all(axis=(1, 2))).sum())
         for w in range(self.nwx * self.nwy):
             idx = index[starts[w]:starts[w + 1]]
@@ -333,8 +331,8 @@ class FragmentMapper:
                 continue
             wt, win = self._window(w)
             zb, cb, dirty = self._buffers(win)
-            R.mark_dirty(ranges, idx, wt, dirty)
-            _, _, nf, _ = R.zbuffer_window(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,
+            raster.mark_dirty(ranges, idx, wt, dirty)
+            _, _, nf, _ = raster.zbuffer_window(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,
                                            window=win, order=idx, zb=zb, cb=cb)
             self.generated += nf
             yield from self._emit(w)
@@ -343,11 +341,11 @@ class FragmentMapper:
         """Sort-first: the chunk's triangles as one triangle block per tile
         they may touch (the reducers rasterise them)."""
         p = self.plan
-        ranges = R.triangle_tile_ranges(tris, p.mvp, p.W, p.H, p.T)
-        starts, index = R.bin_by_window(ranges, 1, 1, p.ntx, p.nty)
+        ranges = raster.triangle_tile_ranges(tris, p.mvp, p.W, p.H, p.T)
+        starts, index = raster.bin_by_window(ranges, 1, 1, p.ntx, p.nty)
         self.skipped += int((~np.isfinite(tris).all(axis=(1, 2))).sum())
         none3 = np.empty((0, 3, 3), np.float32)
-        tiles, words, offsets = TB.pack_triangles(
+        tiles, words, offsets = tileblock.pack_triangles(
             starts, index, tris,
             none3 if normals is None else np.ascontiguousarray(normals, np.float32),
             np.empty((0, 3), np.float32) if scalars is None else
@@ -358,7 +356,7 @@ class FragmentMapper:
         p = self.plan
         for s in range(0, len(tris), self.GLASS_CHUNK):
             sl = slice(s, s + self.GLASS_CHUNK)
-            k, d, c, sk = R.rasterize(
+            k, d, c, sk = raster.rasterize(
                 tris[sl], p.mvp, p.W, p.H, p.shading,
                 None if normals is None else normals[sl],
                 None if scalars is None else scalars[sl], tile=p.T)
@@ -389,13 +387,13 @@ class FragmentMapper:
         keys, order = argsort_keys(keys)
         depth, color = depth[order], color[order]
         if p.kbuffer:
-            keep = R.knearest_per_key(keys, depth, color, p.kbuffer)
+            keep = raster.knearest_per_key(keys, depth, color, p.kbuffer)
             keys, depth, color = keys[keep], depth[keep], color[keep]
         S = np.uint64(p.T * p.T)
         layers = np.empty((len(keys), 2), np.uint32)
         layers[:, 0] = depth.view(np.uint32)
         layers[:, 1] = color
-        tiles, words, offsets = TB.encode_layers((keys // S).astype(np.int64),
+        tiles, words, offsets = tileblock.encode_layers((keys // S).astype(np.int64),
                                                  (keys % S).astype(np.int64), layers, int(S))
         yield _block_batch(tiles, words, offsets)
 
@@ -406,12 +404,12 @@ class FragmentMapper:
         rows = max(1, self.emit_samples // (p.T * p.T * int(wt[2] - wt[0])))
         for ty in range(int(wt[1]), int(wt[3]), rows):
             if self.tiles:
-                tiles, words, offsets = TB.encode_window(zb, cb, win, wt, p.T, p.ntx, dirty,
+                tiles, words, offsets = tileblock.encode_window(zb, cb, win, wt, p.T, p.ntx, dirty,
                                                          ty, ty + rows)
                 if len(tiles):
                     yield _block_batch(tiles, words, offsets)
                 continue
-            k, d, c = R.emit_dirty_tiles(zb, cb, win, wt, p.T, p.ntx, dirty, ty, ty + rows)
+            k, d, c = raster.emit_dirty_tiles(zb, cb, win, wt, p.T, p.ntx, dirty, ty, ty + rows)
             if len(k):
                 yield _frag_batch(k, d, c)
 
@@ -450,11 +448,11 @@ class RenderMap:
 def combine_nearest(batch: Batch) -> Batch:
     """Per-task z-buffer of fragment records: the nearest fragment per key
     (input in emission order)."""
-    if R.strictly_increasing(batch.keys):
+    if raster.strictly_increasing(batch.keys):
         return batch
     keys, order = argsort_keys(batch.keys)
     values = gather(batch.values, order)
-    win = R.nearest_per_key(keys, values["depth"], values["color"])
+    win = raster.nearest_per_key(keys, values["depth"], values["color"])
     return Batch(keys[win], values[win])
 
 
@@ -466,7 +464,7 @@ class CombineKNearest:
         self.k = int(k)
 
     def __call__(self, batch: Batch) -> Batch:
-        idx = R.knearest_per_key(batch.keys, batch.values["depth"], batch.values["color"],
+        idx = raster.knearest_per_key(batch.keys, batch.values["depth"], batch.values["color"],
                                  self.k)
         return batch.take(idx)
 
@@ -480,7 +478,7 @@ class CombineTileBlocks:
 
     def __call__(self, batch: Batch) -> Batch:
         keys, data, offsets = unpack_blobs(batch)
-        if len(keys) < 2 or R.strictly_increasing(keys):
+        if len(keys) < 2 or raster.strictly_increasing(keys):
             return batch
         words = data.view(np.uint32)
         woff = offsets // 4
@@ -500,14 +498,14 @@ class CombineTileBlocks:
         p = self.plan
         S = p.T * p.T
         if p.opaque:
-            return TB.encode_zbuffer(*_zbuffer_blocks(S, words, offsets), p.T)
+            return tileblock.encode_zbuffer(*_zbuffer_blocks(S, words, offsets), p.T)
         local, layers = _layers_by_sample(S, words, offsets)
         if p.kbuffer:
-            keep = R.knearest_per_key(local.astype(np.uint64),
+            keep = raster.knearest_per_key(local.astype(np.uint64),
                                       np.ascontiguousarray(layers[:, 0]).view(np.float32),
                                       np.ascontiguousarray(layers[:, 1]), p.kbuffer)
             local, layers = local[keep], layers[keep]
-        _, w, _ = TB.encode_layers(np.full(len(local), tid, np.int64), local,
+        _, w, _ = tileblock.encode_layers(np.full(len(local), tid, np.int64), local,
                                    np.ascontiguousarray(layers), S)
         return w
 
@@ -518,7 +516,7 @@ def _zbuffer_blocks(S: int, words: np.ndarray, offsets: np.ndarray
     tile's single-layer blocks."""
     zb = np.full(S, np.inf, np.float32)
     cb = np.zeros(S, np.uint32)
-    TB.merge_nearest(words, offsets, zb, cb)
+    tileblock.merge_nearest(words, offsets, zb, cb)
     return zb, cb
 
 
@@ -526,7 +524,7 @@ def _layers_by_sample(S: int, words: np.ndarray, offsets: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Every layer of a tile's blocks grouped by sample (arrival order kept
     within a sample): ``local (L,)`` int64 and ``layers (L, 2)`` uint32."""
-    local, layers = TB.decode_layers(words, offsets)
+    local, layers = tileblock.decode_layers(words, offsets)
     order = composite.group_by_sample(local, S)
     return local[order], layers[order]
 
@@ -540,7 +538,7 @@ def _finish_tile(plan: RenderPlan, tid: int, rgba: np.ndarray) -> np.ndarray:
     _, _, th, tw = tile_pixel_shape(plan, tid)
     p = plan
     bg = np.asarray(p.background if p.background is not None else (0, 0, 0), np.float64)
-    return R.resolve_uint8(rgba, p.T, p.ss, th, tw, bg, p.background is not None)
+    return raster.resolve_uint8(rgba, p.T, p.ss, th, tw, bg, p.background is not None)
 
 
 def _blend(plan: RenderPlan, local: np.ndarray, depth: np.ndarray, color: np.ndarray
@@ -561,14 +559,14 @@ def resolve_tile(plan: RenderPlan, tid: int, parts: list[Batch]) -> np.ndarray:
     """
     p = plan
     T = p.T
-    b = Batch.concat(parts, R.FRAG_DTYPE)
+    b = Batch.concat(parts, raster.FRAG_DTYPE)
     local = (b.keys - np.uint64(tid * T * T)).astype(np.int64)
     d, c = b.values["depth"], b.values["color"]
     if p.opaque:
         zb = np.full(T * T, np.inf, np.float32)
         cb = np.zeros(T * T, np.uint32)
-        R.zbuffer_scatter(local, d, c, zb, cb)
-        rgba = R.opaque_rgba(zb, cb)
+        raster.zbuffer_scatter(local, d, c, zb, cb)
+        rgba = raster.opaque_rgba(zb, cb)
     else:
         rgba = _blend(p, local, np.ascontiguousarray(d), np.ascontiguousarray(c))
     return _finish_tile(p, tid, rgba)
@@ -581,7 +579,7 @@ def resolve_blocks(plan: RenderPlan, tid: int, words: np.ndarray, offsets: np.nd
     p = plan
     S = p.T * p.T
     if p.opaque:
-        rgba = R.opaque_rgba(*_zbuffer_blocks(S, words, offsets))
+        rgba = raster.opaque_rgba(*_zbuffer_blocks(S, words, offsets))
     else:
         local, layers = _layers_by_sample(S, words, offsets)
         rgba = _blend(p, local, np.ascontiguousarray(layers[:, 0]).view(np.float32),
@@ -623,23 +621,23 @@ def resolve_triangles(plan: RenderPlan, tid: int, words: np.ndarray, offsets: np
     tx, ty = tid % p.ntx, tid // p.ntx
     win = np.array([tx * T, ty * T, min(p.W, (tx + 1) * T), min(p.H, (ty + 1) * T)], np.int64)
     h, w = int(win[3] - win[1]), int(win[2] - win[0])
-    blocks = _merge_triangle_blocks([TB.unpack_triangles(words[offsets[i]:offsets[i + 1]])
+    blocks = _merge_triangle_blocks([tileblock.unpack_triangles(words[offsets[i]:offsets[i + 1]])
                                      for i in range(len(offsets) - 1)])
     nfrag = 0
     if p.opaque:
         zb = np.full(h * w, np.inf, np.float32)
         cb = np.zeros(h * w, np.uint32)
         for tris, normals, scalars, _ in blocks:
-            nfrag += R.zbuffer_window(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,
+            nfrag += raster.zbuffer_window(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,
                                       window=win, zb=zb, cb=cb)[2]
         zt = np.full((T, T), np.inf, np.float32)
         ct = np.zeros((T, T), np.uint32)
         zt[:h, :w] = zb.reshape(h, w)
         ct[:h, :w] = cb.reshape(h, w)
-        return _finish_tile(p, tid, R.opaque_rgba(zt.reshape(-1), ct.reshape(-1))), nfrag
+        return _finish_tile(p, tid, raster.opaque_rgba(zt.reshape(-1), ct.reshape(-1))), nfrag
     local, depth, color = [], [], []
     for tris, normals, scalars, alpha in blocks:
-        k, d, c, _ = R.rasterize(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,
+        k, d, c, _ = raster.rasterize(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,
                                  window=win, tile=T)
         if alpha is not None:
             c = (c & np.uint32(0x00FFFFFF)) | np.uint32((alpha & 255) << 24)
@@ -658,7 +656,7 @@ def resolve_triangles(plan: RenderPlan, tid: int, words: np.ndarray, offsets: np
 def finish_pixels(plan: RenderPlan, premult: np.ndarray) -> np.ndarray:
     """Premultiplied float RGBA ``(h, w, 4)`` to the output's uint8 RGBA (over
     the background). (Used by other jobs that resolve their own tiles.)"""
-    return R.to_uint8_rgba(premult, plan.background)
+    return raster.to_uint8_rgba(premult, plan.background)
 
 
 class RenderReduce:
@@ -740,7 +738,7 @@ def estimate_sort_first_bytes(plan: RenderPlan, sample: np.ndarray, total: int) 
     and tile its bounding box overlaps), from a sample of triangles."""
     if len(sample) == 0 or total == 0:
         return 0.0
-    r = R.triangle_tile_ranges(np.ascontiguousarray(sample, np.float32), plan.mvp, plan.W,
+    r = raster.triangle_tile_ranges(np.ascontiguousarray(sample, np.float32), plan.mvp, plan.W,
                                plan.H, plan.T)
     n = np.where(r[:, 0] <= r[:, 2], (r[:, 2] - r[:, 0] + 1) * (r[:, 3] - r[:, 1] + 1), 0)
     return float(n.mean() * total * 44)
@@ -891,9 +889,9 @@ def build_render_job(
     ss = int(supersample)
     if not 1 <= ss <= MAX_SUPERSAMPLE:
         raise InputError(f"--supersample: must be 1..{MAX_SUPERSAMPLE}, got {supersample}")
-    if w * h > MAX_PIXELS or max(w, h) * ss > R.MAX_SIDE:
+    if w * h > MAX_PIXELS or max(w, h) * ss > raster.MAX_SIDE:
         raise InputError(
-            f"--size: {w}x{h} (supersample {ss}) is too large: at most {R.MAX_SIDE} samples "
+            f"--size: {w}x{h} (supersample {ss}) is too large: at most {raster.MAX_SIDE} samples "
             f"per side and {MAX_PIXELS} pixels")
     if effect not in EFFECTS:
         raise InputError(f"--effect: unknown effect {effect!r} (choose from {', '.join(EFFECTS)})")
@@ -944,17 +942,17 @@ def build_render_job(
                                ortho=ortho, fov=fov, up=up)
     else:
         camera = camera.resized(w, h)
-    mode, vmin, vmax, table = R.COLOR_BASE, 0.0, 1.0, None
+    mode, vmin, vmax, table = raster.COLOR_BASE, 0.0, 1.0, None
     cmap = colormap or ("viridis" if effect == "colormap-glass" else None)
     if cmap is not None:
         table = lut(cmap)
         if inp.has_scalars and inp.scalar_range is not None:
-            mode = R.COLOR_SCALAR
+            mode = raster.COLOR_SCALAR
             vmin, vmax = inp.scalar_range
         else:
-            mode = R.COLOR_DEPTH
+            mode = raster.COLOR_DEPTH
             vmin, vmax = camera.depth_range(b)
-    shading = R.Shading(camera.eye, camera.forward, ortho=camera.ortho, ambient=ambient,
+    shading = raster.Shading(camera.eye, camera.forward, ortho=camera.ortho, ambient=ambient,
                         base=color, lut=table, color_mode=mode, vmin=vmin, vmax=vmax,
                         cull=cull)
 
@@ -1001,7 +999,7 @@ def build_render_job(
             combine, combine_sorted = CombineKNearest(int(kbuffer)), True
         else:
             combine, combine_sorted = None, True
-        step = Step("render", RenderMap(plan), R.FRAG_DTYPE, TilePartitionerFactory(plan),
+        step = Step("render", RenderMap(plan), raster.FRAG_DTYPE, TilePartitionerFactory(plan),
                     RenderReduce(plan), combine=combine, combine_sorted=combine_sorted)
     job = Job("render", inp.source, [step], output=str(output), publish=TilePublish(plan),
               output_kind=kind, overwrite=overwrite)
@@ -1017,87 +1015,9 @@ def build_render_job(
     return job, plan
 
 
-def render(
-    input: Any,
-    output: str,
-    size: tuple[int, int] = (1024, 768),
-    supersample: int = 1,
-    effect: str = "opaque",
-    opacity: float = 0.3,
-    colormap: str | None = None,
-    azimuth: float = 0.0,
-    elevation: float = 0.0,
-    zoom: float = 1.0,
-    ortho: bool = False,
-    engine: str = "local",
-    workers: int | None = None,
-    reducers: int | None = None,
-    memory: int | None = None,
-    spark_master: str | None = None,
-    max_attempts: int = 4,
-    progress: bool | None = False,
-    **options: Any,
-):
-    """Render a triangle mesh to a PNG or a DZI pyramid as a MapReduce job.
-
-    Parameters
-    ----------
-    input : str, Mesh, numpy.ndarray or Source
-        A triangle soup (``.soup`` or any name with a soup sidecar), a mesh file
-        (``.ply``, ``.obj``, ``.stl``), a :class:`mrviz.io.meshes.Mesh`, a
-        triangle array ``(n, 3, 3)``, or a Source whose splits have a
-        ``triangles(ctx, chunk)`` method (give ``bounds=`` or ``camera=``).
-    output : str
-        ``OUT.png``, or ``OUT.dzi`` for a Deep Zoom pyramid (``OUT_files/``).
-    size : (int, int)
-        Image width and height in pixels.
-    supersample : int
-        Render ``k x k`` samples per pixel and average them.
-    effect : {"opaque", "glass", "colormap-glass"}
-    opacity : float
-        Opacity of each surface layer (glass effects).
-    colormap : str, optional
-        Colour by the per-vertex scalar (or, without one, by depth) through
-        this colormap (default ``viridis`` for ``colormap-glass``).
-    azimuth, elevation : float
-        Degrees around ``+y`` and above the horizon (0, 0: looking down ``-z``).
-    zoom : float
-        Magnification of the default framing of the bounds.
-    ortho : bool
-        Orthographic projection.
-    engine, workers, reducers, memory, spark_master, max_attempts, progress
-        As for :func:`mrviz.run`.
-    **options
-        ``fov``, ``up`` (world up axis, ``"y"``, ``"z"`` or ``"x"``), ``camera``
-        (a :class:`mrviz.camera.Camera`), ``bounds``,
-        ``color`` (base RGB), ``ambient``, ``background`` (RGB, ``#rrggbb`` or
-        None for transparent), ``kbuffer`` (glass: blend the k nearest layers,
-        which also bounds the shuffle), ``tile`` (tile size in pixels),
-        ``split_bytes``, ``window_samples``, ``shuffle`` (``"auto"``, the
-        default; ``"tiles"``: one sparse tile block per tile and map task;
-        ``"triangles"``: sort-first, the reducers rasterise; ``"fragments"``:
-        the paper's record per covered sample), ``tile_format`` (DZI tiles
-        ``"png"``, the default, or ``"jpeg"``, drawn over the background,
-        black unless given), ``cull`` (``"none"``; ``"back"`` skips triangles
-        wound clockwise on screen, as closed opaque meshes allow; ``"front"``);
-        ``overwrite`` (replace whatever is at ``output``; by default only a
-        previous mrviz image is replaced).
-
-    Returns
-    -------
-    mrviz.engines.report.JobResult
-        ``counters`` include ``fragments_generated``, ``fragments_shuffled``,
-        ``triangles`` and ``triangles_skipped`` (non-finite coordinates).
-    """
-    from mrviz.engines import run
-
-    job, plan = build_render_job(
-        input, output, size, supersample, effect, opacity, colormap, azimuth, elevation, zoom,
-        ortho, workers=workers, reducers=reducers, memory=memory, **options)
-    result = run(job, engine=engine, workers=workers, reducers=reducers, memory=memory,
-                 split_bytes=options.get("split_bytes"), spark_master=spark_master,
-                 max_attempts=max_attempts, progress=progress)
-    result.report["render"] = {
+def render_summary(job: Job, plan: RenderPlan) -> dict[str, Any]:
+    """The ``render`` section of the job report: the plan and the shuffle choice."""
+    return {
         "size": [plan.width, plan.height], "supersample": plan.ss, "tile": plan.tile_px,
         "block": plan.block, "effect": plan.effect, "kind": plan.kind,
         "shuffle": plan.shuffle, "tile_format": plan.tile_format,
@@ -1107,4 +1027,3 @@ def render(
             "sort_first": job.estimate["sort_first_bytes"]},
         "camera": plan.camera,
     }
-    return result

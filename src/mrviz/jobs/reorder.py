@@ -127,60 +127,19 @@ def reorder_job(soup: str, output: str, order: str = "morton") -> Job:
                publish=_Publish(sidecar, order))
 
 
-def reorder(input: str, output: str, order: str = "morton", engine: str = "local",
-            workers: int | None = None, reducers: int | None = None, memory: int | None = None,
-            spark_master: str | None = None, max_attempts: int = 4,
-            progress: bool | None = False, overwrite: bool = False,
-            tmp_dir: str | None = None, split_bytes: int | None = None,
-            scalar: bool | None = None):
-    """Write a triangle soup (or a mesh file, converted first) to ``output``
-    as a soup sorted along a space-filling curve of the triangle centroids.
-
-    Parameters
-    ----------
-    input : str
-        A soup, or a ``.ply`` / ``.obj`` / ``.stl`` mesh.
-    output : str
-        The sorted soup (sidecar ``output + ".json"``, with ``"order"``).
-    order : {"morton"}
-    engine, workers, reducers, memory, spark_master, max_attempts, progress, tmp_dir
-        As for :func:`mrviz.run`.
-    overwrite : bool
-        Replace whatever is at ``output`` (default: only a previous soup).
-    scalar : bool, optional
-        For a mesh input: keep (True) or drop (False) its per-vertex scalar.
-
-    Returns
-    -------
-    mrviz.engines.report.JobResult
-    """
-    import tempfile
-
-    from mrviz.engines import run
-    from mrviz.io.atomic import check_outputs, input_files
+def build_reorder_job(input: str, output: str, order: str, scalar: bool | None,
+                      work: str) -> Job:
+    """The sort job of ``input`` (a mesh file is converted to a soup in ``work`` first)."""
     from mrviz.io.meshes import MESH_EXTENSIONS, mesh_to_soup
-    from mrviz.io.soup import sidecar_path
 
     input = str(input)
     if not os.path.exists(input):
         raise InputError(f"{input}: no such file")
-    check_outputs([(output, "soup"), (sidecar_path(output), "soup-sidecar")],
-                  input_files(input), overwrite)
-    work = tempfile.mkdtemp(prefix="mrviz-reorder-", dir=tmp_dir)
-    try:
-        soup = input
-        if os.path.splitext(input)[1].lower() in MESH_EXTENSIONS:
-            soup = os.path.join(work, "mesh.soup")
-            mesh_to_soup(input, soup, scalar=scalar)
-        job = reorder_job(soup, output, order)
-        job.output_kind, job.overwrite = "soup", overwrite
-        result = run(job, engine, workers=workers, reducers=reducers, memory=memory,
-                     split_bytes=split_bytes, spark_master=spark_master,
-                     max_attempts=max_attempts, progress=progress, tmp_dir=tmp_dir)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-    result.report["reorder"] = {"input": input, "order": order}
-    return result
+    soup = input
+    if os.path.splitext(input)[1].lower() in MESH_EXTENSIONS:
+        soup = os.path.join(work, "mesh.soup")
+        mesh_to_soup(input, soup, scalar=scalar)
+    return reorder_job(soup, output, order)
 
 
 def _sample_codes(soup: str, info: Any, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

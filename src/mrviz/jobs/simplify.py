@@ -96,8 +96,6 @@ from __future__ import annotations
 import glob
 import math
 import os
-import shutil
-import tempfile
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, replace
 from functools import partial
@@ -136,13 +134,13 @@ MAX_CELLS = 1 << 62
 
 
 @dataclass(frozen=True)
-class Grid:
+class ClusterGrid:
     """A regular grid of cells: ``origin`` + ``(i, j, k) * step``, ``dims`` cells.
 
     Attributes
     ----------
     origin, step : tuple of 3 float
-        Grid corner and cell size (0 on an axis where the mesh is flat).
+        ClusterGrid corner and cell size (0 on an axis where the mesh is flat).
     dims : tuple of 3 int
     """
 
@@ -170,7 +168,7 @@ class Grid:
 
 
 def make_grid(bounds: np.ndarray, grid: int | Iterable[int] | None = None,
-              cell: float | None = None) -> Grid:
+              cell: float | None = None) -> ClusterGrid:
     """The grid over ``bounds``: ``grid`` cells per axis, or cubic cells of size ``cell``.
 
     With ``grid``, the cells divide the bounds exactly (cell size
@@ -216,7 +214,7 @@ def make_grid(bounds: np.ndarray, grid: int | Iterable[int] | None = None,
         step = np.full(3, size)
     if np.any(dims > 1 << 21) or int(np.prod(dims.astype(object))) > MAX_CELLS:
         raise InputError(f"grid of {dims.tolist()} cells is too large (at most 2**62 cells)")
-    return Grid(tuple(map(float, origin)), tuple(map(float, step)), tuple(map(int, dims)))
+    return ClusterGrid(tuple(map(float, origin)), tuple(map(float, step)), tuple(map(int, dims)))
 
 
 # --------------------------------------------------------------------------- step 1: cluster
@@ -248,7 +246,7 @@ def soup_chunks(split, ctx: TaskContext | None, chunk_bytes: int) -> Iterator[np
                 np.ascontiguousarray(v["v"]).reshape(n, 9)
 
 
-def _cluster_map(split, ctx: TaskContext, grid: Grid) -> Iterator[Batch]:
+def _cluster_map(split, ctx: TaskContext, grid: ClusterGrid) -> Iterator[Batch]:
     from mrviz.kernels.quadrics import cluster_triangles, localize_quadrics
 
     origin, step, inv, dims, ref = grid.arrays()
@@ -303,7 +301,8 @@ def _cluster_combine(batch: Batch) -> Batch:
     return _cluster_batch(cells, sums, triples, sort=True)
 
 
-def _cluster_reduce(chunks: Iterator[Batch], ctx: TaskContext, grid: Grid) -> Iterator[Batch]:
+def _cluster_reduce(chunks: Iterator[Batch], ctx: TaskContext, grid: ClusterGrid
+                    ) -> Iterator[Batch]:
     from mrviz.kernels.quadrics import solve_local_vertices
 
     origin, step, _, dims, _ = grid.arrays()
@@ -494,7 +493,7 @@ class BalancedSource:
 
 
 
-def simplify_job(source, grid: Grid, output: str, soup: str | None = None) -> Job:
+def simplify_job(source, grid: ClusterGrid, output: str, soup: str | None = None) -> Job:
     """The two-step simplification job over a soup ``source``.
 
     Parameters
@@ -502,7 +501,7 @@ def simplify_job(source, grid: Grid, output: str, soup: str | None = None) -> Jo
     source : mrviz.job.Source
         Splits of triangle soup records (:data:`mrviz.io.soup.SOUP_DTYPE` or the
         scalar variant), e.g. :class:`BalancedSource`.
-    grid : Grid
+    grid : ClusterGrid
     output : str
         ``.ply`` for an indexed PLY, anything else for a triangle soup.
     soup : str, optional
@@ -548,103 +547,51 @@ def _prepare_input(path: str, tmp: str) -> tuple[str, Any]:
     return soup_path, soup_info(soup_path)
 
 
-def simplify(
-    input: str,
-    output: str,
-    grid: int | Iterable[int] | None = None,
-    cell: float | None = None,
-    soup: str | bool | None = None,
-    engine: str = "local",
-    workers: int | None = None,
-    reducers: int | None = None,
-    memory: int | None = None,
-    split_bytes: int | None = None,
-    spark_master: str | None = None,
-    max_attempts: int = 4,
-    progress: bool | None = False,
-    report: str | None = None,
-    tmp_dir: str | None = None,
-    overwrite: bool = False,
-):
-    """Simplify a mesh by quadric vertex clustering on a regular grid (OoCSx).
+def simplify_outputs(output: str, soup: str | None) -> list[tuple[str, str]]:
+    """The paths the job writes, with their kinds (for :func:`check_outputs`)."""
+    from mrviz.io.soup import sidecar_path
 
-    Parameters
-    ----------
-    input : str
-        A triangle soup (:mod:`mrviz.io.soup`) or a ``.ply``, ``.obj`` or
-        ``.stl`` mesh (converted to a temporary soup first).
-    output : str
-        ``.ply``: indexed binary PLY; anything else: a triangle soup and sidecar.
-    grid : int or sequence of 3 int, optional
-        Cells per axis over the bounds (default 64 when ``cell`` is not given).
-    cell : float, optional
-        Cubic cell size instead of ``grid``, cells aligned to multiples of it.
-    soup : str or bool, optional
-        Also write the simplified mesh as a triangle soup here (``True``: next
-        to ``output``, with the extension ``.soup``).
-    engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, progress
-        As :func:`mrviz.run`.
-    report : str, optional
-        Write the JSON job report here.
-    tmp_dir : str, optional
-        Engine scratch space (and where a mesh input is converted).
-    overwrite : bool
-        Replace whatever is at the output paths (by default only previous
-        mrviz outputs of the same kind are replaced).
-
-    Returns
-    -------
-    mrviz.engines.report.JobResult
-        ``counters`` include ``triangles_in``, ``triangles_nonfinite``,
-        ``cells_occupied``, ``output_vertices``, ``output_triangles``;
-        ``report["simplify"]`` holds the grid.
-
-    Raises
-    ------
-    InputError
-        Missing or malformed input, no triangles, bad grid or cell size.
-    """
-    from mrviz.engines import run
-    from mrviz.io.atomic import check_outputs, input_files
-    from mrviz.io.soup import sidecar_path, soup_source
-
-    if grid is None and cell is None:
-        grid = 64
-    if soup is True:
-        soup = os.path.splitext(output)[0] + ".soup"
     outs = [(output, "ply")] if str(output).lower().endswith(".ply") else [
         (output, "soup"), (sidecar_path(output), "soup-sidecar")]
     if soup:
         outs += [(soup, "soup"), (sidecar_path(soup), "soup-sidecar")]
-    if report:
-        outs.append((report, "report"))
-    check_outputs(outs, input_files(input), overwrite)
-    work = tempfile.mkdtemp(prefix="mrviz-simplify-", dir=tmp_dir)
-    try:
-        soup_path, info = _prepare_input(input, work)
-        if info.count == 0:
-            raise InputError(f"{input}: the mesh has no triangles")
-        if info.bounds is None:
-            raise InputError(f"{input}: no triangle has finite coordinates")
-        g = make_grid(info.bounds, grid, cell)
-        job = simplify_job(BalancedSource(soup_source(soup_path, split_bytes)), g, output, soup)
-        job.output_kind, job.overwrite = outs[0][1], overwrite
-        result = run(job, engine, workers=workers, reducers=reducers, memory=memory,
-                     split_bytes=split_bytes, spark_master=spark_master,
-                     max_attempts=max_attempts, progress=progress, tmp_dir=tmp_dir)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-    result.report["simplify"] = {
+    return outs
+
+
+def build_simplify_job(input: str, output: str, grid: int | Iterable[int] | None,
+                       cell: float | None, soup: str | None, split_bytes: int | None,
+                       work: str) -> tuple[Job, ClusterGrid, Any]:
+    """Read the input's header (converting a mesh file into ``work``), lay the
+    grid and build the job.
+
+    Returns
+    -------
+    job : Job
+    grid : ClusterGrid
+    info : mrviz.io.soup.SoupInfo
+        Of the soup read (``count``, ``bounds``).
+    """
+    from mrviz.io.soup import soup_source
+
+    soup_path, info = _prepare_input(input, work)
+    if info.count == 0:
+        raise InputError(f"{input}: the mesh has no triangles")
+    if info.bounds is None:
+        raise InputError(f"{input}: no triangle has finite coordinates")
+    g = make_grid(info.bounds, grid, cell)
+    job = simplify_job(BalancedSource(soup_source(soup_path, split_bytes)), g, output, soup)
+    return job, g, info
+
+
+def simplify_summary(input: str, g: ClusterGrid, info: Any, counters: dict[str, Any]
+                     ) -> dict[str, Any]:
+    """The ``simplify`` section of the job report."""
+    return {
         "input": str(input),
         "grid": asdict(g),
         "cell_diagonal": g.diagonal,
         "input_triangles": int(info.count),
-        "output_vertices": int(result.counters.get("vertices_out", 0)),
-        "output_triangles": int(result.counters.get("triangles_out", 0)),
-        "triangles_nonfinite": int(result.counters.get("triangles_nonfinite", 0)),
+        "output_vertices": int(counters.get("vertices_out", 0)),
+        "output_triangles": int(counters.get("triangles_out", 0)),
+        "triangles_nonfinite": int(counters.get("triangles_nonfinite", 0)),
     }
-    if report:
-        from mrviz.engines.report import write_report
-
-        write_report(result.report, report)
-    return result

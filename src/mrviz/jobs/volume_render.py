@@ -38,16 +38,26 @@ from mrviz.camera import Camera
 from mrviz.errors import InputError
 from mrviz.job import Batch, Job, ListSource, Step, TaskContext
 from mrviz.jobs import image_tiles
-from mrviz.jobs import render as RJ
-from mrviz.kernels import composite
-from mrviz.kernels import preintegrate as PI
-from mrviz.kernels import raster as R
-from mrviz.kernels import raycast as RC
-from mrviz.kernels import tet_composite as TC
-from mrviz.kernels import tet_faces as TFK
-from mrviz.kernels import tileblock as TB
-from mrviz.kernels import transfer as TFN
-from mrviz.kernels import volume_integrate as VI
+from mrviz.jobs.render import (
+    MAX_PIXELS,
+    MAX_SUPERSAMPLE,
+    PNG_MAX_PIXELS,
+    RenderPlan,
+    estimate_fragments,
+    finish_pixels,
+    parse_background,
+)
+from mrviz.kernels import (
+    composite,
+    preintegrate,
+    raster,
+    raycast,
+    tet_composite,
+    tet_faces,
+    tileblock,
+    transfer,
+    volume_integrate,
+)
 from mrviz.kernels.sort import argsort_keys
 
 METHODS = ("faces", "cells", "bricks", "rays")
@@ -73,7 +83,7 @@ RAY_BAND = 16
 
 
 @dataclass(frozen=True)
-class Grid:
+class GridVolume:
     """A structured volume to render: where its samples are and how they sit in the world.
 
     Kernel axes are array axes ``(2, 1, 0)`` named ``x, y, z``; sample
@@ -155,7 +165,7 @@ class Grid:
         for z in range(0, max(1, n0 - 1), per):
             z1 = min(n0, z + per + 1)
             planes = self.read_raw(z, z1)
-            bad = PI.block_minmax(planes, z, cell, bmin, bmax,
+            bad = preintegrate.block_minmax(planes, z, cell, bmin, bmax,
                                   z1 - z if z1 == n0 else z1 - z - 1)
             if bad:
                 raise InputError(f"{where}: the volume has {bad} NaN or infinite samples "
@@ -196,8 +206,8 @@ class Grid:
         return np.array([box.min(0), box.max(0)])
 
 
-def open_grid(input: Any, spacing=None, origin=None) -> Grid:
-    """A :class:`Grid` from a volume path, a :class:`~mrviz.io.volume.Volume` or
+def open_grid(input: Any, spacing=None, origin=None) -> GridVolume:
+    """A :class:`GridVolume` from a volume path, a :class:`~mrviz.io.volume.Volume` or
     a 3-D array ``a[z, y, x]``."""
     from mrviz.io.volume import Volume, open_volume
 
@@ -207,11 +217,11 @@ def open_grid(input: Any, spacing=None, origin=None) -> Grid:
                              f"{list(input.shape)}")
         sp = tuple(float(v) for v in (spacing or (1.0, 1.0, 1.0)))
         org = tuple(float(v) for v in (origin or (0.0, 0.0, 0.0)))
-        return Grid(tuple(input.shape), sp, org, (0, 1, 2), array=input)
+        return GridVolume(tuple(input.shape), sp, org, (0, 1, 2), array=input)
     vol = input if isinstance(input, Volume) else open_volume(os.fspath(input), spacing=spacing,
                                                               origin=origin)
     perm, _ = vol.world_permutation()
-    return Grid(tuple(vol.shape), vol.array_spacing(), vol.array_origin(), tuple(perm),
+    return GridVolume(tuple(vol.shape), vol.array_spacing(), vol.array_origin(), tuple(perm),
                 volume=vol)
 
 
@@ -243,14 +253,14 @@ class VolumePlan:
         Grids: blocks of ``SKIP_CELL`` voxels that may emit or absorb.
     """
 
-    render: RJ.RenderPlan
+    render: RenderPlan
     method: str
     xs: np.ndarray
     rgb: np.ndarray
     sigma: np.ndarray
     cam: np.ndarray
     step: float = 0.0
-    tmin: float = VI.TMIN
+    tmin: float = volume_integrate.TMIN
     table: Any = None
     exact: bool = False
     opaque: Any = None
@@ -263,7 +273,8 @@ class VolumePlan:
 
     @property
     def value_dtype(self) -> np.dtype:
-        return {"faces": TFK.FRAG_DTYPE, "cells": TC.MIXED_DTYPE}.get(self.method, PARTIAL_BLOB)
+        return {"faces": tet_faces.FACE_FRAG_DTYPE,
+                "cells": tet_composite.MIXED_DTYPE}.get(self.method, PARTIAL_BLOB)
 
     @property
     def camera(self) -> Camera:
@@ -306,7 +317,7 @@ class RaySplit:
     through the whole grid."""
 
     index: int
-    grid: Grid
+    grid: GridVolume
     rects: np.ndarray
     share: int = 0
 
@@ -316,11 +327,11 @@ class RaySplit:
 
 
 @dataclass
-class SlabSplit:
+class LayerSplit:
     """Voxel layers ``k0 <= k < k1`` of a grid (``k1 <= n0 - 1``)."""
 
     index: int
-    grid: Grid
+    grid: GridVolume
     k0: int
     k1: int
     brick: int = DEFAULT_BRICK
@@ -342,14 +353,14 @@ def _frag_batches(plan: VolumePlan, points, scalar, faces, cells, ctx: TaskConte
     mvp = np.asarray(rp.mvp, np.float64)
     for s in range(0, len(faces), FACE_CHUNK):
         f = faces[s:s + FACE_CHUNK]
-        k, d, sc, ce, edge = TFK.raster_faces(
+        k, d, sc, ce, edge = tet_faces.raster_faces(
             points, scalar, f, cells[s:s + FACE_CHUNK], mvp, cam[0:3], cam[9:12],
             bool(cam[12]), rp.W, rp.H, win, rp.T, rp.ntx, 4 * len(f))
         ctx.count("faces", len(f))
         ctx.count("faces_edge_on", int(edge))
         ctx.count("fragments_generated", len(k))
         if len(k):
-            v = np.empty(len(k), TFK.FRAG_DTYPE)
+            v = np.empty(len(k), tet_faces.FACE_FRAG_DTYPE)
             v["depth"], v["scalar"], v["cell"] = d, sc, ce
             yield Batch(k, v)
 
@@ -360,7 +371,7 @@ PARTIAL_WORDS = 5
 PARTIAL_BLOB = blob_dtype()
 
 
-def partial_blocks(rp: RJ.RenderPlan, keys: np.ndarray, depth: np.ndarray | None,
+def partial_blocks(rp: RenderPlan, keys: np.ndarray, depth: np.ndarray | None,
                    rgba: np.ndarray) -> Batch:
     """Partial images (sample keys, start depths, premultiplied RGBA) as one
     sparse tile block per tile (:mod:`mrviz.kernels.tileblock`), keyed by tile."""
@@ -369,7 +380,7 @@ def partial_blocks(rp: RJ.RenderPlan, keys: np.ndarray, depth: np.ndarray | None
     layers[:, :4] = rgba[order]
     layers[:, 4] = 0.0 if depth is None else depth[order]
     S = np.uint64(rp.T * rp.T)
-    tiles, words, offsets = TB.encode_layers((keys // S).astype(np.int64),
+    tiles, words, offsets = tileblock.encode_layers((keys // S).astype(np.int64),
                                              (keys % S).astype(np.int64),
                                              layers.view(np.uint32), int(S))
     return pack_blobs(tiles.astype(np.uint64), words.view(np.uint8), offsets * 4, PARTIAL_BLOB)
@@ -398,7 +409,7 @@ class VolumeMap:
     def _leaves(self, split: LeafSplit, ctx: TaskContext) -> Iterator[Batch]:
         """Each leaf alone: its faces rasterised; ``faces`` sends the fragments,
         ``cells`` composites them here (:func:`mrviz.kernels.tet_composite.composite_leaf`)."""
-        from mrviz.io.tetmesh import tet_faces
+        from mrviz.io.tetmesh import tet_faces as mesh_faces
 
         p = self.plan
         rp = p.render
@@ -411,27 +422,27 @@ class VolumeMap:
         for li in split.leaves:
             pts, sca, tets = tf.leaf(li)
             ctx.advance(pts.nbytes + sca.nbytes + tets.size * 4)
-            faces, cells, degenerate = tet_faces(pts, tets)
+            faces, cells, degenerate = mesh_faces(pts, tets)
             ctx.count("cells", len(tets))
             ctx.count("degenerate_cells", degenerate)
             if p.method == "faces":
                 yield from _frag_batches(p, pts, sca, faces, cells, ctx)
                 continue
-            ob = TC.overlap_boxes(boxes, li, eps)
+            ob = tet_composite.overlap_boxes(boxes, li, eps)
             ctx.count("faces", len(faces))
             for win in _leaf_windows(p, pts, faces, boxes[li], split.memory):
                 ctx.count("leaf_windows", 1)
-                k, d, sc, ce, edge = TFK.raster_faces(
+                k, d, sc, ce, edge = tet_faces.raster_faces(
                     pts, sca, faces, cells, mvp, cam[0:3], cam[9:12], bool(cam[12]), rp.W,
                     rp.H, win, rp.T, rp.ntx, 4 * len(faces))
                 ctx.count("fragments_generated", len(k))
                 if not len(k):
                     continue
                 k, order = argsort_keys(k)
-                keys, od, oc, ov, passed = TC.composite_leaf(
+                keys, od, oc, ov, passed = tet_composite.composite_leaf(
                     k, d[order], sc[order], ce[order], rp.T, rp.ntx, rp.W, rp.H, cam, ob, eps,
                     p.xs, p.rgb, p.sigma, p.tmin)
-                vals = np.empty(len(keys), TC.MIXED_DTYPE)
+                vals = np.empty(len(keys), tet_composite.MIXED_DTYPE)
                 vals["depth"], vals["cell"], vals["v"] = od, oc, ov
                 ctx.count("fragments_passed", passed)
                 ctx.count("partials", len(keys) - passed)
@@ -444,7 +455,7 @@ class VolumeMap:
         g = split.grid
         data, a, b = g.samples(populate=True)
         n0, n1, n2 = data.shape
-        keys, rgba, taken = RC.cast_rays(
+        keys, rgba, taken = raycast.cast_rays(
             data.reshape(-1), n2, n1, n0, n1 * n2, a, b, p.cam, g.axis_world,
             1.0 / np.asarray(g.spacing, np.float64), np.asarray(g.origin, np.float64),
             split.rects, rp.T, rp.ntx, rp.W, rp.H, *p.cast_args())
@@ -456,7 +467,7 @@ class VolumeMap:
         if len(keys):
             yield partial_blocks(rp, keys, None, rgba)
 
-    def _voxel_faces(self, split: SlabSplit, ctx: TaskContext) -> Iterator[Batch]:
+    def _voxel_faces(self, split: LayerSplit, ctx: TaskContext) -> Iterator[Batch]:
         g = split.grid
         n0, n1, n2 = g.shape
         positive = np.full(3, not g.odd)
@@ -464,12 +475,12 @@ class VolumeMap:
             vals = g.read_planes(k, k + 2)
             ctx.advance(vals.size * 4)
             pts = g.plane_points(k, k + 2)
-            faces, cells = TFK.voxel_faces(n2, n1, n0, k, k + 1, k, positive)
+            faces, cells = tet_faces.voxel_faces(n2, n1, n0, k, k + 1, k, positive)
             ctx.count("voxels", (n1 - 1) * (n2 - 1))
             yield from _frag_batches(self.plan, pts, np.ascontiguousarray(vals.ravel()),
                                      faces, cells, ctx)
 
-    def _bricks(self, split: SlabSplit, ctx: TaskContext) -> Iterator[Batch]:
+    def _bricks(self, split: LayerSplit, ctx: TaskContext) -> Iterator[Batch]:
         p = self.plan
         rp = p.render
         g = split.grid
@@ -502,7 +513,7 @@ class VolumeMap:
                     # the brick's own samples, by byte range (a memory map's pages)
                     sub = np.ascontiguousarray(data[kb:ke + 1, jb:je + 1, ib:ie + 1])
                     ctx.advance(sub.nbytes)
-                    keys, dep, rgba, taken = RC.cast_brick(
+                    keys, dep, rgba, taken = raycast.cast_brick(
                         sub, box_lo, a, b, box_lo, box_hi, top, p.cam, axis_world, inv_sp, org,
                         rect, rp.W, rp.H, rp.T, rp.ntx, *p.cast_args())
                     ctx.count("rays", int((rect[1] - rect[0]) * (rect[3] - rect[2])))
@@ -535,7 +546,7 @@ def _leaf_windows(p: VolumePlan, pts: np.ndarray, faces: np.ndarray, box: np.nda
     if x0 >= x1 or y0 >= y1 or not len(faces):
         return []
     pick = faces[np.linspace(0, len(faces) - 1, min(len(faces), 2048)).astype(np.int64)]
-    est = RJ.estimate_fragments(cam, rp.ss, pts[pick].astype(np.float32), len(faces))
+    est = estimate_fragments(cam, rp.ss, pts[pick].astype(np.float32), len(faces))
     budget = max(1.0, LEAF_WINDOW_SHARE * memory / LEAF_FRAGMENT_BYTES)
     bands = max(1, min(y1 - y0, math.ceil(est / budget)))
     cuts = np.linspace(y0, y1, bands + 1).round().astype(np.int64)
@@ -543,8 +554,8 @@ def _leaf_windows(p: VolumePlan, pts: np.ndarray, faces: np.ndarray, box: np.nda
                                                                strict=True) if c > a]
 
 
-def _screen_rect(cam: Camera, g: Grid, box_lo: np.ndarray, box_hi: np.ndarray,
-                 rp: RJ.RenderPlan) -> np.ndarray:
+def _screen_rect(cam: Camera, g: GridVolume, box_lo: np.ndarray, box_hi: np.ndarray,
+                 rp: RenderPlan) -> np.ndarray:
     """Samples ``[x0, x1) x [y0, y1)`` whose rays may meet an index-space box."""
     corners = np.array([[box_lo[0] if a == 0 else box_hi[0], box_lo[1] if b == 0 else box_hi[1],
                          box_lo[2] if c == 0 else box_hi[2]]
@@ -582,12 +593,12 @@ class VolumeReduce:
         v = b.values
         cam = p.cam
         if p.method == "cells":
-            rgba = TC.composite_mixed(
+            rgba = tet_composite.composite_mixed(
                 local, np.ascontiguousarray(v["depth"]), np.ascontiguousarray(v["cell"]),
                 np.ascontiguousarray(v["v"]), T, tx * T, ty * T, rp.W, rp.H, cam[13],
                 cam[14], bool(cam[12]), p.xs, p.rgb, p.sigma, p.tmin)
         else:
-            rgba = VI.composite_fragments(
+            rgba = volume_integrate.composite_fragments(
                 local, np.ascontiguousarray(v["depth"]), np.ascontiguousarray(v["scalar"]),
                 np.ascontiguousarray(v["cell"]), T, tx * T, ty * T, rp.W, rp.H, cam[13],
                 cam[14], bool(cam[12]), p.xs, p.rgb, p.sigma, p.tmin)
@@ -598,7 +609,7 @@ class VolumeReduce:
         every sample's partials "over" in depth order (:mod:`mrviz.kernels.composite`)."""
         p = self.plan
         S = p.render.T * p.render.T
-        local, layers = TB.decode_layers(words, offsets)
+        local, layers = tileblock.decode_layers(words, offsets)
         order = composite.group_by_sample(local, S)
         lay = layers[order].view(np.float32)
         rgba = composite.blend_premultiplied(local[order], np.ascontiguousarray(lay[:, 4]),
@@ -612,17 +623,17 @@ class VolumeReduce:
         th = min(rp.tile_px, rp.height - ty * rp.tile_px)
         tw = min(rp.tile_px, rp.width - tx * rp.tile_px)
         img = rgba.reshape(T, T, 4)[:th * rp.ss, :tw * rp.ss]
-        return R.supersample_average(img, rp.ss)
+        return raster.supersample_average(img, rp.ss)
 
     def __call__(self, chunks: Iterator[Batch], ctx: TaskContext) -> Iterator[Batch]:
         rp = self.plan.render
         writer = image_tiles.TileWriter(rp, ctx.output_dir)
         if self.plan.method in ("faces", "cells"):
             for tid, parts in image_tiles.tile_segments(chunks, rp.T * rp.T, ctx):
-                writer.add(tid, RJ.finish_pixels(rp, self.resolve(tid, parts)))
+                writer.add(tid, finish_pixels(rp, self.resolve(tid, parts)))
         else:
             for tid, words, offsets in image_tiles.tile_blocks(chunks, ctx):
-                writer.add(tid, RJ.finish_pixels(rp, self.resolve_blocks(tid, words, offsets)))
+                writer.add(tid, finish_pixels(rp, self.resolve_blocks(tid, words, offsets)))
         writer.close(ctx)
         return iter(())
 
@@ -635,7 +646,7 @@ class _Input:
     kind: str  # "tets", "tetsfile" or "grid"
     tets: Any = None  # a mrviz.io.tets.TetsFile
     mesh: Any = None
-    grid: Grid | None = None
+    grid: GridVolume | None = None
     bounds: np.ndarray | None = None
     scalar_range: tuple | None = None
     name: str = ""
@@ -697,10 +708,10 @@ def _camera_array(cam: Camera) -> np.ndarray:
     return out
 
 
-def _grid_splits(g: Grid, brick: int, layers_per_split: int) -> list[SlabSplit]:
+def _grid_splits(g: GridVolume, brick: int, layers_per_split: int) -> list[LayerSplit]:
     nl = g.shape[0] - 1
     per = max(1, layers_per_split)
-    return [SlabSplit(i, g, k, min(nl, k + per), brick)
+    return [LayerSplit(i, g, k, min(nl, k + per), brick)
             for i, k in enumerate(range(0, nl, per))]
 
 
@@ -721,7 +732,7 @@ def _choose_method(inp: _Input, memory: int) -> tuple[str, str]:
                       f"({memory / 2**20:.0f} MiB)")
 
 
-def _ray_splits(g: Grid, rp: RJ.RenderPlan, workers: int) -> list[RaySplit]:
+def _ray_splits(g: GridVolume, rp: RenderPlan, workers: int) -> list[RaySplit]:
     """Bands of :data:`RAY_BAND` sample rows dealt round-robin to
     ``RAY_TASKS_PER_WORKER * workers`` tasks (any number of tasks, whatever
     the output tiles; interleaved bands balance the load)."""
@@ -773,9 +784,9 @@ def build_volume_job(
     if w < 1 or h < 1:
         raise InputError(f"--size: width and height must be positive, got {w}x{h}")
     ss = int(supersample)
-    if not 1 <= ss <= RJ.MAX_SUPERSAMPLE:
-        raise InputError(f"--supersample: must be 1..{RJ.MAX_SUPERSAMPLE}, got {supersample}")
-    if w * h > RJ.MAX_PIXELS or max(w, h) * ss > R.MAX_SIDE:
+    if not 1 <= ss <= MAX_SUPERSAMPLE:
+        raise InputError(f"--supersample: must be 1..{MAX_SUPERSAMPLE}, got {supersample}")
+    if w * h > MAX_PIXELS or max(w, h) * ss > raster.MAX_SIDE:
         raise InputError(f"--size: {w}x{h} (supersample {ss}) is too large")
     if not (math.isfinite(zoom) and zoom > 0):
         raise InputError(f"--zoom: must be positive, got {zoom}")
@@ -792,12 +803,12 @@ def build_volume_job(
     if ext not in (".png", ".dzi"):
         raise InputError(f"{output}: output must end in .png or .dzi")
     kind = ext[1:]
-    if kind == "png" and w * h > RJ.PNG_MAX_PIXELS:
+    if kind == "png" and w * h > PNG_MAX_PIXELS:
         raise InputError(f"{output}: {w}x{h} is too large for one PNG; write a .dzi instead")
     check_outputs(image_outputs(output), input_files(input, tf), overwrite)
-    bg = RJ.parse_background(background)
+    bg = parse_background(background)
     try:
-        tfun = TFN.get(tf)
+        tfun = transfer.get(tf)
     except ValueError as e:
         raise InputError(f"--tf: {e}") from None
 
@@ -833,10 +844,10 @@ def build_volume_job(
         npix = float(w * h * ss * ss)
         if method == "cells":
             est = npix * max(1.0, len(tf.leaves) ** (1.0 / 3.0)) * 1.5
-            est_bytes = est * (8 + TC.MIXED_DTYPE.itemsize)
+            est_bytes = est * (8 + tet_composite.MIXED_DTYPE.itemsize)
         else:
             est = npix * 4.0 * max(1.0, tf.cells ** (1.0 / 3.0))
-            est_bytes = est * (8 + TFK.FRAG_DTYPE.itemsize)
+            est_bytes = est * (8 + tet_faces.FACE_FRAG_DTYPE.itemsize)
         estimate.update(cells=tf.cells, leaves=len(tf.leaves), records=est)
     elif inp.kind == "tets":
         faces, cells, degenerate = inp.mesh.faces()
@@ -846,8 +857,8 @@ def build_volume_job(
         splits = [FaceSplit(i, pts, sca, faces[s:s + per], cells[s:s + per])
                   for i, s in enumerate(range(0, len(faces), per))]
         pick = faces[np.linspace(0, len(faces) - 1, min(len(faces), 4096)).astype(np.int64)]
-        est = RJ.estimate_fragments(camera, ss, pts[pick].astype(np.float32), len(faces))
-        est_bytes = est * (8 + TFK.FRAG_DTYPE.itemsize)
+        est = estimate_fragments(camera, ss, pts[pick].astype(np.float32), len(faces))
+        est_bytes = est * (8 + tet_faces.FACE_FRAG_DTYPE.itemsize)
         estimate.update(fragments=est, faces=len(faces), cells=len(inp.mesh.tets),
                         degenerate_cells=degenerate)
     else:
@@ -872,20 +883,21 @@ def build_volume_job(
                                                      max(1, -(-nl // (4 * workers)))))
             nv = float(np.prod(np.asarray(g.shape, np.float64) - 1))
             est = 3.0 * nv ** (1.0 / 3.0) * w * h * ss * ss
-            est_bytes = est * (8 + TFK.FRAG_DTYPE.itemsize)
+            est_bytes = est * (8 + tet_faces.FACE_FRAG_DTYPE.itemsize)
             estimate.update(fragments=est, voxels=nv)
     if step is None:
         step = 0.5 * float(min(inp.grid.spacing)) if inp.kind == "grid" else 0.0
     tile_px, block, nred = image_tiles.choose_tile_and_reducers(
         w, h, ss, kind, est_bytes, workers, mem, tile, reducers)
-    shading = R.Shading(camera.eye, camera.forward, ortho=camera.ortho)
-    rp = RJ.RenderPlan(w, h, ss, tile_px, camera.matrix(), shading, "volume", 0.0, 0, kind,
+    shading = raster.Shading(camera.eye, camera.forward, ortho=camera.ortho)
+    rp = RenderPlan(w, h, ss, tile_px, camera.matrix(), shading, "volume", 0.0, 0, kind,
                        block, nred, bg, None, camera.to_dict())
     plan = VolumePlan(rp, method, res.xs, res.rgb, res.sigma, _camera_array(camera),
                       float(step), exact=bool(exact))
     if inp.kind == "grid":
-        plan.table = PI.build_table(res.xs, res.rgb, res.sigma, float(step))
-        plan.opaque = PI.opaque_cells(inp.blocks[0], inp.blocks[1], res.xs, res.rgb, res.sigma)
+        plan.table = preintegrate.build_table(res.xs, res.rgb, res.sigma, float(step))
+        plan.opaque = preintegrate.opaque_cells(inp.blocks[0], inp.blocks[1], res.xs, res.rgb,
+                                                res.sigma)
         estimate["blocks_transparent"] = int((plan.opaque == 0).sum())
         estimate["blocks"] = int(plan.opaque.size)
         if method == "rays":
@@ -899,81 +911,10 @@ def build_volume_job(
     return job, plan
 
 
-def volume_render(
-    input: Any,
-    output: str,
-    scalar: str | None = None,
-    tf: Any = "viridis",
-    method: str | None = None,
-    size: tuple[int, int] = (512, 512),
-    supersample: int = 1,
-    azimuth: float = 0.0,
-    elevation: float = 0.0,
-    zoom: float = 1.0,
-    ortho: bool = False,
-    engine: str = "local",
-    workers: int | None = None,
-    reducers: int | None = None,
-    memory: int | None = None,
-    spark_master: str | None = None,
-    max_attempts: int = 4,
-    progress: bool | None = False,
-    **options: Any,
-):
-    """Volume-render a tetrahedral mesh or a structured volume to PNG or DZI.
-
-    Parameters
-    ----------
-    input : str, TetMesh, Volume or numpy.ndarray
-        A ``.vtu``/``.vtk``/``.msh`` volume mesh (hexahedra, wedges and
-        pyramids are split into tetrahedra), a
-        :class:`mrviz.io.tetmesh.TetMesh`, a volume file (``.nii``,
-        ``.nii.gz``, ``.npy``, raw + ``.json``), a
-        :class:`mrviz.io.volume.Volume`, or a 3-D array ``a[z, y, x]``.
-    output : str
-        ``OUT.png`` or ``OUT.dzi``.
-    scalar : str, optional
-        Point scalar of a mesh (may be omitted when it has just one).
-    tf : str or TransferFunction
-        A preset (:data:`mrviz.kernels.transfer.PRESETS`) or a JSON file.
-    method : {"faces", "bricks", "rays"}, optional
-        ``faces``: cell faces as fragments, sorted per pixel in the reduce (the
-        paper's method; voxels as faces for grids); ``bricks`` (grids,
-        sort-last): each map task ray-casts its bricks into partial images
-        composited in the reduce; ``rays`` (grids, sort-first): each map task
-        casts the rays of its image tiles through the whole volume. Default:
-        ``faces`` for meshes; for grids ``rays`` unless the volume is larger
-        than :data:`RAYS_MAX_BUDGETS` task budgets, then ``bricks`` (the
-        report says which and why).
-    size, supersample, azimuth, elevation, zoom, ortho
-        As for :func:`mrviz.render`.
-    engine, workers, reducers, memory, spark_master, max_attempts, progress
-        As for :func:`mrviz.run`.
-    **options
-        ``fov``, ``up``, ``camera``, ``background``, ``tile`` (as for
-        :func:`mrviz.render`); ``step`` (bricks: sampling step in world units,
-        default half the smallest spacing); ``brick`` (brick side in voxels,
-        default 32); ``exact`` (grids: integrate every ray segment exactly
-        instead of the pre-integrated table; the oracle); ``faces_per_split``,
-        ``layers_per_split`` (map task sizes); ``spacing``, ``origin`` (of a
-        volume array or file); ``overwrite`` (replace whatever is at ``output``).
-
-    Returns
-    -------
-    mrviz.engines.report.JobResult
-        Counters include ``faces``, ``fragments_generated``,
-        ``fragments_shuffled`` (faces) or ``bricks``, ``rays``, ``partials``
-        (bricks).
-    """
-    from mrviz.engines import run
-
-    job, plan = build_volume_job(input, output, scalar, tf, method, size, supersample, azimuth,
-                                 elevation, zoom, ortho, workers=workers, reducers=reducers,
-                                 memory=memory, **options)
-    result = run(job, engine=engine, workers=workers, reducers=reducers, memory=memory,
-                 spark_master=spark_master, max_attempts=max_attempts, progress=progress)
+def volume_summary(job: Job, plan: VolumePlan) -> dict[str, Any]:
+    """The ``volume_render`` section of the job report: method, integration, plan."""
     rp = plan.render
-    result.report["volume_render"] = {
+    return {
         "size": [rp.width, rp.height], "supersample": rp.ss, "tile": rp.tile_px,
         "method": plan.method, "method_choice": job.estimate["method_choice"],  # type: ignore
         "integration": ("exact" if plan.exact or plan.table is None else
@@ -982,4 +923,3 @@ def volume_render(
         "kind": rp.kind, "camera": rp.camera,
         "estimate": job.estimate,  # type: ignore[attr-defined]
     }
-    return result

@@ -30,7 +30,7 @@ from mrviz.kernels.edges import SUB
 NATTR = 7  # clip x, y, z, w, eye depth, (unused), scalar
 
 #: Value of one volume fragment.
-FRAG_DTYPE = np.dtype([("depth", "<f4"), ("scalar", "<f4"), ("cell", "<i4")])
+FACE_FRAG_DTYPE = np.dtype([("depth", "<f4"), ("scalar", "<f4"), ("cell", "<i4")])
 #: Cell ids beyond int32 are stored as this (any id >= 0 means "inside a cell",
 #: which is all the integration needs).
 CELL_SAT = (1 << 31) - 1

@@ -1,0 +1,603 @@
+"""The Python API: every job's public call, above the jobs and the engines.
+
+Each call builds its job with the job module's own functions (``mrviz.jobs``:
+validation, planning, the steps; they never import an engine), runs it with
+:func:`mrviz.run`, adds its section to the report and returns the
+:class:`~mrviz.engines.report.JobResult`. Every call takes the same engine
+keywords, keyword-only, in this order:
+
+``engine``
+    ``"inline"`` (one process), ``"local"`` (process pool, the default) or ``"spark"``.
+``workers``, ``reducers``, ``memory``, ``split_bytes``, ``spark_master``, ...
+    ... ``max_attempts``, ``progress``, ``tmp_dir``: as for :func:`mrviz.run`.
+``report``
+    Write the JSON job report to this path (checked before the job runs, like
+    every output).
+``overwrite``
+    Replace whatever is at the output paths (by default only a previous mrviz
+    output of the same kind; inputs are never replaced).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+from mrviz.engines import run
+from mrviz.engines.report import JobResult, write_report
+from mrviz.errors import InputError
+from mrviz.io.atomic import check_outputs, image_outputs, input_files
+from mrviz.job import Job
+
+__all__ = ["JobResult", "baseline", "isosurface", "render", "render_isosurface", "reorder",
+           "run", "simplify", "volume_render"]
+
+
+def _run(job: Job, engine: str, workers: int | None, reducers: int | None,
+         memory: int | None, split_bytes: int | None, spark_master: str | None,
+         max_attempts: int, progress: bool | None, tmp_dir: str | None) -> JobResult:
+    return run(job, engine, workers=workers, reducers=reducers, memory=memory,
+               split_bytes=split_bytes, spark_master=spark_master, max_attempts=max_attempts,
+               progress=progress, tmp_dir=tmp_dir)
+
+
+@contextmanager
+def _reported(report: str | None, inputs: Any, outputs: Iterable[Any], overwrite: bool
+              ) -> Iterator[dict[str, JobResult]]:
+    """Check ``report`` before the job and write the result's report after it.
+
+    The body stores its result in the yielded dict under ``"result"``.
+    """
+    if report:
+        others = [o[0] if isinstance(o, tuple) else o for o in outputs]
+        check_outputs([(str(report), "report")], inputs, overwrite, others=others)
+    box: dict[str, JobResult] = {}
+    yield box
+    if report and "result" in box:
+        write_report(box["result"].report, str(report))
+
+
+def _input_name(input: Any) -> str | None:
+    return str(input) if isinstance(input, (str, os.PathLike)) else None
+
+
+def render(
+    input: Any,
+    output: str,
+    size: tuple[int, int] = (1024, 768),
+    supersample: int = 1,
+    effect: str = "opaque",
+    opacity: float = 0.3,
+    colormap: str | None = None,
+    azimuth: float = 0.0,
+    elevation: float = 0.0,
+    zoom: float = 1.0,
+    ortho: bool = False,
+    *,
+    engine: str = "local",
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
+    split_bytes: int | None = None,
+    spark_master: str | None = None,
+    max_attempts: int = 4,
+    progress: bool | None = False,
+    tmp_dir: str | None = None,
+    report: str | None = None,
+    overwrite: bool = False,
+    **options: Any,
+) -> JobResult:
+    """Render a triangle mesh to a PNG or a DZI pyramid as a MapReduce job.
+
+    Parameters
+    ----------
+    input : str, Mesh, numpy.ndarray or Source
+        A triangle soup (``.soup`` or any name with a soup sidecar), a mesh file
+        (``.ply``, ``.obj``, ``.stl``), a :class:`mrviz.io.meshes.Mesh`, a
+        triangle array ``(n, 3, 3)``, or a Source whose splits have a
+        ``triangles(ctx, chunk)`` method (give ``bounds=`` or ``camera=``).
+    output : str
+        ``OUT.png``, or ``OUT.dzi`` for a Deep Zoom pyramid (``OUT_files/``).
+    size : (int, int)
+        Image width and height in pixels.
+    supersample : int
+        Render ``k x k`` samples per pixel and average them.
+    effect : {"opaque", "glass", "colormap-glass"}
+    opacity : float
+        Opacity of each surface layer (glass effects).
+    colormap : str, optional
+        Colour by the per-vertex scalar (or, without one, by depth) through
+        this colormap (default ``viridis`` for ``colormap-glass``).
+    azimuth, elevation : float
+        Degrees around ``+y`` and above the horizon (0, 0: looking down ``-z``).
+    zoom : float
+        Magnification of the default framing of the bounds.
+    ortho : bool
+        Orthographic projection.
+    engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, \
+    progress, tmp_dir, report, overwrite
+        The engine keywords (:mod:`mrviz.api`).
+    **options
+        ``fov``, ``up`` (world up axis, ``"y"``, ``"z"`` or ``"x"``), ``camera``
+        (a :class:`mrviz.camera.Camera`), ``bounds``,
+        ``color`` (base RGB), ``ambient``, ``background`` (RGB, ``#rrggbb`` or
+        None for transparent), ``kbuffer`` (glass: blend the k nearest layers,
+        which also bounds the shuffle), ``tile`` (tile size in pixels),
+        ``window_samples``, ``shuffle`` (``"auto"``, the
+        default; ``"tiles"``: one sparse tile block per tile and map task;
+        ``"triangles"``: sort-first, the reducers rasterise; ``"fragments"``:
+        the paper's record per covered sample), ``tile_format`` (DZI tiles
+        ``"png"``, the default, or ``"jpeg"``, drawn over the background,
+        black unless given), ``cull`` (``"none"``; ``"back"`` skips triangles
+        wound clockwise on screen, as closed opaque meshes allow; ``"front"``).
+
+    Returns
+    -------
+    JobResult
+        ``counters`` include ``fragments_generated``, ``fragments_shuffled``,
+        ``triangles`` and ``triangles_skipped`` (non-finite coordinates);
+        ``report["render"]`` the plan and the shuffle unit chosen.
+    """
+    from mrviz.jobs.render import build_render_job, render_summary
+
+    with _reported(report, input_files(input), image_outputs(output), overwrite) as box:
+        job, plan = build_render_job(
+            input, output, size, supersample, effect, opacity, colormap, azimuth, elevation,
+            zoom, ortho, workers=workers, reducers=reducers, memory=memory,
+            split_bytes=split_bytes, overwrite=overwrite, **options)
+        result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                      max_attempts, progress, tmp_dir)
+        result.report["render"] = render_summary(job, plan)
+        if _input_name(input):
+            result.report.setdefault("input", _input_name(input))  # shown by the viewer
+        box["result"] = result
+    return result
+
+
+def volume_render(
+    input: Any,
+    output: str,
+    scalar: str | None = None,
+    tf: Any = "viridis",
+    method: str | None = None,
+    size: tuple[int, int] = (512, 512),
+    supersample: int = 1,
+    azimuth: float = 0.0,
+    elevation: float = 0.0,
+    zoom: float = 1.0,
+    ortho: bool = False,
+    *,
+    engine: str = "local",
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
+    split_bytes: int | None = None,
+    spark_master: str | None = None,
+    max_attempts: int = 4,
+    progress: bool | None = False,
+    tmp_dir: str | None = None,
+    report: str | None = None,
+    overwrite: bool = False,
+    **options: Any,
+) -> JobResult:
+    """Volume-render a tetrahedral mesh or a structured volume to PNG or DZI.
+
+    Parameters
+    ----------
+    input : str, TetMesh, Volume or numpy.ndarray
+        A ``.vtu``/``.vtk``/``.msh`` volume mesh (hexahedra, wedges and
+        pyramids are split into tetrahedra), a ``.tets`` mesh (``mrviz convert``),
+        a :class:`mrviz.io.tetmesh.TetMesh`, a volume file (``.nii``,
+        ``.nii.gz``, ``.npy``, raw + ``.json``), a
+        :class:`mrviz.io.volume.Volume`, or a 3-D array ``a[z, y, x]``.
+    output : str
+        ``OUT.png`` or ``OUT.dzi``.
+    scalar : str, optional
+        Point scalar of a mesh (may be omitted when it has just one).
+    tf : str or TransferFunction
+        A preset (:data:`mrviz.kernels.transfer.PRESETS`) or a JSON file.
+    method : {"faces", "cells", "bricks", "rays"}, optional
+        ``faces``: cell faces as fragments, sorted per pixel in the reduce (the
+        paper's method; voxels as faces for grids); ``cells`` (``.tets``): each
+        map task integrates its k-d leaves into partial images composited in
+        the reduce; ``bricks`` (grids, sort-last): each map task ray-casts its
+        bricks into partial images; ``rays`` (grids, sort-first): each map task
+        casts the rays of its image tiles through the whole volume. Default:
+        ``faces`` for meshes, ``cells`` for ``.tets``; for grids ``rays``
+        unless the volume is larger than
+        :data:`mrviz.jobs.volume_render.RAYS_MAX_BUDGETS` task budgets, then
+        ``bricks`` (the report says which and why).
+    size, supersample, azimuth, elevation, zoom, ortho
+        As for :func:`render`.
+    engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, \
+    progress, tmp_dir, report, overwrite
+        The engine keywords (:mod:`mrviz.api`).
+    **options
+        ``fov``, ``up``, ``camera``, ``background``, ``tile`` (as for
+        :func:`render`); ``step`` (sampling step in world units,
+        default half the smallest spacing); ``brick`` (brick side in voxels,
+        default 32); ``exact`` (grids: integrate every ray segment exactly
+        instead of the pre-integrated table; the oracle); ``faces_per_split``,
+        ``layers_per_split`` (map task sizes); ``spacing``, ``origin`` (of a
+        volume array or file).
+
+    Returns
+    -------
+    JobResult
+        Counters include ``faces``, ``fragments_generated``,
+        ``fragments_shuffled`` (faces) or ``bricks``, ``rays``, ``partials``
+        (bricks); ``report["volume_render"]`` the method and why.
+    """
+    from mrviz.jobs.volume_render import build_volume_job, volume_summary
+
+    inputs = input_files(input, tf)
+    with _reported(report, inputs, image_outputs(output), overwrite) as box:
+        job, plan = build_volume_job(input, output, scalar, tf, method, size, supersample,
+                                     azimuth, elevation, zoom, ortho, workers=workers,
+                                     reducers=reducers, memory=memory, overwrite=overwrite,
+                                     **options)
+        result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                      max_attempts, progress, tmp_dir)
+        result.report["volume_render"] = volume_summary(job, plan)
+        if _input_name(input):
+            result.report.setdefault("input", _input_name(input))
+        box["result"] = result
+    return result
+
+
+def isosurface(
+    volume: Any,
+    levels: Any = None,
+    output: str | None = None,
+    ply: bool = True,
+    normals: bool = False,
+    *,
+    count: int | None = None,
+    slabs: int | None = None,
+    spacing: tuple[float, float, float] | None = None,
+    origin: tuple[float, float, float] | None = None,
+    soup: bool = False,
+    engine: str = "local",
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
+    split_bytes: int | None = None,
+    spark_master: str | None = None,
+    max_attempts: int = 4,
+    progress: bool | None = False,
+    tmp_dir: str | None = None,
+    report: str | None = None,
+    overwrite: bool = False,
+) -> JobResult:
+    """Extract isosurfaces of a volume as a MapReduce job.
+
+    Parameters
+    ----------
+    volume : str or Volume
+        ``.nii``/``.nii.gz``, ``.npy``, or raw data with a ``.json`` sidecar
+        (see :mod:`mrviz.io.volume`).
+    levels : float or sequence of float
+        The isovalues (``40`` is the isovalue 40). An isovalue outside the data
+        range (or any, on a constant volume) gives a warning
+        (:class:`mrviz.jobs.isosurface.IsosurfaceWarning`) and an empty surface.
+    output : str
+        Output directory: ``iso_NNN.ply`` per isovalue in the order given (and
+        ``iso_NNN.soup`` + ``.json`` sidecar with ``soup``), ``isosurface.json``.
+    ply : bool
+        Write each surface as an indexed binary PLY, welded at grid edges
+        (default; ``ply=False, soup=True`` writes the soups only).
+    normals : bool
+        Per-vertex normals from the volume gradient in the PLY (pointing to
+        lower values).
+    count : int, optional
+        Instead of ``levels``: this many isovalues evenly spaced strictly
+        inside the data range.
+    slabs : int, optional
+        Number of slabs (default: from the memory budget and the workers);
+        never changes the result.
+    spacing, origin : (float, float, float), optional
+        Override the volume's (world ``x, y, z``).
+    soup : bool
+        Also write the triangle soups (default False).
+    engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, \
+    progress, tmp_dir, report, overwrite
+        The engine keywords (:mod:`mrviz.api`); this job is map-only, so
+        ``reducers`` and ``split_bytes`` change nothing.
+
+    Returns
+    -------
+    JobResult
+        ``report["isosurface"]`` holds the summary written to ``isosurface.json``;
+        ``counters["triangles"]`` the total.
+    """
+    from mrviz.jobs.isosurface import isosurface_summary, prepare_isosurface
+
+    outputs = [] if output is None else [str(output)]
+    with _reported(report, input_files(volume), outputs, overwrite) as box:
+        job, vol, rng = prepare_isosurface(
+            volume, levels, output, count=count, ply=ply, normals=normals, soup=soup,
+            slabs=slabs, spacing=spacing, origin=origin, overwrite=overwrite)
+        result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                      max_attempts, progress, tmp_dir)
+        result.report["isosurface"] = isosurface_summary(str(output), vol, rng, stacklevel=4)
+        box["result"] = result
+    return result
+
+
+def render_isosurface(
+    volume: Any,
+    levels: Any = None,
+    image: str | None = None,
+    normals: bool = True,
+    *,
+    count: int | None = None,
+    slabs: int | None = None,
+    spacing: tuple[float, float, float] | None = None,
+    origin: tuple[float, float, float] | None = None,
+    glass_outer: bool | str = False,
+    engine: str = "local",
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
+    split_bytes: int | None = None,
+    spark_master: str | None = None,
+    max_attempts: int = 4,
+    progress: bool | None = False,
+    tmp_dir: str | None = None,
+    report: str | None = None,
+    overwrite: bool = False,
+    **view: Any,
+) -> JobResult:
+    """Render isosurfaces straight from the volume, without writing them.
+
+    One job: map = marching cubes + rasterise, combine and reduce = the render
+    job's z-buffer or glass blending.
+
+    Parameters
+    ----------
+    volume, levels, count, slabs, spacing, origin
+        As for :func:`isosurface`.
+    image : str
+        ``OUT.png`` or ``OUT.dzi``.
+    normals : bool
+        Shade with the volume-gradient normals (default) instead of flat faces.
+    glass_outer : bool or {"auto", "high", "low"}
+        Every surface but the innermost is glass (opacity ``opacity``), the
+        innermost opaque; implies ``effect="glass"`` unless
+        ``"colormap-glass"`` is given. The innermost is the highest or lowest
+        isovalue (``True`` = ``"auto"``, see
+        :func:`mrviz.jobs.isosurface_render.innermost_level`).
+    engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, \
+    progress, tmp_dir, report, overwrite
+        The engine keywords (:mod:`mrviz.api`).
+    **view
+        Options of :func:`render` (``size``, ``effect``, ``opacity``,
+        ``colormap``, ``azimuth``, ``elevation``, ``zoom``, ...). With several
+        isovalues every surface gets its own colour from the colormap
+        (``viridis`` unless given), low to high isovalue.
+
+    Returns
+    -------
+    JobResult
+        ``report["isosurface"]``: the isovalues, the volume and the image.
+    """
+    from mrviz.jobs.isosurface_render import build_isosurface_render_job
+    from mrviz.jobs.render import render_summary
+
+    outputs = [] if image is None else image_outputs(image)
+    with _reported(report, input_files(volume), outputs, overwrite) as box:
+        job, plan, summary = build_isosurface_render_job(
+            volume, levels, image, normals, count=count, slabs=slabs, spacing=spacing,
+            origin=origin, glass_outer=glass_outer, workers=workers, reducers=reducers,
+            memory=memory, split_bytes=split_bytes, overwrite=overwrite, **view)
+        result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                      max_attempts, progress, tmp_dir)
+        result.report["render"] = render_summary(job, plan)
+        result.report["isosurface"] = summary
+        box["result"] = result
+    return result
+
+
+def simplify(
+    input: str,
+    output: str,
+    grid: int | Iterable[int] | None = None,
+    cell: float | None = None,
+    soup: str | bool | None = None,
+    *,
+    engine: str = "local",
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
+    split_bytes: int | None = None,
+    spark_master: str | None = None,
+    max_attempts: int = 4,
+    progress: bool | None = False,
+    tmp_dir: str | None = None,
+    report: str | None = None,
+    overwrite: bool = False,
+) -> JobResult:
+    """Simplify a mesh by quadric vertex clustering on a regular grid (OoCSx).
+
+    Parameters
+    ----------
+    input : str
+        A triangle soup (:mod:`mrviz.io.soup`) or a ``.ply``, ``.obj`` or
+        ``.stl`` mesh (converted to a temporary soup in ``tmp_dir`` first).
+    output : str
+        ``.ply``: indexed binary PLY; anything else: a triangle soup and sidecar.
+    grid : int or sequence of 3 int, optional
+        Cells per axis over the bounds (default 64 when ``cell`` is not given).
+    cell : float, optional
+        Cubic cell size instead of ``grid``, cells aligned to multiples of it.
+    soup : str or bool, optional
+        Also write the simplified mesh as a triangle soup here (``True``: next
+        to ``output``, with the extension ``.soup``).
+    engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, \
+    progress, tmp_dir, report, overwrite
+        The engine keywords (:mod:`mrviz.api`).
+
+    Returns
+    -------
+    JobResult
+        ``counters`` include ``triangles_in``, ``triangles_nonfinite``,
+        ``cells_occupied``, ``output_vertices``, ``output_triangles``;
+        ``report["simplify"]`` holds the grid.
+
+    Raises
+    ------
+    InputError
+        Missing or malformed input, no triangles, bad grid or cell size.
+    """
+    from mrviz.jobs.simplify import build_simplify_job, simplify_outputs, simplify_summary
+
+    if grid is None and cell is None:
+        grid = 64
+    if soup is True:
+        soup = os.path.splitext(output)[0] + ".soup"
+    outs = simplify_outputs(output, soup or None)
+    check_outputs(outs, input_files(input), overwrite)
+    with _reported(report, input_files(input), outs, overwrite) as box:
+        work = tempfile.mkdtemp(prefix="mrviz-simplify-", dir=tmp_dir)
+        try:
+            job, g, info = build_simplify_job(input, output, grid, cell, soup or None,
+                                              split_bytes, work)
+            job.output_kind, job.overwrite = outs[0][1], overwrite
+            result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                          max_attempts, progress, tmp_dir)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        result.report["simplify"] = simplify_summary(input, g, info, result.counters)
+        box["result"] = result
+    return result
+
+
+def reorder(
+    input: str,
+    output: str,
+    order: str = "morton",
+    scalar: bool | None = None,
+    *,
+    engine: str = "local",
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
+    split_bytes: int | None = None,
+    spark_master: str | None = None,
+    max_attempts: int = 4,
+    progress: bool | None = False,
+    tmp_dir: str | None = None,
+    report: str | None = None,
+    overwrite: bool = False,
+) -> JobResult:
+    """Write a triangle soup (or a mesh file, converted first) to ``output``
+    as a soup sorted along a space-filling curve of the triangle centroids.
+
+    Parameters
+    ----------
+    input : str
+        A soup, or a ``.ply`` / ``.obj`` / ``.stl`` mesh.
+    output : str
+        The sorted soup (sidecar ``output + ".json"``, with ``"order"``).
+    order : {"morton"}
+    scalar : bool, optional
+        For a mesh input: keep (True) or drop (False) its per-vertex scalar.
+    engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, \
+    progress, tmp_dir, report, overwrite
+        The engine keywords (:mod:`mrviz.api`).
+
+    Returns
+    -------
+    JobResult
+        ``report["reorder"]``: the input and the order.
+    """
+    from mrviz.io.soup import sidecar_path
+    from mrviz.jobs.reorder import build_reorder_job
+
+    outs = [(output, "soup"), (sidecar_path(output), "soup-sidecar")]
+    check_outputs(outs, input_files(input), overwrite)
+    with _reported(report, input_files(input), outs, overwrite) as box:
+        work = tempfile.mkdtemp(prefix="mrviz-reorder-", dir=tmp_dir)
+        try:
+            job = build_reorder_job(input, output, order, scalar, work)
+            job.output_kind, job.overwrite = "soup", overwrite
+            result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                          max_attempts, progress, tmp_dir)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        result.report["reorder"] = {"input": str(input), "order": order}
+        box["result"] = result
+    return result
+
+
+def baseline(
+    input: str | None = None,
+    output: str = "baseline-out",
+    size: int | None = None,
+    seed: int = 0,
+    verify_output: bool = True,
+    *,
+    engine: str = "local",
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
+    split_bytes: int | None = None,
+    spark_master: str | None = None,
+    max_attempts: int = 4,
+    progress: bool | None = False,
+    tmp_dir: str | None = None,
+    report: str | None = None,
+    overwrite: bool = False,
+) -> JobResult:
+    """Run the paper's baseline job: sort records by key (generating ``size``
+    bytes of input if no ``input`` is given).
+
+    Parameters
+    ----------
+    input : str, optional
+        A file of 64-byte records. If omitted, ``size`` bytes are generated in
+        ``tmp_dir`` (default ``$MRVIZ_TMPDIR`` or the system's) and removed afterwards.
+    output : str
+        Directory of the sorted partition files.
+    size : int, optional
+        Bytes to generate when there is no ``input``.
+    seed : int
+        Seed of the generated input.
+    verify_output : bool
+        Check, independently of the job, that the output holds the input's
+        records sorted (``report["verify"]``).
+    engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, \
+    progress, tmp_dir, report, overwrite
+        The engine keywords (:mod:`mrviz.api`).
+
+    Returns
+    -------
+    JobResult
+        ``report["figure4"]``: the paper's Figure 4 row (phase times, rates);
+        ``report["verify"]``: the checks (None with ``verify_output=False``).
+    """
+    from mrviz.jobs.baseline import baseline_job, figure4_row, generated_input, verify
+
+    if input is not None and not os.path.exists(str(input)):
+        raise InputError(f"{input}: no such file")
+    check_outputs([(output, "baseline")], input_files(input), overwrite)
+    with _reported(report, input_files(input), [output], overwrite) as box:
+        with (generated_input(size, seed, tmp_dir) if input is None
+              else _given(str(input))) as path:
+            job = baseline_job(path, output, split_bytes)
+            job.overwrite = overwrite
+            result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                          max_attempts, progress, tmp_dir)
+            result.report["figure4"] = figure4_row(result, job.source.nbytes)
+            result.report["verify"] = verify(path, output) if verify_output else None
+        box["result"] = result
+    return result
+
+
+@contextmanager
+def _given(path: str) -> Iterator[str]:
+    yield path
