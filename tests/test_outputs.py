@@ -192,7 +192,8 @@ def test_baseline_keeps_an_existing_directory_and_file(tmp_path, capsys):
     assert main(["baseline", "--size", "64K", "-o", str(out), *FAST]) == 0
     assert main(["baseline", "--size", "64K", "-o", str(out), *FAST]) == 0
     assert output_kind(str(out)) == "baseline"
-    assert sorted(os.listdir(tmp_path)) == ["b", "dir", "file"]
+    # the report goes beside the output (b.report.json), none for the refused runs
+    assert sorted(os.listdir(tmp_path)) == ["b", "b.report.json", "dir", "file"]
 
 
 def test_report_problems_are_found_before_the_job_runs(tmp_path, capsys):
