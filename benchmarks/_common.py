@@ -16,9 +16,23 @@ from typing import Any
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-#: The real data: ``$MRVIZ_DATA``, else ``shared/data`` beside the checkout's folder.
-DATA = os.environ.get("MRVIZ_DATA") or os.path.normpath(
-    os.path.join(HERE, "..", "..", "shared", "data"))
+
+
+def _find_data() -> str:
+    """``$MRVIZ_DATA``, else ``shared/data`` beside the checkout or beside the
+    folder holding it (a git worktree ``wt/NAME``), as the tests find it."""
+    if os.environ.get("MRVIZ_DATA"):
+        return os.path.abspath(os.environ["MRVIZ_DATA"])
+    root = os.path.dirname(HERE)
+    for up in (os.path.dirname(root), os.path.dirname(os.path.dirname(root))):
+        d = os.path.join(up, "shared", "data")
+        if os.path.isdir(d):
+            return d
+    return os.path.join(os.path.dirname(root), "shared", "data")
+
+
+#: The real data folder (see :func:`_find_data`).
+DATA = _find_data()
 #: The paper's surface rendering rate: 933 M triangles in 100 s on 480 cores.
 PAPER_TRI_PER_CORE_S = 933e6 / (100 * 480)
 
@@ -51,23 +65,22 @@ def peak_rss(children: bool = False) -> int:
 
 def tiled_bunny_soup(path: str, triangles: int) -> int:
     """Write (once) a soup of at least ``triangles`` triangles: ``k^3`` copies of
-    the bunny range scan (``bunny_scan.ply``) side by side, or of a torus knot
-    where the data folder is absent. Returns the triangle count."""
+    the bunny range scan (``bunny_scan.ply``, 99,785 triangles) side by side;
+    12.47 M triangles for ``triangles=10_000_000``. An existing soup at ``path``
+    is kept only if it is such a lattice (its count a multiple of the scan's).
+    Returns the triangle count."""
     from mrviz.io.meshes import read_mesh
     from mrviz.io.soup import SoupWriter, soup_info
 
+    src = data_file("bunny_scan.ply")
+    if not os.path.exists(src):
+        raise SystemExit(f"{src}: the bunny scan is missing (set MRVIZ_DATA to the data folder)")
+    m = read_mesh(src)
+    v, f = m.vertices, m.faces
     if os.path.exists(path) and os.path.exists(path + ".json"):
         n = soup_info(path, scan=False).count
-        if n >= triangles:
+        if n >= triangles and n % len(f) == 0:
             return n
-    src = data_file("bunny_scan.ply")
-    if os.path.exists(src):
-        m = read_mesh(src)
-        v, f = m.vertices, m.faces
-    else:
-        from mrviz.commands.demo import torus_knot
-
-        v, f = torus_knot(n=2000, m=50)
     tris = v[f]
     k = max(1, int(np.ceil((triangles / len(tris)) ** (1 / 3))))
     ext = (v.max(0) - v.min(0)) * 1.05
