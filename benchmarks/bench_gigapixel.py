@@ -12,7 +12,7 @@ agrees in coverage with a small PNG render of the same camera.
 
 Usage::
 
-    python benchmarks/bench_gigapixel.py                     # 100M triangles, 1 GP local
+    python benchmarks/bench_gigapixel.py                     # 133M triangles, 1 GP local
     python benchmarks/bench_gigapixel.py --spark-size 8192   # plus Spark local[2]
     python benchmarks/bench_gigapixel.py --triangles 10000000 --size 8192   # quick
 """
@@ -104,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     from mrviz.commands._common import parse_size
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--triangles", type=int, default=100_000_000)
+    ap.add_argument("--triangles", type=int, default=132_800_000,
+                    help="at least this many (default: the issue's 133 M, 11^3 bunny scans)")
     ap.add_argument("--size", type=int, default=32768)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--memory", type=parse_size, default=None, help="task budget (default 512M)")
