@@ -485,3 +485,27 @@ def test_auto_shuffle_sends_triangles_when_they_are_fewer_bytes_than_samples(tmp
     img = read_png(str(tmp_path / "q.png"))
     assert (img[..., :3] == (10, 20, 30)).all()
     assert res.counters["fragments_generated"] == 3000 * 3000
+
+
+@pytest.mark.parametrize("k, bg", [(1, None), (1, (10, 200, 30)), (2, None), (3, (250, 5, 128))])
+def test_opaque_pixels_equal_numpy_resolve_of_the_zbuffer(k, bg):
+    """The fused z-buffer -> uint8 path gives numpy's premultiply, average and
+    convert, for every colour byte, with and without a background."""
+    rng = np.random.default_rng(k)
+    th, tw = 16, 17
+    stride = tw * k + 3  # a window wider than the tile's pixels
+    n = th * k * stride
+    zb = np.where(rng.random(n) < 0.6, rng.random(n), np.inf).astype(np.float32)
+    cb = rng.integers(0, 1 << 32, n, dtype=np.uint64).astype(np.uint32)
+    cb[:256] = np.arange(256, dtype=np.uint32) * 0x010101  # every byte value
+    zb[:256] = 0.5
+    c8 = cb.view(np.uint8).reshape(n, 4)[:, :3].astype(np.float64)
+    cov = zb < np.inf
+    pm = np.zeros((n, 4), np.float32)
+    pm[cov, :3] = (c8[cov] / 255.0).astype(np.float32)
+    pm[cov, 3] = 1.0
+    img = pm.reshape(th * k, stride, 4)[:, :tw * k]
+    ref = R.to_uint8_rgba(R.supersample_average(img, k), bg)
+    got = R.opaque_pixels(zb, cb, stride, k, th, tw, np.asarray(bg or (0, 0, 0), np.float64),
+                          bg is not None)
+    np.testing.assert_array_equal(got, ref)

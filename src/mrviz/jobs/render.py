@@ -541,6 +541,16 @@ def _finish_tile(plan: RenderPlan, tid: int, rgba: np.ndarray) -> np.ndarray:
     return raster.resolve_uint8(rgba, p.T, p.ss, th, tw, bg, p.background is not None)
 
 
+def _finish_opaque(plan: RenderPlan, tid: int, zb: np.ndarray, cb: np.ndarray,
+                   stride: int) -> np.ndarray:
+    """A tile's z-buffer (rows of ``stride`` samples) straight to its uint8 RGBA
+    pixels: the bytes of :func:`_finish_tile` of its premultiplied samples."""
+    _, _, th, tw = tile_pixel_shape(plan, tid)
+    p = plan
+    bg = np.asarray(p.background if p.background is not None else (0, 0, 0), np.float64)
+    return raster.opaque_pixels(zb, cb, stride, p.ss, th, tw, bg, p.background is not None)
+
+
 def _blend(plan: RenderPlan, local: np.ndarray, depth: np.ndarray, color: np.ndarray
            ) -> np.ndarray:
     """Glass: blend a tile's layers (``local`` non-decreasing) front to back."""
@@ -566,9 +576,8 @@ def resolve_tile(plan: RenderPlan, tid: int, parts: list[Batch]) -> np.ndarray:
         zb = np.full(T * T, np.inf, np.float32)
         cb = np.zeros(T * T, np.uint32)
         raster.zbuffer_scatter(local, d, c, zb, cb)
-        rgba = raster.opaque_rgba(zb, cb)
-    else:
-        rgba = _blend(p, local, np.ascontiguousarray(d), np.ascontiguousarray(c))
+        return _finish_opaque(p, tid, zb, cb, T)
+    rgba = _blend(p, local, np.ascontiguousarray(d), np.ascontiguousarray(c))
     return _finish_tile(p, tid, rgba)
 
 
@@ -579,11 +588,10 @@ def resolve_blocks(plan: RenderPlan, tid: int, words: np.ndarray, offsets: np.nd
     p = plan
     S = p.T * p.T
     if p.opaque:
-        rgba = raster.opaque_rgba(*_zbuffer_blocks(S, words, offsets))
-    else:
-        local, layers = _layers_by_sample(S, words, offsets)
-        rgba = _blend(p, local, np.ascontiguousarray(layers[:, 0]).view(np.float32),
-                      np.ascontiguousarray(layers[:, 1]))
+        return _finish_opaque(p, tid, *_zbuffer_blocks(S, words, offsets), p.T)
+    local, layers = _layers_by_sample(S, words, offsets)
+    rgba = _blend(p, local, np.ascontiguousarray(layers[:, 0]).view(np.float32),
+                  np.ascontiguousarray(layers[:, 1]))
     return _finish_tile(p, tid, rgba)
 
 
@@ -630,11 +638,7 @@ def resolve_triangles(plan: RenderPlan, tid: int, words: np.ndarray, offsets: np
         for tris, normals, scalars, _ in blocks:
             nfrag += raster.zbuffer_window(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,
                                       window=win, zb=zb, cb=cb)[2]
-        zt = np.full((T, T), np.inf, np.float32)
-        ct = np.zeros((T, T), np.uint32)
-        zt[:h, :w] = zb.reshape(h, w)
-        ct[:h, :w] = cb.reshape(h, w)
-        return _finish_tile(p, tid, raster.opaque_rgba(zt.reshape(-1), ct.reshape(-1))), nfrag
+        return _finish_opaque(p, tid, zb, cb, w), nfrag
     local, depth, color = [], [], []
     for tris, normals, scalars, alpha in blocks:
         k, d, c, _ = raster.rasterize(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,

@@ -1130,6 +1130,89 @@ def resolve_uint8(premult, side, k, th, tw, bg, has_bg):
     return out
 
 
+
+@njit(cache=True)
+def opaque_pixels(zb, cb, stride, k, th, tw, bg, has_bg):
+    """A z-buffer straight to uint8 RGBA pixels: the bytes of
+    ``resolve_uint8(opaque_rgba(zb, cb), ...)`` without the float samples between.
+
+    Parameters
+    ----------
+    zb : numpy.ndarray, shape (n,), float32
+        Depths, ``inf`` where empty; rows of ``stride`` samples.
+    cb : numpy.ndarray, shape (n,), uint32
+        Packed colours (red in the low byte).
+    stride : int
+        Samples per row of ``zb``/``cb``.
+    k : int
+        Supersampling factor.
+    th, tw : int
+        Output size in pixels (``tw * k <= stride``).
+    bg : numpy.ndarray, shape (3,), float64
+        Background colour 0..255, composited when ``has_bg``.
+
+    Returns
+    -------
+    numpy.ndarray, shape (th, tw, 4), uint8
+    """
+    out = np.empty((th, tw, 4), np.uint8)
+    if k == 1:  # a covered sample keeps its bytes; an empty one is the background or clear
+        e0 = np.uint8(min(255.0, max(0.0, np.rint(bg[0] / 255.0 * 255.0)))) if has_bg else 0
+        e1 = np.uint8(min(255.0, max(0.0, np.rint(bg[1] / 255.0 * 255.0)))) if has_bg else 0
+        e2 = np.uint8(min(255.0, max(0.0, np.rint(bg[2] / 255.0 * 255.0)))) if has_bg else 0
+        e3 = 255 if has_bg else 0
+        for py in range(th):
+            row = py * stride
+            for px in range(tw):
+                i = row + px
+                if zb[i] < np.inf:
+                    c = cb[i]
+                    out[py, px, 0] = c & 255
+                    out[py, px, 1] = (c >> 8) & 255
+                    out[py, px, 2] = (c >> 16) & 255
+                    out[py, px, 3] = 255
+                else:
+                    out[py, px, 0] = e0
+                    out[py, px, 1] = e1
+                    out[py, px, 2] = e2
+                    out[py, px, 3] = e3
+        return out
+    inv = 1.0 / (k * k)
+    for py in range(th):
+        for px in range(tw):
+            r = 0.0
+            g = 0.0
+            b = 0.0
+            a = 0.0
+            for sy in range(k):
+                row = (py * k + sy) * stride + px * k
+                for sx in range(k):
+                    i = row + sx
+                    if zb[i] < np.inf:
+                        c = cb[i]
+                        r += np.float32((c & 255) / 255.0)
+                        g += np.float32(((c >> 8) & 255) / 255.0)
+                        b += np.float32(((c >> 16) & 255) / 255.0)
+                        a += 1.0
+            r = np.float64(np.float32(r * inv))
+            g = np.float64(np.float32(g * inv))
+            b = np.float64(np.float32(b * inv))
+            a = np.float64(np.float32(a * inv))
+            if has_bg:
+                r = r + (1.0 - a) * (bg[0] / 255.0)
+                g = g + (1.0 - a) * (bg[1] / 255.0)
+                b = b + (1.0 - a) * (bg[2] / 255.0)
+                a = 1.0
+            elif a > 0.0:
+                r = r / a
+                g = g / a
+                b = b / a
+            out[py, px, 0] = np.uint8(min(255.0, max(0.0, np.rint(r * 255.0))))
+            out[py, px, 1] = np.uint8(min(255.0, max(0.0, np.rint(g * 255.0))))
+            out[py, px, 2] = np.uint8(min(255.0, max(0.0, np.rint(b * 255.0))))
+            out[py, px, 3] = np.uint8(min(255.0, max(0.0, np.rint(a * 255.0))))
+    return out
+
 def supersample_average(img: np.ndarray, k: int) -> np.ndarray:
     """Average ``k x k`` blocks of samples.
 
