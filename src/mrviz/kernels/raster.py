@@ -127,6 +127,8 @@ HZ_BITS = 6  # hierarchical-z tiles of 64 x 64 samples
 CULL_NONE, CULL_BACK, CULL_FRONT = 0, 1, 2
 CULL_MODES = {"none": CULL_NONE, "back": CULL_BACK, "front": CULL_FRONT}
 SPAN_MIN = 8  # rows at least this wide are walked as exact spans, narrower ones tested
+BLOCK = 8  # flat z-buffered boxes up to BLOCK_MAX wide are drawn in branch-free rows of
+BLOCK_MAX = 32  # whole BLOCKs (vectorised) instead of spans
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -273,6 +275,42 @@ def _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n, tile, ntx, width,
             ir, ix, iy = rf[r, 6], rf[r, 7], rf[r, 8]
             sr, sx, sy = rf[r, 9], rf[r, 10], rf[r, 11]
         nx = xhi - xlo + 1
+        lanes = (nx + BLOCK - 1) // BLOCK * BLOCK
+        if (mode == MODE_ZBUF and flat and lanes <= BLOCK_MAX and xlo + lanes <= win[2]
+                and PROFILE_PHASE == 3):
+            # narrow box: every candidate of a row tested and z-buffered without
+            # branches (a whole number of BLOCKs, so the loop vectorises; lanes
+            # past the box are inside the window row and rewritten unchanged)
+            n0 = n
+            for y in range(ylo, yhi + 1):
+                fy = float(y - yr)
+                qrow = qr + qy * fy
+                prow = pr + py * fy
+                li0 = (y - wy0) * ww + (xlo - wx0)
+                fx0 = float(xlo - xr)
+                cnt = 0
+                for i in range(lanes):
+                    ins = ((c0 + i * ex0) | (c1 + i * ex1) | (c2 + i * ex2)) >= 0
+                    ins = ins & (i < nx)
+                    fx = fx0 + float(i)
+                    fd = min(max(np.float32((prow + px * fx) / (qrow + qx * fx)), flo), fhi)
+                    j = np.uint64(li0 + i)  # unsigned: no negative-index wrap, so it vectorises
+                    z = zb[j]
+                    cc = cb[j]
+                    win_ = ins & ((fd < z) | ((fd == z) & (cflat < cc)))
+                    zb[j] = fd if win_ else z
+                    cb[j] = cflat if win_ else cc
+                    cnt += np.int64(ins)
+                n += cnt
+                c0 += ey0
+                c1 += ey1
+                c2 += ey2
+            if ht >= 0:
+                hzn[ht] += n - n0
+                if hzn[ht] >= (1 << (2 * HZ_BITS)):
+                    hz[ht] = _refresh_tile(zb, win, ht, nhx)
+                    hzn[ht] = 0
+            continue
         wide = nx >= SPAN_MIN
         v0, v1, v2 = 0.0, 0.0, 0.0
         if wide:
@@ -432,6 +470,50 @@ def _vertex_batch(tris, order, o0, m, mvp, g, hw, hh, wx0, wy0, wx1, wy1, W, C, 
     return state
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _edge_in(e, dx, dy):
+    """Top-left rule on an exact edge value ``e`` of edge ``(dx, dy)`` (no branches)."""
+    return (e > 0) | ((e == 0) & ((dy < 0) | ((dy == 0) & (dx > 0))))
+
+
+@njit(cache=True, error_model="numpy")
+def _screen_tests(S, state, m, cull, wx0, wy0, wx1, wy1):
+    """Drop (state 1 -> 0) triangles of a vertex batch with zero area, culled
+    ones, and those whose box holds one sample that they do not cover: exact
+    integer tests (as :func:`mrviz.kernels.edges.covers`) in a loop without
+    branches, so it vectorises."""
+    for k in range(m):
+        live = state[k] == 1
+        # other states may hold non-finite values: keep them out of the integer casts
+        X0 = np.int64(S[0, k] if live else 0.0)
+        Y0 = np.int64(S[1, k] if live else 0.0)
+        X1 = np.int64(S[2, k] if live else 0.0)
+        Y1 = np.int64(S[3, k] if live else 0.0)
+        X2 = np.int64(S[4, k] if live else 0.0)
+        Y2 = np.int64(S[5, k] if live else 0.0)
+        area = (X1 - X0) * (Y2 - Y0) - (Y1 - Y0) * (X2 - X0)
+        culled = ((cull == CULL_BACK) & (area > 0)) | ((cull == CULL_FRONT) & (area < 0))
+        ok = (area != 0) & (culled == False)  # noqa: E712 (no branch, unlike `not`)
+        xlo = max(wx0, -((HALF - min(X0, min(X1, X2))) >> SUB_BITS))
+        xhi = min(wx1 - 1, (max(X0, max(X1, X2)) - HALF) >> SUB_BITS)
+        ylo = max(wy0, -((HALF - min(Y0, min(Y1, Y2))) >> SUB_BITS))
+        yhi = min(wy1 - 1, (max(Y0, max(Y1, Y2)) - HALF) >> SUB_BITS)
+        # clockwise order (as triangle_setup) for the one-sample test
+        neg = area < 0
+        x1 = X2 if neg else X1
+        y1 = Y2 if neg else Y1
+        x2 = X1 if neg else X2
+        y2 = Y1 if neg else Y2
+        px = xlo * SUB + HALF
+        py = ylo * SUB + HALF
+        cov = (_edge_in((x2 - x1) * (py - y1) - (y2 - y1) * (px - x1), x2 - x1, y2 - y1)
+               & _edge_in((X0 - x2) * (py - y2) - (Y0 - y2) * (px - x2), X0 - x2, Y0 - y2)
+               & _edge_in((x1 - X0) * (py - Y0) - (y1 - Y0) * (px - X0), x1 - X0, y1 - Y0))
+        one = (xlo == xhi) & (ylo == yhi)
+        keep = ok & (cov | (one == False))  # noqa: E712
+        state[k] = np.int8(0) if (live & (keep == False)) else state[k]  # noqa: E712
+
+
 @njit(cache=True, error_model="numpy")
 def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
             ambient, base, lut, smode, smin, smax, mode, zb, cb, tile, ntx, cap, cull):
@@ -474,6 +556,7 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
     for o0 in range(0, order.shape[0], VCH):
         m = min(VCH, order.shape[0] - o0)
         state = _vertex_batch(tris, order, o0, m, mvp, g, hw, hh, wx0, wy0, wx1, wy1, W, C, S)
+        _screen_tests(S, state, m, cull, wx0, wy0, wx1, wy1)
         for k in range(m):
             st = state[k]
             if PROFILE_PHASE == 0:
@@ -485,21 +568,10 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
                 nskip += 1
                 continue
             t = order[o0 + k]
-            one = False
-            xlo = xhi = ylo = yhi = 0
-            if st == 1:
+            if st == 1:  # area, culling and a one-sample box tested by _screen_tests
                 X0, Y0 = np.int64(S[0, k]), np.int64(S[1, k])
                 X1, Y1 = np.int64(S[2, k]), np.int64(S[3, k])
                 X2, Y2 = np.int64(S[4, k]), np.int64(S[5, k])
-                area = (X1 - X0) * (Y2 - Y0) - (Y1 - Y0) * (X2 - X0)
-                if area == 0 or (cull == CULL_BACK and area > 0) or (cull == CULL_FRONT
-                                                                     and area < 0):
-                    continue
-                xlo, xhi = E.bbox_samples(min(X0, min(X1, X2)), max(X0, max(X1, X2)), wx0, wx1)
-                ylo, yhi = E.bbox_samples(min(Y0, min(Y1, Y2)), max(Y0, max(Y1, Y2)), wy0, wy1)
-                one = xlo == xhi and ylo == yhi
-                if one and not E.covers(X0, Y0, X1, Y1, X2, Y2, xlo, ylo):
-                    continue  # the one candidate sample is outside (common for tiny triangles)
             x0, y0, z0 = W[0, k], W[1, k], W[2, k]
             x1, y1, z1 = W[3, k], W[4, k], W[5, k]
             x2, y2, z2 = W[6, k], W[7, k], W[8, k]
