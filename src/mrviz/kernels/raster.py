@@ -181,16 +181,17 @@ def _record(rf, ri, r, X0, Y0, X1, Y1, X2, Y2, q0, q1, q2, p0, p1, p2, i0, i1, i
     """Stage snapped triangle ``r`` (a real call: for clipped triangles, rare)."""
     xr, yr, pq, pp, pi, ps = _planes(X0, Y0, X1, Y1, X2, Y2, q0, q1, q2, p0, p1, p2, i0, i1, i2,
                                      s0, s1, s2)
-    rf[r, 0], rf[r, 1], rf[r, 2] = pq
-    rf[r, 3], rf[r, 4], rf[r, 5] = pp
-    rf[r, 6], rf[r, 7], rf[r, 8] = pi
-    rf[r, 9], rf[r, 10], rf[r, 11] = ps
-    rf[r, 12] = zlo
-    rf[r, 13] = zhi
-    ri[r, 0], ri[r, 1], ri[r, 2], ri[r, 3], ri[r, 4], ri[r, 5] = X0, Y0, X1, Y1, X2, Y2
-    ri[r, 6] = xr
-    ri[r, 7] = yr
-    ri[r, 8] = cflat
+    rf[r], rf[1 * RCAP + r], rf[2 * RCAP + r] = pq
+    rf[3 * RCAP + r], rf[4 * RCAP + r], rf[5 * RCAP + r] = pp
+    rf[6 * RCAP + r], rf[7 * RCAP + r], rf[8 * RCAP + r] = pi
+    rf[9 * RCAP + r], rf[10 * RCAP + r], rf[11 * RCAP + r] = ps
+    rf[12 * RCAP + r] = zlo
+    rf[13 * RCAP + r] = zhi
+    ri[r], ri[1 * RCAP + r], ri[2 * RCAP + r] = X0, Y0, X1
+    ri[3 * RCAP + r], ri[4 * RCAP + r], ri[5 * RCAP + r] = Y1, X2, Y2
+    ri[6 * RCAP + r] = xr
+    ri[7 * RCAP + r] = yr
+    ri[8 * RCAP + r] = cflat
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -243,20 +244,23 @@ def _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n, tile, ntx, width,
         return keys, dep, col, n + nrec
     for r in range(nrec):
         if mode == MODE_EMIT:
-            bw = max(ri[r, 0], max(ri[r, 2], ri[r, 4])) - min(ri[r, 0], min(ri[r, 2], ri[r, 4]))
-            bh = max(ri[r, 1], max(ri[r, 3], ri[r, 5])) - min(ri[r, 1], min(ri[r, 3], ri[r, 5]))
+            vx0, vx1, vx2 = ri[r], ri[2 * RCAP + r], ri[4 * RCAP + r]
+            vy0, vy1, vy2 = ri[RCAP + r], ri[3 * RCAP + r], ri[5 * RCAP + r]
+            bw = max(vx0, max(vx1, vx2)) - min(vx0, min(vx1, vx2))
+            bh = max(vy0, max(vy1, vy2)) - min(vy0, min(vy1, vy2))
             keys, dep, col = _reserve(min(bw // SUB + 2, win[2] - win[0]),
                                       min(bh // SUB + 2, win[3] - win[1]), keys, dep, col, n)
         (area, xlo, xhi, ylo, yhi, c0, c1, c2, ex0, ex1, ex2, ey0, ey1, ey2,
-         b0, b1, b2) = E.triangle_setup(ri[r, 0], ri[r, 1], ri[r, 2], ri[r, 3], ri[r, 4], ri[r, 5],
+         b0, b1, b2) = E.triangle_setup(ri[r], ri[RCAP + r], ri[2 * RCAP + r], ri[3 * RCAP + r],
+                                        ri[4 * RCAP + r], ri[5 * RCAP + r],
                                         win[0], win[1], win[2], win[3])
         if area == 0 or xlo > xhi or ylo > yhi:
             continue
         wx0 = win[0]
         wy0 = win[1]
         ww = win[2] - win[0]
-        flo = np.float32(rf[r, 12])
-        fhi = np.float32(rf[r, 13])
+        flo = np.float32(rf[12 * RCAP + r])
+        fhi = np.float32(rf[13 * RCAP + r])
         ht = -1
         if mode == MODE_ZBUF:
             tx = (xlo - wx0) >> HZ_BITS
@@ -265,15 +269,15 @@ def _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n, tile, ntx, width,
                 ht = ty * nhx + tx
                 if flo > hz[ht]:
                     continue  # behind every sample of its tile
-        xr = ri[r, 6]
-        yr = ri[r, 7]
-        cflat = np.uint32(ri[r, 8])
-        qr, qx, qy = rf[r, 0], rf[r, 1], rf[r, 2]
-        pr, px, py = rf[r, 3], rf[r, 4], rf[r, 5]
+        xr = ri[6 * RCAP + r]
+        yr = ri[7 * RCAP + r]
+        cflat = np.uint32(ri[8 * RCAP + r])
+        qr, qx, qy = rf[r], rf[1 * RCAP + r], rf[2 * RCAP + r]
+        pr, px, py = rf[3 * RCAP + r], rf[4 * RCAP + r], rf[5 * RCAP + r]
         ir, ix, iy, sr, sx, sy = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
         if not flat:
-            ir, ix, iy = rf[r, 6], rf[r, 7], rf[r, 8]
-            sr, sx, sy = rf[r, 9], rf[r, 10], rf[r, 11]
+            ir, ix, iy = rf[6 * RCAP + r], rf[7 * RCAP + r], rf[8 * RCAP + r]
+            sr, sx, sy = rf[9 * RCAP + r], rf[10 * RCAP + r], rf[11 * RCAP + r]
         nx = xhi - xlo + 1
         lanes = (nx + BLOCK - 1) // BLOCK * BLOCK
         if (mode == MODE_ZBUF and flat and lanes <= BLOCK_MAX and xlo + lanes <= win[2]
@@ -514,6 +518,96 @@ def _screen_tests(S, state, m, cull, wx0, wy0, wx1, wy1):
         state[k] = np.int8(0) if (live & (keep == False)) else state[k]  # noqa: E712
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _u(i, row, stride):
+    """Unsigned flat index of ``(row, i)`` in rows of ``stride`` (``i`` unsigned):
+    numba checks signed indices for wrap-around, which stops vectorisation."""
+    return i + np.uint64(row * stride)
+
+
+@njit(cache=True, error_model="numpy")
+def _compact(state, m, W, C, S, cin):
+    """Copy the columns of the state-1 triangles of a vertex batch to the front
+    of the rows of ``cin`` (flat, rows of ``VCH``: world ``x, y, z`` of the
+    three vertices, their clip ``w``, their snapped ``x, y``); returns their
+    count. (The vectorised :func:`_setup_flat` then reads contiguous rows.)"""
+    j = 0
+    for k in range(m):
+        for a in range(9):
+            cin[a * VCH + j] = W[a, k]
+        cin[9 * VCH + j] = C[3, k]
+        cin[10 * VCH + j] = C[7, k]
+        cin[11 * VCH + j] = C[11, k]
+        for a in range(6):
+            cin[(12 + a) * VCH + j] = S[a, k]
+        j += state[k] == 1
+    return j
+
+
+@njit(cache=True, error_model="numpy")
+def _setup_flat(cin, nsel, rf, ri, r0, eye, fwd, ortho, ambient, base):
+    """Stage the first ``nsel`` compacted triangles of a vertex batch (state 1,
+    flat shading; :func:`_compact`) as records ``r0 ..`` of ``rf, ri``
+    (flat, rows of ``RCAP``): face-normal headlight colour, depth range and
+    the ``q``, ``p`` planes; the same arithmetic as the general path in
+    :func:`_raster`, in one loop without branches so it vectorises. A
+    triangle with a zero world normal is staged with zero area.
+    """
+    ex, ey, ez = eye[0], eye[1], eye[2]
+    fx, fy, fz = fwd[0], fwd[1], fwd[2]
+    b0, b1, b2 = base[0], base[1], base[2]
+    for j in range(nsel):
+        k = np.uint64(j)  # unsigned indices: no negative-index wrap, so it vectorises
+        r = np.uint64(r0 + j)
+        x0, y0, z0 = cin[_u(k, 0, VCH)], cin[_u(k, 1, VCH)], cin[_u(k, 2, VCH)]
+        x1, y1, z1 = cin[_u(k, 3, VCH)], cin[_u(k, 4, VCH)], cin[_u(k, 5, VCH)]
+        x2, y2, z2 = cin[_u(k, 6, VCH)], cin[_u(k, 7, VCH)], cin[_u(k, 8, VCH)]
+        ax, ay, az = x1 - x0, y1 - y0, z1 - z0
+        bx, by, bz = x2 - x0, y2 - y0, z2 - z0
+        nx = ay * bz - az * by
+        ny = az * bx - ax * bz
+        nz = ax * by - ay * bx
+        nn = nx * nx + ny * ny + nz * nz
+        d0 = (x0 - ex) * fx + (y0 - ey) * fy + (z0 - ez) * fz
+        d1 = (x1 - ex) * fx + (y1 - ey) * fy + (z1 - ez) * fz
+        d2 = (x2 - ex) * fx + (y2 - ey) * fy + (z2 - ez) * fz
+        lx = -fx if ortho else ex - (x0 + x1 + x2) / 3.0
+        ly = -fy if ortho else ey - (y0 + y1 + y2) / 3.0
+        lz = -fz if ortho else ez - (z0 + z1 + z2) / 3.0
+        ll2 = lx * lx + ly * ly + lz * lz
+        lam = abs(nx * lx + ny * ly + nz * lz) / np.sqrt(nn * ll2) if ll2 > 0.0 else 1.0
+        i0 = ambient + (1.0 - ambient) * lam
+        X0, Y0 = np.int64(cin[_u(k, 12, VCH)]), np.int64(cin[_u(k, 13, VCH)])
+        X1, Y1 = np.int64(cin[_u(k, 14, VCH)]), np.int64(cin[_u(k, 15, VCH)])
+        X2, Y2 = np.int64(cin[_u(k, 16, VCH)]), np.int64(cin[_u(k, 17, VCH)])
+        q0 = 1.0 / cin[_u(k, 9, VCH)]
+        q1 = 1.0 / cin[_u(k, 10, VCH)]
+        q2 = 1.0 / cin[_u(k, 11, VCH)]
+        area = (X1 - X0) * (Y2 - Y0) - (Y1 - Y0) * (X2 - X0)
+        xr = X0 >> SUB_BITS
+        yr = Y0 >> SUB_BITS
+        gx1, gy1 = float(X1 - X0), float(Y1 - Y0)
+        gx2, gy2 = float(X2 - X0), float(Y2 - Y0)
+        inv_d = 1.0 / float(area)
+        ox = float(xr * SUB + HALF - X0)
+        oy = float(yr * SUB + HALF - Y0)
+        qr, qx, qy = _plane3(q0, q1, q2, gx1, gy1, gx2, gy2, inv_d, ox, oy)
+        pr, px, py = _plane3(d0 * q0, d1 * q1, d2 * q2, gx1, gy1, gx2, gy2, inv_d, ox, oy)
+        rf[_u(r, 0, RCAP)], rf[_u(r, 1, RCAP)], rf[_u(r, 2, RCAP)] = qr, qx, qy
+        rf[_u(r, 3, RCAP)], rf[_u(r, 4, RCAP)], rf[_u(r, 5, RCAP)] = pr, px, py
+        rf[_u(r, 12, RCAP)] = float(np.float32(min(d0, min(d1, d2))))
+        rf[_u(r, 13, RCAP)] = float(np.float32(max(d0, max(d1, d2))))
+        live = nn != 0.0
+        ri[_u(r, 0, RCAP)], ri[_u(r, 1, RCAP)] = X0, Y0
+        ri[_u(r, 2, RCAP)] = X1 if live else X0
+        ri[_u(r, 3, RCAP)] = Y1 if live else Y0
+        ri[_u(r, 4, RCAP)] = X2 if live else X0
+        ri[_u(r, 5, RCAP)] = Y2 if live else Y0
+        ri[_u(r, 6, RCAP)] = xr
+        ri[_u(r, 7, RCAP)] = yr
+        ri[_u(r, 8, RCAP)] = np.int64(_pack(b0, b1, b2, i0))
+
+
 @njit(cache=True, error_model="numpy")
 def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
             ambient, base, lut, smode, smin, smax, mode, zb, cb, tile, ntx, cap, cull):
@@ -533,12 +627,13 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
     tmp = np.empty((9, NATTR))
     csx = np.empty(9, np.int64)
     csy = np.empty(9, np.int64)
-    rf = np.zeros((RCAP, NRF))
-    ri = np.empty((RCAP, NRI), np.int64)
+    rf = np.zeros(NRF * RCAP)  # staged triangles: rows of RCAP
+    ri = np.zeros(NRI * RCAP, np.int64)
     nrec = np.int64(0)
     W = np.empty((9, VCH))
     C = np.empty((12, VCH))
     S = np.empty((6, VCH))
+    cin = np.empty(18 * VCH)
     wx0, wy0, wx1, wy1 = win[0], win[1], win[2], win[3]
     nhx = max(1, (wx1 - wx0 + (1 << HZ_BITS) - 1) >> HZ_BITS)
     nhy = max(1, (wy1 - wy0 + (1 << HZ_BITS) - 1) >> HZ_BITS)
@@ -557,6 +652,15 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
         m = min(VCH, order.shape[0] - o0)
         state = _vertex_batch(tris, order, o0, m, mvp, g, hw, hh, wx0, wy0, wx1, wy1, W, C, S)
         _screen_tests(S, state, m, cull, wx0, wy0, wx1, wy1)
+        if flat and PROFILE_PHASE > 0:  # stage the unclipped triangles in one vectorised pass
+            if nrec + m > RCAP - 8:
+                keys, dep, col, n = _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n,
+                                           tile, ntx, width, flat, smode, lut, base, smin, sinv,
+                                           hz, hzn, nhx)
+                nrec = np.int64(0)
+            nsel = _compact(state, m, W, C, S, cin)
+            _setup_flat(cin, nsel, rf, ri, nrec, eye, fwd, ortho, ambient, base)
+            nrec += nsel
         for k in range(m):
             st = state[k]
             if PROFILE_PHASE == 0:
@@ -567,6 +671,8 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
             if st == 3:
                 nskip += 1
                 continue
+            if st == 1 and flat:
+                continue  # staged by _setup_flat
             t = order[o0 + k]
             if st == 1:  # area, culling and a one-sample box tested by _screen_tests
                 X0, Y0 = np.int64(S[0, k]), np.int64(S[1, k])
@@ -616,17 +722,17 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
                 xr, yr, pq, pp, pi, ps = _planes(X0, Y0, X1, Y1, X2, Y2, q0, q1, q2, d0 * q0,
                                                  d1 * q1, d2 * q2, i0 * q0, i1 * q1, i2 * q2,
                                                  s0 * q0, s1 * q1, s2 * q2)
-                rf[nrec, 0], rf[nrec, 1], rf[nrec, 2] = pq
-                rf[nrec, 3], rf[nrec, 4], rf[nrec, 5] = pp
-                rf[nrec, 6], rf[nrec, 7], rf[nrec, 8] = pi
-                rf[nrec, 9], rf[nrec, 10], rf[nrec, 11] = ps
-                rf[nrec, 12] = zlo
-                rf[nrec, 13] = zhi
-                ri[nrec, 0], ri[nrec, 1], ri[nrec, 2] = X0, Y0, X1
-                ri[nrec, 3], ri[nrec, 4], ri[nrec, 5] = Y1, X2, Y2
-                ri[nrec, 6] = xr
-                ri[nrec, 7] = yr
-                ri[nrec, 8] = cflat
+                rf[nrec], rf[1 * RCAP + nrec], rf[2 * RCAP + nrec] = pq
+                rf[3 * RCAP + nrec], rf[4 * RCAP + nrec], rf[5 * RCAP + nrec] = pp
+                rf[6 * RCAP + nrec], rf[7 * RCAP + nrec], rf[8 * RCAP + nrec] = pi
+                rf[9 * RCAP + nrec], rf[10 * RCAP + nrec], rf[11 * RCAP + nrec] = ps
+                rf[12 * RCAP + nrec] = zlo
+                rf[13 * RCAP + nrec] = zhi
+                ri[nrec], ri[1 * RCAP + nrec], ri[2 * RCAP + nrec] = X0, Y0, X1
+                ri[3 * RCAP + nrec], ri[4 * RCAP + nrec], ri[5 * RCAP + nrec] = Y1, X2, Y2
+                ri[6 * RCAP + nrec] = xr
+                ri[7 * RCAP + nrec] = yr
+                ri[8 * RCAP + nrec] = cflat
                 nrec += 1
             else:
                 for i in range(3):
