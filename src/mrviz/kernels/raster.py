@@ -149,6 +149,8 @@ def _plane3(a0, a1, a2, fx1, fy1, fx2, fy2, inv_d, ox, oy):
 NRF = 14  # q, p, i, s planes (value at the reference sample, d/dx, d/dy); zlo, zhi
 NRI = 9  # X0, Y0, X1, Y1, X2, Y2, reference sample x, y, flat colour
 RCAP = 4096  # staged triangles per flush
+RST = RCAP + 40  # row stride of the staged records: not a multiple of 4 KiB (which would
+# make loads and stores of neighbouring rows alias in the store buffer)
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -181,17 +183,17 @@ def _record(rf, ri, r, X0, Y0, X1, Y1, X2, Y2, q0, q1, q2, p0, p1, p2, i0, i1, i
     """Stage snapped triangle ``r`` (a real call: for clipped triangles, rare)."""
     xr, yr, pq, pp, pi, ps = _planes(X0, Y0, X1, Y1, X2, Y2, q0, q1, q2, p0, p1, p2, i0, i1, i2,
                                      s0, s1, s2)
-    rf[r], rf[1 * RCAP + r], rf[2 * RCAP + r] = pq
-    rf[3 * RCAP + r], rf[4 * RCAP + r], rf[5 * RCAP + r] = pp
-    rf[6 * RCAP + r], rf[7 * RCAP + r], rf[8 * RCAP + r] = pi
-    rf[9 * RCAP + r], rf[10 * RCAP + r], rf[11 * RCAP + r] = ps
-    rf[12 * RCAP + r] = zlo
-    rf[13 * RCAP + r] = zhi
-    ri[r], ri[1 * RCAP + r], ri[2 * RCAP + r] = X0, Y0, X1
-    ri[3 * RCAP + r], ri[4 * RCAP + r], ri[5 * RCAP + r] = Y1, X2, Y2
-    ri[6 * RCAP + r] = xr
-    ri[7 * RCAP + r] = yr
-    ri[8 * RCAP + r] = cflat
+    rf[r], rf[1 * RST + r], rf[2 * RST + r] = pq
+    rf[3 * RST + r], rf[4 * RST + r], rf[5 * RST + r] = pp
+    rf[6 * RST + r], rf[7 * RST + r], rf[8 * RST + r] = pi
+    rf[9 * RST + r], rf[10 * RST + r], rf[11 * RST + r] = ps
+    rf[12 * RST + r] = zlo
+    rf[13 * RST + r] = zhi
+    ri[r], ri[1 * RST + r], ri[2 * RST + r] = X0, Y0, X1
+    ri[3 * RST + r], ri[4 * RST + r], ri[5 * RST + r] = Y1, X2, Y2
+    ri[6 * RST + r] = xr
+    ri[7 * RST + r] = yr
+    ri[8 * RST + r] = cflat
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -244,23 +246,23 @@ def _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n, tile, ntx, width,
         return keys, dep, col, n + nrec
     for r in range(nrec):
         if mode == MODE_EMIT:
-            vx0, vx1, vx2 = ri[r], ri[2 * RCAP + r], ri[4 * RCAP + r]
-            vy0, vy1, vy2 = ri[RCAP + r], ri[3 * RCAP + r], ri[5 * RCAP + r]
+            vx0, vx1, vx2 = ri[r], ri[2 * RST + r], ri[4 * RST + r]
+            vy0, vy1, vy2 = ri[RST + r], ri[3 * RST + r], ri[5 * RST + r]
             bw = max(vx0, max(vx1, vx2)) - min(vx0, min(vx1, vx2))
             bh = max(vy0, max(vy1, vy2)) - min(vy0, min(vy1, vy2))
             keys, dep, col = _reserve(min(bw // SUB + 2, win[2] - win[0]),
                                       min(bh // SUB + 2, win[3] - win[1]), keys, dep, col, n)
         (area, xlo, xhi, ylo, yhi, c0, c1, c2, ex0, ex1, ex2, ey0, ey1, ey2,
-         b0, b1, b2) = E.triangle_setup(ri[r], ri[RCAP + r], ri[2 * RCAP + r], ri[3 * RCAP + r],
-                                        ri[4 * RCAP + r], ri[5 * RCAP + r],
+         b0, b1, b2) = E.triangle_setup(ri[r], ri[RST + r], ri[2 * RST + r], ri[3 * RST + r],
+                                        ri[4 * RST + r], ri[5 * RST + r],
                                         win[0], win[1], win[2], win[3])
         if area == 0 or xlo > xhi or ylo > yhi:
             continue
         wx0 = win[0]
         wy0 = win[1]
         ww = win[2] - win[0]
-        flo = np.float32(rf[12 * RCAP + r])
-        fhi = np.float32(rf[13 * RCAP + r])
+        flo = np.float32(rf[12 * RST + r])
+        fhi = np.float32(rf[13 * RST + r])
         ht = -1
         if mode == MODE_ZBUF:
             tx = (xlo - wx0) >> HZ_BITS
@@ -269,15 +271,15 @@ def _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n, tile, ntx, width,
                 ht = ty * nhx + tx
                 if flo > hz[ht]:
                     continue  # behind every sample of its tile
-        xr = ri[6 * RCAP + r]
-        yr = ri[7 * RCAP + r]
-        cflat = np.uint32(ri[8 * RCAP + r])
-        qr, qx, qy = rf[r], rf[1 * RCAP + r], rf[2 * RCAP + r]
-        pr, px, py = rf[3 * RCAP + r], rf[4 * RCAP + r], rf[5 * RCAP + r]
+        xr = ri[6 * RST + r]
+        yr = ri[7 * RST + r]
+        cflat = np.uint32(ri[8 * RST + r])
+        qr, qx, qy = rf[r], rf[1 * RST + r], rf[2 * RST + r]
+        pr, px, py = rf[3 * RST + r], rf[4 * RST + r], rf[5 * RST + r]
         ir, ix, iy, sr, sx, sy = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
         if not flat:
-            ir, ix, iy = rf[6 * RCAP + r], rf[7 * RCAP + r], rf[8 * RCAP + r]
-            sr, sx, sy = rf[9 * RCAP + r], rf[10 * RCAP + r], rf[11 * RCAP + r]
+            ir, ix, iy = rf[6 * RST + r], rf[7 * RST + r], rf[8 * RST + r]
+            sr, sx, sy = rf[9 * RST + r], rf[10 * RST + r], rf[11 * RST + r]
         nx = xhi - xlo + 1
         lanes = (nx + BLOCK - 1) // BLOCK * BLOCK
         if (mode == MODE_ZBUF and flat and lanes <= BLOCK_MAX and xlo + lanes <= win[2]
@@ -405,6 +407,7 @@ def _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n, tile, ntx, width,
 
 
 VCH = 1024  # triangles per vertex batch (vectorised transform and rejection)
+VST = VCH + 24  # row stride of the batch buffers (not a multiple of 4 KiB, as RST)
 
 
 @njit(cache=True, error_model="numpy")
@@ -534,12 +537,12 @@ def _compact(state, m, W, C, S, cin):
     j = 0
     for k in range(m):
         for a in range(9):
-            cin[a * VCH + j] = W[a, k]
-        cin[9 * VCH + j] = C[3, k]
-        cin[10 * VCH + j] = C[7, k]
-        cin[11 * VCH + j] = C[11, k]
+            cin[a * VST + j] = W[a, k]
+        cin[9 * VST + j] = C[3, k]
+        cin[10 * VST + j] = C[7, k]
+        cin[11 * VST + j] = C[11, k]
         for a in range(6):
-            cin[(12 + a) * VCH + j] = S[a, k]
+            cin[(12 + a) * VST + j] = S[a, k]
         j += state[k] == 1
     return j
 
@@ -559,9 +562,9 @@ def _setup_flat(cin, nsel, rf, ri, r0, eye, fwd, ortho, ambient, base):
     for j in range(nsel):
         k = np.uint64(j)  # unsigned indices: no negative-index wrap, so it vectorises
         r = np.uint64(r0 + j)
-        x0, y0, z0 = cin[_u(k, 0, VCH)], cin[_u(k, 1, VCH)], cin[_u(k, 2, VCH)]
-        x1, y1, z1 = cin[_u(k, 3, VCH)], cin[_u(k, 4, VCH)], cin[_u(k, 5, VCH)]
-        x2, y2, z2 = cin[_u(k, 6, VCH)], cin[_u(k, 7, VCH)], cin[_u(k, 8, VCH)]
+        x0, y0, z0 = cin[_u(k, 0, VST)], cin[_u(k, 1, VST)], cin[_u(k, 2, VST)]
+        x1, y1, z1 = cin[_u(k, 3, VST)], cin[_u(k, 4, VST)], cin[_u(k, 5, VST)]
+        x2, y2, z2 = cin[_u(k, 6, VST)], cin[_u(k, 7, VST)], cin[_u(k, 8, VST)]
         ax, ay, az = x1 - x0, y1 - y0, z1 - z0
         bx, by, bz = x2 - x0, y2 - y0, z2 - z0
         nx = ay * bz - az * by
@@ -577,12 +580,12 @@ def _setup_flat(cin, nsel, rf, ri, r0, eye, fwd, ortho, ambient, base):
         ll2 = lx * lx + ly * ly + lz * lz
         lam = abs(nx * lx + ny * ly + nz * lz) / np.sqrt(nn * ll2) if ll2 > 0.0 else 1.0
         i0 = ambient + (1.0 - ambient) * lam
-        X0, Y0 = np.int64(cin[_u(k, 12, VCH)]), np.int64(cin[_u(k, 13, VCH)])
-        X1, Y1 = np.int64(cin[_u(k, 14, VCH)]), np.int64(cin[_u(k, 15, VCH)])
-        X2, Y2 = np.int64(cin[_u(k, 16, VCH)]), np.int64(cin[_u(k, 17, VCH)])
-        q0 = 1.0 / cin[_u(k, 9, VCH)]
-        q1 = 1.0 / cin[_u(k, 10, VCH)]
-        q2 = 1.0 / cin[_u(k, 11, VCH)]
+        X0, Y0 = np.int64(cin[_u(k, 12, VST)]), np.int64(cin[_u(k, 13, VST)])
+        X1, Y1 = np.int64(cin[_u(k, 14, VST)]), np.int64(cin[_u(k, 15, VST)])
+        X2, Y2 = np.int64(cin[_u(k, 16, VST)]), np.int64(cin[_u(k, 17, VST)])
+        q0 = 1.0 / cin[_u(k, 9, VST)]
+        q1 = 1.0 / cin[_u(k, 10, VST)]
+        q2 = 1.0 / cin[_u(k, 11, VST)]
         area = (X1 - X0) * (Y2 - Y0) - (Y1 - Y0) * (X2 - X0)
         xr = X0 >> SUB_BITS
         yr = Y0 >> SUB_BITS
@@ -593,19 +596,19 @@ def _setup_flat(cin, nsel, rf, ri, r0, eye, fwd, ortho, ambient, base):
         oy = float(yr * SUB + HALF - Y0)
         qr, qx, qy = _plane3(q0, q1, q2, gx1, gy1, gx2, gy2, inv_d, ox, oy)
         pr, px, py = _plane3(d0 * q0, d1 * q1, d2 * q2, gx1, gy1, gx2, gy2, inv_d, ox, oy)
-        rf[_u(r, 0, RCAP)], rf[_u(r, 1, RCAP)], rf[_u(r, 2, RCAP)] = qr, qx, qy
-        rf[_u(r, 3, RCAP)], rf[_u(r, 4, RCAP)], rf[_u(r, 5, RCAP)] = pr, px, py
-        rf[_u(r, 12, RCAP)] = float(np.float32(min(d0, min(d1, d2))))
-        rf[_u(r, 13, RCAP)] = float(np.float32(max(d0, max(d1, d2))))
+        rf[_u(r, 0, RST)], rf[_u(r, 1, RST)], rf[_u(r, 2, RST)] = qr, qx, qy
+        rf[_u(r, 3, RST)], rf[_u(r, 4, RST)], rf[_u(r, 5, RST)] = pr, px, py
+        rf[_u(r, 12, RST)] = float(np.float32(min(d0, min(d1, d2))))
+        rf[_u(r, 13, RST)] = float(np.float32(max(d0, max(d1, d2))))
         live = nn != 0.0
-        ri[_u(r, 0, RCAP)], ri[_u(r, 1, RCAP)] = X0, Y0
-        ri[_u(r, 2, RCAP)] = X1 if live else X0
-        ri[_u(r, 3, RCAP)] = Y1 if live else Y0
-        ri[_u(r, 4, RCAP)] = X2 if live else X0
-        ri[_u(r, 5, RCAP)] = Y2 if live else Y0
-        ri[_u(r, 6, RCAP)] = xr
-        ri[_u(r, 7, RCAP)] = yr
-        ri[_u(r, 8, RCAP)] = np.int64(_pack(b0, b1, b2, i0))
+        ri[_u(r, 0, RST)], ri[_u(r, 1, RST)] = X0, Y0
+        ri[_u(r, 2, RST)] = X1 if live else X0
+        ri[_u(r, 3, RST)] = Y1 if live else Y0
+        ri[_u(r, 4, RST)] = X2 if live else X0
+        ri[_u(r, 5, RST)] = Y2 if live else Y0
+        ri[_u(r, 6, RST)] = xr
+        ri[_u(r, 7, RST)] = yr
+        ri[_u(r, 8, RST)] = np.int64(_pack(b0, b1, b2, i0))
 
 
 @njit(cache=True, error_model="numpy")
@@ -627,13 +630,13 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
     tmp = np.empty((9, NATTR))
     csx = np.empty(9, np.int64)
     csy = np.empty(9, np.int64)
-    rf = np.zeros(NRF * RCAP)  # staged triangles: rows of RCAP
-    ri = np.zeros(NRI * RCAP, np.int64)
+    rf = np.zeros(NRF * RST)  # staged triangles: rows of RST
+    ri = np.zeros(NRI * RST, np.int64)
     nrec = np.int64(0)
-    W = np.empty((9, VCH))
-    C = np.empty((12, VCH))
-    S = np.empty((6, VCH))
-    cin = np.empty(18 * VCH)
+    W = np.empty((9, VST))
+    C = np.empty((12, VST))
+    S = np.empty((6, VST))
+    cin = np.empty(18 * VST)
     wx0, wy0, wx1, wy1 = win[0], win[1], win[2], win[3]
     nhx = max(1, (wx1 - wx0 + (1 << HZ_BITS) - 1) >> HZ_BITS)
     nhy = max(1, (wy1 - wy0 + (1 << HZ_BITS) - 1) >> HZ_BITS)
@@ -722,17 +725,17 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
                 xr, yr, pq, pp, pi, ps = _planes(X0, Y0, X1, Y1, X2, Y2, q0, q1, q2, d0 * q0,
                                                  d1 * q1, d2 * q2, i0 * q0, i1 * q1, i2 * q2,
                                                  s0 * q0, s1 * q1, s2 * q2)
-                rf[nrec], rf[1 * RCAP + nrec], rf[2 * RCAP + nrec] = pq
-                rf[3 * RCAP + nrec], rf[4 * RCAP + nrec], rf[5 * RCAP + nrec] = pp
-                rf[6 * RCAP + nrec], rf[7 * RCAP + nrec], rf[8 * RCAP + nrec] = pi
-                rf[9 * RCAP + nrec], rf[10 * RCAP + nrec], rf[11 * RCAP + nrec] = ps
-                rf[12 * RCAP + nrec] = zlo
-                rf[13 * RCAP + nrec] = zhi
-                ri[nrec], ri[1 * RCAP + nrec], ri[2 * RCAP + nrec] = X0, Y0, X1
-                ri[3 * RCAP + nrec], ri[4 * RCAP + nrec], ri[5 * RCAP + nrec] = Y1, X2, Y2
-                ri[6 * RCAP + nrec] = xr
-                ri[7 * RCAP + nrec] = yr
-                ri[8 * RCAP + nrec] = cflat
+                rf[nrec], rf[1 * RST + nrec], rf[2 * RST + nrec] = pq
+                rf[3 * RST + nrec], rf[4 * RST + nrec], rf[5 * RST + nrec] = pp
+                rf[6 * RST + nrec], rf[7 * RST + nrec], rf[8 * RST + nrec] = pi
+                rf[9 * RST + nrec], rf[10 * RST + nrec], rf[11 * RST + nrec] = ps
+                rf[12 * RST + nrec] = zlo
+                rf[13 * RST + nrec] = zhi
+                ri[nrec], ri[1 * RST + nrec], ri[2 * RST + nrec] = X0, Y0, X1
+                ri[3 * RST + nrec], ri[4 * RST + nrec], ri[5 * RST + nrec] = Y1, X2, Y2
+                ri[6 * RST + nrec] = xr
+                ri[7 * RST + nrec] = yr
+                ri[8 * RST + nrec] = cflat
                 nrec += 1
             else:
                 for i in range(3):
