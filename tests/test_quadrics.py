@@ -132,6 +132,39 @@ def test_cluster_triangles_matches_reference():
     assert triples.tolist() == ref_triples
 
 
+def test_accumulator_that_fills_up_flushes_what_sums_to_the_reference():
+    """A task's accumulator at a tiny budget grows, fills up and hands out its
+    sums several times; summed per cell and deduplicated (first wins) across the
+    flushes, they are the per-triangle reference over the whole stream."""
+    rng = np.random.default_rng(3)
+    centres = np.tile(rng.random((9000, 1, 3)) * 0.98, (1, 3, 1))
+    base = (centres + 0.02 * rng.random((9000, 3, 3))).reshape(-1, 9).astype(np.float32)
+    tris = np.concatenate([base, base[::-1]])
+    origin, step, inv, dims = _grid((40, 41, 42))
+    acc = Q.CellAccumulator(ZERO, origin, inv, dims, memory=8 * 112 * 6000)
+    parts = []
+    for s in range(0, len(tris), 1000):
+        parts.extend(acc.add(tris[s:s + 1000]))
+    parts.append(acc.take())
+    assert len(parts) >= 3 and len(acc.cells) > 1 << 12  # it grew, then flushed
+    ref_sums, ref_triples, _ = _reference_cluster(tris, origin, inv, dims)
+    sums: dict[int, np.ndarray] = {}
+    seen: set[frozenset] = set()
+    triples = []
+    for cells, quads, trip in parts:
+        assert len(set(cells.tolist())) == len(cells)
+        for c, q in zip(cells.tolist(), quads, strict=True):
+            sums[c] = sums.get(c, 0) + q
+        for t in trip.tolist():
+            if frozenset(t) not in seen:
+                seen.add(frozenset(t))
+                triples.append(t)
+    assert sorted(sums) == sorted(ref_sums)
+    for c, q in sums.items():
+        np.testing.assert_allclose(q, ref_sums[c], rtol=1e-12, atol=1e-15)
+    assert triples == ref_triples
+
+
 def test_sum_quadrics_and_unique_triples():
     keys = np.array([1, 1, 4, 7, 7, 7], np.uint64)
     q = np.arange(60, dtype=float).reshape(6, 10)

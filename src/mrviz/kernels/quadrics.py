@@ -73,6 +73,8 @@ the kernels' private helpers (``_plane_quadric``, ``_solve_cell``).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 from numba import njit
 
@@ -84,10 +86,11 @@ SV_THRESHOLD = 1e-3
 # --------------------------------------------------------------------------- per triangle
 
 
-@njit(cache=True)
-def _plane_quadric(x0, y0, z0, x1, y1, z1, x2, y2, z2, out):
+@njit(cache=True, inline="always")
+def _plane_coeffs(x0, y0, z0, x1, y1, z1, x2, y2, z2):
     """Area-weighted plane quadric of one triangle (coordinates already relative
-    to the reference point) written into ``out[0:10]``."""
+    to the reference point) as a tuple of its 10 coefficients (scalars, so that
+    a kernel keeps them in registers)."""
     ux = x1 - x0
     uy = y1 - y0
     uz = z1 - z0
@@ -99,24 +102,23 @@ def _plane_quadric(x0, y0, z0, x1, y1, z1, x2, y2, z2, out):
     nz = ux * vy - uy * vx
     ln = np.sqrt(nx * nx + ny * ny + nz * nz)
     if ln == 0.0 or not np.isfinite(ln):
-        for t in range(10):
-            out[t] = 0.0
-        return
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     area = 0.5 * ln
     nx /= ln
     ny /= ln
     nz /= ln
     d = -(nx * x0 + ny * y0 + nz * z0)
-    out[0] = area * nx * nx
-    out[1] = area * nx * ny
-    out[2] = area * nx * nz
-    out[3] = area * nx * d
-    out[4] = area * ny * ny
-    out[5] = area * ny * nz
-    out[6] = area * ny * d
-    out[7] = area * nz * nz
-    out[8] = area * nz * d
-    out[9] = area * d * d
+    return (area * nx * nx, area * nx * ny, area * nx * nz, area * nx * d,
+            area * ny * ny, area * ny * nz, area * ny * d,
+            area * nz * nz, area * nz * d, area * d * d)
+
+
+@njit(cache=True)
+def _plane_quadric(x0, y0, z0, x1, y1, z1, x2, y2, z2, out):
+    """:func:`_plane_coeffs` written into ``out[0:10]``."""
+    q = _plane_coeffs(x0, y0, z0, x1, y1, z1, x2, y2, z2)
+    for t in range(10):
+        out[t] = q[t]
 
 
 @njit(cache=True)
@@ -194,6 +196,15 @@ def _cell_key(x, y, z, origin, inv_step, dims):
     return np.uint64(i) + np.uint64(dims[0]) * (np.uint64(j) + np.uint64(dims[1]) * np.uint64(k))
 
 
+@njit(cache=True, inline="always")
+def _key3(x, y, z, ox, oy, oz, ix, iy, iz, nx, ny, nz):
+    """:func:`_cell_key` with the grid as scalars."""
+    i = _axis_cell(x, ox, ix, nx)
+    j = _axis_cell(y, oy, iy, ny)
+    k = _axis_cell(z, oz, iz, nz)
+    return np.uint64(i) + np.uint64(nx) * (np.uint64(j) + np.uint64(ny) * np.uint64(k))
+
+
 @njit(cache=True)
 def cell_ids(points, origin, inv_step, dims):
     """Linear cell key of every point.
@@ -246,88 +257,121 @@ def _hash(key, shift):
 
 
 @njit(cache=True, inline="always")
-def _slot(key, pk0, pk1, pk2, ps0, ps1, ps2, hkeys, hslot, cells, quad, m, shift, mask):
-    """Accumulator row of cell ``key`` (inserted, zeroed, if new); the previous
-    triangle's cells are checked first, as neighbours in a mesh share most cells."""
+def _slot(key, pk0, pk1, pk2, ps0, ps1, ps2, index, hkeys, hmask, hshift, cells, quad, m):
+    """Accumulator row of cell ``key`` (inserted, zeroed, if new) and the new row
+    count; ``hkeys``/``index`` are an open-addressing hash table of the rows.
+    The previous triangle's cells are checked first, as neighbours in a mesh
+    share most cells. (A dense table of the grid instead of the hash, as VTK
+    has, measured 2-3x slower here even when the branch to it was never taken.)"""
     if key == pk0:
         return ps0, m
     if key == pk1:
         return ps1, m
     if key == pk2:
         return ps2, m
-    h = _hash(key, shift)
+    h = _hash(key, hshift)
     while hkeys[h] != key and hkeys[h] != EMPTY:
-        h = (h + 1) & mask
-    if hkeys[h] == EMPTY:
-        hkeys[h] = key
-        hslot[h] = m
-        cells[m] = key
-        for a in range(10):
-            quad[m, a] = 0.0
-        return m, m + 1
-    return hslot[h], m
+        h = (h + 1) & hmask
+    if hkeys[h] == key:
+        return np.int64(index[h]), m
+    hkeys[h] = key
+    index[h] = m
+    cells[m] = key
+    for a in range(10):
+        quad[m, a] = 0.0
+    return m, m + 1
+
+
+@njit(cache=True, inline="always")
+def _add_quadric(quad, s, q, f):
+    """``quad[s] += f * q`` for a 10-tuple ``q`` (written out: kept in registers)."""
+    quad[s, 0] += f * q[0]
+    quad[s, 1] += f * q[1]
+    quad[s, 2] += f * q[2]
+    quad[s, 3] += f * q[3]
+    quad[s, 4] += f * q[4]
+    quad[s, 5] += f * q[5]
+    quad[s, 6] += f * q[6]
+    quad[s, 7] += f * q[7]
+    quad[s, 8] += f * q[8]
+    quad[s, 9] += f * q[9]
+
+
+@njit(cache=True, inline="always")
+def _log2(cap):
+    bits = 0
+    while (1 << bits) < cap:
+        bits += 1
+    return bits
 
 
 @njit(cache=True)
-def cluster_triangles(tris, ref, origin, inv_step, dims):
-    """Map kernel: quadrics summed per cell and the distinct cell triangles of a chunk.
+def cluster_into(tris, start, ref, origin, inv_step, dims, hkeys, index, cells, quad, m,
+                 tkeys, triples, k):
+    """Map kernel: add triangles to a cell accumulator until it is full.
 
-    For every triangle with finite corners: its plane quadric is added to the
-    cell of each of its three corners (twice to a cell holding two corners, as
-    VTK does); if the three cells are distinct the triangle's cell triple is
-    kept, rotated cyclically so that its smallest cell comes first (the
-    orientation is kept), once per set of three cells (the first occurrence
-    wins).
+    For every triangle ``tris[start:]`` with finite corners: its plane quadric
+    is added to the cell of each of its three corners (twice to a cell holding
+    two corners, as VTK does); if the three cells are distinct the triangle's
+    cell triple is kept, rotated cyclically so that its smallest cell comes
+    first (the orientation is kept), once per set of three cells (the first
+    occurrence wins). The accumulator lives across calls (a whole map task);
+    :class:`CellAccumulator` owns, grows and empties it.
 
     Parameters
     ----------
     tris : numpy.ndarray, shape (n, 9), float32 or float64
+    start : int
+        First triangle to add.
     ref : numpy.ndarray, shape (3,), float64
         Reference point of the quadrics.
     origin, inv_step : numpy.ndarray, shape (3,), float64
     dims : numpy.ndarray, shape (3,), int64
+    hkeys : numpy.ndarray, shape (cap,), uint64
+        Cell hash table (``cap`` a power of two, ``EMPTY`` slots).
+    index : numpy.ndarray, shape (cap,), int32
+        The row of each ``hkeys`` slot.
+    cells : numpy.ndarray, shape (c,), uint64
+    quad : numpy.ndarray, shape (c, 10), float64
+        Rows ``[0, m)``: occupied cells (first appearance order) and their
+        summed quadrics.
+    m : int
+    tkeys : numpy.ndarray, shape (tcap, 3), uint64
+        Triple hash table (``tcap`` a power of two), canonical
+        ``(c0, min(c1, c2), max(c1, c2))``, ``EMPTY`` slots.
+    triples : numpy.ndarray, shape (kc, 3), uint64
+        Rows ``[0, k)``: the kept cell triples ``(c0, c1, c2)``, ``c0`` smallest.
+    k : int
 
     Returns
     -------
-    cells : numpy.ndarray, shape (m,), uint64
-        Occupied cells, in order of first appearance.
-    quadrics : numpy.ndarray, shape (m, 10), float64
-        Summed quadric of each cell.
-    triples : numpy.ndarray, shape (k, 3), uint64
-        Cell triangles ``(c0, c1, c2)`` with ``c0 < c1`` and ``c0 < c2``.
+    stop : int
+        The next triangle to add: ``n`` when all were added, less when a table
+        filled up (grow or empty it, then call again from ``stop``).
+    m, k : int
+        New row counts.
     skipped : int
         Triangles skipped for a non-finite coordinate.
     """
     n = tris.shape[0]
-    cap = 16
-    bits = 4
-    while cap < 4 * n:  # 3n cells at most: load factor <= 0.75
-        cap *= 2
-        bits += 1
-    mask = cap - 1
-    shift = np.uint64(64 - bits)
-    hkeys = np.full(cap, EMPTY, np.uint64)
-    hslot = np.empty(cap, np.int64)
-    cells = np.empty(3 * n, np.uint64)
-    quad = np.empty((3 * n, 10), np.float64)  # rows zeroed when a cell is first seen
-    m = 0
-
-    tcap = 16
-    tbits = 4
-    while tcap < 2 * n:
-        tcap *= 2
-        tbits += 1
-    tmask = tcap - 1
-    tshift = np.uint64(64 - tbits)
-    tkeys = np.full((tcap, 3), EMPTY, np.uint64)
-    triples = np.empty((n, 3), np.uint64)
-    k = 0
-
-    q = np.empty(10, np.float64)
-    pk0 = pk1 = pk2 = EMPTY  # cells of the previous triangle and their slots
+    hmask = hkeys.shape[0] - 1
+    hshift = np.uint64(64 - _log2(hkeys.shape[0]))
+    ccap = min(cells.shape[0], hkeys.shape[0] * 3 // 4)
+    tmask = tkeys.shape[0] - 1
+    tshift = np.uint64(64 - _log2(tkeys.shape[0]))
+    kcap = min(triples.shape[0], tkeys.shape[0] * 3 // 4)
+    # the grid and the reference point as scalars: the stores into the tables
+    # below could alias argument arrays, which would make them reloaded
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    ix, iy, iz = inv_step[0], inv_step[1], inv_step[2]
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    rx, ry, rz = ref[0], ref[1], ref[2]
+    pk0 = pk1 = pk2 = EMPTY  # cells of the previous triangle and their rows
     ps0 = ps1 = ps2 = 0
     skipped = 0
-    for t in range(n):
+    for t in range(start, n):
+        if m + 3 > ccap or k + 1 > kcap:
+            return t, m, k, skipped
         x0 = np.float64(tris[t, 0])
         y0 = np.float64(tris[t, 1])
         z0 = np.float64(tris[t, 2])
@@ -341,23 +385,24 @@ def cluster_triangles(tris, ref, origin, inv_step, dims):
         if not np.isfinite(x0 + y0 + z0 + x1 + y1 + z1 + x2 + y2 + z2):
             skipped += 1
             continue
-        c0 = _cell_key(x0, y0, z0, origin, inv_step, dims)
-        c1 = _cell_key(x1, y1, z1, origin, inv_step, dims)
-        c2 = _cell_key(x2, y2, z2, origin, inv_step, dims)
-        _plane_quadric(
-            x0 - ref[0], y0 - ref[1], z0 - ref[2],
-            x1 - ref[0], y1 - ref[1], z1 - ref[2],
-            x2 - ref[0], y2 - ref[1], z2 - ref[2],
-            q,
-        )
-        s0, m = _slot(c0, pk0, pk1, pk2, ps0, ps1, ps2, hkeys, hslot, cells, quad, m, shift, mask)
-        s1, m = _slot(c1, pk0, pk1, pk2, ps0, ps1, ps2, hkeys, hslot, cells, quad, m, shift, mask)
-        s2, m = _slot(c2, pk0, pk1, pk2, ps0, ps1, ps2, hkeys, hslot, cells, quad, m, shift, mask)
-        for a in range(10):
-            qa = q[a]
-            quad[s0, a] += qa
-            quad[s1, a] += qa
-            quad[s2, a] += qa
+        c0 = _key3(x0, y0, z0, ox, oy, oz, ix, iy, iz, nx, ny, nz)
+        c1 = _key3(x1, y1, z1, ox, oy, oz, ix, iy, iz, nx, ny, nz)
+        c2 = _key3(x2, y2, z2, ox, oy, oz, ix, iy, iz, nx, ny, nz)
+        q = _plane_coeffs(x0 - rx, y0 - ry, z0 - rz, x1 - rx, y1 - ry, z1 - rz,
+                          x2 - rx, y2 - ry, z2 - rz)
+        s0, m = _slot(c0, pk0, pk1, pk2, ps0, ps1, ps2, index, hkeys, hmask, hshift,
+                      cells, quad, m)
+        if c1 == c0 and c2 == c0:  # most triangles lie in one cell
+            _add_quadric(quad, s0, q, 3.0)
+            pk0, pk1, pk2, ps0, ps1, ps2 = c0, c1, c2, s0, s0, s0
+            continue
+        s1, m = _slot(c1, pk0, pk1, pk2, ps0, ps1, ps2, index, hkeys, hmask, hshift,
+                      cells, quad, m)
+        s2, m = _slot(c2, pk0, pk1, pk2, ps0, ps1, ps2, index, hkeys, hmask, hshift,
+                      cells, quad, m)
+        _add_quadric(quad, s0, q, 1.0)
+        _add_quadric(quad, s1, q, 1.0)
+        _add_quadric(quad, s2, q, 1.0)
         pk0, pk1, pk2, ps0, ps1, ps2 = c0, c1, c2, s0, s1, s2
         if c0 != c1 and c0 != c2 and c1 != c2:
             # rotate so that the smallest cell is first (keeps orientation)
@@ -369,8 +414,7 @@ def cluster_triangles(tris, ref, origin, inv_step, dims):
                 a0, a1, a2 = c2, c0, c1
             lo = min(a1, a2)
             hi = max(a1, a2)
-            hk = a0 ^ (lo * np.uint64(0xC2B2AE3D27D4EB4F)) ^ (hi * np.uint64(0x165667B19E3779F9))
-            h = _hash(hk, tshift)
+            h = _hash(_triple_hash(a0, lo, hi), tshift)
             while True:
                 if tkeys[h, 0] == EMPTY:
                     tkeys[h, 0] = a0
@@ -384,7 +428,166 @@ def cluster_triangles(tris, ref, origin, inv_step, dims):
                 if tkeys[h, 0] == a0 and tkeys[h, 1] == lo and tkeys[h, 2] == hi:
                     break
                 h = (h + 1) & tmask
-    return cells[:m].copy(), quad[:m].copy(), triples[:k].copy(), skipped
+    return n, m, k, skipped
+
+
+@njit(cache=True, inline="always")
+def _triple_hash(a0, lo, hi):
+    return a0 ^ (lo * np.uint64(0xC2B2AE3D27D4EB4F)) ^ (hi * np.uint64(0x165667B19E3779F9))
+
+
+@njit(cache=True)
+def _rehash_cells(cells, m, cap):
+    """A cell hash table of ``cap`` slots (a power of two) holding rows ``[0, m)``."""
+    hkeys = np.full(cap, EMPTY, np.uint64)
+    index = np.empty(cap, np.int32)
+    shift = np.uint64(64 - _log2(cap))
+    for r in range(m):
+        h = _hash(cells[r], shift)
+        while hkeys[h] != EMPTY:
+            h = (h + 1) & (cap - 1)
+        hkeys[h] = cells[r]
+        index[h] = r
+    return hkeys, index
+
+
+@njit(cache=True)
+def _rehash_triples(triples, k, cap):
+    """A triple hash table of ``cap`` slots (a power of two) holding rows ``[0, k)``."""
+    tkeys = np.full((cap, 3), EMPTY, np.uint64)
+    shift = np.uint64(64 - _log2(cap))
+    for r in range(k):
+        a0 = triples[r, 0]
+        lo = min(triples[r, 1], triples[r, 2])
+        hi = max(triples[r, 1], triples[r, 2])
+        h = _hash(_triple_hash(a0, lo, hi), shift)
+        while tkeys[h, 0] != EMPTY:
+            h = (h + 1) & (cap - 1)
+        tkeys[h, 0] = a0
+        tkeys[h, 1] = lo
+        tkeys[h, 2] = hi
+    return tkeys
+
+
+#: Bytes per accumulator row: the cell key, 10 float64 and 2 hash slots (12 bytes each).
+_CELL_ROW = 112
+#: Bytes per kept triple: the row and 2 hash slots (24 bytes each).
+_TRIPLE_ROW = 72
+
+
+class CellAccumulator:
+    """The quadric sums and distinct cell triples of a stream of triangles, in
+    bounded memory: what one map task combines before it emits anything.
+
+    The tables start small and double as cells and triples appear, up to an
+    eighth of ``memory`` each; when one is full at that size, :meth:`add` hands
+    out what the accumulator holds and starts again empty (the combine and the
+    reduce sum and deduplicate across such flushes).
+
+    Parameters
+    ----------
+    ref, origin, inv_step : numpy.ndarray, shape (3,), float64
+    dims : numpy.ndarray, shape (3,), int64
+    memory : int
+        Memory budget of the caller in bytes.
+    """
+
+    def __init__(self, ref, origin, inv_step, dims, memory: int = 512 << 20):
+        self.ref, self.origin, self.inv_step, self.dims = ref, origin, inv_step, dims
+        self.max_cells = max(64, memory // 8 // _CELL_ROW)
+        self.max_triples = max(64, memory // 8 // _TRIPLE_ROW)
+        self.skipped = 0
+        self._reset(min(1 << 12, self.max_cells), min(1 << 12, self.max_triples))
+
+    def _reset(self, ccap: int, tcap: int) -> None:
+        self.cells = np.empty(ccap, np.uint64)
+        self.quad = np.empty((ccap, 10), np.float64)
+        self.hkeys, self.index = _rehash_cells(self.cells, 0, _pow2(ccap * 4 // 3 + 1))
+        self.triples = np.empty((tcap, 3), np.uint64)
+        self.tkeys = np.full((_pow2(tcap * 4 // 3 + 1), 3), EMPTY, np.uint64)
+        self.m = self.k = 0
+
+    def add(self, tris: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Add ``(n, 9)`` triangles; yields ``(cells, quadrics, triples)`` (as
+        :meth:`take`) whenever the accumulator is full."""
+        start = 0
+        while start < len(tris):
+            start, self.m, self.k, skipped = cluster_into(
+                tris, start, self.ref, self.origin, self.inv_step, self.dims, self.hkeys,
+                self.index, self.cells, self.quad, self.m, self.tkeys, self.triples, self.k)
+            self.skipped += skipped
+            if start < len(tris) and not self._grow():
+                yield self.take()
+
+    def _grow(self) -> bool:
+        """Double whichever table is full, if the budget allows."""
+        grew = False
+        if self.m + 3 > min(len(self.cells), len(self.hkeys) * 3 // 4) and \
+                len(self.cells) < self.max_cells:
+            c = min(2 * len(self.cells), self.max_cells)
+            self.cells = _extend(self.cells, c, self.m)
+            self.quad = _extend(self.quad, c, self.m)
+            self.hkeys, self.index = _rehash_cells(self.cells, self.m, _pow2(c * 4 // 3 + 1))
+            grew = True
+        if self.k + 1 > min(len(self.triples), len(self.tkeys) * 3 // 4) and \
+                len(self.triples) < self.max_triples:
+            c = min(2 * len(self.triples), self.max_triples)
+            self.triples = _extend(self.triples, c, self.k)
+            self.tkeys = _rehash_triples(self.triples, self.k, _pow2(c * 4 // 3 + 1))
+            grew = True
+        return grew
+
+    def take(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What the accumulator holds, and empty it.
+
+        Returns
+        -------
+        cells : numpy.ndarray, shape (m,), uint64
+            Occupied cells, in order of first appearance.
+        quadrics : numpy.ndarray, shape (m, 10), float64
+            Summed quadric of each cell, about ``ref``.
+        triples : numpy.ndarray, shape (k, 3), uint64
+            Cell triangles ``(c0, c1, c2)`` with ``c0 < c1`` and ``c0 < c2``.
+        """
+        out = self.cells[:self.m].copy(), self.quad[:self.m].copy(), self.triples[:self.k].copy()
+        self._reset(len(self.cells), len(self.triples))
+        return out
+
+
+def _pow2(n: int) -> int:
+    return 1 << max(4, (int(n) - 1).bit_length())
+
+
+def _extend(a: np.ndarray, rows: int, used: int) -> np.ndarray:
+    out = np.empty((rows,) + a.shape[1:], a.dtype)
+    out[:used] = a[:used]
+    return out
+
+
+def cluster_triangles(tris, ref, origin, inv_step, dims):
+    """Quadrics summed per cell and the distinct cell triangles of one batch of
+    triangles (:class:`CellAccumulator` over ``tris`` alone, unbounded).
+
+    Parameters
+    ----------
+    tris : numpy.ndarray, shape (n, 9), float32 or float64
+    ref : numpy.ndarray, shape (3,), float64
+    origin, inv_step : numpy.ndarray, shape (3,), float64
+    dims : numpy.ndarray, shape (3,), int64
+
+    Returns
+    -------
+    cells, quadrics, triples
+        As :meth:`CellAccumulator.take`.
+    skipped : int
+        Triangles skipped for a non-finite coordinate.
+    """
+    acc = CellAccumulator(ref, origin, inv_step, dims)
+    acc.max_cells = acc.max_triples = 3 * len(tris) + 64  # never full
+    flushed = list(acc.add(tris))
+    assert not flushed
+    cells, quads, triples = acc.take()
+    return cells, quads, triples, acc.skipped
 
 
 # --------------------------------------------------------------------------- combine / reduce side
