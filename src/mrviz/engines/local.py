@@ -10,7 +10,6 @@ files and are never recomputed when a reduce task fails.
 from __future__ import annotations
 
 import contextlib
-import multiprocessing as mp
 import os
 import pickle
 import signal
@@ -21,8 +20,11 @@ from collections import deque
 from multiprocessing.connection import wait
 
 from mrviz.engines.driver import FileDriver
+from mrviz.engines.forkserver import context, prestart
 from mrviz.engines.localfs import TaskSpec, execute
 from mrviz.errors import InputError, JobFailed, describe
+
+__all__ = ["LocalDriver", "prestart"]
 
 
 def _worker_main(conn, steps_blob: bytes) -> None:
@@ -97,17 +99,6 @@ class _Worker:
         self.proc.join(timeout=5)
 
 
-def prestart(modules: tuple[str, ...] = ()) -> None:
-    """Start the pool's fork server now: it imports numpy, numba and the task
-    code (about 0.7 s of CPU), and ``modules`` (the job's, so that workers do
-    not import them when they unpickle the steps), while the caller still opens
-    its input and plans its job, instead of after. A no-op when it already runs."""
-    from multiprocessing import forkserver
-
-    mp.get_context("forkserver").set_forkserver_preload(["mrviz.engines.warm", *modules])
-    forkserver.ensure_running()
-
-
 class LocalDriver(FileDriver):
     """Runs tasks on a pool of ``settings.workers`` processes."""
 
@@ -115,8 +106,7 @@ class LocalDriver(FileDriver):
 
     def __init__(self, settings):
         super().__init__(settings)
-        self._ctx = mp.get_context("forkserver")
-        self._ctx.set_forkserver_preload(["mrviz.engines.warm"])
+        self._ctx = context()
         self._workers: list[_Worker] = []
         self._steps_id = None
 
