@@ -69,7 +69,7 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     require_file(args.volume)
     if args.engine == "local":
-        from mrviz.engines.local import prestart
+        from mrviz.engines.forkserver import prestart
 
         # the pool loads while this process imports, opens and plans
         prestart(("mrviz.jobs.isosurface", "mrviz.jobs.isosurface_parts"))

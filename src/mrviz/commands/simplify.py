@@ -32,7 +32,7 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     require_file(args.input)
     if args.engine == "local":
-        from mrviz.engines.local import prestart
+        from mrviz.engines.forkserver import prestart
 
         # the pool loads while this process imports and converts the input
         prestart(("mrviz.jobs.simplify", "mrviz.kernels.quadrics"))

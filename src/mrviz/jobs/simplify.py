@@ -17,13 +17,16 @@ Step 1, ``cluster``
 -------------------
 *map* (one task per byte range of the triangle soup, read in 4 MiB chunks):
 for every triangle with finite coordinates its area-weighted plane quadric and
-the cells of its corners. Per chunk, a hash table sums the quadrics per cell (in
-float64); each sum is then re-expressed about its cell's centre without the
-constant term, which leaves 9 coefficients of the cell's own scale, shipped as
-float32 (``Q`` records: cell -> quadric; 37-byte records instead of 81 -- the
-rounding, ~1e-7 relative, moves vertices by ~1e-5 of a cell), and every
-triangle spanning three distinct cells yields its cell triple, rotated so that
-its smallest cell comes first (orientation kept) and kept once per set of cells
+the cells of its corners. One accumulator per task
+(:class:`~mrviz.kernels.quadrics.CellAccumulator`, hash tables that grow up to
+a quarter of the task's memory) sums the quadrics per cell (in float64) and
+keeps the distinct triples; it emits when the task ends (or when full). Each
+sum is then re-expressed about its cell's centre without the constant term,
+which leaves 9 coefficients of the cell's own scale, shipped as float32 (``Q``
+records: cell -> quadric; 37-byte records instead of 81 -- the rounding, ~1e-7
+relative, moves vertices by ~1e-5 of a cell), and every triangle spanning
+three distinct cells yields its cell triple, rotated so that its smallest cell
+comes first (orientation kept) and kept once per set of cells
 (``T`` records: smallest cell -> triple, its cells as raw bytes of the record).
 
 *combine*: per spill of a map task, ``Q`` records of one cell are summed and
@@ -68,8 +71,8 @@ the vertex blocks, then the face blocks, in part order by kernel file copies
 (``copy_file_range``); a soup output is streamed from the joined PLY. The
 driver never holds the output mesh.
 
-Memory: a map task holds one chunk and its hash tables (bounded by the chunk
-size); combine and reduce work on the engine's memory-bounded buffers and
+Memory: a map task holds one chunk and its accumulator (at most a quarter of
+the task's memory); combine and reduce work on the engine's memory-bounded buffers and
 sorted chunks; nothing grows with the input except the engine's spill files.
 
 Output triangles never repeat a vertex (their cells are distinct), appear once
@@ -247,16 +250,25 @@ def soup_chunks(split, ctx: TaskContext | None, chunk_bytes: int) -> Iterator[np
 
 
 def _cluster_map(split, ctx: TaskContext, grid: ClusterGrid) -> Iterator[Batch]:
-    from mrviz.kernels.quadrics import cluster_triangles, localize_quadrics
+    """One accumulator for the whole task: it emits once at the end (or when
+    its tables reach their share of the task's memory), so the shuffle gets one
+    quadric per occupied cell and one triple per output triangle per task."""
+    from mrviz.kernels.quadrics import CellAccumulator, localize_quadrics
 
     origin, step, inv, dims, ref = grid.arrays()
-    for tris in soup_chunks(split, ctx, MAP_CHUNK_BYTES):
-        cells, quads, triples, skipped = cluster_triangles(tris, ref, origin, inv, dims)
-        ctx.count("triangles_in", len(tris))
-        if skipped:
-            ctx.count("triangles_nonfinite", skipped)
+
+    def emit(cells, quads, triples) -> Batch:
         local = localize_quadrics(cells, quads, ref, origin, step, dims)
-        yield _cluster_batch(cells, local, triples)
+        return _cluster_batch(cells, local, triples)
+
+    acc = CellAccumulator(ref, origin, inv, dims, ctx.memory)
+    for tris in soup_chunks(split, ctx, MAP_CHUNK_BYTES):
+        ctx.count("triangles_in", len(tris))
+        for full in acc.add(tris):
+            yield emit(*full)
+    if acc.skipped:
+        ctx.count("triangles_nonfinite", acc.skipped)
+    yield emit(*acc.take())
 
 
 def _cluster_batch(cells: np.ndarray, quads: np.ndarray, triples: np.ndarray,
