@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import os
 import shutil
+import threading
 from collections.abc import Callable
 
 import numpy as np
@@ -272,6 +273,7 @@ class TileStore:
         self.empty = tuple(int(c) for c in empty)
         self.top = max_level(width, height)
         self._empty: dict[tuple[int, int], str] = {}
+        self._empty_lock = threading.Lock()
 
     def path(self, level: int, col: int, row: int) -> str:
         return tile_path(self.files, level, col, row, self.fmt)
@@ -301,11 +303,12 @@ class TileStore:
         shape = self.shape(level, col, row)
         p = self.path(level, col, row)
         os.makedirs(os.path.dirname(p), exist_ok=True)
-        src = self._empty.get(shape)
-        if src is None:
-            src = os.path.join(self.files, f".empty_{shape[1]}x{shape[0]}.{self.fmt}")
-            _write_tile_file(src, self.empty_tile(shape), self.fmt)
-            self._empty[shape] = src
+        with self._empty_lock:  # build_levels writes from several threads
+            src = self._empty.get(shape)
+            if src is None:
+                src = os.path.join(self.files, f".empty_{shape[1]}x{shape[0]}.{self.fmt}")
+                _write_tile_file(src, self.empty_tile(shape), self.fmt)
+                self._empty[shape] = src
         try:
             os.link(src, p)
         except OSError:
@@ -345,20 +348,31 @@ class TileStore:
         """Write levels ``from_level - 1`` down to ``to_level`` from the tiles of
         ``from_level`` (optionally only the parents of the given tile columns and
         rows of ``from_level``); missing children count as transparent."""
-        for level in range(from_level - 1, to_level - 1, -1):
-            ncols, nrows = tile_grid(self.width, self.height, level, self.tile)
-            if cols is not None:
-                cols = range(cols.start // 2, -(-cols.stop // 2))
-                rows = range(rows.start // 2, -(-rows.stop // 2))
-            for row in (rows if rows is not None else range(nrows)):
-                for col in (cols if cols is not None else range(ncols)):
-                    if col >= ncols or row >= nrows:
-                        continue
-                    t = self.parent(level, col, row)
-                    if t is None:
-                        self.write_empty(level, col, row)
-                    else:
-                        self.write(level, col, row, t)
+        from concurrent.futures import ThreadPoolExecutor
+
+        def one(level: int, col: int, row: int) -> None:
+            t = self.parent(level, col, row)
+            if t is None:
+                self.write_empty(level, col, row)
+            else:
+                self.write(level, col, row, t)
+
+        # a level's tiles are independent; decoding, halving (nogil) and encoding
+        # release the GIL, so threads use the cores the finished tasks left idle
+        with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+            for level in range(from_level - 1, to_level - 1, -1):
+                ncols, nrows = tile_grid(self.width, self.height, level, self.tile)
+                if cols is not None:
+                    cols = range(cols.start // 2, -(-cols.stop // 2))
+                    rows = range(rows.start // 2, -(-rows.stop // 2))
+                todo = [(col, row) for row in (rows if rows is not None else range(nrows))
+                        for col in (cols if cols is not None else range(ncols))
+                        if col < ncols and row < nrows]
+                if len(todo) < 4:
+                    for col, row in todo:
+                        one(level, col, row)
+                else:
+                    list(pool.map(lambda cr, lv=level: one(lv, *cr), todo))
 
     def fill_missing(self, level: int) -> int:
         """Write transparent tiles where ``level`` has none; returns how many."""

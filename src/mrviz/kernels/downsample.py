@@ -6,7 +6,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def halve_rgba(block, eh, ew, h, w):
     """Average 2 x 2 pixels of a straight-alpha RGBA block in premultiplied colour.
 
