@@ -7,7 +7,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mrviz.kernels.sort import argsort_keys, gather, partition_scatter
+from mrviz.kernels.sort import (
+    argsort_keys,
+    gather,
+    partition_scatter,
+    partition_scatter_batches,
+)
 
 
 @pytest.mark.parametrize("n, lo, hi", [(0, 0, 1), (1, 0, 1), (5000, 0, 7), (100_000, 0, 2**64),
@@ -50,3 +55,27 @@ def test_gather_and_partition_scatter_match_numpy():
     assert vo.tobytes() == v[ref].tobytes()
     np.testing.assert_array_equal(ko, keys[ref])
     np.testing.assert_array_equal(np.diff(bounds), np.bincount(pid, minlength=7))
+
+
+def test_partition_scatter_of_batches_equals_numpy_of_their_concatenation():
+    rng = np.random.default_rng(1)
+    dt = np.dtype([("a", ">u8"), ("b", "<f4"), ("c", "u1", 12)])
+    sizes = [0, 1, 5000, 0, 12_345, 7]
+    vals, keys, pids = [], [], []
+    for n in sizes:
+        v = np.zeros(n, dt)
+        v["a"] = rng.integers(0, 2**60, n)
+        v["b"] = rng.random(n)
+        v["c"] = rng.integers(0, 255, (n, 12))
+        vals.append(v)
+        keys.append(rng.integers(0, 2**63, n).astype(np.uint64))
+        pids.append(rng.integers(0, 5, n))
+    ko, vo, bounds = partition_scatter_batches(pids, 5, keys, vals)
+    v = np.empty(sum(sizes), dt)  # not np.concatenate: it makes ">u8" native-endian
+    np.concatenate([x.view(np.uint8).reshape(-1, dt.itemsize) for x in vals],
+                   out=v.view(np.uint8).reshape(-1, dt.itemsize))
+    k, pid = np.concatenate(keys), np.concatenate(pids)
+    ref = np.argsort(pid, kind="stable")  # partition order, input order within one
+    assert vo.tobytes() == v[ref].tobytes()
+    np.testing.assert_array_equal(ko, k[ref])
+    np.testing.assert_array_equal(np.diff(bounds), np.bincount(pid, minlength=5))

@@ -26,7 +26,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from mrviz.job import KEY_DTYPE, Batch, Step, TaskContext
-from mrviz.kernels.sort import argsort_keys, gather, partition_scatter
+from mrviz.kernels.sort import (
+    argsort_keys,
+    gather,
+    partition_scatter,
+    partition_scatter_batches,
+)
 
 #: Share of the task budget used to buffer map output before a spill.
 MAP_BUFFER_FRACTION = 0.35
@@ -57,6 +62,17 @@ def _check_batch(step: Step, batch: Batch) -> None:
 
 def _flush(step: Step, partitioner, buffered: list[Batch], run_index: int, sink: RunSink,
            stats: dict) -> None:
+    nparts = partitioner.num_partitions
+    if (step.combine is None and nparts > 1 and len(buffered) > 1
+            and step.value_dtype.itemsize > 0):
+        # nothing to sort first: scatter each batch straight into its partitions
+        # (one copy of every record instead of a concatenation and a scatter)
+        pids = [_partition_ids(step, partitioner, b.keys) for b in buffered]
+        keys, values, bounds = partition_scatter_batches(
+            pids, nparts, [b.keys for b in buffered],
+            [np.ascontiguousarray(b.values) for b in buffered])
+        _sink_runs(step, keys, values, bounds, run_index, sink, stats)
+        return
     batch = Batch.concat(buffered, step.value_dtype)
     if len(batch) == 0:
         return
@@ -64,17 +80,28 @@ def _flush(step: Step, partitioner, buffered: list[Batch], run_index: int, sink:
     if step.combine is not None and step.combine_sorted:
         keys, korder = argsort_keys(keys)
         values = gather(values, korder)
+    pid = _partition_ids(step, partitioner, keys)
+    if nparts > 1:
+        keys, values, bounds = partition_scatter(pid, nparts, keys, np.ascontiguousarray(values))
+    else:
+        bounds = np.array([0, len(keys)], np.int64)
+    _sink_runs(step, keys, values, bounds, run_index, sink, stats)
+
+
+def _partition_ids(step: Step, partitioner, keys: np.ndarray) -> np.ndarray:
     nparts = partitioner.num_partitions
     pid = np.asarray(partitioner(keys), dtype=np.int64)
     if pid.shape != keys.shape:
         raise ValueError(f"step {step.name!r}: partitioner returned shape {pid.shape}")
     if len(pid) and (pid.min() < 0 or pid.max() >= nparts):
         raise ValueError(f"step {step.name!r}: partitioner returned ids outside [0, {nparts})")
-    if nparts > 1:
-        keys, values, bounds = partition_scatter(pid, nparts, keys, np.ascontiguousarray(values))
-    else:
-        bounds = np.array([0, len(keys)], np.int64)
-    for p in range(nparts):
+    return pid
+
+
+def _sink_runs(step: Step, keys: np.ndarray, values: np.ndarray, bounds: np.ndarray,
+               run_index: int, sink: RunSink, stats: dict) -> None:
+    """Hand each partition's run of a flush (combined, if the step combines) to ``sink``."""
+    for p in range(len(bounds) - 1):
         lo, hi = bounds[p], bounds[p + 1]
         if hi == lo:
             continue

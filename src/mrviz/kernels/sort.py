@@ -178,3 +178,48 @@ def partition_scatter(pid: np.ndarray, nparts: int, keys: np.ndarray,
     bounds = _scatter_rows(np.asarray(pid, np.int64), nparts, keys, _rows(values), keys_out,
                            _rows(values_out))
     return keys_out, values_out, bounds
+
+
+@numba.njit(cache=True, nogil=True)
+def _scatter_into(pid: np.ndarray, keys: np.ndarray, src: np.ndarray, pos: np.ndarray,
+                  keys_out: np.ndarray, dst: np.ndarray) -> None:
+    w = src.shape[1]
+    for i in range(pid.shape[0]):
+        p = pid[i]
+        j = pos[p]
+        pos[p] = j + 1
+        keys_out[j] = keys[i]
+        for c in range(w):
+            dst[j, c] = src[i, c]
+
+
+def partition_scatter_batches(pids: list[np.ndarray], nparts: int, keys: list[np.ndarray],
+                              values: list[np.ndarray]
+                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`partition_scatter` of the concatenation of several batches, without
+    making the concatenation: each record is copied once, straight into place.
+
+    Parameters
+    ----------
+    pids, keys, values : list of numpy.ndarray
+        Per batch, as for :func:`partition_scatter` (values C-contiguous, one dtype).
+
+    Returns
+    -------
+    keys_out, values_out, bounds
+        As :func:`partition_scatter` of the batches concatenated in order.
+    """
+    n = sum(len(k) for k in keys)
+    counts = np.zeros(nparts, np.int64)
+    for pid in pids:
+        counts += np.bincount(pid, minlength=nparts)
+    bounds = np.zeros(nparts + 1, np.int64)
+    np.cumsum(counts, out=bounds[1:])
+    keys_out = np.empty(n, keys[0].dtype)
+    values_out = np.empty(n, values[0].dtype)
+    pos = bounds[:-1].copy()
+    dst = _rows(values_out)
+    for pid, k, v in zip(pids, keys, values, strict=True):
+        if len(k):
+            _scatter_into(np.asarray(pid, np.int64), k, _rows(v), pos, keys_out, dst)
+    return keys_out, values_out, bounds
