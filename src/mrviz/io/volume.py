@@ -197,6 +197,29 @@ class Volume:
             data += self.value_dtype.type(inter)
         return data.reshape(z1 - z0, self.shape[1], self.shape[2])
 
+    def view_slab(self, z0: int, z1: int) -> np.ndarray:
+        """Slices ``z0 .. z1-1`` as :meth:`read_slab`, read-only; memory-mapped
+        (no copy: the kernel reads the page cache) when the voxels are stored
+        native and unscaled, else read.
+
+        Returns
+        -------
+        numpy.ndarray, shape (z1 - z0, n1, n2), :attr:`value_dtype`
+        """
+        dt = np.dtype(self.dtype)
+        if self.scale is not None or not dt.isnative:
+            return self.read_slab(z0, z1)
+        z0, z1 = max(0, int(z0)), min(self.shape[0], int(z1))
+        if z1 <= z0:
+            return np.empty((0, self.shape[1], self.shape[2]), dt)
+        try:
+            return np.memmap(self.path, dtype=dt, mode="r",
+                             offset=self.offset + z0 * self.slice_bytes,
+                             shape=(z1 - z0, self.shape[1], self.shape[2])).view(np.ndarray)
+        except ValueError:  # the file shrank since it was opened
+            raise InputError(f"{self.name}: file is shorter than its header says (truncated?)") \
+                from None
+
     def memmap(self) -> np.ndarray:
         """A read-only memory map of the raw voxels, shape :attr:`shape` (no scaling)."""
         return np.memmap(self.path, dtype=np.dtype(self.dtype), mode="r", offset=self.offset,

@@ -163,7 +163,7 @@ class SlabSplit:
     def read(self) -> tuple[np.ndarray, int]:
         """``(slab, z_offset)``: the slices this split reads."""
         a, b = self.z_range
-        return self.volume.read_slab(a, b), a
+        return self.volume.view_slab(a, b), a
 
 
 @dataclass

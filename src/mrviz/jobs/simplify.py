@@ -52,14 +52,14 @@ VTK's ``PreventDuplicateCells``), and emit them (``T``: smallest cell -> triple)
 
 Step 2, ``assemble``
 --------------------
-*map*: ``V`` and ``T`` records pass; each ``T`` also sends a reference
-(``R``: cell -> nothing) to its second and third cell. *combine* keeps one
-``R`` per cell. *reduce* (a range of cells): a cell's vertex is output when a
-triangle references it (a ``T`` keyed by it or an ``R``), so vertices of cells
-whose triangles all collapsed are dropped. Each reducer writes its part into
-the job's temporary output directory: ``.v`` its vertices as PLY vertex
-records (in cell order), ``.cells`` their cells, ``.tri`` its triangles as
-cell triples.
+*map*: ``V`` and ``T`` records pass; the second and third cells of the ``T``
+records get a reference (``R``: cell -> nothing), one per cell and input
+batch. *combine* keeps one ``R`` per cell. *reduce* (a range of cells): a
+cell's vertex is output when a triangle references it (a ``T`` keyed by it or
+an ``R``), so vertices of cells whose triangles all collapsed are dropped.
+Each reducer writes its part into the job's temporary output directory: ``.v``
+its vertices as PLY vertex records (in cell order), ``.cells`` their cells,
+``.tri`` its triangles as cell triples.
 
 Step 3, ``index`` (map-only)
 ----------------------------
@@ -345,12 +345,12 @@ def _assemble_map(split, ctx: TaskContext) -> Iterator[Batch]:
     for batch in split.batches():
         is_t = batch.values["kind"] == KIND_T
         tri = batch.values["w"][is_t]
-        refs = np.zeros(2 * len(tri), ASSEMBLE_DTYPE)
+        # one reference per cell and batch (a vertex is a corner of ~6 triangles):
+        # the combine would drop the others, after sorting them
+        cells = np.unique(tri[:, 1:])
+        refs = np.zeros(len(cells), ASSEMBLE_DTYPE)
         refs["kind"] = KIND_R
-        yield Batch(
-            np.concatenate([batch.keys, tri[:, 1], tri[:, 2]]),
-            np.concatenate([batch.values, refs]),
-        )
+        yield Batch(np.concatenate([batch.keys, cells]), np.concatenate([batch.values, refs]))
 
 
 def _assemble_combine(batch: Batch) -> Batch:
