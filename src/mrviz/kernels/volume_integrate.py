@@ -155,9 +155,39 @@ def segment(s0, s1, length, xs, rgb, sig, acc):
 
 
 @njit(cache=True, inline="always")
+def _tf_in(xs, rgb, sig, i, s):
+    """As :func:`_tf_at`, ``s`` known to lie in piece ``i`` (:func:`_tf_piece`)."""
+    n = xs.shape[0]
+    if i < 0 or n == 1:
+        return rgb[0, 0], rgb[0, 1], rgb[0, 2], sig[0]
+    if i >= n - 1:
+        return rgb[n - 1, 0], rgb[n - 1, 1], rgb[n - 1, 2], sig[n - 1]
+    w = (s - xs[i]) / (xs[i + 1] - xs[i])
+    return (rgb[i, 0] + w * (rgb[i + 1, 0] - rgb[i, 0]),
+            rgb[i, 1] + w * (rgb[i + 1, 1] - rgb[i, 1]),
+            rgb[i, 2] + w * (rgb[i + 1, 2] - rgb[i, 2]),
+            sig[i] + w * (sig[i + 1] - sig[i]))
+
+
+@njit(cache=True, _nrt=False)
 def _segment(s0, s1, length, xs, rgb, sig, acc):
-    if not (length > 0.0) or acc[3] <= 0.0:
-        return
+    # Not inlined and compiled without reference counting: an array passed to
+    # an inlined helper costs its caller an atomic incref/decref pair per call
+    # (here 4 arrays, about 30 ns a stretch, as much as the integration).
+    if length > 0.0 and acc[3] > 0.0:
+        i0 = _tf_piece(xs, s0)
+        i1 = _tf_piece(xs, s1)
+        if i0 == i1:  # the common case: no breakpoint inside, one piece
+            ra, ga, ba, sa = _tf_in(xs, rgb, sig, i0, s0)
+            rb, gb, bb, sb = _tf_in(xs, rgb, sig, i1, s1)
+            _piece(ra, ga, ba, sa, rb, gb, bb, sb, length, acc)
+        else:
+            _segment_split(s0, s1, length, xs, rgb, sig, acc)
+
+
+@njit(cache=True, _nrt=False)
+def _segment_split(s0, s1, length, xs, rgb, sig, acc):
+    """:func:`_segment` across breakpoints (apart: the inlined common case stays small)."""
     ra, ga, ba, sa = _tf_at(xs, rgb, sig, s0)
     n = xs.shape[0]
     if s0 == s1 or n == 1 or (s0 <= xs[0] and s1 <= xs[0]) or \
