@@ -36,10 +36,13 @@ FACE_FRAG_DTYPE = np.dtype([("depth", "<f4"), ("scalar", "<f4"), ("cell", "<i4")
 CELL_SAT = (1 << 31) - 1
 
 
-@njit(cache=True, inline="always")
-def _fill(sx, sy, att, win, keys, dep, sca, cel, n, tile, ntx, width, cell):
+@njit(cache=True, _nrt=False)
+def _fill(sx, sy, att, win, keys, dep, sca, cel, n, tile, ntx, width, cell, band, period, phase):
     """Rasterise one snapped triangle (``att`` rows ``[1/w, d/w, s/w]``) along
-    exact spans (:func:`mrviz.kernels.edges.triangle_setup`)."""
+    exact spans (:func:`mrviz.kernels.edges.triangle_setup`); only the rows
+    ``y`` with ``(y // band) % period == phase``. A call, not inlined, and
+    without reference counting (an inlined helper taking arrays costs an
+    atomic incref/decref pair per array and call)."""
     (area, xlo, xhi, ylo, yhi, c0, c1, c2, ex0, ex1, ex2, ey0, ey1, ey2,
      b0, b1, b2) = E.triangle_setup(sx[0], sy[0], sx[1], sy[1], sx[2], sy[2],
                                     win[0], win[1], win[2], win[3])
@@ -52,25 +55,48 @@ def _fill(sx, sy, att, win, keys, dep, sca, cel, n, tile, ntx, width, cell):
     s0, s1, s2 = att[0, 2], att[i1, 2], att[i2, 2]
     v0, v1, v2 = E.inv_step(ex0), E.inv_step(ex1), E.inv_step(ex2)
     nx = xhi - xlo + 1
+    wx0 = win[0]
+    ww = win[2] - win[0]
     for y in range(ylo, yhi + 1):
+        if period > 1 and (y // band) % period != phase:
+            c0 += ey0
+            c1 += ey1
+            c2 += ey2
+            continue
         a, b = E.row_span(c0, c1, c2, ex0, ex1, ex2, v0, v1, v2, nx)
-        for i in range(a, b):
-            x = xlo + i
-            l0 = (c0 - b0 + i * ex0) * inv_area
-            l1 = (c1 - b1 + i * ex1) * inv_area
-            l2 = (c2 - b2 + i * ex2) * inv_area
-            iq = 1.0 / (l0 * q0 + l1 * q1 + l2 * q2)
+        if a < b:
+            # keys of the span's first sample, then stepped (no division per sample)
+            x = xlo + a
             if tile > 0:
-                tx = x // tile
                 ty = y // tile
-                k = ((ty * ntx + tx) * tile + (y - ty * tile)) * tile + (x - tx * tile)
-            else:
+                tx = x // tile
+                lx = x - tx * tile
+                k = ((ty * ntx + tx) * tile + (y - ty * tile)) * tile + lx
+                jump = tile * tile - tile  # from a tile row's end to the next tile's row start
+            elif tile == 0:
+                lx = 0
                 k = y * width + x
-            keys[n] = np.uint64(k)
-            dep[n] = np.float32((l0 * d0 + l1 * d1 + l2 * d2) * iq)
-            sca[n] = np.float32((l0 * s0 + l1 * s1 + l2 * s2) * iq)
-            cel[n] = cell
-            n += 1
+                jump = 0
+            else:  # window-local, row-major
+                lx = 0
+                k = (y - win[1]) * ww + (x - wx0)
+                jump = 0
+            for i in range(a, b):
+                l0 = (c0 - b0 + i * ex0) * inv_area
+                l1 = (c1 - b1 + i * ex1) * inv_area
+                l2 = (c2 - b2 + i * ex2) * inv_area
+                iq = 1.0 / (l0 * q0 + l1 * q1 + l2 * q2)
+                keys[n] = np.uint64(k)
+                dep[n] = np.float32((l0 * d0 + l1 * d1 + l2 * d2) * iq)
+                sca[n] = np.float32((l0 * s0 + l1 * s1 + l2 * s2) * iq)
+                cel[n] = cell
+                n += 1
+                k += 1
+                if tile > 0:
+                    lx += 1
+                    if lx == tile:
+                        lx = 0
+                        k += jump
         c0 += ey0
         c1 += ey1
         c2 += ey2
@@ -95,7 +121,7 @@ def _grow(keys, dep, sca, cel, n, need):
 
 @njit(cache=True)
 def raster_faces(points, pscal, faces, cells, mvp, eye, fwd, ortho, width, height, win, tile,
-                 ntx, cap):
+                 ntx, cap, band=1, period=1, phase=0):
     """Rasterise cell faces into volume fragments.
 
     Parameters
@@ -117,9 +143,14 @@ def raster_faces(points, pscal, faces, cells, mvp, eye, fwd, ortho, width, heigh
     win : numpy.ndarray, shape (4,), int64
         Half-open sample window ``x0, y0, x1, y1``.
     tile, ntx : int
-        Key layout (tile-major; ``tile = 0`` row-major).
+        Key layout: ``tile > 0`` tile-major (tiles of ``tile`` samples a side,
+        ``ntx`` a row); ``0`` row-major in the image; ``-1`` row-major in
+        the window (``(y - y0) * (x1 - x0) + x - x0``).
     cap : int
         Initial capacity of the output arrays.
+    band, period, phase : int
+        Only the rows ``y`` with ``(y // band) % period == phase`` (interleaved
+        bands: ``period`` tasks share a window evenly wherever the cells are).
 
     Returns
     -------
@@ -207,7 +238,8 @@ def raster_faces(points, pscal, faces, cells, mvp, eye, fwd, ortho, width, heigh
             bh = max(tsy[0], max(tsy[1], tsy[2])) - min(tsy[0], min(tsy[1], tsy[2]))
             need = min(bw // SUB + 2, win[2] - win[0]) * min(bh // SUB + 2, win[3] - win[1])
             keys, dep, sca, cel = _grow(keys, dep, sca, cel, n, need)
-            n = _fill(tsx, tsy, tat, win, keys, dep, sca, cel, n, tile, ntx, width, behind)
+            n = _fill(tsx, tsy, tat, win, keys, dep, sca, cel, n, tile, ntx, width, behind,
+                      band, period, phase)
     return keys[:n], dep[:n], sca[:n], cel[:n], edge_on
 
 
