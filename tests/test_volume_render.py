@@ -470,6 +470,34 @@ def test_a_small_memory_budget_cuts_leaves_into_windows_with_the_same_image(data
     assert (read_png(a) == read_png(b)).all()
 
 
+def test_a_leaf_dealt_to_several_tasks_in_row_bands_gives_the_same_bytes(data_dir, tmp_path,
+                                                                        monkeypatch):
+    """One leaf (the whole reactor): with 2 workers its sample rows go to 8
+    tasks in interleaved bands; the image is the one task's, byte for byte,
+    and the stored faces are the ones tet_faces finds."""
+    import mrviz.jobs.volume_render as VR
+    from mrviz.io.tetmesh import tet_faces
+    from mrviz.io.tets import open_tets
+
+    m, path = _reactor_tets(data_dir, tmp_path, 1 << 20)
+    tf = open_tets(path)
+    f, c, _ = tf.leaf_faces(0)
+    pts, _, tets = tf.leaf(0)
+    f2, c2, _ = tet_faces(pts, tets)
+    assert (f == f2).all() and (c == c2).all()
+    opts = dict(size=(96, 80), azimuth=30, elevation=25, engine="inline", workers=2)
+    a, b = str(tmp_path / "bands.png"), str(tmp_path / "one.png")
+    ra = volume_render(path, a, **opts)
+    monkeypatch.setattr(VR, "LEAF_TASKS_PER_WORKER", 0)
+    rb = volume_render(path, b, **opts)
+    assert ra.report["volume_render"]["estimate"]["tasks_per_leaf"] == 8
+    assert rb.report["volume_render"]["estimate"]["tasks_per_leaf"] == 1
+    assert ra.counters["cells"] == rb.counters["cells"] == len(m.tets)
+    assert ra.counters["fragments_generated"] == rb.counters["fragments_generated"]
+    assert read_png(b)[..., :3].max() > 60
+    assert (read_png(a) == read_png(b)).all()
+
+
 def test_tets_bad_input_is_one_clear_error(tmp_path):
     from mrviz.io.tets import open_tets
 

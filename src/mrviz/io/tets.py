@@ -8,6 +8,9 @@ A ``.tets`` output is a directory::
     points.f64    every leaf's own points, (m, 3) float64, leaf after leaf
     scalar.f64    the point scalar, (m,) float64, in the same order
     cells.i32     every leaf's tetrahedra as local point indices, (n, 4) int32
+    faces.i32     every leaf's faces, (f, 5) int32: three local point indices
+                  and the two local cells the face separates (``-1`` none),
+                  as :func:`mrviz.io.tetmesh.tet_faces` finds them
 
 The cells are cut into *leaves* by a k-d decomposition of their centroids
 (median splits along the longest axis, as ParaView's D3 redistributes a mesh),
@@ -19,7 +22,9 @@ same vertex order (and bit-identical fragments) in both.
 
 :class:`TetsWriter` streams leaves into the files (a synthetic mesh larger
 than memory is written leaf by leaf); :func:`write_tets` cuts an in-memory
-mesh; :func:`open_tets` reads the header and :meth:`TetsFile.leaf` one leaf.
+mesh; :func:`open_tets` reads the header and :meth:`TetsFile.leaf` one leaf,
+:meth:`TetsFile.leaf_faces` its faces (found once, when the leaf is written:
+a render reads them instead of finding them again in every task).
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ import numpy as np
 from mrviz.errors import InputError
 
 FORMAT = "mrviz-tets"
-VERSION = 1
+VERSION = 2
 EXTENSION = ".tets"
 #: Default most cells in one leaf.
 LEAF_CELLS = 1 << 17
@@ -58,6 +63,9 @@ class Leaf:
     point_offset: int
     lo: tuple
     hi: tuple
+    faces: int = 0
+    face_offset: int = 0
+    degenerate: int = 0
 
 
 @dataclass
@@ -77,7 +85,7 @@ class TetsFile:
 
     @property
     def nbytes(self) -> int:
-        return int(sum(lf.cells * 16 + lf.points * 32 for lf in self.leaves))
+        return int(sum(lf.cells * 16 + lf.faces * 20 + lf.points * 32 for lf in self.leaves))
 
     @property
     def boxes(self) -> np.ndarray:
@@ -96,6 +104,27 @@ class TetsFile:
             raise InputError(f"{self.path}: leaf {i} has point indices outside its "
                              f"{lf.points} points (corrupt file)")
         return pts.reshape(-1, 3), sca, t
+
+    def leaf_points(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Points (m, 3) float64 and scalar (m,) float64 of leaf ``i``."""
+        lf = self.leaves[i]
+        pts = _read(self.path, "points.f64", np.float64, lf.point_offset * 3, lf.points * 3)
+        sca = _read(self.path, "scalar.f64", np.float64, lf.point_offset, lf.points)
+        return pts.reshape(-1, 3), sca
+
+    def leaf_faces(self, i: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """Faces (f, 3) int64 of leaf ``i`` (local point indices), their
+        ``(plus, minus)`` local cells (f, 2) int64 and the number of
+        degenerate cells left out (as :func:`mrviz.io.tetmesh.tet_faces`)."""
+        lf = self.leaves[i]
+        a = _read(self.path, "faces.i32", np.int32, lf.face_offset * 5, lf.faces * 5)
+        a = a.reshape(-1, 5).astype(np.int64)
+        f, c = a[:, :3], a[:, 3:]
+        if len(a) and (f.min() < 0 or f.max() >= lf.points or c.min() < -1
+                       or c.max() >= lf.cells):
+            raise InputError(f"{self.path}: leaf {i} has faces outside its points or cells "
+                             "(corrupt file)")
+        return np.ascontiguousarray(f), np.ascontiguousarray(c), lf.degenerate
 
 
 def _read(path: str, name: str, dtype, start: int, count: int) -> np.ndarray:
@@ -141,15 +170,17 @@ def open_tets(path: str) -> TetsFile:
         raise InputError(f"{head}: not a .tets header (format is not {FORMAT!r})")
     if h.get("version") != VERSION:
         raise InputError(f"{head}: .tets version {h.get('version')} (this mrviz reads "
-                         f"{VERSION})")
+                         f"{VERSION}; convert the mesh again)")
     try:
         leaves = [Leaf(int(x["cells"]), int(x["points"]), int(x["cell_offset"]),
                        int(x["point_offset"]), tuple(map(float, x["lo"])),
-                       tuple(map(float, x["hi"]))) for x in h["leaves"]]
+                       tuple(map(float, x["hi"])), int(x["faces"]), int(x["face_offset"]),
+                       int(x["degenerate"])) for x in h["leaves"]]
         npts = sum(lf.points for lf in leaves)
         ncells = sum(lf.cells for lf in leaves)
+        nfaces = sum(lf.faces for lf in leaves)
         for name, want in (("points.f64", npts * 24), ("scalar.f64", npts * 8),
-                           ("cells.i32", ncells * 16)):
+                           ("cells.i32", ncells * 16), ("faces.i32", nfaces * 20)):
             got = os.path.getsize(os.path.join(path, name))
             if got != want:
                 raise InputError(f"{os.path.join(path, name)}: {got} bytes, the header says "
@@ -188,6 +219,7 @@ class TetsWriter:
     _srange: list = field(default_factory=lambda: [np.inf, -np.inf])
     _np: int = 0
     _nc: int = 0
+    _nf: int = 0
 
     def __post_init__(self) -> None:
         from mrviz.io.atomic import check_writable_dir, temp_name
@@ -196,7 +228,7 @@ class TetsWriter:
         self._tmp = temp_name(self.path)
         os.makedirs(self._tmp)
         self._files = {n: open(os.path.join(self._tmp, n), "wb")
-                       for n in ("points.f64", "scalar.f64", "cells.i32")}
+                       for n in ("points.f64", "scalar.f64", "cells.i32", "faces.i32")}
 
     def add_leaf(self, points: np.ndarray, scalar: np.ndarray, tets: np.ndarray) -> None:
         """Append one leaf: its points (m, 3), scalar (m,) and tets (n, 4) as
@@ -204,6 +236,8 @@ class TetsWriter:
         t = np.asarray(tets)
         if len(t) == 0:
             return
+        from mrviz.io.tetmesh import tet_faces
+
         p = np.ascontiguousarray(points, np.float64)
         s = np.ascontiguousarray(scalar, np.float64)
         used = p[np.unique(t)]
@@ -211,10 +245,16 @@ class TetsWriter:
         self._files["points.f64"].write(p.tobytes())
         self._files["scalar.f64"].write(s.tobytes())
         self._files["cells.i32"].write(np.ascontiguousarray(t, np.int32).tobytes())
+        faces, cells, degenerate = tet_faces(p, t)
+        self._files["faces.i32"].write(
+            np.ascontiguousarray(np.hstack([faces, cells]), np.int32).tobytes())
         self._leaves.append({"cells": len(t), "points": len(p), "cell_offset": self._nc,
-                             "point_offset": self._np, "lo": lo.tolist(), "hi": hi.tolist()})
+                             "point_offset": self._np, "lo": lo.tolist(), "hi": hi.tolist(),
+                             "faces": len(faces), "face_offset": self._nf,
+                             "degenerate": int(degenerate)})
         self._np += len(p)
         self._nc += len(t)
+        self._nf += len(faces)
         self._lo = np.minimum(self._lo, lo)
         self._hi = np.maximum(self._hi, hi)
         su = s[np.unique(t)]

@@ -63,9 +63,14 @@ from mrviz.kernels.sort import argsort_keys
 METHODS = ("faces", "cells", "bricks", "rays")
 #: Share of the task budget for one window of a leaf's fragments (cells method).
 LEAF_WINDOW_SHARE = 0.25
-#: Bytes a fragment costs while a leaf is composited (raster output, sort order,
-#: gathered copy, output records).
+#: Bytes a fragment costs while a leaf is composited (raster output, the copy
+#: bucketed by sample, output records; generous).
 LEAF_FRAGMENT_BYTES = 72
+#: Cells method: at least this many map tasks per worker; a mesh of fewer
+#: leaves deals each leaf's sample rows to several tasks in interleaved bands
+#: of :data:`RAY_BAND` rows (sort-first inside a leaf: each sample's
+#: fragments of a leaf are still all in one task).
+LEAF_TASKS_PER_WORKER = 4
 DEFAULT_BRICK = 32
 FACE_CHUNK = 1 << 15
 #: Side in voxels of the blocks whose scalar range decides empty-space skipping.
@@ -304,10 +309,13 @@ class LeafSplit:
     tets: Any
     leaves: list
     memory: int = 512 << 20
+    #: Only the sample rows ``y`` with ``(y // RAY_BAND) % period == phase``.
+    period: int = 1
+    phase: int = 0
 
     @property
     def nbytes(self) -> int:
-        return int(sum(self.tets.leaves[i].cells * 16 + self.tets.leaves[i].points * 32
+        return int(sum(self.tets.leaves[i].faces * 20 + self.tets.leaves[i].points * 32
                        for i in self.leaves))
 
 
@@ -409,8 +417,6 @@ class VolumeMap:
     def _leaves(self, split: LeafSplit, ctx: TaskContext) -> Iterator[Batch]:
         """Each leaf alone: its faces rasterised; ``faces`` sends the fragments,
         ``cells`` composites them here (:func:`mrviz.kernels.tet_composite.composite_leaf`)."""
-        from mrviz.io.tetmesh import tet_faces as mesh_faces
-
         p = self.plan
         rp = p.render
         tf = split.tets
@@ -420,27 +426,32 @@ class VolumeMap:
         mvp = np.asarray(rp.mvp, np.float64)
         cam = p.cam
         for li in split.leaves:
-            pts, sca, tets = tf.leaf(li)
-            ctx.advance(pts.nbytes + sca.nbytes + tets.size * 4)
-            faces, cells, degenerate = mesh_faces(pts, tets)
-            ctx.count("cells", len(tets))
-            ctx.count("degenerate_cells", degenerate)
+            pts, sca = tf.leaf_points(li)
+            faces, cells, degenerate = tf.leaf_faces(li)
+            ctx.advance(pts.nbytes + sca.nbytes + 20 * len(faces))
+            if split.phase == 0:  # a leaf's cells counted once, whatever its tasks
+                ctx.count("cells", tf.leaves[li].cells)
+                ctx.count("degenerate_cells", degenerate)
             if p.method == "faces":
                 yield from _frag_batches(p, pts, sca, faces, cells, ctx)
                 continue
             ob = tet_composite.overlap_boxes(boxes, li, eps)
-            ctx.count("faces", len(faces))
-            for win in _leaf_windows(p, pts, faces, boxes[li], split.memory):
+            if split.phase == 0:
+                ctx.count("faces", len(faces))
+            for win in _leaf_windows(p, pts, faces, boxes[li], split.memory * split.period):
                 ctx.count("leaf_windows", 1)
                 k, d, sc, ce, edge = tet_faces.raster_faces(
                     pts, sca, faces, cells, mvp, cam[0:3], cam[9:12], bool(cam[12]), rp.W,
-                    rp.H, win, rp.T, rp.ntx, 4 * len(faces))
+                    rp.H, win, -1, rp.ntx, 4 * len(faces) // split.period, RAY_BAND,
+                    split.period, split.phase)
                 ctx.count("fragments_generated", len(k))
                 if not len(k):
                     continue
-                k, order = argsort_keys(k)
+                starts, d, sc, ce = tet_composite.bucket_by_sample(
+                    k, d, sc, ce, int((win[2] - win[0]) * (win[3] - win[1])))
+                del k
                 keys, od, oc, ov, passed = tet_composite.composite_leaf(
-                    k, d[order], sc[order], ce[order], rp.T, rp.ntx, rp.W, rp.H, cam, ob, eps,
+                    starts, d, sc, ce, win, rp.T, rp.ntx, rp.W, rp.H, cam, ob, eps,
                     p.xs, p.rgb, p.sigma, p.tmin)
                 vals = np.empty(len(keys), tet_composite.MIXED_DTYPE)
                 vals["depth"], vals["cell"], vals["v"] = od, oc, ov
@@ -548,7 +559,9 @@ def _leaf_windows(p: VolumePlan, pts: np.ndarray, faces: np.ndarray, box: np.nda
     pick = faces[np.linspace(0, len(faces) - 1, min(len(faces), 2048)).astype(np.int64)]
     est = estimate_fragments(cam, rp.ss, pts[pick].astype(np.float32), len(faces))
     budget = max(1.0, LEAF_WINDOW_SHARE * memory / LEAF_FRAGMENT_BYTES)
-    bands = max(1, min(y1 - y0, math.ceil(est / budget)))
+    # the window's per-sample counts and offsets cost 16 bytes a sample too
+    per_row = 16.0 * (x1 - x0) / (LEAF_WINDOW_SHARE * memory)
+    bands = max(1, min(y1 - y0, math.ceil(max(est / budget, (y1 - y0) * per_row))))
     cuts = np.linspace(y0, y1, bands + 1).round().astype(np.int64)
     return [np.array([x0, a, x1, c], np.int64) for a, c in zip(cuts[:-1], cuts[1:],
                                                                strict=True) if c > a]
@@ -840,7 +853,11 @@ def build_volume_job(
     estimate: dict[str, Any] = {"method_choice": choice}
     if inp.kind == "tetsfile":
         tf = inp.tets
-        splits = [LeafSplit(i, tf, [i], mem) for i in range(len(tf.leaves))]
+        period = 1
+        if method == "cells":
+            period = max(1, -(-LEAF_TASKS_PER_WORKER * max(1, workers) // len(tf.leaves)))
+        splits = [LeafSplit(len(tf.leaves) * ph + i, tf, [i], mem, period, ph)
+                  for ph in range(period) for i in range(len(tf.leaves))]
         npix = float(w * h * ss * ss)
         if method == "cells":
             est = npix * max(1.0, len(tf.leaves) ** (1.0 / 3.0)) * 1.5
@@ -848,7 +865,8 @@ def build_volume_job(
         else:
             est = npix * 4.0 * max(1.0, tf.cells ** (1.0 / 3.0))
             est_bytes = est * (8 + tet_faces.FACE_FRAG_DTYPE.itemsize)
-        estimate.update(cells=tf.cells, leaves=len(tf.leaves), records=est)
+        estimate.update(cells=tf.cells, leaves=len(tf.leaves), tasks_per_leaf=period,
+                        records=est)
     elif inp.kind == "tets":
         faces, cells, degenerate = inp.mesh.faces()
         pts = np.ascontiguousarray(inp.mesh.points, np.float64)

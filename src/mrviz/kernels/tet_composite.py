@@ -3,7 +3,8 @@
 A map task owns a *leaf* of the mesh (a compact set of cells, see
 :mod:`mrviz.io.tets`) and rasterises the faces of its cells alone
 (:func:`mrviz.kernels.tet_faces.raster_faces`), so along a ray its fragments
-bound the stretches inside its own cells. :func:`composite_leaf` integrates
+bound the stretches inside its own cells. :func:`bucket_by_sample` groups a
+window's fragments by sample (a counting sort), :func:`composite_leaf` integrates
 each sample's stretches front to back into *partials*: premultiplied RGBA of
 a run of stretches, with the depth where the run starts. The reduce
 composites the few partials of a sample in depth order.
@@ -29,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from mrviz.kernels.composite import sorted_run
+from mrviz.kernels.composite import sort_segment, sorted_run
 from mrviz.kernels.raycast import _ray
 from mrviz.kernels.volume_integrate import _segment, sample_cosine
 
@@ -84,17 +85,58 @@ def _grow(ok, od, oc, ov, m, cap):
 
 
 @njit(cache=True)
-def composite_leaf(keys, depth, scalar, cell, tile, ntx, width, height, cam, boxes, eps, xs, rgb,
-                   sig, tmin):
-    """Partials and pass-through fragments of one leaf's fragments.
+def bucket_by_sample(local, depth, scalar, cell, nsamples):
+    """Stable counting sort of a window's fragments by sample.
 
     Parameters
     ----------
-    keys : numpy.ndarray, shape (n,), uint64, sorted
-        Sample keys (tile-major, tile side ``tile`` samples, ``ntx`` tiles a row).
+    local : numpy.ndarray, shape (n,), uint64
+        Sample of each fragment in the window, ``< nsamples`` (raster order).
     depth, scalar : numpy.ndarray, shape (n,), float32
     cell : numpy.ndarray, shape (n,), int32
-        Cell behind each fragment in this leaf, ``-1`` none.
+
+    Returns
+    -------
+    starts : numpy.ndarray, shape (nsamples + 1,), int64
+        Sample ``s``'s fragments are ``starts[s]:starts[s + 1]``, in raster order.
+    depth, scalar, cell : numpy.ndarray, shape (n,)
+        The fields in that order.
+    """
+    n = local.shape[0]
+    starts = np.zeros(nsamples + 1, np.int64)
+    for i in range(n):
+        starts[local[i] + np.uint64(1)] += 1
+    for q in range(nsamples):
+        starts[q + 1] += starts[q]
+    pos = starts[:nsamples].copy()
+    d2 = np.empty(n, np.float32)
+    s2 = np.empty(n, np.float32)
+    c2 = np.empty(n, np.int32)
+    for i in range(n):
+        k = local[i]
+        q = pos[k]
+        pos[k] = q + 1
+        d2[q] = depth[i]
+        s2[q] = scalar[i]
+        c2[q] = cell[i]
+    return starts, d2, s2, c2
+
+
+@njit(cache=True)
+def composite_leaf(starts, depth, scalar, cell, win, tile, ntx, width, height, cam, boxes, eps,
+                   xs, rgb, sig, tmin):
+    """Partials and pass-through fragments of one leaf's fragments in a window.
+
+    Parameters
+    ----------
+    starts, depth, scalar, cell
+        A window's fragments by sample (:func:`bucket_by_sample`); ``cell``
+        is the cell behind each fragment in this leaf, ``-1`` none.
+    win : numpy.ndarray, shape (4,), int64
+        The window ``x0, y0, x1, y1`` (sample ``s`` is ``(x0 + s % (x1 - x0),
+        y0 + s // (x1 - x0))``).
+    tile, ntx : int
+        Output key layout (tile-major, tile side ``tile`` samples, ``ntx`` tiles a row).
     width, height : int
         Image size in samples.
     cam : numpy.ndarray, shape (17,)
@@ -114,7 +156,7 @@ def composite_leaf(keys, depth, scalar, cell, tile, ntx, width, height, cam, box
     passed : int
         Fragments passed through.
     """
-    n = keys.shape[0]
+    n = depth.shape[0]
     cap = n // 2 + 64
     ok = np.empty(cap, np.uint64)
     od = np.empty(cap, np.float32)
@@ -126,24 +168,31 @@ def composite_leaf(keys, depth, scalar, cell, tile, ntx, width, height, cam, box
     o = np.empty(3)
     d = np.empty(3)
     acc = np.empty(4)
-    buf = np.empty(64, np.int64)
+    idx = np.empty(64, np.int64)
     tie = np.empty(n, np.uint32)
     for q in range(n):
         tie[q] = rank(cell[q])
-    S = tile * tile
+    ww = win[2] - win[0]
     m = 0
     passed = 0
-    i = 0
-    while i < n:
-        buf, idx, j = sorted_run(buf, keys, i, depth, tie)
-        cnt = j - i
+    for s in range(starts.shape[0] - 1):
+        i = starts[s]
+        cnt = starts[s + 1] - i
+        if cnt == 0:
+            continue
+        if cnt > idx.shape[0]:
+            idx = np.empty(2 * cnt, np.int64)
+        run = idx[:cnt]
+        for q in range(cnt):
+            run[q] = i + q
+        sort_segment(run, depth, tie)
         if m + 2 * cnt + 2 > ok.shape[0]:  # at most a fragment and a partial per stretch
             ok, od, oc, ov = _grow(ok, od, oc, ov, m, 2 * (m + 2 * cnt + 2))
-        key = keys[i]
-        tid = key // np.uint64(S)
-        loc = key % np.uint64(S)
-        x = (tid % np.uint64(ntx)) * np.uint64(tile) + loc % np.uint64(tile)
-        y = (tid // np.uint64(ntx)) * np.uint64(tile) + loc // np.uint64(tile)
+        x = win[0] + s % ww
+        y = win[1] + s // ww
+        ty = y // tile
+        tx = x // tile
+        key = np.uint64(((ty * ntx + tx) * tile + (y - ty * tile)) * tile + (x - tx * tile))
         _ray(cam, float(x), float(y), width, height, o, d)
         cosf = d[0] * cam[9] + d[1] * cam[10] + d[2] * cam[11]
         _box_depths(o, d, cosf, boxes, eps, blo, bhi)
@@ -152,12 +201,12 @@ def composite_leaf(keys, depth, scalar, cell, tile, ntx, width, height, cam, box
         acc[1] = 0.0
         acc[2] = 0.0
         acc[3] = 1.0
-        run = False
+        run_on = False
         run_d = 0.0
         prev_raw = False
         for q in range(cnt - 1):
-            f = idx[q]
-            g = idx[q + 1]
+            f = run[q]
+            g = run[q + 1]
             d0 = float(depth[f])
             d1 = float(depth[g])
             hit = False
@@ -168,7 +217,7 @@ def composite_leaf(keys, depth, scalar, cell, tile, ntx, width, height, cam, box
             inside = cell[f] >= 0
             raw = inside and hit
             if raw or (hit and not inside):  # this stretch or gap ends the run
-                if run and acc[3] < 1.0:
+                if run_on and acc[3] < 1.0:
                     ok[m] = key
                     od[m] = run_d
                     oc[m] = PARTIAL
@@ -177,7 +226,7 @@ def composite_leaf(keys, depth, scalar, cell, tile, ntx, width, height, cam, box
                     ov[m, 2] = acc[2]
                     ov[m, 3] = 1.0 - acc[3]
                     m += 1
-                run = False
+                run_on = False
                 acc[0] = 0.0
                 acc[1] = 0.0
                 acc[2] = 0.0
@@ -190,8 +239,8 @@ def composite_leaf(keys, depth, scalar, cell, tile, ntx, width, height, cam, box
                 m += 1
                 passed += 1
             if inside and not raw:
-                if not run:
-                    run = True
+                if not run_on:
+                    run_on = True
                     run_d = d0
                 _segment(float(scalar[f]), float(scalar[g]), (d1 - d0) / cosv, xs, rgb, sig, acc)
                 if acc[3] < tmin:
@@ -199,14 +248,14 @@ def composite_leaf(keys, depth, scalar, cell, tile, ntx, width, height, cam, box
             prev_raw = raw
         else:
             if prev_raw:  # the last fragment closes a raw stretch
-                f = idx[cnt - 1]
+                f = run[cnt - 1]
                 ok[m] = key
                 od[m] = depth[f]
                 oc[m] = -1
                 ov[m, 0] = scalar[f]
                 m += 1
                 passed += 1
-        if run and acc[3] < 1.0:
+        if run_on and acc[3] < 1.0:
             ok[m] = key
             od[m] = run_d
             oc[m] = PARTIAL
@@ -215,7 +264,6 @@ def composite_leaf(keys, depth, scalar, cell, tile, ntx, width, height, cam, box
             ov[m, 2] = acc[2]
             ov[m, 3] = 1.0 - acc[3]
             m += 1
-        i = j
     return ok[:m], od[:m], oc[:m], ov[:m], passed
 
 
