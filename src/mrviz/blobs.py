@@ -35,18 +35,23 @@ def blob_dtype(payload: int = DEFAULT_PAYLOAD) -> np.dtype:
     return np.dtype([("head", "<u4"), ("size", "<u4"), ("data", f"V{payload}")])
 
 
-@njit(cache=True)
-def _pack(data, offsets, payload, head, size, out):
-    """Pieces into ``out`` (rows of whole records; payload from byte 8)."""
+@njit(cache=True, nogil=True)
+def _pack(data, offsets, payload, out):
+    """Pieces into ``out``: rows of whole records, ``head`` and ``size`` as
+    little-endian words in bytes 0..7, the payload from byte 8, the unused rest
+    of a short piece zeroed (so equal blobs give equal bytes)."""
     r = 0
     for b in range(offsets.shape[0] - 1):
         lo, hi = offsets[b], offsets[b + 1]
         first = True
         while first or lo < hi:
             n = min(payload, hi - lo)
-            head[r] = 1 if first else 0
-            size[r] = n
+            h = 1 if first else 0
+            for i in range(4):
+                out[r, i] = (h >> (8 * i)) & 255
+                out[r, 4 + i] = (n >> (8 * i)) & 255
             out[r, 8:8 + n] = data[lo:lo + n]
+            out[r, 8 + n:] = 0
             lo += n
             r += 1
             first = False
@@ -85,13 +90,9 @@ def pack_blobs(keys: np.ndarray, data: np.ndarray, offsets: np.ndarray,
     lengths = np.diff(offsets)
     pieces = np.maximum(1, -(-lengths // payload))
     n = int(pieces.sum())
-    values = np.zeros(n, dtype)
+    values = np.empty(n, dtype)
     raw = values.view(np.uint8).reshape(n, dtype.itemsize)
-    head = np.empty(n, np.uint32)
-    size = np.empty(n, np.uint32)
-    _pack(np.ascontiguousarray(data, np.uint8), offsets, payload, head, size, raw)
-    values["head"] = head
-    values["size"] = size
+    _pack(np.ascontiguousarray(data, np.uint8), offsets, payload, raw)
     return Batch(np.repeat(np.asarray(keys, np.uint64), pieces), values)
 
 
