@@ -434,6 +434,9 @@ def main(argv=None) -> int:
                     help="skip the VTK tet mappers above cells x pixels (default 6e12: "
                          "5.3M tets at 1024^2 runs, at 4096^2 it does not)")
     args = ap.parse_args(argv)
+    from mrviz.engines.forkserver import prestart
+
+    prestart(("mrviz.jobs.volume_render",))  # as `mrviz volume-render` does
 
     from mrviz.io.tetmesh import grid_to_tets, read_tetmesh
 

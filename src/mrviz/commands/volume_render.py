@@ -55,6 +55,11 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.engine == "local":
+        from mrviz.engines.forkserver import prestart
+
+        # the pool loads (with the job's modules) while this process opens and plans
+        prestart(("mrviz.jobs.volume_render",))
     from mrviz.api import volume_render
     from mrviz.io.tets import is_tets
 
