@@ -265,7 +265,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"soup {os.path.basename(path)}: {count:,} triangles "
                   f"({time.perf_counter() - t:.1f} s to write)", flush=True)
             soups.append((path, count))
-        run_mrviz(soups[0][0], 8, 1, work)  # fill numba's cache before timing
+        # fill numba's cache before timing: with 1 and 2 workers (a spilled map
+        # output meets the combine with arrays of another layout: another
+        # specialisation, compiled by both workers at once in the first timed run)
+        for w in (1, 2):
+            run_mrviz(soups[0][0], args.grids[0], w, work)
         print(f"\nload: {open('/proc/loadavg').read().split()[:3]}")
         print("\nseconds; mrviz 1w/2w = the whole `mrviz simplify` command (process wall), job = "
               "its job report's wall; VTK = vtkQuadricClustering.Update() in memory")
