@@ -2,17 +2,21 @@
 
 Phases (cumulative; ``mrviz.kernels.raster.PROFILE_PHASE``):
 
-0. vertex batches: gather, transform, snap, outcodes and box test (vectorised);
-1. + per-triangle setup of the survivors: area, culling, the one-sample
-   coverage test, eye depths, shading, depth planes, staging;
-2. + edge setup, hierarchical-z test and the exact spans of every row;
-3. + per-sample depth, z-test and write (the whole kernel).
+0. vertex batches: gather, transform, snap, outcodes, box test, then area,
+   culling and the one-sample test (vectorised);
+1. + setup of the survivors: compaction, eye depths, shading, depth planes,
+   staging (vectorised for flat shading);
+2. + edge setup and hierarchical-z test of every staged triangle (and the
+   exact spans of boxes too wide for the block rows);
+3. + the rows: coverage, depth, z-test and write (the whole kernel).
 
 Each phase runs a copy of ``kernels/raster.py`` (in a temporary directory,
 with its own numba cache) whose ``PROFILE_PHASE`` constant is set, so the
 kernel that is measured is the real one with a constant-folded early exit.
 Input: the benchmark soup of ``bench_render.py`` (first ``--triangles``
-triangles), its camera; one process, best of ``--repeat``.
+triangles), its camera; one process, best of ``--repeat`` in CPU time of the
+process (``time.process_time``: the machine is shared, wall time is not the
+kernel's).
 
 Usage::
 
@@ -50,7 +54,6 @@ def load_phase(phase: int, workdir: str):
 
 
 def main(argv: list[str] | None = None) -> int:
-
     from mrviz.io.soup import read_soup
     from mrviz.jobs.render import build_render_job
 
@@ -68,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     tris = np.ascontiguousarray(tris[:args.triangles])
     n = len(tris)
     mods = [load_phase(p, args.workdir) for p in range(4)]
-    names = ["vertex batches", "+ triangle setup", "+ edges, hi-z, spans", "+ samples (all)"]
+    names = ["vertex batches", "+ triangle setup", "+ edges, hi-z", "+ rows (all)"]
     print(f"{n:,} triangles of {soup}, cull {args.cull}, best of {args.repeat}")
     for size in [int(s) for s in args.sizes.split(",")]:
         _, plan = build_render_job(soup, os.path.join(args.workdir, "x.png"),
@@ -83,9 +86,9 @@ def main(argv: list[str] | None = None) -> int:
             t_best = np.inf
             for _ in range(args.repeat):
                 zb.fill(np.inf)
-                t = time.perf_counter()
+                t = time.process_time()
                 m.zbuffer_window(tris, plan.mvp, size, size, sh, zb=zb, cb=cb)
-                t_best = min(t_best, time.perf_counter() - t)
+                t_best = min(t_best, time.process_time() - t)
             best.append(t_best)
         print(f"\n== {size} x {size}: {best[-1]:.3f} s, {n / best[-1] / 1e6:.1f} M triangles/s")
         prev = 0.0

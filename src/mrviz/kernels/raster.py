@@ -119,9 +119,10 @@ def _shade(v, t, vnorm, has_vn, nx, ny, nz, nn, eye, fwd, ortho, ambient, out):
 
 
 #: Profiling only (benchmarks/profile_raster_phases.py imports a copy of this
-#: module with a smaller value): 0 stops after the vertex batches, 1 after the
-#: per-triangle setup and staging, 2 after edge setup and spans (no per-sample
-#: work), 3 = everything. A compile-time constant: no cost.
+#: module with a smaller value): 0 stops after the vertex batches and screen
+#: tests, 1 after the setup and staging of the survivors, 2 after edge setup and
+#: hierarchical z (spans of wide boxes too; no rows), 3 = everything. A
+#: compile-time constant: no cost.
 PROFILE_PHASE = 3
 HZ_BITS = 6  # hierarchical-z tiles of 64 x 64 samples
 CULL_NONE, CULL_BACK, CULL_FRONT = 0, 1, 2
@@ -143,6 +144,15 @@ def _plane3(a0, a1, a2, fx1, fy1, fx2, fy2, inv_d, ox, oy):
     gx = ((a1 - a0) * fy2 - (a2 - a0) * fy1) * inv_d
     gy = ((a2 - a0) * fx1 - (a1 - a0) * fx2) * inv_d
     return a0 + gx * ox + gy * oy, gx * SUB, gy * SUB
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _depth(p, px, q, qx, fx):
+    """Depth of a sample ``fx`` samples along a row from the row's values ``p``
+    (depth/w) and ``q`` (1/w), with steps ``px, qx`` per sample: float32
+    throughout (8 lanes a vector; the result is stored as float32 anyway), the
+    one formula of every path, so a sample's depth has the same bytes in each."""
+    return (p + px * fx) / (q + qx * fx)
 
 
 # a staged triangle: float planes and depth range, integer vertices and box
@@ -276,30 +286,32 @@ def _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n, tile, ntx, width,
         cflat = np.uint32(ri[8 * RST + r])
         qr, qx, qy = rf[r], rf[1 * RST + r], rf[2 * RST + r]
         pr, px, py = rf[3 * RST + r], rf[4 * RST + r], rf[5 * RST + r]
+        qx32 = np.float32(qx)
+        px32 = np.float32(px)
         ir, ix, iy, sr, sx, sy = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
         if not flat:
             ir, ix, iy = rf[6 * RST + r], rf[7 * RST + r], rf[8 * RST + r]
             sr, sx, sy = rf[9 * RST + r], rf[10 * RST + r], rf[11 * RST + r]
         nx = xhi - xlo + 1
         lanes = (nx + BLOCK - 1) // BLOCK * BLOCK
-        if (mode == MODE_ZBUF and flat and lanes <= BLOCK_MAX and xlo + lanes <= win[2]
-                and PROFILE_PHASE == 3):
+        if mode == MODE_ZBUF and flat and lanes <= BLOCK_MAX and xlo + lanes <= win[2]:
+            if PROFILE_PHASE == 2:
+                continue
             # narrow box: every candidate of a row tested and z-buffered without
             # branches (a whole number of BLOCKs, so the loop vectorises; lanes
             # past the box are inside the window row and rewritten unchanged)
             n0 = n
             for y in range(ylo, yhi + 1):
                 fy = float(y - yr)
-                qrow = qr + qy * fy
-                prow = pr + py * fy
+                q32 = np.float32(qr + qy * fy)
+                p32 = np.float32(pr + py * fy)
                 li0 = (y - wy0) * ww + (xlo - wx0)
-                fx0 = float(xlo - xr)
+                fx0 = np.float32(xlo - xr)
                 cnt = 0
                 for i in range(lanes):
                     ins = ((c0 + i * ex0) | (c1 + i * ex1) | (c2 + i * ex2)) >= 0
                     ins = ins & (i < nx)
-                    fx = fx0 + float(i)
-                    fd = min(max(np.float32((prow + px * fx) / (qrow + qx * fx)), flo), fhi)
+                    fd = min(max(_depth(p32, px32, q32, qx32, fx0 + np.float32(i)), flo), fhi)
                     j = np.uint64(li0 + i)  # unsigned: no negative-index wrap, so it vectorises
                     z = zb[j]
                     cc = cb[j]
@@ -349,12 +361,12 @@ def _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n, tile, ntx, width,
                 continue
             fy = float(y - yr)
             qrow = qr + qy * fy
-            prow = pr + py * fy
+            q32 = np.float32(qrow)
+            p32 = np.float32(pr + py * fy)
             row = (y - wy0) * ww - wx0
             if mode == MODE_ZBUF and flat:
                 for x in range(xlo + a, xlo + b):
-                    fx = float(x - xr)
-                    fd = min(max(np.float32((prow + px * fx) / (qrow + qx * fx)), flo), fhi)
+                    fd = min(max(_depth(p32, px32, q32, qx32, np.float32(x - xr)), flo), fhi)
                     li = row + x
                     z = zb[li]
                     if fd < z or (fd == z and cflat < cb[li]):
@@ -367,7 +379,7 @@ def _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n, tile, ntx, width,
             for x in range(xlo + a, xlo + b):
                 fx = float(x - xr)
                 qv = qrow + qx * fx
-                fd = min(max(np.float32((prow + px * fx) / qv), flo), fhi)
+                fd = min(max(_depth(p32, px32, q32, qx32, np.float32(x - xr)), flo), fhi)
                 if flat:
                     c = cflat
                 else:
