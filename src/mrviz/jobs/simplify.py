@@ -335,6 +335,8 @@ def _cluster_reduce(chunks: Iterator[Batch], ctx: TaskContext, grid: ClusterGrid
 def _range_partitioner(plan: PlanInfo, ncells: int, per_reducer_bytes: int | None = None
                        ) -> RangePartitioner:
     n = choose_reducers(plan, per_reducer_bytes)
+    if not plan.reducers:  # whole rounds of reduce tasks: no worker idle in the last one
+        n = -(-n // max(1, plan.workers)) * max(1, plan.workers)
     return RangePartitioner(max(1, min(n, ncells)), 0, ncells)
 
 
