@@ -303,8 +303,11 @@ def _merge_cluster(batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     from mrviz.kernels.quadrics import merge_sorted_records
 
-    q = batch.values["q"]
-    return merge_sorted_records(batch.keys, q, q.view(np.uint32)[:, :6].view(np.uint64),
+    # contiguous copies: a strided field view of 0 or 1 records is flagged
+    # contiguous, which numba types as another layout and compiles again
+    q = np.ascontiguousarray(batch.values["q"])
+    cells = np.ascontiguousarray(q.view(np.uint32)[:, :6]).view(np.uint64)
+    return merge_sorted_records(np.ascontiguousarray(batch.keys), q, cells,
                                 batch.values["kind"] == KIND_T)
 
 
