@@ -265,9 +265,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"soup {os.path.basename(path)}: {count:,} triangles "
                   f"({time.perf_counter() - t:.1f} s to write)", flush=True)
             soups.append((path, count))
-        # fill numba's cache before timing: with 1 and 2 workers (a spilled map
-        # output meets the combine with arrays of another layout: another
-        # specialisation, compiled by both workers at once in the first timed run)
+        # fill numba's cache before timing, with 1 and 2 workers (a kernel met with
+        # a new argument type compiles in every worker of the first run that meets it)
         for w in (1, 2):
             run_mrviz(soups[0][0], args.grids[0], w, work)
         print(f"\nload: {open('/proc/loadavg').read().split()[:3]}")
