@@ -57,6 +57,16 @@ def add_engine_args(p: argparse.ArgumentParser) -> None:
                         "mrviz output of the same kind; inputs are never replaced)")
 
 
+def prestart_engine(args: argparse.Namespace, modules: tuple[str, ...]) -> None:
+    """On the local engine, start the worker pool's fork server now with the
+    job's ``modules`` preloaded, so it loads while this process imports, opens
+    its input and plans (call it before importing numpy or the job)."""
+    if args.engine == "local":
+        from mrviz.engines.forkserver import prestart
+
+        prestart(modules)
+
+
 def engine_kwargs(args: argparse.Namespace, report: str | None = None) -> dict[str, Any]:
     """The engine keywords of every :mod:`mrviz.api` call from parsed engine
     options (worker count and memory budget checked against the machine first),

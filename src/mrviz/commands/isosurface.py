@@ -12,6 +12,7 @@ from mrviz.commands._common import (
     camera_kwargs,
     engine_kwargs,
     positive_int,
+    prestart_engine,
     report_path,
     require_file,
     surface_kwargs,
@@ -68,11 +69,7 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     require_file(args.volume)
-    if args.engine == "local":
-        from mrviz.engines.forkserver import prestart
-
-        # the pool loads while this process imports, opens and plans
-        prestart(("mrviz.jobs.isosurface", "mrviz.jobs.isosurface_parts"))
+    prestart_engine(args, ("mrviz.jobs.isosurface", "mrviz.jobs.isosurface_parts"))
     from mrviz.jobs.isosurface import parse_count, parse_levels
 
     levels = parse_levels(args.levels) if args.levels is not None else None

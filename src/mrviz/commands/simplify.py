@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import argparse
 
-from mrviz.commands._common import add_engine_args, engine_kwargs, report_path, require_file
+from mrviz.commands._common import (
+    add_engine_args,
+    engine_kwargs,
+    prestart_engine,
+    report_path,
+    require_file,
+)
 from mrviz.errors import InputError
 
 
@@ -31,11 +37,7 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     require_file(args.input)
-    if args.engine == "local":
-        from mrviz.engines.forkserver import prestart
-
-        # the pool loads while this process imports and converts the input
-        prestart(("mrviz.jobs.simplify", "mrviz.kernels.quadrics"))
+    prestart_engine(args, ("mrviz.jobs.simplify", "mrviz.kernels.quadrics"))
     from mrviz.api import simplify
 
     grid = None

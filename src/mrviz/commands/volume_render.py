@@ -9,6 +9,7 @@ from mrviz.commands._common import (
     add_engine_args,
     camera_kwargs,
     engine_kwargs,
+    prestart_engine,
     report_path,
     require_file,
 )
@@ -55,11 +56,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.engine == "local":
-        from mrviz.engines.forkserver import prestart
-
-        # the pool loads (with the job's modules) while this process opens and plans
-        prestart(("mrviz.jobs.volume_render",))
+    prestart_engine(args, ("mrviz.jobs.volume_render",))
     from mrviz.api import volume_render
     from mrviz.io.tets import is_tets
 
