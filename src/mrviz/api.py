@@ -23,8 +23,8 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
-from collections.abc import Iterable, Iterator
-from contextlib import contextmanager
+from collections.abc import Iterable
+from contextlib import nullcontext
 from typing import Any
 
 from mrviz.engines import run
@@ -45,20 +45,19 @@ def _run(job: Job, engine: str, workers: int | None, reducers: int | None,
                progress=progress, tmp_dir=tmp_dir)
 
 
-@contextmanager
-def _reported(report: str | None, inputs: Any, outputs: Iterable[Any], overwrite: bool
-              ) -> Iterator[dict[str, JobResult]]:
-    """Check ``report`` before the job and write the result's report after it.
-
-    The body stores its result in the yielded dict under ``"result"``.
-    """
+def _check_report(report: str | None, inputs: Any, outputs: Iterable[Any],
+                  overwrite: bool) -> None:
+    """Before the job: ``report`` can be written and is none of the inputs or outputs."""
     if report:
         others = [o[0] if isinstance(o, tuple) else o for o in outputs]
         check_outputs([(str(report), "report")], inputs, overwrite, others=others)
-    box: dict[str, JobResult] = {}
-    yield box
-    if report and "result" in box:
-        write_report(box["result"].report, str(report))
+
+
+def _finish(result: JobResult, report: str | None) -> JobResult:
+    """After the job: write its report where asked."""
+    if report:
+        write_report(result.report, str(report))
+    return result
 
 
 def _input_name(input: Any) -> str | None:
@@ -144,18 +143,17 @@ def render(
     """
     from mrviz.jobs.render import build_render_job, render_summary
 
-    with _reported(report, input_files(input), image_outputs(output), overwrite) as box:
-        job, plan = build_render_job(
-            input, output, size, supersample, effect, opacity, colormap, azimuth, elevation,
-            zoom, ortho, workers=workers, reducers=reducers, memory=memory,
-            split_bytes=split_bytes, overwrite=overwrite, **options)
-        result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
-                      max_attempts, progress, tmp_dir)
-        result.report["render"] = render_summary(job, plan)
-        if _input_name(input):
-            result.report.setdefault("input", _input_name(input))  # shown by the viewer
-        box["result"] = result
-    return result
+    _check_report(report, input_files(input), image_outputs(output), overwrite)
+    job, plan = build_render_job(
+        input, output, size, supersample, effect, opacity, colormap, azimuth, elevation,
+        zoom, ortho, workers=workers, reducers=reducers, memory=memory,
+        split_bytes=split_bytes, overwrite=overwrite, **options)
+    result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                  max_attempts, progress, tmp_dir)
+    result.report["render"] = render_summary(job, plan)
+    if _input_name(input):
+        result.report.setdefault("input", _input_name(input))  # shown by the viewer
+    return _finish(result, report)
 
 
 def volume_render(
@@ -235,18 +233,17 @@ def volume_render(
     from mrviz.jobs.volume_render import build_volume_job, volume_summary
 
     inputs = input_files(input, tf)
-    with _reported(report, inputs, image_outputs(output), overwrite) as box:
-        job, plan = build_volume_job(input, output, scalar, tf, method, size, supersample,
-                                     azimuth, elevation, zoom, ortho, workers=workers,
-                                     reducers=reducers, memory=memory, overwrite=overwrite,
-                                     **options)
-        result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
-                      max_attempts, progress, tmp_dir)
-        result.report["volume_render"] = volume_summary(job, plan)
-        if _input_name(input):
-            result.report.setdefault("input", _input_name(input))
-        box["result"] = result
-    return result
+    _check_report(report, inputs, image_outputs(output), overwrite)
+    job, plan = build_volume_job(input, output, scalar, tf, method, size, supersample,
+                                 azimuth, elevation, zoom, ortho, workers=workers,
+                                 reducers=reducers, memory=memory, overwrite=overwrite,
+                                 **options)
+    result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                  max_attempts, progress, tmp_dir)
+    result.report["volume_render"] = volume_summary(job, plan)
+    if _input_name(input):
+        result.report.setdefault("input", _input_name(input))
+    return _finish(result, report)
 
 
 def isosurface(
@@ -317,15 +314,14 @@ def isosurface(
     from mrviz.jobs.isosurface import isosurface_summary, prepare_isosurface
 
     outputs = [] if output is None else [str(output)]
-    with _reported(report, input_files(volume), outputs, overwrite) as box:
-        job, vol, rng = prepare_isosurface(
-            volume, levels, output, count=count, ply=ply, normals=normals, soup=soup,
-            slabs=slabs, spacing=spacing, origin=origin, overwrite=overwrite)
-        result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
-                      max_attempts, progress, tmp_dir)
-        result.report["isosurface"] = isosurface_summary(str(output), vol, rng, stacklevel=4)
-        box["result"] = result
-    return result
+    _check_report(report, input_files(volume), outputs, overwrite)
+    job, vol, rng = prepare_isosurface(
+        volume, levels, output, count=count, ply=ply, normals=normals, soup=soup,
+        slabs=slabs, spacing=spacing, origin=origin, overwrite=overwrite)
+    result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                  max_attempts, progress, tmp_dir)
+    result.report["isosurface"] = isosurface_summary(str(output), vol, rng, stacklevel=4)
+    return _finish(result, report)
 
 
 def render_isosurface(
@@ -389,17 +385,16 @@ def render_isosurface(
     from mrviz.jobs.render import render_summary
 
     outputs = [] if image is None else image_outputs(image)
-    with _reported(report, input_files(volume), outputs, overwrite) as box:
-        job, plan, summary = build_isosurface_render_job(
-            volume, levels, image, normals, count=count, slabs=slabs, spacing=spacing,
-            origin=origin, glass_outer=glass_outer, workers=workers, reducers=reducers,
-            memory=memory, split_bytes=split_bytes, overwrite=overwrite, **view)
-        result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
-                      max_attempts, progress, tmp_dir)
-        result.report["render"] = render_summary(job, plan)
-        result.report["isosurface"] = summary
-        box["result"] = result
-    return result
+    _check_report(report, input_files(volume), outputs, overwrite)
+    job, plan, summary = build_isosurface_render_job(
+        volume, levels, image, normals, count=count, slabs=slabs, spacing=spacing,
+        origin=origin, glass_outer=glass_outer, workers=workers, reducers=reducers,
+        memory=memory, split_bytes=split_bytes, overwrite=overwrite, **view)
+    result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                  max_attempts, progress, tmp_dir)
+    result.report["render"] = render_summary(job, plan)
+    result.report["isosurface"] = summary
+    return _finish(result, report)
 
 
 def simplify(
@@ -461,19 +456,18 @@ def simplify(
         soup = os.path.splitext(output)[0] + ".soup"
     outs = simplify_outputs(output, soup or None)
     check_outputs(outs, input_files(input), overwrite)
-    with _reported(report, input_files(input), outs, overwrite) as box:
-        work = tempfile.mkdtemp(prefix="mrviz-simplify-", dir=tmp_dir)
-        try:
-            job, g, info = build_simplify_job(input, output, grid, cell, soup or None,
-                                              split_bytes, work)
-            job.output_kind, job.overwrite = outs[0][1], overwrite
-            result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
-                          max_attempts, progress, tmp_dir)
-        finally:
-            shutil.rmtree(work, ignore_errors=True)
-        result.report["simplify"] = simplify_summary(input, g, info, result.counters)
-        box["result"] = result
-    return result
+    _check_report(report, input_files(input), outs, overwrite)
+    work = tempfile.mkdtemp(prefix="mrviz-simplify-", dir=tmp_dir)
+    try:
+        job, g, info = build_simplify_job(input, output, grid, cell, soup or None,
+                                          split_bytes, work)
+        job.output_kind, job.overwrite = outs[0][1], overwrite
+        result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                      max_attempts, progress, tmp_dir)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    result.report["simplify"] = simplify_summary(input, g, info, result.counters)
+    return _finish(result, report)
 
 
 def reorder(
@@ -520,18 +514,17 @@ def reorder(
 
     outs = [(output, "soup"), (sidecar_path(output), "soup-sidecar")]
     check_outputs(outs, input_files(input), overwrite)
-    with _reported(report, input_files(input), outs, overwrite) as box:
-        work = tempfile.mkdtemp(prefix="mrviz-reorder-", dir=tmp_dir)
-        try:
-            job = build_reorder_job(input, output, order, scalar, work)
-            job.output_kind, job.overwrite = "soup", overwrite
-            result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
-                          max_attempts, progress, tmp_dir)
-        finally:
-            shutil.rmtree(work, ignore_errors=True)
-        result.report["reorder"] = {"input": str(input), "order": order}
-        box["result"] = result
-    return result
+    _check_report(report, input_files(input), outs, overwrite)
+    work = tempfile.mkdtemp(prefix="mrviz-reorder-", dir=tmp_dir)
+    try:
+        job = build_reorder_job(input, output, order, scalar, work)
+        job.output_kind, job.overwrite = "soup", overwrite
+        result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                      max_attempts, progress, tmp_dir)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    result.report["reorder"] = {"input": str(input), "order": order}
+    return _finish(result, report)
 
 
 def baseline(
@@ -585,19 +578,13 @@ def baseline(
     if input is not None and not os.path.exists(str(input)):
         raise InputError(f"{input}: no such file")
     check_outputs([(output, "baseline")], input_files(input), overwrite)
-    with _reported(report, input_files(input), [output], overwrite) as box:
-        with (generated_input(size, seed, tmp_dir) if input is None
-              else _given(str(input))) as path:
-            job = baseline_job(path, output, split_bytes)
-            job.overwrite = overwrite
-            result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
-                          max_attempts, progress, tmp_dir)
-            result.report["figure4"] = figure4_row(result, job.source.nbytes)
-            result.report["verify"] = verify(path, output) if verify_output else None
-        box["result"] = result
-    return result
-
-
-@contextmanager
-def _given(path: str) -> Iterator[str]:
-    yield path
+    _check_report(report, input_files(input), [output], overwrite)
+    with (generated_input(size, seed, tmp_dir) if input is None
+          else nullcontext(str(input))) as path:
+        job = baseline_job(path, output, split_bytes)
+        job.overwrite = overwrite
+        result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                      max_attempts, progress, tmp_dir)
+        result.report["figure4"] = figure4_row(result, job.source.nbytes)
+        result.report["verify"] = verify(path, output) if verify_output else None
+    return _finish(result, report)

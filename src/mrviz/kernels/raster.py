@@ -1260,6 +1260,35 @@ def opaque_rgba(zb, cb):
     return out
 
 
+@njit(cache=True, inline="always")
+def _straight_rgba(r, g, b, a, bg0, bg1, bg2, has_bg):
+    """An averaged premultiplied sample (rounded to float32, as
+    ``supersample_average`` stores it) to straight-alpha uint8, over the
+    background ``bg0..bg2`` (0..255) when ``has_bg``. Scalars only: inlined, it
+    costs no reference counting."""
+    r = np.float64(np.float32(r))
+    g = np.float64(np.float32(g))
+    b = np.float64(np.float32(b))
+    a = np.float64(np.float32(a))
+    if has_bg:
+        r = r + (1.0 - a) * (bg0 / 255.0)
+        g = g + (1.0 - a) * (bg1 / 255.0)
+        b = b + (1.0 - a) * (bg2 / 255.0)
+        a = 1.0
+    elif a > 0.0:
+        r = r / a
+        g = g / a
+        b = b / a
+    else:
+        r = 0.0
+        g = 0.0
+        b = 0.0
+    return (np.uint8(min(255.0, max(0.0, np.rint(r * 255.0)))),
+            np.uint8(min(255.0, max(0.0, np.rint(g * 255.0)))),
+            np.uint8(min(255.0, max(0.0, np.rint(b * 255.0)))),
+            np.uint8(min(255.0, max(0.0, np.rint(a * 255.0)))))
+
+
 @njit(cache=True)
 def resolve_uint8(premult, side, k, th, tw, bg, has_bg):
     """Average ``k x k`` samples and convert to straight-alpha uint8 RGBA in one pass.
@@ -1298,28 +1327,8 @@ def resolve_uint8(premult, side, k, th, tw, bg, has_bg):
                     g += premult[i, 1]
                     b += premult[i, 2]
                     a += premult[i, 3]
-            # float32 average, as supersample_average stores it
-            r = np.float64(np.float32(r * inv))
-            g = np.float64(np.float32(g * inv))
-            b = np.float64(np.float32(b * inv))
-            a = np.float64(np.float32(a * inv))
-            if has_bg:
-                r = r + (1.0 - a) * (bg[0] / 255.0)
-                g = g + (1.0 - a) * (bg[1] / 255.0)
-                b = b + (1.0 - a) * (bg[2] / 255.0)
-                a = 1.0
-            elif a > 0.0:
-                r = r / a
-                g = g / a
-                b = b / a
-            else:
-                r = 0.0
-                g = 0.0
-                b = 0.0
-            out[py, px, 0] = np.uint8(min(255.0, max(0.0, np.rint(r * 255.0))))
-            out[py, px, 1] = np.uint8(min(255.0, max(0.0, np.rint(g * 255.0))))
-            out[py, px, 2] = np.uint8(min(255.0, max(0.0, np.rint(b * 255.0))))
-            out[py, px, 3] = np.uint8(min(255.0, max(0.0, np.rint(a * 255.0))))
+            out[py, px, 0], out[py, px, 1], out[py, px, 2], out[py, px, 3] = _straight_rgba(
+                r * inv, g * inv, b * inv, a * inv, bg[0], bg[1], bg[2], has_bg)
     return out
 
 
@@ -1350,10 +1359,7 @@ def opaque_pixels(zb, cb, stride, k, th, tw, bg, has_bg):
     """
     out = np.empty((th, tw, 4), np.uint8)
     if k == 1:  # a covered sample keeps its bytes; an empty one is the background or clear
-        e0 = np.uint8(min(255.0, max(0.0, np.rint(bg[0] / 255.0 * 255.0)))) if has_bg else 0
-        e1 = np.uint8(min(255.0, max(0.0, np.rint(bg[1] / 255.0 * 255.0)))) if has_bg else 0
-        e2 = np.uint8(min(255.0, max(0.0, np.rint(bg[2] / 255.0 * 255.0)))) if has_bg else 0
-        e3 = 255 if has_bg else 0
+        e0, e1, e2, e3 = _straight_rgba(0.0, 0.0, 0.0, 0.0, bg[0], bg[1], bg[2], has_bg)
         for py in range(th):
             row = py * stride
             for px in range(tw):
@@ -1387,23 +1393,8 @@ def opaque_pixels(zb, cb, stride, k, th, tw, bg, has_bg):
                         g += np.float32(((c >> 8) & 255) / 255.0)
                         b += np.float32(((c >> 16) & 255) / 255.0)
                         a += 1.0
-            r = np.float64(np.float32(r * inv))
-            g = np.float64(np.float32(g * inv))
-            b = np.float64(np.float32(b * inv))
-            a = np.float64(np.float32(a * inv))
-            if has_bg:
-                r = r + (1.0 - a) * (bg[0] / 255.0)
-                g = g + (1.0 - a) * (bg[1] / 255.0)
-                b = b + (1.0 - a) * (bg[2] / 255.0)
-                a = 1.0
-            elif a > 0.0:
-                r = r / a
-                g = g / a
-                b = b / a
-            out[py, px, 0] = np.uint8(min(255.0, max(0.0, np.rint(r * 255.0))))
-            out[py, px, 1] = np.uint8(min(255.0, max(0.0, np.rint(g * 255.0))))
-            out[py, px, 2] = np.uint8(min(255.0, max(0.0, np.rint(b * 255.0))))
-            out[py, px, 3] = np.uint8(min(255.0, max(0.0, np.rint(a * 255.0))))
+            out[py, px, 0], out[py, px, 1], out[py, px, 2], out[py, px, 3] = _straight_rgba(
+                r * inv, g * inv, b * inv, a * inv, bg[0], bg[1], bg[2], has_bg)
     return out
 
 def supersample_average(img: np.ndarray, k: int) -> np.ndarray:
