@@ -57,7 +57,7 @@ def _pack(data, offsets, payload, out):
             first = False
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _unpack(raw, size, out):
     """Concatenate the used payload of every record row into ``out``."""
     pos = 0

@@ -61,12 +61,12 @@ def _floats(text: np.ndarray, count: int) -> np.ndarray | None:
     return vals if len(vals) == count else None
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _is_space(c) -> bool:
     return c == _SP or c == _TAB or c == _CR
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _copy_fields(buf, i, end, out, o, n):
     """Copy the next ``n`` whitespace-separated fields of ``buf[i:end]`` to
     ``out[o:]``, each followed by a space; returns (new o, fields copied)."""
@@ -86,7 +86,7 @@ def _copy_fields(buf, i, end, out, o, n):
     return o, got
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _obj_block(buf, nv0, faces_out, count_only):
     """One pass over a block of OBJ text.
 
@@ -200,7 +200,7 @@ def read_obj_arrays(path: str, block: int = BLOCK) -> tuple[np.ndarray, np.ndarr
     return v, f
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _stl_block(buf):
     """The three fields after every ``vertex`` keyword of a block of ASCII
     STL text, as space-separated bytes; returns (vertices, text, length,

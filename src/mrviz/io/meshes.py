@@ -246,7 +246,7 @@ def _check_ply_counts(path: str, hdr: _PlyHeader, size: int) -> None:
                 "(truncated or corrupt file)")
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _scan_lists(buf, pos, count, csize, cbig, isize):
     """Byte offset of each list record of a binary PLY element with one list
     property (count of ``csize`` bytes); returns

@@ -19,12 +19,12 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _before(d1, t1, d2, t2):
     return d1 < d2 or (d1 == d2 and t1 < t2)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def sort_segment(idx, depth, tie):
     """Sort the layer indices ``idx`` in place by (depth, tie), stably.
 
@@ -48,7 +48,7 @@ def sort_segment(idx, depth, tie):
         idx[b + 1] = cur
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def sorted_run(buf, keys, i, depth, tie):
     """The run of equal ``keys`` starting at ``i`` (one sample's layers), its
     indices sorted by (depth, tie).
@@ -82,7 +82,7 @@ def sorted_run(buf, keys, i, depth, tie):
     return buf, run, j
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def group_by_sample(local, nsamples):
     """Stable counting sort of layers by sample.
 
@@ -109,7 +109,7 @@ def group_by_sample(local, nsamples):
     return order
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def blend_colors(local, depth, color, npix, opacity, k):
     """Front-to-back "over" of packed-colour surface layers.
 
@@ -165,7 +165,7 @@ def blend_colors(local, depth, color, npix, opacity, k):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def blend_premultiplied(local, depth, rgba, npix, tmin):
     """Front-to-back "over" of premultiplied RGBA layers (sort-last partial
     images), stable on depth ties.

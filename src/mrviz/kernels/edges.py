@@ -33,25 +33,25 @@ HALF = SUB // 2
 MAX_SIDE = 1 << 20  # samples per image side (keeps fixed point inside int64)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def guard_band(width, height):
     """Guard-band half-width in NDC units: keeps snapped coordinates below 2**29."""
     return max(1.5, float(1 << 22) / max(width, height, 1) - 1.0)
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def snap_x(cx, iw, hw):
     """Fixed-point screen x of clip ``cx`` with ``iw = 1 / w``, ``hw = width * SUB / 2``."""
     return np.int64(np.rint((cx * iw + 1.0) * hw))
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def snap_y(cy, iw, hh):
     """Fixed-point screen y (down) of clip ``cy``, ``hh = height * SUB / 2``."""
     return np.int64(np.rint((1.0 - cy * iw) * hh))
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def outcode(cx, cy, cn, cw, g):
     """Bit set of the clip planes a clip-space vertex is outside: the near plane
     (``cn = z + w < 0``) and the four guard-band planes ``|x|, |y| <= g * w``."""
@@ -69,7 +69,7 @@ def outcode(cx, cy, cn, cw, g):
     return k
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _plane(p, v, g):
     if p == 0:
         return v[2] + v[3]
@@ -82,7 +82,7 @@ def _plane(p, v, g):
     return g * v[3] + v[1]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def clip_polygon(poly, m, tmp, g):
     """Clip polygon ``poly[:m]`` against the near plane and the guard band.
 
@@ -130,7 +130,7 @@ def clip_polygon(poly, m, tmp, g):
     return m
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def bbox_samples(minx, maxx, win0, win1):
     """First and last sample index whose centre lies in the fixed-point range
     ``[minx, maxx]``, restricted to ``[win0, win1)``."""
@@ -139,7 +139,7 @@ def bbox_samples(minx, maxx, win0, win1):
     return lo, hi
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def triangle_setup(x0, y0, x1, y1, x2, y2, win0, win1, win2, win3):
     """Edge functions of a snapped triangle (either winding) over a window.
 
@@ -191,7 +191,7 @@ def triangle_setup(x0, y0, x1, y1, x2, y2, win0, win1, win2, win3):
             dx0 * SUB, dx1 * SUB, dx2 * SUB, b0, b1, b2)
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def _edge_span(c, ex, inv, lo, hi):
     """Narrow ``[lo, hi)`` (sample offsets along a row) to where ``c + i ex >= 0``."""
     if ex > 0:
@@ -218,7 +218,7 @@ def _edge_span(c, ex, inv, lo, hi):
     return lo, hi
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def row_span(c0, c1, c2, ex0, ex1, ex2, inv0, inv1, inv2, n):
     """Covered samples of one row.
 
@@ -244,13 +244,13 @@ def row_span(c0, c1, c2, ex0, ex1, ex2, inv0, inv1, inv2, n):
     return lo, hi
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def inv_step(ex):
     """``1 / ex`` for :func:`row_span` (0 when ``ex == 0``)."""
     return 1.0 / float(ex) if ex != 0 else 0.0
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def covers(x0, y0, x1, y1, x2, y2, x, y):
     """Whether the snapped triangle covers the centre of sample ``(x, y)``
     (same arithmetic and fill rule as :func:`triangle_setup`)."""

@@ -9,7 +9,7 @@ from numba import njit
 BITS = 21
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _spread(v):
     """The low 21 bits of ``v`` spread to every third bit."""
     v &= np.uint64(0x1FFFFF)
@@ -21,7 +21,7 @@ def _spread(v):
     return v
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def triangle_codes(tris, lo, hi):
     """Morton codes of triangle centroids on a ``2**21`` grid per axis over a box.
 

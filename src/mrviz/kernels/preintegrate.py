@@ -96,7 +96,7 @@ def build_table(xs: np.ndarray, rgb: np.ndarray, sigma: np.ndarray, step: float,
                     bool(worst <= NEAREST_TOLERANCE and not steps_jump))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _build(xs, rgb, sig, step, lo, h, n):
     tab = np.empty((n, n, 4), np.float32)
     acc = np.empty(4)
@@ -114,7 +114,7 @@ def _build(xs, rgb, sig, step, lo, h, n):
     return tab
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def lookup(tab, lo, inv_h, sf, sb):
     """Bilinear ``(r, g, b, alpha)`` of the segment from ``sf`` to ``sb``."""
     top = tab.shape[0] - 1
@@ -137,7 +137,7 @@ def lookup(tab, lo, inv_h, sf, sb):
     return r, g, b, a
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def lookup_many(tab, lo, inv_h, sf, sb):
     """:func:`lookup` of arrays ``sf, sb`` (n,) -> (n, 4) float64 (for tests)."""
     out = np.empty((sf.shape[0], 4))
@@ -153,7 +153,7 @@ def lookup_many(tab, lo, inv_h, sf, sb):
 # --------------------------------------------------------------------------- empty space
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def max_sigma(xs, rgb, sig, a, b):
     """Largest extinction of the transfer function over scalars ``[a, b]``."""
     m = max(_tf_at(xs, rgb, sig, a)[3], _tf_at(xs, rgb, sig, b)[3])
@@ -163,7 +163,7 @@ def max_sigma(xs, rgb, sig, a, b):
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def opaque_cells(bmin, bmax, xs, rgb, sig):
     """1 where a block's scalar range meets non-zero extinction, else 0.
 
@@ -186,7 +186,7 @@ def opaque_cells(bmin, bmax, xs, rgb, sig):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def block_minmax(planes, k0, cell, bmin, bmax, count_planes):
     """Fold sample planes into per-block scalar ranges.
 

@@ -1,6 +1,6 @@
 """Quadric vertex clustering kernels (OoCS / OoCSx, Lindstrom 2000, Lindstrom & Silva 2001).
 
-Everything here is plain numpy or ``@njit(cache=True)`` numba, single threaded,
+Everything here is plain numpy or ``@njit(cache=True, nogil=True)`` numba, single threaded,
 and works on many triangles or many cells per call (no Python loop per item).
 
 Quadric form
@@ -86,7 +86,7 @@ SV_THRESHOLD = 1e-3
 # --------------------------------------------------------------------------- per triangle
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _plane_coeffs(x0, y0, z0, x1, y1, z1, x2, y2, z2):
     """Area-weighted plane quadric of one triangle (coordinates already relative
     to the reference point) as a tuple of its 10 coefficients (scalars, so that
@@ -113,7 +113,7 @@ def _plane_coeffs(x0, y0, z0, x1, y1, z1, x2, y2, z2):
             area * nz * nz, area * nz * d, area * d * d)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _plane_quadric(x0, y0, z0, x1, y1, z1, x2, y2, z2, out):
     """:func:`_plane_coeffs` written into ``out[0:10]``."""
     q = _plane_coeffs(x0, y0, z0, x1, y1, z1, x2, y2, z2)
@@ -121,7 +121,7 @@ def _plane_quadric(x0, y0, z0, x1, y1, z1, x2, y2, z2, out):
         out[t] = q[t]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def triangle_quadrics(tris, ref):
     """Area-weighted plane quadric of every triangle.
 
@@ -178,7 +178,7 @@ def quadric_error(q: np.ndarray, points: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- cells
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _axis_cell(v, o, inv, n):
     f = np.floor((v - o) * inv)
     if not f >= 0.0:  # also catches NaN
@@ -188,7 +188,7 @@ def _axis_cell(v, o, inv, n):
     return int(f)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _cell_key(x, y, z, origin, inv_step, dims):
     i = _axis_cell(x, origin[0], inv_step[0], dims[0])
     j = _axis_cell(y, origin[1], inv_step[1], dims[1])
@@ -196,7 +196,7 @@ def _cell_key(x, y, z, origin, inv_step, dims):
     return np.uint64(i) + np.uint64(dims[0]) * (np.uint64(j) + np.uint64(dims[1]) * np.uint64(k))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _key3(x, y, z, ox, oy, oz, ix, iy, iz, nx, ny, nz):
     """:func:`_cell_key` with the grid as scalars."""
     i = _axis_cell(x, ox, ix, nx)
@@ -205,7 +205,7 @@ def _key3(x, y, z, ox, oy, oz, ix, iy, iz, nx, ny, nz):
     return np.uint64(i) + np.uint64(nx) * (np.uint64(j) + np.uint64(ny) * np.uint64(k))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cell_ids(points, origin, inv_step, dims):
     """Linear cell key of every point.
 
@@ -231,7 +231,7 @@ def cell_ids(points, origin, inv_step, dims):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cell_coords(keys, dims):
     """Inverse of the linear cell key: ``(n,) uint64 -> (n, 3) int64`` of ``i, j, k``."""
     n = keys.shape[0]
@@ -250,13 +250,13 @@ def cell_coords(keys, dims):
 # --------------------------------------------------------------------------- map side
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _hash(key, shift):
     # Fibonacci hashing: the top bits of the product
     return np.int64((key * _HASH_MUL) >> shift)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _slot(key, pk0, pk1, pk2, ps0, ps1, ps2, index, hkeys, hmask, hshift, cells, quad, m):
     """Accumulator row of cell ``key`` (inserted, zeroed, if new) and the new row
     count; ``hkeys``/``index`` are an open-addressing hash table of the rows.
@@ -282,7 +282,7 @@ def _slot(key, pk0, pk1, pk2, ps0, ps1, ps2, index, hkeys, hmask, hshift, cells,
     return m, m + 1
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _add_quadric(quad, s, q, f):
     """``quad[s] += f * q`` for a 10-tuple ``q`` (written out: kept in registers)."""
     quad[s, 0] += f * q[0]
@@ -297,7 +297,7 @@ def _add_quadric(quad, s, q, f):
     quad[s, 9] += f * q[9]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _log2(cap):
     bits = 0
     while (1 << bits) < cap:
@@ -305,7 +305,7 @@ def _log2(cap):
     return bits
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cluster_into(tris, start, ref, origin, inv_step, dims, hkeys, index, cells, quad, m,
                  tkeys, triples, k):
     """Map kernel: add triangles to a cell accumulator until it is full.
@@ -431,12 +431,12 @@ def cluster_into(tris, start, ref, origin, inv_step, dims, hkeys, index, cells, 
     return n, m, k, skipped
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _triple_hash(a0, lo, hi):
     return a0 ^ (lo * np.uint64(0xC2B2AE3D27D4EB4F)) ^ (hi * np.uint64(0x165667B19E3779F9))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _rehash_cells(cells, m, cap):
     """A cell hash table of ``cap`` slots (a power of two) holding rows ``[0, m)``."""
     hkeys = np.full(cap, EMPTY, np.uint64)
@@ -451,7 +451,7 @@ def _rehash_cells(cells, m, cap):
     return hkeys, index
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _rehash_triples(triples, k, cap):
     """A triple hash table of ``cap`` slots (a power of two) holding rows ``[0, k)``."""
     tkeys = np.full((cap, 3), EMPTY, np.uint64)
@@ -649,7 +649,7 @@ def unique_triples(triples: np.ndarray) -> np.ndarray:
     return order[first]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _triple_less(a0, a1, b0, b1, ia, ib):
     """Order of (lo, hi, index) triples."""
     if a0 != b0:
@@ -659,7 +659,7 @@ def _triple_less(a0, a1, b0, b1, ia, ib):
     return ia < ib
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def merge_sorted_records(keys, quadrics, cellbits, is_triple):
     """Combine/reduce kernel: sum quadrics per cell and deduplicate cell triangles.
 
@@ -749,7 +749,7 @@ def merge_sorted_records(keys, quadrics, cellbits, is_triple):
     return cells[:m].copy(), sums[:m].copy(), triples[:k].copy()
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def referenced_mask(keys, is_vertex):
     """For a key-sorted batch, whether each vertex record's key also has a
     non-vertex record (a triangle or a reference): ``(n,) bool``."""
@@ -771,7 +771,7 @@ def referenced_mask(keys, is_vertex):
     return out
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _jacobi3(A, V, w):
     """Eigen-decomposition of the symmetric 3x3 ``A`` (destroyed) by cyclic Jacobi:
     ``A = V diag(w) V^T``."""
@@ -813,7 +813,7 @@ def _jacobi3(A, V, w):
         w[i] = A[i, i]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _energy(A, r, d0, d1, d2):
     """``d^T A d - 2 r^T d`` (the error relative to the cell centre, up to a constant)."""
     ad0 = A[0, 0] * d0 + A[0, 1] * d1 + A[0, 2] * d2
@@ -822,7 +822,7 @@ def _energy(A, r, d0, d1, d2):
     return d0 * ad0 + d1 * ad1 + d2 * ad2 - 2.0 * (r[0] * d0 + r[1] * d1 + r[2] * d2)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _solve_cell(q, centre, half, threshold, out, A, W, V, w, r, d):
     """Representative vertex of one cell, offset from ``centre``, into ``out``."""
     A[0, 0] = q[0]
@@ -951,7 +951,7 @@ def _solve_cell(q, centre, half, threshold, out, A, W, V, w, r, d):
                     out[2] = d[2]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def solve_vertices(cells, quadrics, ref, origin, step, dims, threshold=SV_THRESHOLD):
     """Representative vertex of every cell.
 
@@ -1000,7 +1000,7 @@ def solve_vertices(cells, quadrics, ref, origin, step, dims, threshold=SV_THRESH
 # --------------------------------------------------------------------------- cell-local quadrics
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def localize_quadrics(cells, quadrics, ref, origin, step, dims):
     """Express each cell's quadric about its cell centre, dropping the constant.
 
@@ -1045,7 +1045,7 @@ def localize_quadrics(cells, quadrics, ref, origin, step, dims):
 LOCAL_COEFFS = 9
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def solve_local_vertices(cells, local, origin, step, dims, threshold=SV_THRESHOLD):
     """Representative vertex of every cell from quadrics about the cell centres.
 

@@ -65,7 +65,7 @@ def unpack_rgba(c: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- rasteriser
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def _lut_index(v, smin, sinv, nlut):
     """Row of the colour table for value ``v`` (range ``smin .. smin + 1/sinv``)."""
     t = (v - smin) * sinv
@@ -76,7 +76,7 @@ def _lut_index(v, smin, sinv, nlut):
     return int(t * (nlut - 1) + 0.5)
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def _pack(r, g, b, inten):
     """Opaque packed colour of ``(r, g, b) * inten`` (scalars only: no array
     arguments, which would cost reference counting in hot loops)."""
@@ -86,7 +86,7 @@ def _pack(r, g, b, inten):
     return np.uint32(ri | (gi << 8) | (bi << 16) | (255 << 24))
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def _shade(v, t, vnorm, has_vn, nx, ny, nz, nn, eye, fwd, ortho, ambient, out):
     """Headlight intensity of the three vertices of triangle ``t`` into ``out[i, 5]``."""
     lx, ly, lz = -fwd[0], -fwd[1], -fwd[2]
@@ -132,7 +132,7 @@ BLOCK = 8  # flat z-buffered boxes up to BLOCK_MAX wide are drawn in branch-free
 BLOCK_MAX = 32  # whole BLOCKs (vectorised) instead of spans
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def _plane3(a0, a1, a2, fx1, fy1, fx2, fy2, inv_d, ox, oy):
     """Screen-affine plane through the values ``a_k`` at the snapped vertices:
     ``(value at the reference sample, step per sample in x, in y)``.
@@ -146,7 +146,7 @@ def _plane3(a0, a1, a2, fx1, fy1, fx2, fy2, inv_d, ox, oy):
     return a0 + gx * ox + gy * oy, gx * SUB, gy * SUB
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def _depth(p, px, q, qx, fx):
     """Depth of a sample ``fx`` samples along a row from the row's values ``p``
     (depth/w) and ``q`` (1/w), with steps ``px, qx`` per sample: float32
@@ -163,7 +163,7 @@ RST = RCAP + 40  # row stride of the staged records: not a multiple of 4 KiB (wh
 # make loads and stores of neighbouring rows alias in the store buffer)
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def _planes(X0, Y0, X1, Y1, X2, Y2, q0, q1, q2, p0, p1, p2, i0, i1, i2, s0, s1, s2):
     """Screen-affine planes of a snapped triangle (non-zero area): reference
     sample ``xr, yr`` and, for ``q, p, i, s``, (value there, d/dx, d/dy).
@@ -187,7 +187,7 @@ def _planes(X0, Y0, X1, Y1, X2, Y2, q0, q1, q2, p0, p1, p2, i0, i1, i2, s0, s1, 
             _plane3(s0, s1, s2, fx1, fy1, fx2, fy2, inv_d, ox, oy))
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _record(rf, ri, r, X0, Y0, X1, Y1, X2, Y2, q0, q1, q2, p0, p1, p2, i0, i1, i2, s0, s1, s2,
             cflat, zlo, zhi):
     """Stage snapped triangle ``r`` (a real call: for clipped triangles, rare)."""
@@ -206,7 +206,7 @@ def _record(rf, ri, r, X0, Y0, X1, Y1, X2, Y2, q0, q1, q2, p0, p1, p2, i0, i1, i
     ri[8 * RST + r] = cflat
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def _reserve(box_w, box_h, keys, dep, col, n):
     """Grow the fragment arrays to hold ``box_w * box_h`` more fragments."""
     bound = box_w * box_h
@@ -222,7 +222,7 @@ def _reserve(box_w, box_h, keys, dep, col, n):
     return k2, d2, c2
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _refresh_tile(zb, win, t, nhx):
     """Farthest depth in hierarchical-z tile ``t`` (``inf`` if a sample is empty)."""
     wx0, wy0, wx1, wy1 = win[0], win[1], win[2], win[3]
@@ -239,7 +239,7 @@ def _refresh_tile(zb, win, t, nhx):
     return m
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _flush(rf, ri, nrec, mode, win, zb, cb, keys, dep, col, n, tile, ntx, width, flat, smode,
            lut, base, smin, sinv, hz, hzn, nhx):
     """Rasterise ``nrec`` staged triangles over the window; returns the
@@ -422,7 +422,7 @@ VCH = 1024  # triangles per vertex batch (vectorised transform and rejection)
 VST = VCH + 24  # row stride of the batch buffers (not a multiple of 4 KiB, as RST)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _vertex_batch(tris, order, o0, m, mvp, g, hw, hh, wx0, wy0, wx1, wy1, W, C, S):
     """Transform, snap and box-test triangles ``order[o0:o0 + m]`` (loops that
     vectorise).
@@ -489,13 +489,13 @@ def _vertex_batch(tris, order, o0, m, mvp, g, hw, hh, wx0, wy0, wx1, wy1, W, C, 
     return state
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def _edge_in(e, dx, dy):
     """Top-left rule on an exact edge value ``e`` of edge ``(dx, dy)`` (no branches)."""
     return (e > 0) | ((e == 0) & ((dy < 0) | ((dy == 0) & (dx > 0))))
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _screen_tests(S, state, m, cull, wx0, wy0, wx1, wy1):
     """Drop (state 1 -> 0) triangles of a vertex batch with zero area, culled
     ones, and those whose box holds one sample that they do not cover: exact
@@ -533,14 +533,14 @@ def _screen_tests(S, state, m, cull, wx0, wy0, wx1, wy1):
         state[k] = np.int8(0) if (live & (keep == False)) else state[k]  # noqa: E712
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def _u(i, row, stride):
     """Unsigned flat index of ``(row, i)`` in rows of ``stride`` (``i`` unsigned):
     numba checks signed indices for wrap-around, which stops vectorisation."""
     return i + np.uint64(row * stride)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _compact(state, m, W, C, S, cin):
     """Copy the columns of the state-1 triangles of a vertex batch to the front
     of the rows of ``cin`` (flat, rows of ``VCH``: world ``x, y, z`` of the
@@ -559,7 +559,7 @@ def _compact(state, m, W, C, S, cin):
     return j
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _setup_flat(cin, nsel, rf, ri, r0, eye, fwd, ortho, ambient, base):
     """Stage the first ``nsel`` compacted triangles of a vertex batch (state 1,
     flat shading; :func:`_compact`) as records ``r0 ..`` of ``rf, ri``
@@ -623,7 +623,7 @@ def _setup_flat(cin, nsel, rf, ri, r0, eye, fwd, ortho, ambient, base):
         ri[_u(r, 8, RST)] = np.int64(_pack(b0, b1, b2, i0))
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
             ambient, base, lut, smode, smin, smax, mode, zb, cb, tile, ntx, cap, cull):
     cap = max(cap, 16) if mode == MODE_EMIT else 0
@@ -791,7 +791,7 @@ def _raster(tris, vnorm, scal, order, mvp, eye, fwd, ortho, width, height, win,
     return keys, dep, col, n, nskip
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def triangle_tile_ranges(tris, mvp, width, height, tile):
     """Conservative tile range of every triangle.
 
@@ -855,7 +855,7 @@ def triangle_tile_ranges(tris, mvp, width, height, tile):
     return out
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def bin_by_window(ranges, wtiles_x, wtiles_y, nwx, nwy):
     """Group triangle indices by the windows (blocks of ``wtiles_x x wtiles_y``
     tiles, ``nwx x nwy`` of them) their tile ranges overlap.
@@ -889,7 +889,7 @@ def bin_by_window(ranges, wtiles_x, wtiles_y, nwx, nwy):
     return starts, index
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def emit_window(zb, cb, win, tile, ntx, width):
     """The covered samples of a dense window z-buffer as fragments in key order.
 
@@ -943,7 +943,7 @@ def emit_window(zb, cb, win, tile, ntx, width):
     return keys, dep, col
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def mark_dirty(ranges, index, wt, dirty):
     """Flag the tiles of window ``wt = (tx0, ty0, tx1, ty1)`` (tile units,
     half-open) that triangles ``index`` may touch; ``dirty`` is
@@ -958,7 +958,7 @@ def mark_dirty(ranges, index, wt, dirty):
                 dirty[(ty - wt[1]) * nx + (tx - wt[0])] = 1
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def emit_dirty_tiles(zb, cb, win, wt, tile, ntx, dirty, ty_lo=-1, ty_hi=-1):
     """Fragments of the flagged tiles of a dense window z-buffer, in key order,
     clearing those tiles (depth back to ``inf``) and their flags.
@@ -1019,7 +1019,7 @@ def emit_dirty_tiles(zb, cb, win, wt, tile, ntx, dirty, ty_lo=-1, ty_hi=-1):
     return keys, dep, col
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def strictly_increasing(keys):
     """True when ``keys`` has no equal or descending neighbours."""
     for i in range(1, keys.shape[0]):
@@ -1171,12 +1171,12 @@ def zbuffer_window(tris, mvp, width, height, shading: Shading, normals=None, sca
 # --------------------------------------------------------------------------- combine / reduce
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _less(d1, c1, d2, c2):
     return d1 < d2 or (d1 == d2 and c1 < c2)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def nearest_per_key(keys, depth, color):
     """Z-buffer combine: index of the nearest fragment of every run of equal keys.
 
@@ -1208,7 +1208,7 @@ def nearest_per_key(keys, depth, color):
     return out[:m]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def knearest_per_key(keys, depth, color, k):
     """K-buffer combine: indices of the ``k`` nearest fragments of every key.
 
@@ -1234,7 +1234,7 @@ def knearest_per_key(keys, depth, color, k):
     return out[:m]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def zbuffer_scatter(local, depth, color, zb, cb):
     """Z-buffer fragments at sample indices ``local`` into ``zb``/``cb`` in place."""
     for i in range(local.shape[0]):
@@ -1244,7 +1244,7 @@ def zbuffer_scatter(local, depth, color, zb, cb):
             cb[li] = color[i]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def opaque_rgba(zb, cb):
     """Premultiplied RGBA (0..1) of a z-buffer, shape (n,) -> (n, 4) float32;
     empty samples are transparent."""
@@ -1260,7 +1260,7 @@ def opaque_rgba(zb, cb):
     return out
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _straight_rgba(r, g, b, a, bg0, bg1, bg2, has_bg):
     """An averaged premultiplied sample (rounded to float32, as
     ``supersample_average`` stores it) to straight-alpha uint8, over the
@@ -1289,7 +1289,7 @@ def _straight_rgba(r, g, b, a, bg0, bg1, bg2, has_bg):
             np.uint8(min(255.0, max(0.0, np.rint(a * 255.0)))))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def resolve_uint8(premult, side, k, th, tw, bg, has_bg):
     """Average ``k x k`` samples and convert to straight-alpha uint8 RGBA in one pass.
 
@@ -1333,7 +1333,7 @@ def resolve_uint8(premult, side, k, th, tw, bg, has_bg):
 
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def opaque_pixels(zb, cb, stride, k, th, tw, bg, has_bg):
     """A z-buffer straight to uint8 RGBA pixels: the bytes of
     ``resolve_uint8(opaque_rgba(zb, cb), ...)`` without the float samples between.

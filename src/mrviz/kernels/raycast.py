@@ -40,7 +40,7 @@ from numba import njit
 from mrviz.kernels.volume_integrate import segment
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _ray(cam, x, y, width, height, o, d):
     """World origin ``o`` and unit direction ``d`` of sample ``(x, y)``; returns
     the ray parameter of the near plane."""
@@ -64,7 +64,7 @@ def _ray(cam, x, y, width, height, o, d):
     return cam[16] / (d[0] * cam[9] + d[1] * cam[10] + d[2] * cam[11])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _clip_box(o, d, axis_world, inv_sp, org, box_lo, box_hi, oi, di, t0):
     """Index-space ray ``oi + t di`` and its parameter range ``(t0, t1)`` in the box."""
     t1 = np.inf
@@ -85,7 +85,7 @@ def _clip_box(o, d, axis_world, inv_sp, org, box_lo, box_hi, oi, di, t0):
     return t0, t1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _block_exit(oi, di, tp, cell, top, opaque):
     """Whether the block at ``oi + tp di`` is opaque, and where the ray leaves it."""
     nbz, nby, nbx = opaque.shape
@@ -102,7 +102,7 @@ def _block_exit(oi, di, tp, cell, top, opaque):
     return opaque[bz, by, bx] != 0, te
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _trilinear_flat(flat, px, py, pz, nx, nxy, ix, iy, iz):
     """Trilinear value at an index position inside the grid (``ix, iy, iz``:
     the last cell index per axis); unsigned offsets skip numba's wraparound."""
@@ -133,7 +133,7 @@ def _trilinear_flat(flat, px, py, pz, nx, nxy, ix, iy, iz):
     return c0 + (c1 - c0) * fz
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _march(flat, nx, ny, nz, nxy, lo, a, b, oi, di, t0, t1, dt, tab, tlo, tinv, nearest, exact,
            xs, rgb, sig, tmin, opaque, cell, top, acc):
     """Integrate ``t0 .. t1`` of one ray front to back into ``acc`` (r, g, b, T).
@@ -285,7 +285,7 @@ def _march(flat, nx, ny, nz, nxy, lo, a, b, oi, di, t0, t1, dt, tab, tlo, tinv, 
     return taken
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cast_rays(flat, nx, ny, nz, nxy, a, b, cam, axis_world, inv_sp, org, rects, tile, ntx, width,
               height, dt, tab, tlo, tinv, nearest, exact, xs, rgb, sig, tmin, opaque, cell):
     """Ray-cast whole image tiles through a whole grid (image-space split).
@@ -371,7 +371,7 @@ def cast_rays(flat, nx, ny, nz, nxy, a, b, cam, axis_world, inv_sp, org, rects, 
     return keys[:m], out[:m], taken
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cast_brick(data, lo, a, b, box_lo, box_hi, top, cam, axis_world, inv_sp, org, rect, width,
                height, tile, ntx, dt, tab, tlo, tinv, nearest, exact, xs, rgb, sig, tmin, opaque,
                cell):

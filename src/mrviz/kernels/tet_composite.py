@@ -38,7 +38,7 @@ MIXED_DTYPE = np.dtype([("depth", "<f4"), ("cell", "<i4"), ("v", "<f4", (4,))])
 PARTIAL = -2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def rank(cell):
     """Order at equal depth: exits (-1), partials (-2), entries (>= 0)."""
     if cell == -1:
@@ -48,7 +48,7 @@ def rank(cell):
     return np.uint32(2)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _box_depths(o, d, cosf, boxes, eps, lo, hi):
     """Depth intervals ``[lo[b], hi[b]]`` of the ray in each box (empty: lo > hi)."""
     for b in range(boxes.shape[0]):
@@ -71,7 +71,7 @@ def _box_depths(o, d, cosf, boxes, eps, lo, hi):
         hi[b] = t1 * cosf
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _grow(ok, od, oc, ov, m, cap):
     ok2 = np.empty(cap, np.uint64)
     od2 = np.empty(cap, np.float32)
@@ -84,7 +84,7 @@ def _grow(ok, od, oc, ov, m, cap):
     return ok2, od2, oc2, ov2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def bucket_by_sample(local, depth, scalar, cell, nsamples):
     """Stable counting sort of a window's fragments by sample.
 
@@ -122,7 +122,7 @@ def bucket_by_sample(local, depth, scalar, cell, nsamples):
     return starts, d2, s2, c2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def composite_leaf(starts, depth, scalar, cell, win, tile, ntx, width, height, cam, boxes, eps,
                    xs, rgb, sig, tmin):
     """Partials and pass-through fragments of one leaf's fragments in a window.
@@ -267,7 +267,7 @@ def composite_leaf(starts, depth, scalar, cell, win, tile, ntx, width, height, c
     return ok[:m], od[:m], oc[:m], ov[:m], passed
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def composite_mixed(local, depth, cell, v, tile, x0, y0, width, height, tan_v, aspect, ortho,
                     xs, rgb, sig, tmin):
     """Reduce: each sample's partials and passed-through fragments in depth

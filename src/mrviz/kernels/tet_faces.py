@@ -36,7 +36,7 @@ FACE_FRAG_DTYPE = np.dtype([("depth", "<f4"), ("scalar", "<f4"), ("cell", "<i4")
 CELL_SAT = (1 << 31) - 1
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False)
 def _fill(sx, sy, att, win, keys, dep, sca, cel, n, tile, ntx, width, cell, band, period, phase):
     """Rasterise one snapped triangle (``att`` rows ``[1/w, d/w, s/w]``) along
     exact spans (:func:`mrviz.kernels.edges.triangle_setup`); only the rows
@@ -103,7 +103,7 @@ def _fill(sx, sy, att, win, keys, dep, sca, cel, n, tile, ntx, width, cell, band
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _grow(keys, dep, sca, cel, n, need):
     if n + need <= keys.shape[0]:
         return keys, dep, sca, cel
@@ -119,7 +119,7 @@ def _grow(keys, dep, sca, cel, n, need):
     return k2, d2, s2, c2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def raster_faces(points, pscal, faces, cells, mvp, eye, fwd, ortho, width, height, win, tile,
                  ntx, cap, band=1, period=1, phase=0):
     """Rasterise cell faces into volume fragments.
@@ -243,7 +243,7 @@ def raster_faces(points, pscal, faces, cells, mvp, eye, fwd, ortho, width, heigh
     return keys[:n], dep[:n], sca[:n], cel[:n], edge_on
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def voxel_faces(nx, ny, nz, k0, k1, plane0, positive):
     """Faces of the voxels of a grid slab, each square split into two triangles.
 

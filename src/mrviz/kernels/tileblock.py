@@ -29,12 +29,12 @@ from numba import njit
 HEADER_WORDS = 4
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _less(d1, c1, d2, c2):
     return d1 < d2 or (d1 == d2 and c1 < c2)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _popcount(x):
     n = 0
     while x:
@@ -43,7 +43,7 @@ def _popcount(x):
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def encode_window(zb, cb, win, wt, tile, ntx, dirty, ty_lo, ty_hi):
     """Blocks of the flagged tiles of a dense window z-buffer, clearing them.
 
@@ -135,7 +135,7 @@ def encode_window(zb, cb, win, wt, tile, ntx, dirty, ty_lo, ty_hi):
     return tile_ids, words, offsets
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _tile_run(tile_ids, local, i):
     """End of the run of layers of tile ``tile_ids[i]`` and its covered samples."""
     n = tile_ids.shape[0]
@@ -148,7 +148,7 @@ def _tile_run(tile_ids, local, i):
     return j, covered
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def encode_layers(tile_ids, local, layers, tile_samples):
     """Blocks from layers sorted by (tile, sample), several per sample allowed.
 
@@ -212,7 +212,7 @@ def encode_layers(tile_ids, local, layers, tile_samples):
     return tiles, words, offsets
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def merge_nearest(words, offsets, zb, cb):
     """Z-buffer single-layer depth/colour blocks into dense ``zb``/``cb``.
 
@@ -249,7 +249,7 @@ def merge_nearest(words, offsets, zb, cb):
                     lay += 2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def count_layers(words, offsets):
     """Total layers in the blocks ``offsets`` of ``words``."""
     n = 0
@@ -258,7 +258,7 @@ def count_layers(words, offsets):
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def decode_layers(words, offsets):
     """Every layer of the blocks, with its sample index, in block order.
 
@@ -323,7 +323,7 @@ def encode_zbuffer(zb: np.ndarray, cb: np.ndarray, tile: int) -> np.ndarray:
 TRI_HEADER = 4
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def pack_triangles(starts, index, tris, normals, scalars, alpha):
     """Triangle blocks of every tile that has triangles.
 

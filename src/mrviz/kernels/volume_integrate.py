@@ -52,7 +52,7 @@ _GL_W = np.array([0.2369268850561891, 0.4786286704993665, 0.5688888888888889,
 
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _tf_piece(xs, s):
     """Index ``i`` with ``xs[i] <= s < xs[i+1]`` (-1 below, n-1 above)."""
     lo = 0
@@ -66,7 +66,7 @@ def _tf_piece(xs, s):
     return lo - 1
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _tf_at(xs, rgb, sig, s):
     """Colour and sigma ``(r, g, b, sigma)`` at scalar ``s`` (constant beyond the ends)."""
     n = xs.shape[0]
@@ -82,7 +82,7 @@ def _tf_at(xs, rgb, sig, s):
             sig[i] + w * (sig[i + 1] - sig[i]))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _int_transmittance(sa, sb, ell):
     """``int_0^ell exp(-(sa t + (sb - sa) t^2 / (2 ell))) dt``."""
     a = sa
@@ -122,7 +122,7 @@ def _int_transmittance(sa, sb, ell):
     return total * 0.5 * h
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _piece(r0, g0, b0, sa, r1, g1, b1, sb, ell, acc):
     """Integrate one piece with linear colour and sigma into ``acc``."""
     tau = (sa + sb) * 0.5 * ell
@@ -140,7 +140,7 @@ def _piece(r0, g0, b0, sa, r1, g1, b1, sb, ell, acc):
     acc[3] = w * tr
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def segment(s0, s1, length, xs, rgb, sig, acc):
     """Integrate a segment of ``length`` along which the scalar goes linearly
     from ``s0`` to ``s1``; front-to-back into ``acc``.
@@ -154,7 +154,7 @@ def segment(s0, s1, length, xs, rgb, sig, acc):
     _segment(s0, s1, length, xs, rgb, sig, acc)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _tf_in(xs, rgb, sig, i, s):
     """As :func:`_tf_at`, ``s`` known to lie in piece ``i`` (:func:`_tf_piece`)."""
     n = xs.shape[0]
@@ -169,7 +169,7 @@ def _tf_in(xs, rgb, sig, i, s):
             sig[i] + w * (sig[i + 1] - sig[i]))
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False)
 def _segment(s0, s1, length, xs, rgb, sig, acc):
     # Not inlined and compiled without reference counting: an array passed to
     # an inlined helper costs its caller an atomic incref/decref pair per call
@@ -185,7 +185,7 @@ def _segment(s0, s1, length, xs, rgb, sig, acc):
             _segment_split(s0, s1, length, xs, rgb, sig, acc)
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False)
 def _segment_split(s0, s1, length, xs, rgb, sig, acc):
     """:func:`_segment` across breakpoints (apart: the inlined common case stays small)."""
     ra, ga, ba, sa = _tf_at(xs, rgb, sig, s0)
@@ -222,7 +222,7 @@ def _segment_split(s0, s1, length, xs, rgb, sig, acc):
         t_prev = t
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def sample_cosine(x, y, width, height, tan_v, aspect, ortho):
     """Cosine between the ray of sample ``(x, y)`` and the view axis."""
     if ortho:
@@ -232,7 +232,7 @@ def sample_cosine(x, y, width, height, tan_v, aspect, ortho):
     return 1.0 / math.sqrt(1.0 + dx * dx + dy * dy)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def composite_fragments(local, depth, scalar, cell, tile, x0, y0, width, height, tan_v, aspect,
                         ortho, xs, rgb, sig, tmin):
     """Volume-render the fragments of one tile (faces method).
