@@ -162,7 +162,7 @@ def test_other_bad_inputs(tmp_path):
         open_volume(str(tmp_path / "x.dat"))
     (tmp_path / "x.dat.json").write_text(json.dumps({"shape": [1, 2, 2], "dtype": "uint8",
                                                      "axes": "xxy"}))
-    with pytest.raises(InputError, match="permutation"):
+    with pytest.raises(InputError, match='"axes" must be "zyx"'):
         open_volume(str(tmp_path / "x.dat"))
     np.save(tmp_path / "flat.npy", np.zeros((3, 3)))
     with pytest.raises(InputError, match="3-D"):

@@ -221,7 +221,8 @@ def volume_render(
         default 32); ``exact`` (grids: integrate every ray segment exactly
         instead of the pre-integrated table; the oracle); ``faces_per_split``,
         ``layers_per_split`` (map task sizes); ``spacing``, ``origin`` (of a
-        volume array or file).
+        volume array or file), ``axes`` (of a volume file, as for
+        :func:`isosurface`).
 
     Returns
     -------
@@ -257,6 +258,7 @@ def isosurface(
     slabs: int | None = None,
     spacing: tuple[float, float, float] | None = None,
     origin: tuple[float, float, float] | None = None,
+    axes: str | None = None,
     soup: bool = False,
     engine: str = "local",
     workers: int | None = None,
@@ -298,6 +300,10 @@ def isosurface(
         never changes the result.
     spacing, origin : (float, float, float), optional
         Override the volume's (world ``x, y, z``).
+    axes : str, optional
+        How a raw sidecar lists shape and spacing (``"zyx"``, ``"xyz"``), or
+        the world names of a ``.npy`` array's axes (see
+        :func:`mrviz.io.volume.open_volume`).
     soup : bool
         Also write the triangle soups (default False).
     engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, \
@@ -317,7 +323,7 @@ def isosurface(
     _check_report(report, input_files(volume), outputs, overwrite)
     job, vol, rng = prepare_isosurface(
         volume, levels, output, count=count, ply=ply, normals=normals, soup=soup,
-        slabs=slabs, spacing=spacing, origin=origin, overwrite=overwrite)
+        slabs=slabs, spacing=spacing, origin=origin, axes=axes, overwrite=overwrite)
     result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
                   max_attempts, progress, tmp_dir)
     result.report["isosurface"] = isosurface_summary(str(output), vol, rng, stacklevel=4)
@@ -334,6 +340,7 @@ def render_isosurface(
     slabs: int | None = None,
     spacing: tuple[float, float, float] | None = None,
     origin: tuple[float, float, float] | None = None,
+    axes: str | None = None,
     glass_outer: bool | str = False,
     engine: str = "local",
     workers: int | None = None,
@@ -355,7 +362,7 @@ def render_isosurface(
 
     Parameters
     ----------
-    volume, levels, count, slabs, spacing, origin
+    volume, levels, count, slabs, spacing, origin, axes
         As for :func:`isosurface`.
     image : str
         ``OUT.png`` or ``OUT.dzi``.
@@ -388,7 +395,7 @@ def render_isosurface(
     _check_report(report, input_files(volume), outputs, overwrite)
     job, plan, summary = build_isosurface_render_job(
         volume, levels, image, normals, count=count, slabs=slabs, spacing=spacing,
-        origin=origin, glass_outer=glass_outer, workers=workers, reducers=reducers,
+        origin=origin, axes=axes, glass_outer=glass_outer, workers=workers, reducers=reducers,
         memory=memory, split_bytes=split_bytes, overwrite=overwrite, **view)
     result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
                   max_attempts, progress, tmp_dir)

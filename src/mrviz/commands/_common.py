@@ -57,6 +57,24 @@ def add_engine_args(p: argparse.ArgumentParser) -> None:
                         "mrviz output of the same kind; inputs are never replaced)")
 
 
+def add_volume_args(p: argparse.ArgumentParser) -> None:
+    """``--spacing`` and ``--axes``: how to read a volume file (every command
+    that reads one)."""
+    g = p.add_argument_group("volume files")
+    g.add_argument("--spacing", type=float, nargs=3, default=None, metavar=("SX", "SY", "SZ"),
+                   help="voxel size along world x, y, z (overrides the file's)")
+    g.add_argument("--axes", default=None, metavar="ORDER",
+                   help="raw + .json: how the sidecar lists shape, spacing and origin, zyx "
+                        "(slowest axis first, the default) or xyz (fastest first), "
+                        "overriding its \"order\"; .npy: the world axes of the array's axes "
+                        "(default zyx: a[z, y, x]; xyz: a[x, y, z])")
+
+
+def volume_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """The keywords of :func:`add_volume_args`' options, for the API calls."""
+    return {"spacing": args.spacing, "axes": args.axes}
+
+
 def prestart_engine(args: argparse.Namespace, modules: tuple[str, ...]) -> None:
     """On the local engine, start the worker pool's fork server now with the
     job's ``modules`` preloaded, so it loads while this process imports, opens

@@ -9,6 +9,7 @@ from mrviz.commands._common import (
     add_camera_args,
     add_engine_args,
     add_surface_args,
+    add_volume_args,
     camera_kwargs,
     engine_kwargs,
     positive_int,
@@ -16,6 +17,7 @@ from mrviz.commands._common import (
     report_path,
     require_file,
     surface_kwargs,
+    volume_kwargs,
 )
 from mrviz.errors import InputError
 from mrviz.viewer import add_view_option, view_if_asked
@@ -49,8 +51,6 @@ def register(subparsers) -> None:
     p.add_argument("--no-soup", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--slabs", type=positive_int, default=None,
                    help="number of slabs (default: from --memory, at least one per worker)")
-    p.add_argument("--spacing", type=float, nargs=3, default=None, metavar=("SX", "SY", "SZ"),
-                   help="override the volume's voxel spacing")
     p.add_argument("--render", default=None, metavar="OUT.png",
                    help="render the isosurfaces into OUT.png (or OUT.dzi) in the same job, "
                         "without writing them (several isovalues get distinct colours; "
@@ -61,6 +61,7 @@ def register(subparsers) -> None:
                         "(--opacity); the innermost is the highest isovalue (high), the "
                         "lowest (low), or, by default (auto), the one farther from the values "
                         "of the first and last slices")
+    add_volume_args(p)
     add_surface_args(add_camera_args(p))
     add_view_option(p)
     add_engine_args(p)
@@ -116,7 +117,7 @@ def _extract(args: argparse.Namespace, levels, count) -> None:
         result = isosurface(args.volume, levels, args.output, ply=not args.soup_only,
                             normals=args.normals, count=count,
                             soup=args.soup or args.soup_only, slabs=args.slabs,
-                            spacing=args.spacing,
+                            **volume_kwargs(args),
                             **engine_kwargs(args, _report_path(args, args.output)))
     for w in caught:
         if issubclass(w.category, IsosurfaceWarning):
@@ -142,7 +143,7 @@ def _render(args: argparse.Namespace, levels, count) -> None:
     view = dict(camera_kwargs(args), **surface_kwargs(args))
     view = {k: v for k, v in view.items() if v is not None}
     result = render_isosurface(args.volume, levels, args.render, count=count, slabs=args.slabs,
-                               spacing=args.spacing, glass_outer=args.glass_outer or False,
+                               **volume_kwargs(args), glass_outer=args.glass_outer or False,
                                **view, **engine_kwargs(args, _report_path(args, args.render)))
     c = result.counters
     print(f"wrote {args.render}: {int(c.get('isosurface_triangles', 0)):,} isosurface triangles "

@@ -7,11 +7,13 @@ import argparse
 from mrviz.commands._common import (
     add_camera_args,
     add_engine_args,
+    add_volume_args,
     camera_kwargs,
     engine_kwargs,
     prestart_engine,
     report_path,
     require_file,
+    volume_kwargs,
 )
 from mrviz.viewer import add_view_option, view_if_asked
 
@@ -50,6 +52,7 @@ def register(subparsers) -> None:
     g.add_argument("--step", type=float, default=None,
                    help="volumes: sampling step in world units (default half a voxel)")
     g.add_argument("--brick", type=int, default=32, help="bricks: brick side in voxels (32)")
+    add_volume_args(p)
     add_view_option(p)
     add_engine_args(p)
     p.set_defaults(func=run)
@@ -65,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
     report = report_path(args, args.output)
     result = volume_render(
         args.input, args.output, scalar=args.scalar, tf=args.tf, method=args.method,
-        **camera_kwargs(args), step=args.step, brick=args.brick, exact=args.exact,
+        **camera_kwargs(args), **volume_kwargs(args), step=args.step, brick=args.brick,
+        exact=args.exact,
         **engine_kwargs(args, report))
     c = result.counters
     if result.report["volume_render"]["method"] == "cells":

@@ -19,20 +19,33 @@ Conventions
 Formats
 -------
 raw + sidecar
-    ``data.raw`` and ``data.raw.json``::
+    ``data.raw`` and ``data.raw.json`` (every key but ``shape`` and ``dtype``
+    optional; an unknown key is an error naming the known ones)::
 
-        {"shape": [n0, n1, n2],        # C order, slowest first (required)
-         "dtype": "uint16",            # or "<u2", ">i2", "float32", ... (required)
-         "spacing": [sx, sy, sz],      # default [1, 1, 1]
-         "origin": [ox, oy, oz],       # default [0, 0, 0]
-         "axes": "zyx",                # world name of array axes 0, 1, 2
-         "offset": 0}                  # header bytes to skip
+        {"shape": [nz, ny, nx],        # sizes, in the order "order" names
+         "dtype": "int16",             # uint8, int16, uint16, float32, float64
+                                       # (or "<i2", ">f4", ...: byte order included)
+         "byte_order": "little",       # or "big" (default: the dtype's, else little)
+         "order": "zyx",               # how shape, spacing, origin list the axes:
+                                       # "zyx" slowest first, "xyz" fastest first
+                                       # ("axes" is the same key)
+         "spacing": [sz, sy, sx],      # voxel size, in "order" (default 1, 1, 1)
+         "origin": [oz, oy, ox],       # world position of the first voxel, in "order"
+         "offset": 0,                  # header bytes before the first voxel
+         "slope": 1, "intercept": 0,   # value = slope * stored + intercept
+         "up": "z",                    # world axis that is up ("-y", ...; a view hint)
+         "comment": "..."}             # anything, ignored
 
-    The file size must be exactly ``offset + prod(shape) * itemsize``.
+    Voxels are stored ``x`` fastest, then ``y``, then ``z`` (a C array
+    ``v[z][y][x]``: the layout of VTK, NRRD and MetaImage raw files). Without
+    ``"order"`` the lists are read slowest first, and a spacing or origin whose
+    three values differ is refused (its order cannot be known). The file size
+    must be exactly ``offset + nz * ny * nx * itemsize``.
 ``.npy``
-    Read through its header (memory-mapped ranges, never ``np.load``); a
-    Fortran-order array ``a[z, y, x]`` is addressed as the C array ``a.T``
-    with axes ``"xyz"``.
+    Read through its header (memory-mapped ranges, never ``np.load``). The
+    array is indexed ``a[z, y, x]`` unless ``axes`` names its axes otherwise
+    (``axes="xyz"``: ``a[x, y, z]``); a Fortran-order array is addressed as the
+    C array ``a.T``.
 NIfTI
     Header through nibabel. Voxels are stored with ``i`` fastest, so the C
     array is ``(nk, nj, ni)`` with axes ``"zyx"`` (``x = i``), spacing from
@@ -114,6 +127,10 @@ class Volume:
         then float32 (float64 for float64 voxels).
     source : str
         The file the user named (for messages).
+    up, front : str
+        The world axes (signed: ``"-y"``) that the file says point up and
+        towards a viewer in front (NIfTI: superior and anterior; a sidecar's
+        ``"up"``), or ``""`` when it does not say. A view hint only.
     """
 
     path: str
@@ -125,6 +142,8 @@ class Volume:
     axes: str = "zyx"
     scale: tuple[float, float] | None = None
     source: str = ""
+    up: str = ""
+    front: str = ""
 
     @property
     def name(self) -> str:
@@ -282,8 +301,85 @@ def _check_axes(axes: Any, where: str) -> str:
     return axes
 
 
-def open_raw(path: str, meta: dict[str, Any] | None = None) -> Volume:
-    """A raw volume described by ``meta`` or by its sidecar ``path + ".json"``."""
+#: The keys a raw volume's sidecar may have (see the module docstring).
+SIDECAR_KEYS = ("shape", "dtype", "byte_order", "order", "axes", "spacing", "origin", "offset",
+                "slope", "intercept", "up", "comment")
+#: How a sidecar may list its axes: slowest first (``zyx``) or fastest first (``xyz``).
+ORDERS = ("zyx", "xyz")
+
+
+def check_up(up: Any, where: str) -> str:
+    """A signed world axis (``"z"``, ``"-y"``, ``"+x"``) as ``"z"``/``"-y"``."""
+    s = str(up).strip().lower() if isinstance(up, str) else ""
+    if s.startswith("+"):
+        s = s[1:]
+    if s.lstrip("-") not in ("x", "y", "z") or s.count("-") > 1:
+        raise InputError(f"{where}: up must be x, y or z, optionally signed (-z), got {up!r}")
+    return s
+
+
+def _sidecar_order(meta: dict, axes: str | None, side: str) -> str:
+    """The sidecar's axis order: ``axes`` (given by the user) or its
+    ``"order"``/``"axes"`` key, ``zyx`` by default; refused where a default
+    would misread the spacing or origin."""
+    keys = [k for k in ("order", "axes") if k in meta]
+    given = {meta[k] for k in keys if isinstance(meta[k], str)}
+    if len(keys) == 2 and len(given) != 1:
+        raise InputError(f"{side}: \"order\" {meta['order']!r} and \"axes\" {meta['axes']!r} "
+                         "disagree (they are the same key: give one)")
+    order = axes if axes is not None else (meta[keys[0]] if keys else None)
+    if order is not None:
+        if order not in ORDERS:
+            what = "--axes" if axes is not None else f"{side}: \"{keys[0]}\""
+            raise InputError(f"{what} must be \"zyx\" (shape, spacing and origin list the "
+                             f"slowest axis first) or \"xyz\" (fastest first), got {order!r}")
+        return order
+    for key in ("spacing", "origin"):
+        v = meta.get(key)
+        if isinstance(v, (list, tuple)) and len(set(map(str, v))) > 1:
+            raise InputError(
+                f"{side}: {key} {list(v)} lists three different values but the sidecar "
+                "does not say their order: add \"order\": \"zyx\" if shape and "
+                f"{key} list the slowest axis first (z, y, x), or \"order\": \"xyz\" if "
+                "the fastest first (x, y, z)")
+    return "zyx"
+
+
+def _byte_order(name: Any, dtype: np.dtype, value: Any, side: str) -> np.dtype:
+    """``dtype`` in the byte order its name or ``value`` ("little"/"big") gives
+    (little-endian when neither does)."""
+    explicit = name[0] if isinstance(name, str) and name[:1] in "<>" else None
+    if value is not None and value not in ("little", "big"):
+        raise InputError(f"{side}: byte_order must be \"little\" or \"big\", got {value!r}")
+    want = {"little": "<", "big": ">", None: explicit or "<"}[value]
+    if explicit is not None and explicit != want and dtype.itemsize > 1:
+        raise InputError(f"{side}: dtype {name!r} is {'little' if explicit == '<' else 'big'}"
+                         f"-endian but byte_order says {value!r}")
+    return dtype.newbyteorder(want) if dtype.itemsize > 1 else dtype
+
+
+def _scaling(meta: dict, side: str) -> tuple[float, float] | None:
+    vals = []
+    for key, default in (("slope", 1.0), ("intercept", 0.0)):
+        v = meta.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise InputError(f"{side}: {key} must be a finite number, got {v!r}")
+        vals.append(float(v))
+    if vals[0] == 0.0:
+        raise InputError(f"{side}: slope must not be 0")
+    return None if vals == [1.0, 0.0] else (vals[0], vals[1])
+
+
+def open_raw(path: str, meta: dict[str, Any] | None = None, axes: str | None = None
+             ) -> Volume:
+    """A raw volume described by ``meta`` or by its sidecar ``path + ".json"``
+    (format in the module docstring).
+
+    Parameters
+    ----------
+    axes : {"zyx", "xyz"}, optional
+        Overrides the sidecar's ``"order"``.
+    """
     side = path + ".json"
     if meta is None:
         try:
@@ -295,29 +391,49 @@ def open_raw(path: str, meta: dict[str, Any] | None = None) -> Volume:
             raise InputError(f"{side}: unreadable volume sidecar ({e})") from None
     if not isinstance(meta, dict):
         raise InputError(f"{side}: volume sidecar must be a JSON object")
+    unknown = [k for k in meta if k not in SIDECAR_KEYS]
+    if unknown:
+        raise InputError(f"{side}: unknown key{'s' if len(unknown) > 1 else ''} "
+                         f"{', '.join(map(repr, unknown))} (a volume sidecar knows "
+                         f"{', '.join(SIDECAR_KEYS)})")
     for key in ("shape", "dtype"):
         if key not in meta:
             raise InputError(f"{side}: volume sidecar has no {key!r}")
-    shape = _shape3(meta["shape"], side)
-    dt = check_dtype(meta["dtype"], side)
+    order = _sidecar_order(meta, axes, side)
+    listed = _shape3(meta["shape"], side)
+    shape = listed if order == "zyx" else listed[::-1]
+    dt = _byte_order(meta["dtype"], check_dtype(meta["dtype"], side), meta.get("byte_order"),
+                     side)
     offset = _offset(meta.get("offset", 0), side)
+    spacing = _triple(meta.get("spacing"), 1.0, "spacing", side)
+    origin = _triple(meta.get("origin"), 0.0, "origin", side)
+    if order == "zyx":  # internally: shape slowest first, spacing and origin (x, y, z)
+        spacing, origin = spacing[::-1], origin[::-1]
+    if any(s <= 0 for s in spacing):
+        raise InputError(f"{side}: spacing must be positive, got {list(meta['spacing'])}")
+    up = check_up(meta["up"], side) if "up" in meta else ""
     if not os.path.isfile(path):
         raise InputError(f"{path}: no such file")
-    _check_size(path, offset, shape, dt, "sidecar")
+    _check_size(path, offset, listed, dt, "sidecar")
     return Volume(
         path=os.path.abspath(path),
         offset=offset,
         shape=shape,
         dtype=dt.str,
-        spacing=_triple(meta.get("spacing"), 1.0, "spacing", side),
-        origin=_triple(meta.get("origin"), 0.0, "origin", side),
-        axes=_check_axes(meta.get("axes", "zyx"), side),
+        spacing=spacing,
+        origin=origin,
+        axes="zyx",
+        scale=_scaling(meta, side),
         source=path,
+        up=up,
     )
 
 
-def open_npy(path: str, spacing=None, origin=None) -> Volume:
-    """A ``.npy`` array, addressed through its header (nothing is loaded)."""
+def open_npy(path: str, spacing=None, origin=None, axes: str | None = None) -> Volume:
+    """A ``.npy`` array, addressed through its header (nothing is loaded).
+
+    ``axes`` names the world axes of the array's axes 0, 1, 2 (default
+    ``"zyx"``: ``a[z, y, x]``)."""
     try:
         with open(path, "rb") as f:
             version = np.lib.format.read_magic(f)
@@ -342,9 +458,9 @@ def open_npy(path: str, spacing=None, origin=None) -> Volume:
         raise InputError(f"{path}: volume must be 3-D, the array has shape {list(shape)}")
     dt = check_dtype(dtype, path)
     shape = tuple(int(s) for s in shape)
-    axes = "zyx"
+    axes = "zyx" if axes is None else _check_axes(axes, "--axes")
     if fortran:
-        shape, axes = shape[::-1], "xyz"
+        shape, axes = shape[::-1], axes[::-1]
     _check_size(path, offset, shape, dt, "header")
     return Volume(os.path.abspath(path), offset, shape, dt.str,  # type: ignore[arg-type]
                   _triple(spacing, 1.0, "spacing", path), _triple(origin, 0.0, "origin", path),
@@ -432,11 +548,36 @@ def open_nifti(path: str, cache: str | None = None) -> Volume:
         raw, raw_off = path, offset
         if os.path.getsize(path) < offset + nbytes:
             raise InputError(f"{path}: file is shorter than its header says (truncated?)")
+    up, front = _nifti_view(img)
     return Volume(os.path.abspath(raw), raw_off, cshape, dt.str,  # type: ignore[arg-type]
-                  _triple(zooms, 1.0, "pixdim", path), (0.0, 0.0, 0.0), "zyx", scale, path)
+                  _triple(zooms, 1.0, "pixdim", path), (0.0, 0.0, 0.0), "zyx", scale, path,
+                  up, front)
 
 
-def open_volume(path: str, *, spacing=None, origin=None, cache: str | None = None) -> Volume:
+def _nifti_view(img: Any) -> tuple[str, str]:
+    """The voxel axes (as world ``x = i, y = j, z = k``, signed) nearest the
+    patient's superior and anterior directions, from the header's sform or
+    qform; ``("", "")`` when neither is set (no orientation is known)."""
+    hdr = img.header
+    try:
+        known = int(hdr["sform_code"]) > 0 or int(hdr["qform_code"]) > 0
+        rot = np.asarray(img.affine, np.float64)[:3, :3]
+    except (KeyError, TypeError, ValueError):
+        return "", ""
+    if not known or not np.isfinite(rot).all():
+        return "", ""
+    cols = rot / np.maximum(np.linalg.norm(rot, axis=0), 1e-12)  # RAS direction of i, j, k
+    sup = int(np.argmax(np.abs(cols[2])))
+    ant = max((a for a in range(3) if a != sup), key=lambda a: abs(cols[1, a]))
+
+    def signed(a: int, row: int) -> str:
+        return ("" if cols[row, a] > 0 else "-") + _AXES[a]
+
+    return signed(sup, 2), signed(ant, 1)
+
+
+def open_volume(path: str, *, spacing=None, origin=None, axes: str | None = None,
+                cache: str | None = None) -> Volume:
     """Open a volume by its file name.
 
     Parameters
@@ -445,7 +586,12 @@ def open_volume(path: str, *, spacing=None, origin=None, cache: str | None = Non
         ``.nii`` / ``.nii.gz``, ``.npy``, or a raw file with sidecar
         ``path + ".json"`` (the sidecar's own path is accepted too).
     spacing, origin : (float, float, float), optional
-        Override the file's (world ``x, y, z`` order).
+        Override the file's (world ``x, y, z`` order, whatever ``axes`` says).
+    axes : str, optional
+        Raw: how the sidecar lists shape, spacing and origin (``"zyx"`` or
+        ``"xyz"``; overrides its ``"order"``). ``.npy``: the world names of
+        the array's axes (a permutation of ``"xyz"``, default ``"zyx"``).
+        NIfTI: not allowed (its header fixes the order).
     cache : str, optional
         Directory for decompressed copies (default :func:`cache_dir`).
 
@@ -463,11 +609,14 @@ def open_volume(path: str, *, spacing=None, origin=None, cache: str | None = Non
         raise InputError(f"{path}: not a file")
     low = path.lower()
     if low.endswith((".nii", ".nii.gz")):
+        if axes is not None:
+            raise InputError(f"{path}: a NIfTI header fixes the axis order; --axes is for raw "
+                             "and .npy volumes")
         vol = open_nifti(path, cache)
     elif low.endswith(".npy"):
-        vol = open_npy(path)
+        vol = open_npy(path, axes=axes)
     elif os.path.exists(path + ".json"):
-        vol = open_raw(path)
+        vol = open_raw(path, axes=axes)
     else:
         raise InputError(
             f"{path}: unknown volume format (use .nii, .nii.gz, .npy, or raw data with a "
@@ -485,21 +634,30 @@ def write_raw(
     array: np.ndarray,
     spacing=(1.0, 1.0, 1.0),
     origin=(0.0, 0.0, 0.0),
-    axes: str = "zyx",
+    order: str = "zyx",
 ) -> Volume:
-    """Write a C-order array as raw + sidecar (both atomically); returns the Volume.
+    """Write a C-order array ``a[z, y, x]`` as raw + sidecar (both atomically);
+    returns the Volume.
 
     Parameters
     ----------
-    array : numpy.ndarray, shape (n0, n1, n2)
+    array : numpy.ndarray, shape (nz, ny, nx)
         Written in C order, in its own dtype and byte order.
+    spacing, origin : (float, float, float)
+        World ``x, y, z``.
+    order : {"zyx", "xyz"}
+        How the sidecar lists shape, spacing and origin.
     """
     a = np.ascontiguousarray(array)
     if a.ndim != 3:
         raise InputError(f"{path}: volume must be 3-D, got shape {list(a.shape)}")
     dt = check_dtype(a.dtype, path)
-    meta = {"shape": list(a.shape), "dtype": dt.str, "spacing": list(map(float, spacing)),
-            "origin": list(map(float, origin)), "axes": _check_axes(axes, path)}
+    if order not in ORDERS:
+        raise InputError(f"{path}: order must be zyx or xyz, got {order!r}")
+    flip = (lambda t: list(t)[::-1]) if order == "zyx" else list  # noqa: E731
+    meta = {"shape": list(a.shape) if order == "zyx" else list(a.shape)[::-1],
+            "dtype": dt.str, "order": order,
+            "spacing": flip(map(float, spacing)), "origin": flip(map(float, origin))}
     with atomic_path(path + ".json") as tmp:
         with open(tmp, "w") as f:
             json.dump(meta, f, indent=1)

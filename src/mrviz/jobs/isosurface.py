@@ -543,6 +543,7 @@ def prepare_isosurface(
     slabs: int | None = None,
     spacing: tuple[float, float, float] | None = None,
     origin: tuple[float, float, float] | None = None,
+    axes: str | None = None,
     overwrite: bool = False,
 ) -> tuple[Job, Volume, tuple[float, float] | None]:
     """Check the outputs, open the volume, resolve the isovalues and build the job.
@@ -562,7 +563,7 @@ def prepare_isosurface(
         raise InputError("isosurface: nothing to write (neither PLY nor soup)")
     check_outputs([(str(output), "isosurface")], input_files(volume), overwrite)
     vol = volume if isinstance(volume, Volume) else open_volume(
-        volume, spacing=spacing, origin=origin)
+        volume, spacing=spacing, origin=origin, axes=axes)
     lv, rng = resolve_levels(levels, count, vol)
     job = build_isosurface_job(vol, lv, output, ply=ply, normals=normals, soup=soup,
                                slabs=slabs, data_range=rng)

@@ -123,6 +123,7 @@ def build_isosurface_render_job(
     slabs: int | None = None,
     spacing: tuple[float, float, float] | None = None,
     origin: tuple[float, float, float] | None = None,
+    axes: str | None = None,
     glass_outer: bool | str = False,
     workers: int | None = None,
     reducers: int | None = None,
@@ -143,7 +144,7 @@ def build_isosurface_render_job(
     from mrviz.kernels.colormap import lut
 
     vol = volume if isinstance(volume, Volume) else open_volume(
-        volume, spacing=spacing, origin=origin)
+        volume, spacing=spacing, origin=origin, axes=axes)
     if image is None:
         raise InputError("render_isosurface: give the image to write")
     lv, _ = resolve_levels(levels, count, vol)

@@ -211,7 +211,7 @@ class GridVolume:
         return np.array([box.min(0), box.max(0)])
 
 
-def open_grid(input: Any, spacing=None, origin=None) -> GridVolume:
+def open_grid(input: Any, spacing=None, origin=None, axes: str | None = None) -> GridVolume:
     """A :class:`GridVolume` from a volume path, a :class:`~mrviz.io.volume.Volume` or
     a 3-D array ``a[z, y, x]``."""
     from mrviz.io.volume import Volume, open_volume
@@ -224,7 +224,7 @@ def open_grid(input: Any, spacing=None, origin=None) -> GridVolume:
         org = tuple(float(v) for v in (origin or (0.0, 0.0, 0.0)))
         return GridVolume(tuple(input.shape), sp, org, (0, 1, 2), array=input)
     vol = input if isinstance(input, Volume) else open_volume(os.fspath(input), spacing=spacing,
-                                                              origin=origin)
+                                                              origin=origin, axes=axes)
     perm, _ = vol.world_permutation()
     return GridVolume(tuple(vol.shape), vol.array_spacing(), vol.array_origin(), tuple(perm),
                 volume=vol)
@@ -666,7 +666,7 @@ class _Input:
     blocks: tuple | None = None  # grids: (bmin, bmax) per SKIP_CELL block
 
 
-def _open(input: Any, scalar: str | None, spacing, origin) -> _Input:
+def _open(input: Any, scalar: str | None, spacing, origin, axes=None) -> _Input:
     from mrviz.io.tetmesh import EXTENSIONS, TetMesh, read_tetmesh
     from mrviz.io.tets import is_tets, open_tets
     from mrviz.io.volume import Volume
@@ -684,7 +684,7 @@ def _open(input: Any, scalar: str | None, spacing, origin) -> _Input:
             os.fspath(input).lower().endswith(EXTENSIONS):
         mesh = read_tetmesh(os.fspath(input), scalar)
     elif isinstance(input, (str, os.PathLike, np.ndarray, Volume)):
-        g = open_grid(input, spacing, origin)
+        g = open_grid(input, spacing, origin, axes)
         name = getattr(input, "name", None) or (os.fspath(input) if not isinstance(
             input, np.ndarray) else "volume array")
         if min(g.shape) < 2:
@@ -781,6 +781,7 @@ def build_volume_job(
     layers_per_split: int | None = None,
     spacing: Any = None,
     origin: Any = None,
+    axes: str | None = None,
     workers: int | None = None,
     reducers: int | None = None,
     memory: int | None = None,
@@ -825,7 +826,7 @@ def build_volume_job(
     except ValueError as e:
         raise InputError(f"--tf: {e}") from None
 
-    inp = _open(input, scalar, spacing, origin)
+    inp = _open(input, scalar, spacing, origin, axes)
     if workers is None:
         workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
             os.cpu_count() or 1)
