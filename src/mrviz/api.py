@@ -7,9 +7,12 @@ validation, planning, the steps; they never import an engine), runs it with
 keywords, keyword-only, in this order:
 
 ``engine``
-    ``"inline"`` (one process), ``"local"`` (process pool, the default) or ``"spark"``.
+    ``"inline"`` (one process), ``"local"`` (process pool, the default),
+    ``"spark"`` or ``"dask"``.
 ``workers``, ``reducers``, ``memory``, ``split_bytes``, ``spark_master``, ...
-    ... ``max_attempts``, ``progress``, ``tmp_dir``: as for :func:`mrviz.run`.
+    ... ``dask_scheduler``, ``dask_shuffle``, ``client`` (an existing
+    ``distributed.Client``), ``max_attempts``, ``progress``, ``tmp_dir``: as
+    for :func:`mrviz.run`.
 ``report``
     Write the JSON job report to this path (checked before the job runs, like
     every output).
@@ -39,10 +42,12 @@ __all__ = ["JobResult", "baseline", "isosurface", "render", "render_isosurface",
 
 def _run(job: Job, engine: str, workers: int | None, reducers: int | None,
          memory: int | None, split_bytes: int | None, spark_master: str | None,
-         max_attempts: int, progress: bool | None, tmp_dir: str | None) -> JobResult:
+         dask_scheduler: str | None, dask_shuffle: str, client: Any, max_attempts: int,
+         progress: bool | None, tmp_dir: str | None) -> JobResult:
     return run(job, engine, workers=workers, reducers=reducers, memory=memory,
-               split_bytes=split_bytes, spark_master=spark_master, max_attempts=max_attempts,
-               progress=progress, tmp_dir=tmp_dir)
+               split_bytes=split_bytes, spark_master=spark_master,
+               dask_scheduler=dask_scheduler, dask_shuffle=dask_shuffle, client=client,
+               max_attempts=max_attempts, progress=progress, tmp_dir=tmp_dir)
 
 
 def _check_report(report: str | None, inputs: Any, outputs: Iterable[Any],
@@ -83,6 +88,9 @@ def render(
     memory: int | None = None,
     split_bytes: int | None = None,
     spark_master: str | None = None,
+    dask_scheduler: str | None = None,
+    dask_shuffle: str = "file",
+    client: Any = None,
     max_attempts: int = 4,
     progress: bool | None = False,
     tmp_dir: str | None = None,
@@ -117,8 +125,8 @@ def render(
         Magnification of the default framing of the bounds.
     ortho : bool
         Orthographic projection.
-    engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, \
-    progress, tmp_dir, report, overwrite
+    engine, workers, reducers, memory, split_bytes, spark_master, dask_scheduler, \
+    dask_shuffle, client, max_attempts, progress, tmp_dir, report, overwrite
         The engine keywords (:mod:`mrviz.api`).
     **options
         ``fov``, ``up`` (world up axis, ``"y"``, ``"z"`` or ``"x"``), ``camera``
@@ -149,7 +157,7 @@ def render(
         zoom, ortho, workers=workers, reducers=reducers, memory=memory,
         split_bytes=split_bytes, overwrite=overwrite, **options)
     result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
-                  max_attempts, progress, tmp_dir)
+                  dask_scheduler, dask_shuffle, client, max_attempts, progress, tmp_dir)
     result.report["render"] = render_summary(job, plan)
     if _input_name(input):
         result.report.setdefault("input", _input_name(input))  # shown by the viewer
@@ -175,6 +183,9 @@ def volume_render(
     memory: int | None = None,
     split_bytes: int | None = None,
     spark_master: str | None = None,
+    dask_scheduler: str | None = None,
+    dask_shuffle: str = "file",
+    client: Any = None,
     max_attempts: int = 4,
     progress: bool | None = False,
     tmp_dir: str | None = None,
@@ -211,8 +222,8 @@ def volume_render(
         ``bricks`` (the report says which and why).
     size, supersample, azimuth, elevation, zoom, ortho
         As for :func:`render`.
-    engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, \
-    progress, tmp_dir, report, overwrite
+    engine, workers, reducers, memory, split_bytes, spark_master, dask_scheduler, \
+    dask_shuffle, client, max_attempts, progress, tmp_dir, report, overwrite
         The engine keywords (:mod:`mrviz.api`).
     **options
         ``fov``, ``up``, ``camera``, ``background``, ``tile`` (as for
@@ -240,7 +251,7 @@ def volume_render(
                                  reducers=reducers, memory=memory, overwrite=overwrite,
                                  **options)
     result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
-                  max_attempts, progress, tmp_dir)
+                  dask_scheduler, dask_shuffle, client, max_attempts, progress, tmp_dir)
     result.report["volume_render"] = volume_summary(job, plan)
     if _input_name(input):
         result.report.setdefault("input", _input_name(input))
@@ -266,6 +277,9 @@ def isosurface(
     memory: int | None = None,
     split_bytes: int | None = None,
     spark_master: str | None = None,
+    dask_scheduler: str | None = None,
+    dask_shuffle: str = "file",
+    client: Any = None,
     max_attempts: int = 4,
     progress: bool | None = False,
     tmp_dir: str | None = None,
@@ -306,8 +320,8 @@ def isosurface(
         :func:`mrviz.io.volume.open_volume`).
     soup : bool
         Also write the triangle soups (default False).
-    engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, \
-    progress, tmp_dir, report, overwrite
+    engine, workers, reducers, memory, split_bytes, spark_master, dask_scheduler, \
+    dask_shuffle, client, max_attempts, progress, tmp_dir, report, overwrite
         The engine keywords (:mod:`mrviz.api`); this job is map-only, so
         ``reducers`` and ``split_bytes`` change nothing.
 
@@ -325,7 +339,7 @@ def isosurface(
         volume, levels, output, count=count, ply=ply, normals=normals, soup=soup,
         slabs=slabs, spacing=spacing, origin=origin, axes=axes, overwrite=overwrite)
     result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
-                  max_attempts, progress, tmp_dir)
+                  dask_scheduler, dask_shuffle, client, max_attempts, progress, tmp_dir)
     result.report["isosurface"] = isosurface_summary(str(output), vol, rng, stacklevel=4)
     return _finish(result, report)
 
@@ -348,6 +362,9 @@ def render_isosurface(
     memory: int | None = None,
     split_bytes: int | None = None,
     spark_master: str | None = None,
+    dask_scheduler: str | None = None,
+    dask_shuffle: str = "file",
+    client: Any = None,
     max_attempts: int = 4,
     progress: bool | None = False,
     tmp_dir: str | None = None,
@@ -374,8 +391,8 @@ def render_isosurface(
         ``"colormap-glass"`` is given. The innermost is the highest or lowest
         isovalue (``True`` = ``"auto"``, see
         :func:`mrviz.jobs.isosurface_render.innermost_level`).
-    engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, \
-    progress, tmp_dir, report, overwrite
+    engine, workers, reducers, memory, split_bytes, spark_master, dask_scheduler, \
+    dask_shuffle, client, max_attempts, progress, tmp_dir, report, overwrite
         The engine keywords (:mod:`mrviz.api`).
     **view
         Options of :func:`render` (``size``, ``effect``, ``opacity``,
@@ -398,7 +415,7 @@ def render_isosurface(
         origin=origin, axes=axes, glass_outer=glass_outer, workers=workers, reducers=reducers,
         memory=memory, split_bytes=split_bytes, overwrite=overwrite, **view)
     result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
-                  max_attempts, progress, tmp_dir)
+                  dask_scheduler, dask_shuffle, client, max_attempts, progress, tmp_dir)
     result.report["render"] = render_summary(job, plan)
     result.report["isosurface"] = summary
     return _finish(result, report)
@@ -417,6 +434,9 @@ def simplify(
     memory: int | None = None,
     split_bytes: int | None = None,
     spark_master: str | None = None,
+    dask_scheduler: str | None = None,
+    dask_shuffle: str = "file",
+    client: Any = None,
     max_attempts: int = 4,
     progress: bool | None = False,
     tmp_dir: str | None = None,
@@ -439,8 +459,8 @@ def simplify(
     soup : str or bool, optional
         Also write the simplified mesh as a triangle soup here (``True``: next
         to ``output``, with the extension ``.soup``).
-    engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, \
-    progress, tmp_dir, report, overwrite
+    engine, workers, reducers, memory, split_bytes, spark_master, dask_scheduler, \
+    dask_shuffle, client, max_attempts, progress, tmp_dir, report, overwrite
         The engine keywords (:mod:`mrviz.api`).
 
     Returns
@@ -470,7 +490,7 @@ def simplify(
                                           split_bytes, work)
         job.output_kind, job.overwrite = outs[0][1], overwrite
         result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
-                      max_attempts, progress, tmp_dir)
+                      dask_scheduler, dask_shuffle, client, max_attempts, progress, tmp_dir)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     result.report["simplify"] = simplify_summary(input, g, info, result.counters)
@@ -489,6 +509,9 @@ def reorder(
     memory: int | None = None,
     split_bytes: int | None = None,
     spark_master: str | None = None,
+    dask_scheduler: str | None = None,
+    dask_shuffle: str = "file",
+    client: Any = None,
     max_attempts: int = 4,
     progress: bool | None = False,
     tmp_dir: str | None = None,
@@ -507,8 +530,8 @@ def reorder(
     order : {"morton"}
     scalar : bool, optional
         For a mesh input: keep (True) or drop (False) its per-vertex scalar.
-    engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, \
-    progress, tmp_dir, report, overwrite
+    engine, workers, reducers, memory, split_bytes, spark_master, dask_scheduler, \
+    dask_shuffle, client, max_attempts, progress, tmp_dir, report, overwrite
         The engine keywords (:mod:`mrviz.api`).
 
     Returns
@@ -527,7 +550,7 @@ def reorder(
         job = build_reorder_job(input, output, order, scalar, work)
         job.output_kind, job.overwrite = "soup", overwrite
         result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
-                      max_attempts, progress, tmp_dir)
+                      dask_scheduler, dask_shuffle, client, max_attempts, progress, tmp_dir)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     result.report["reorder"] = {"input": str(input), "order": order}
@@ -547,6 +570,9 @@ def baseline(
     memory: int | None = None,
     split_bytes: int | None = None,
     spark_master: str | None = None,
+    dask_scheduler: str | None = None,
+    dask_shuffle: str = "file",
+    client: Any = None,
     max_attempts: int = 4,
     progress: bool | None = False,
     tmp_dir: str | None = None,
@@ -570,8 +596,8 @@ def baseline(
     verify_output : bool
         Check, independently of the job, that the output holds the input's
         records sorted (``report["verify"]``).
-    engine, workers, reducers, memory, split_bytes, spark_master, max_attempts, \
-    progress, tmp_dir, report, overwrite
+    engine, workers, reducers, memory, split_bytes, spark_master, dask_scheduler, \
+    dask_shuffle, client, max_attempts, progress, tmp_dir, report, overwrite
         The engine keywords (:mod:`mrviz.api`).
 
     Returns
@@ -591,7 +617,7 @@ def baseline(
         job = baseline_job(path, output, split_bytes)
         job.overwrite = overwrite
         result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
-                      max_attempts, progress, tmp_dir)
+                      dask_scheduler, dask_shuffle, client, max_attempts, progress, tmp_dir)
         result.report["figure4"] = figure4_row(result, job.source.nbytes)
         result.report["verify"] = verify(path, output) if verify_output else None
     return _finish(result, report)

@@ -35,8 +35,9 @@ def positive_int(text: str) -> int:
 def add_engine_args(p: argparse.ArgumentParser) -> None:
     """Add the engine options every command shares."""
     g = p.add_argument_group("engine")
-    g.add_argument("--engine", choices=["inline", "local", "spark"], default="local",
-                   help="inline: one process; local: process pool (default); spark: PySpark")
+    g.add_argument("--engine", choices=["inline", "local", "spark", "dask"], default="local",
+                   help="inline: one process; local: process pool (default); spark: PySpark; "
+                        "dask: dask.distributed")
     g.add_argument("--workers", type=positive_int, default=None,
                    help="concurrent tasks (default: the cores)")
     g.add_argument("--reducers", type=positive_int, default=None,
@@ -45,6 +46,13 @@ def add_engine_args(p: argparse.ArgumentParser) -> None:
                    help="memory budget of one task, e.g. 256M (default 512M)")
     g.add_argument("--spark-master", default=None,
                    help="Spark master URL (default local[WORKERS])")
+    g.add_argument("--dask-scheduler", default=None, metavar="ADDRESS",
+                   help="Dask scheduler tcp://HOST:PORT or scheduler file (default "
+                        "$MRVIZ_DASK_SCHEDULER; without one: a LocalCluster of WORKERS "
+                        "processes)")
+    g.add_argument("--dask-shuffle", choices=["file", "memory"], default="file",
+                   help="Dask: map outputs as files in $MRVIZ_TMPDIR, which every worker "
+                        "must read (default), or held in the workers' memory")
     g.add_argument("--max-attempts", type=positive_int, default=4,
                    help="attempts per task before the job fails (default 4)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -91,7 +99,8 @@ def engine_kwargs(args: argparse.Namespace, report: str | None = None) -> dict[s
     with ``report`` the path of the job report to write."""
     from mrviz.engines.settings import check_limits
 
-    check_limits(args.engine, args.workers, args.memory, args.spark_master)
+    check_limits(args.engine, args.workers, args.memory, args.spark_master,
+                 args.dask_scheduler)
     if args.verbose:
         import os
 
@@ -102,6 +111,8 @@ def engine_kwargs(args: argparse.Namespace, report: str | None = None) -> dict[s
         "reducers": args.reducers,
         "memory": args.memory,
         "spark_master": args.spark_master,
+        "dask_scheduler": args.dask_scheduler,
+        "dask_shuffle": args.dask_shuffle,
         "max_attempts": args.max_attempts,
         "progress": None if not args.no_progress else False,
         "overwrite": args.overwrite,

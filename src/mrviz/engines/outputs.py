@@ -13,7 +13,7 @@ import time
 from typing import Any
 
 from mrviz.engines.report import JobResult, StepReport, build_report
-from mrviz.engines.settings import Settings
+from mrviz.engines.settings import Settings, is_remote
 from mrviz.io.atomic import check_outputs, publish, remove, temp_name, write_marker
 from mrviz.job import Job
 
@@ -48,8 +48,9 @@ def check_free_space(job: Job, settings: Settings, need: int | None = None) -> N
 
     from mrviz.errors import InputError
 
-    if settings.engine == "spark" and settings.spark_master and \
-            not settings.spark_master.startswith("local"):
+    remote = is_remote(settings.engine, settings.spark_master, settings.dask_scheduler,
+                       settings.client)
+    if remote and (settings.engine == "spark" or settings.dask_shuffle == "memory"):
         return  # shuffle files live on the cluster's workers
     need = map_output_estimate(job) if need is None else need
     tmp = settings.tmp_dir or tempfile.gettempdir()
