@@ -13,7 +13,7 @@ os.environ["PYTHONPATH"] = os.pathsep.join(
     p for p in [_here, os.environ.get("PYTHONPATH", "")] if p
 )
 
-ENGINES = ["inline", "local", "spark"]
+ENGINES = ["inline", "local", "spark", "dask"]
 
 
 def _find_data() -> str:
@@ -42,9 +42,28 @@ def unavailable(reason: str) -> None:
 
 
 @pytest.fixture(params=ENGINES)
-def engine(request) -> str:
-    """Every engine by name; a job test using it must give the same output on each."""
+def engine(request, monkeypatch) -> str:
+    """Every engine by name; a job test using it must give the same output on each.
+    ``dask`` runs on the session's cluster (:func:`dask_scheduler`)."""
+    if request.param == "dask":
+        monkeypatch.setenv("MRVIZ_DASK_SCHEDULER", request.getfixturevalue("dask_scheduler"))
     return request.param
+
+
+@pytest.fixture(scope="session")
+def dask_scheduler() -> str:
+    """The address of the suite's one Dask cluster, a ``LocalCluster`` of 2
+    worker processes with one thread each (started once: each test's jobs
+    connect to it, as ``--dask-scheduler`` does)."""
+    from mrviz.engines.dask import OwnCluster, close_all
+
+    try:
+        cluster = OwnCluster(2, 512 << 20)
+    except ImportError:
+        unavailable("distributed is not installed (pip install 'mrviz[dask]')")
+    yield cluster.address
+    close_all()  # the jobs' clients first: they would retry a scheduler that is gone
+    cluster.close()
 
 
 @pytest.fixture(scope="session")

@@ -31,7 +31,7 @@ class RandomSplit:
     n: int
     key_range: int
     fail_dir: str = ""  # marker files for fault injection
-    fail_mode: str = ""  # "", "raise", "kill", "always"
+    fail_mode: str = ""  # "", "raise", "kill", "always", "input"
 
     @property
     def nbytes(self) -> int:
@@ -55,6 +55,10 @@ def _inject(split: RandomSplit, phase: str) -> None:
         f.write("x")
     if split.fail_mode == "always":
         raise RuntimeError(f"injected failure in split {split.index}")
+    if split.fail_mode == "input" and split.index == 1:
+        from mrviz.errors import InputError
+
+        raise InputError(f"split {split.index}: injected bad input")
     marker = os.path.join(split.fail_dir, f"{phase}-failed-{split.index}")
     if split.index == 1 and not os.path.exists(marker):
         open(marker, "w").close()

@@ -1,0 +1,311 @@
+"""The Dask engine (issue 22) beyond the engine fixture's tests: the memory
+shuffle, retries, a worker killed mid-job, progress, failures and bad input as
+one line, and a real ``dask scheduler`` with two ``dask worker`` processes.
+
+Every job runs on the session's cluster (``dask_scheduler`` in conftest)
+unless it says otherwise; every result is checked against the inline engine's
+bytes or an independent truth."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import mrviz
+from mrviz.errors import InputError, JobFailed
+from mrviz.io.soup import write_soup
+from mrviz.job import Job, ListSource, Step
+
+import jobs_for_tests as J
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+SRC = os.path.join(os.path.dirname(HERE), "src")
+SHUFFLES = ["file", "memory"]
+
+
+@pytest.fixture
+def cluster(dask_scheduler, monkeypatch) -> str:
+    monkeypatch.setenv("MRVIZ_DASK_SCHEDULER", dask_scheduler)
+    return dask_scheduler
+
+
+def _same(a, b) -> bool:
+    return len(a) == len(b) and all(
+        x.keys.tobytes() == y.keys.tobytes() and x.values.tobytes() == y.values.tobytes()
+        for x, y in zip(a, b, strict=True))
+
+
+def _env(tmp, **extra) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([SRC, HERE, env.get("PYTHONPATH", "")])
+    env["MRVIZ_TMPDIR"] = str(tmp)
+    env.pop("MRVIZ_DASK_SCHEDULER", None)
+    env.update(extra)
+    return env
+
+
+def _cli(args, cwd, **env):
+    return subprocess.run([sys.executable, "-m", "mrviz.cli", *args], cwd=cwd,
+                          env=_env(cwd, **env), capture_output=True, text=True, timeout=300)
+
+
+# --------------------------------------------------------------------------- the memory shuffle
+
+
+@pytest.mark.parametrize("make", [
+    J.sum_job, J.chain_job, lambda: J.identity_job(J.splits(key_range=50)),
+    lambda: __import__("map_only_jobs").map_only_then_sum_job(),
+    lambda: __import__("map_only_jobs").sum_then_map_only_job(),
+], ids=["sum", "chain", "ties", "map-only-then-sum", "sum-then-map-only"])
+def test_memory_shuffle_gives_the_inline_bytes(cluster, make):
+    ref = mrviz.run(make(), engine="inline")
+    r = mrviz.run(make(), engine="dask", workers=2, dask_shuffle="memory")
+    assert _same(ref.outputs, r.outputs)
+    assert r.report["dask"]["shuffle"] == "memory"
+    assert r.report["steps"][0]["map"]["tasks"] == ref.report["steps"][0]["map"]["tasks"]
+
+
+def test_memory_shuffle_external_sort_gives_the_same_bytes(cluster):
+    """Partitions larger than the task budget: the reduce sorts spilled runs."""
+    big = J.splits(n_splits=4, n=300_000, key_range=1 << 40)
+    r = mrviz.run(J.identity_job(big, reducers=2, key_range=1 << 40), engine="dask",
+                  workers=2, memory=16 << 20, dask_shuffle="memory")
+    ref = mrviz.run(J.identity_job(big, reducers=2, key_range=1 << 40), engine="inline",
+                    memory=2 << 30)
+    assert r.report["steps"][0]["reduce"]["spilled_bytes"] > 0
+    assert _same(ref.outputs, r.outputs)
+
+
+def test_render_with_the_memory_shuffle_gives_the_inline_png(cluster, tmp_path):
+    rng = np.random.default_rng(7)
+    c = rng.uniform(-1, 1, size=(3000, 1, 3))
+    src = str(tmp_path / "scene.soup")
+    write_soup(src, (c + rng.normal(scale=0.12, size=(3000, 3, 3))).astype(np.float32))
+    kw = dict(size=(96, 64), supersample=2, azimuth=30, elevation=20)
+    mrviz.render(src, str(tmp_path / "ref.png"), engine="inline", **kw)
+    mrviz.render(src, str(tmp_path / "mem.png"), engine="dask", workers=2, reducers=3,
+                 split_bytes=36 * 700, dask_shuffle="memory", **kw)
+    assert (tmp_path / "mem.png").read_bytes() == (tmp_path / "ref.png").read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mem.png", "ref.png", "scene.soup",
+                                                          "scene.soup.json"]
+
+
+# --------------------------------------------------------------------------- faults
+
+
+@pytest.mark.parametrize("shuffle", SHUFFLES)
+def test_a_task_that_fails_once_is_retried(cluster, tmp_path, shuffle):
+    sp = J.splits(fail_dir=str(tmp_path), fail_mode="raise")
+    r = mrviz.run(J.identity_job(sp), engine="dask", workers=2, dask_shuffle=shuffle)
+    ref = mrviz.run(J.identity_job(J.splits()), engine="inline")
+    assert _same(ref.outputs, r.outputs)
+    assert r.report["steps"][0]["map"]["attempts"] == 5
+    assert r.report["dask"]["failed_attempts"] == 1
+    assert (tmp_path / "map-attempts-1").read_text() == "xx"
+    assert (tmp_path / "map-attempts-0").read_text() == "x"
+
+
+def _paused_job(phase: str, flags: str) -> Job:
+    """pause_job whose splits mark every map execution in ``flags``."""
+    p = J.Pause(phase, flags)
+    sp = [J.RandomSplit(i, 20000, 500, fail_dir=flags) for i in range(4)]
+    step = Step("identity", J.PauseMap(p), J.VAL, J.KeyRange(500, 2), J.PauseReduce(p), J.VAL)
+    return Job("identity", ListSource(sp), [step], collect=True)
+
+
+@pytest.mark.parametrize("shuffle,phase", [("file", "map"), ("memory", "reduce")])
+def test_a_worker_killed_mid_job_is_survived_with_the_same_bytes(cluster, tmp_path, shuffle,
+                                                                  phase):
+    """SIGKILL of the worker process running a task: the scheduler reruns it
+    (and, with the memory shuffle, the maps whose outputs the worker held)."""
+    flags = tmp_path / "flags"
+    flags.mkdir()
+    box: dict = {}
+
+    def run() -> None:
+        try:
+            box["r"] = mrviz.run(_paused_job(phase, str(flags)), engine="dask", workers=2,
+                                 dask_shuffle=shuffle)
+        except BaseException as e:  # noqa: BLE001 - reported by the test below
+            box["e"] = e
+
+    t = threading.Thread(target=run)
+    t.start()
+    end = time.monotonic() + 60
+    while not (flags / phase).exists() and t.is_alive() and time.monotonic() < end:
+        time.sleep(0.02)
+    assert (flags / phase).exists(), box
+    pid = int((flags / phase).read_text())
+    assert pid != os.getpid()
+    os.kill(pid, signal.SIGKILL)
+    t.join(120)
+    assert not t.is_alive() and "e" not in box, box.get("e")
+    maps = sum(len((flags / f"map-attempts-{i}").read_text()) for i in range(4))
+    ref = mrviz.run(_paused_job(phase, str(flags)), engine="inline")  # the flag exists: no pause
+    assert _same(ref.outputs, box["r"].outputs)
+    if phase == "map":  # the killed attempt paused before its mark: the rerun made it
+        assert maps == 4, maps
+    else:  # the maps whose outputs the killed worker held ran again
+        assert maps >= 5, maps
+
+
+def test_input_error_in_a_task_is_not_retried(cluster, tmp_path):
+    sp = J.splits(fail_dir=str(tmp_path), fail_mode="input")
+    with pytest.raises(InputError, match="split 1: injected bad input"):
+        mrviz.run(J.identity_job(sp), engine="dask", workers=2)
+    assert (tmp_path / "map-attempts-1").read_text() == "x"
+
+
+@pytest.mark.parametrize("shuffle", SHUFFLES)
+def test_last_failed_attempt_fails_the_job_and_publishes_nothing(cluster, tmp_path, shuffle):
+    out = tmp_path / "result"
+    (tmp_path / "f").mkdir()
+    sp = J.splits(fail_dir=str(tmp_path / "f"), fail_mode="always")
+    with pytest.raises(JobFailed, match=r"map task \d failed after 2 attempts: RuntimeError: "
+                                        r"injected failure in split \d"):
+        mrviz.run(J.identity_job(sp, output=str(out)), engine="dask", workers=2,
+                  max_attempts=2, dask_shuffle=shuffle, tmp_dir=str(tmp_path))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]  # no output, no temporary
+    tries = [p.read_text().count("x") for p in (tmp_path / "f").glob("map-attempts-*")]
+    assert max(tries) == 2
+
+
+def test_a_job_reports_byte_weighted_progress_to_100_percent(cluster, capsys):
+    sizes = [30_000, 3_000, 90_000]
+    sp = [J.RandomSplit(i, n, 500) for i, n in enumerate(sizes)]
+    mrviz.run(J.identity_job(sp), engine="dask", workers=2, progress=True)
+    lines = [seg for seg in capsys.readouterr().err.split("\n") if seg.strip()]
+    assert len(lines) == 2  # map line, reduce line
+    for seg in lines:
+        pct = [float(m) for m in re.findall(r"\]\s+([0-9.]+)%", seg)]
+        assert pct and pct[-1] == 100.0
+        assert all(b >= a for a, b in zip(pct, pct[1:], strict=False))
+    # the map line moves by whole tasks' bytes: every figure is a subset's share
+    shares = {round(100 * sum(c) / sum(sizes), 1)
+              for k in range(4) for c in itertools.combinations(sizes, k)}
+    assert set(float(m) for m in re.findall(r"\]\s+([0-9.]+)%", lines[0])) <= shares
+
+
+# --------------------------------------------------------------------------- one line, exit 1 or 2
+
+FAILING = textwrap.dedent("""
+    import sys, mrviz, jobs_for_tests as J
+    from mrviz.errors import JobFailed
+    try:
+        mrviz.run(J.identity_job(J.splits(fail_dir=sys.argv[1], fail_mode="always")),
+                  engine="dask", workers=2, max_attempts=2)
+    except JobFailed as e:
+        print("mrviz: job failed:", e, file=sys.stderr)
+        sys.exit(1)
+""")
+
+
+def test_own_local_cluster_failed_job_is_one_line_and_leaves_nothing(tmp_path):
+    """Without a scheduler the engine starts its own LocalCluster; a job whose
+    task fails every attempt is one line, and nothing is left in the
+    temporary directory (Dask's worker directories included)."""
+    (tmp_path / "f").mkdir()
+    r = subprocess.run([sys.executable, "-c", FAILING, str(tmp_path / "f")],
+                       env=_env(tmp_path), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1, r.stderr
+    assert re.fullmatch(r"mrviz: job failed: step 0 map task \d failed after 2 attempts: "
+                        r"RuntimeError: injected failure in split \d", r.stderr.strip()), r.stderr
+    assert sorted(os.listdir(tmp_path)) == ["f"]
+
+
+def test_bad_input_and_bad_schedulers_exit_2_with_one_line(tmp_path):
+    (tmp_path / "bad.bin").write_bytes(b"x" * 100)
+    for args, needle in [
+        (["--input", "bad.bin"], "bad.bin: size 100 bytes is not a whole number of 64"),
+        (["--size", "1M", "--dask-scheduler", "tcp://127.0.0.1:9"],
+         "--dask-scheduler tcp://127.0.0.1:9: cannot connect"),
+        (["--size", "1M", "--dask-scheduler", "no-such.json"],
+         "--dask-scheduler no-such.json: neither an address"),
+        (["--size", "1M", "--dask-shuffle", "disk"], "invalid choice: 'disk'"),
+    ]:
+        r = _cli(["baseline", *args, "-o", "b", "--engine", "dask", "--no-progress"], tmp_path,
+                 MRVIZ_DASK_CONNECT_TIMEOUT="2")
+        assert r.returncode == 2, (args, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1 and needle in r.stderr, (args, r.stderr)
+    assert sorted(os.listdir(tmp_path)) == ["bad.bin"]
+
+
+def test_missing_extra_is_named(tmp_path):
+    code = ("import sys; sys.modules['distributed'] = None; from mrviz.cli import main; "
+            "sys.exit(main(['baseline', '--size', '1M', '-o', 'b', '--engine', 'dask']))")
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=_env(tmp_path),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert r.stderr.strip() == ("mrviz: error: --engine dask needs dask and distributed: "
+                                "pip install 'mrviz[dask]'")
+
+
+# --------------------------------------------------------------------------- a real cluster
+
+
+def _wait_file(path, procs, timeout=60.0) -> None:
+    end = time.monotonic() + timeout
+    while not os.path.exists(path):
+        for p in procs:
+            assert p.poll() is None, p.communicate()
+        assert time.monotonic() < end, f"{path} never appeared"
+        time.sleep(0.05)
+
+
+def test_on_a_dask_scheduler_and_two_dask_workers(tmp_path):
+    """``dask scheduler`` and two ``dask worker`` processes started from their
+    command-line tools: the CLI by scheduler file (file shuffle), then a
+    Python call with ``client=`` (memory shuffle)."""
+    from distributed import Client
+
+    sfile = str(tmp_path / "scheduler.json")
+    env = _env(tmp_path)
+    procs = [subprocess.Popen(["dask", "scheduler", "--host", "127.0.0.1", "--port", "0",
+                               "--no-dashboard", "--scheduler-file", sfile],
+                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)]
+    try:
+        _wait_file(sfile, procs)
+        for k in range(2):
+            procs.append(subprocess.Popen(
+                ["dask", "worker", "--scheduler-file", sfile, "--nthreads", "1",
+                 "--no-dashboard", "--memory-limit", "2GiB",
+                 "--local-directory", str(tmp_path / f"w{k}")],
+                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                start_new_session=True))
+        with Client(scheduler_file=sfile, timeout=30) as client:
+            client.wait_for_workers(2, timeout=120)
+            out = tmp_path / "out"
+            r = _cli(["baseline", "--size", "8M", "-o", str(out), "--engine", "dask",
+                      "--dask-scheduler", sfile, "--reducers", "3", "--no-progress"], tmp_path)
+            assert r.returncode == 0, r.stderr[-3000:]
+            import json
+
+            rep = json.loads((tmp_path / "out.report.json").read_text())
+            assert rep["verify"]["ok"] and rep["verify"]["records_out"] == (8 << 20) // 64
+            assert rep["dask"]["scheduler"] == client.scheduler.address
+            assert rep["dask"]["threads"] == 2 and rep["settings"]["workers"] == 2
+            ref = mrviz.run(J.chain_job(), engine="inline")
+            res = mrviz.run(J.chain_job(), engine="dask", client=client, dask_shuffle="memory")
+            assert _same(ref.outputs, res.outputs)
+            assert res.report["dask"]["scheduler"] == client.scheduler.address
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
