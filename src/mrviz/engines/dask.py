@@ -69,6 +69,10 @@ __all__ = ["DaskDriver", "OwnCluster", "close_all", "dask_client", "worker_memor
 WORKER_BASE_MEMORY = 512 << 20
 #: Seconds to wait for a scheduler to answer (``$MRVIZ_DASK_CONNECT_TIMEOUT``).
 CONNECT_TIMEOUT = 10.0
+#: Seconds a failed job waits for its cancelled tasks still running on a
+#: cluster to return before it removes their work directory
+#: (``$MRVIZ_DASK_DRAIN_WAIT``).
+DRAIN_WAIT = 30.0
 
 _LOCK = threading.Lock()
 _OWN: dict[str, Any] = {}  # the LocalCluster this process started: key, cluster, client
@@ -341,6 +345,13 @@ def _first(output: tuple) -> dict:
     return output[0]
 
 
+def _executing(tag: str, dask_worker=None) -> int:
+    """How many of the job ``tag``'s tasks this worker is running (for
+    ``client.run``: a cancelled task runs on until it returns)."""
+    state = dask_worker.state
+    return sum(str(ts.key).startswith(tag) for ts in (*state.executing, *state.long_running))
+
+
 # --------------------------------------------------------------------------- driver
 
 
@@ -399,18 +410,30 @@ class DaskDriver(FileDriver):
                 "MRVIZ_TMPDIR to a directory every worker shares, or use --dask-shuffle memory")
 
     def close(self) -> None:
-        """Cancel what still runs; after a failed or interrupted job on this
-        process's own LocalCluster, stop its workers too (before the driver
-        removes the work directory they may still write into)."""
-        if self._pending and self.client is not None:
+        """After a failed or interrupted job: cancel its futures, and before
+        the driver removes the work directory, stop the tasks that still write
+        into it (this process's own LocalCluster is stopped; on any other
+        cluster, where a cancelled task runs on, the driver waits for them)."""
+        if self._aborted and self.client is not None:
             with contextlib.suppress(Exception):
                 self.client.cancel(self._pending, force=True)
+            own = _OWN.get("cluster")
+            if own is not None and self.client is own.client:
+                with _LOCK:
+                    _close_own()
+            else:
+                self._wait_for_running()
         self._pending = []
         self._steps_future, self._steps_key = None, None
-        own = _OWN.get("cluster")
-        if self._aborted and own is not None and self.client is own.client:
-            with _LOCK:
-                _close_own()
+
+    def _wait_for_running(self) -> None:
+        end = time.monotonic() + float(os.environ.get("MRVIZ_DASK_DRAIN_WAIT", DRAIN_WAIT))
+        with contextlib.suppress(Exception):
+            while time.monotonic() < end:
+                running = self.client.run(_executing, self._tag)
+                if not any(running.values()):
+                    return
+                time.sleep(0.05)
 
     # tasks -------------------------------------------------------------------
     def _steps_on_cluster(self, steps):

@@ -9,6 +9,7 @@ its own index; a chained step's map reads it back batch by batch.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from dataclasses import dataclass, field
@@ -134,6 +135,10 @@ def execute(spec: TaskSpec, steps: list[Step], progress=None) -> dict:
     stats = new_stats()
     scratch = os.path.join(spec.work_dir, "scratch",
                            f"{spec.kind}-{spec.step}-{spec.task}-{os.getpid()}")
+    # never recreates a work directory the driver removed (a task of a failed
+    # job that a cluster ran on after its cancellation)
+    with contextlib.suppress(FileExistsError):
+        os.mkdir(os.path.dirname(scratch))
     os.makedirs(scratch, exist_ok=True)
     ctx = TaskContext(step.name, spec.kind, spec.task, spec.attempt, spec.output_dir, scratch,
                       spec.memory, {}, progress)
