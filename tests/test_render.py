@@ -509,3 +509,108 @@ def test_opaque_pixels_equal_numpy_resolve_of_the_zbuffer(k, bg):
     got = R.opaque_pixels(zb, cb, stride, k, th, tw, np.asarray(bg or (0, 0, 0), np.float64),
                           bg is not None)
     np.testing.assert_array_equal(got, ref)
+
+
+def _lattice_soup(tmp_path, n_side=4, per=2500, name="lattice.soup"):
+    """Small clusters of triangles on an ``n_side^3`` lattice, cluster after
+    cluster (a spatially coherent soup, as a tiled scan)."""
+    rng = np.random.default_rng(11)
+    parts = []
+    for i in range(n_side ** 3):
+        c = np.array([i % n_side, i // n_side % n_side, i // n_side ** 2], np.float32)
+        parts.append(c + rng.normal(scale=0.18, size=(per, 1, 3))
+                     + rng.normal(scale=0.03, size=(per, 3, 3)))
+    tris = np.concatenate(parts).astype(np.float32)
+    path = str(tmp_path / name)
+    write_soup(path, tris)
+    return path, tris
+
+
+def _covered_tiles(png, tile):
+    a = read_png(png)[..., 3] > 0
+    h, w = a.shape
+    return sum(bool(a[y:y + tile, x:x + tile].any())
+               for y in range(0, h, tile) for x in range(0, w, tile))
+
+
+def test_window_major_map_ships_one_block_per_tile_and_task(engine, tmp_path):
+    """One partial image per map task: with the image in many windows and a
+    task's split read in many chunks, each task ships one block per tile its
+    triangles cover (counted from renders of each task's triangles alone), and
+    the picture is the single-window render's."""
+    src, tris = _lattice_soup(tmp_path)
+    kw = dict(size=(120, 96), supersample=2, azimuth=30, elevation=20, tile=8,
+              bounds=[tris.reshape(-1, 3).min(0), tris.reshape(-1, 3).max(0)])
+    ref = str(tmp_path / "ref.png")
+    render(src, ref, engine="inline", **kw)  # one window
+    half = len(tris) // 2
+    covered = 0
+    for i, part in enumerate((tris[:half], tris[half:])):
+        write_soup(str(tmp_path / f"half{i}.soup"), part)
+        render(str(tmp_path / f"half{i}.soup"), str(tmp_path / f"half{i}.png"), engine="inline",
+               **kw)
+        covered += _covered_tiles(str(tmp_path / f"half{i}.png"), 8)
+    out = str(tmp_path / "w.png")
+    res = render(src, out, engine=engine, workers=2, split_bytes=36 * half,
+                 memory=16 << 20, window_samples=16 * 16 * 6, shuffle="tiles", **kw)
+    assert open(out, "rb").read() == open(ref, "rb").read()
+    assert res.report["steps"][0]["maps"] == 2
+    assert res.counters["tile_blocks_shuffled"] == covered
+
+
+def test_default_splits_are_one_map_task_per_worker(tmp_path):
+    src, tris = _lattice_soup(tmp_path, n_side=5, per=4000)  # 18 MB of soup
+    from mrviz.job import PlanInfo
+
+    job, _ = build_render_job(src, str(tmp_path / "o.png"), size=(64, 64))
+    size = os.path.getsize(src)
+    for workers in (1, 2, 3):
+        splits = job.source.splits(PlanInfo(size, workers, 512 << 20, None, 64 << 20))
+        assert len(splits) == workers
+        assert [s.offset for s in splits] == [0] + list(np.cumsum([s.length for s in splits])[:-1])
+        assert sum(s.length for s in splits) == size
+        assert all(s.length % 36 == 0 for s in splits)
+
+
+def test_unit_windows_hold_every_window_the_kernel_draws_into():
+    """The footprint of a unit of triangles (its world box projected) is a
+    superset of the windows its triangles cover, for triangles near and
+    behind the eye and with non-finite coordinates (counted, drawn nowhere)."""
+    from mrviz.kernels.footprint import unit_boxes
+
+    rng = np.random.default_rng(5)
+    c = np.repeat(rng.uniform(-1.5, 1.5, size=(500, 1, 3)), 8, axis=0)  # units of 8 close by
+    tris = (c + rng.normal(scale=0.05, size=(4000, 3, 3))).astype(np.float32)
+    tris[rng.choice(4000, 7, replace=False), 1, 2] = np.nan
+    tris[rng.choice(4000, 3, replace=False), 0, 0] = np.inf
+    tris[104:112] = np.nan  # a unit of 8 triangles with none finite
+    eye_near = np.array([[0, 0, 3.2], [0.3, 0, 3.9], [0, 0.4, 3.0]], np.float32)
+    tris[200] = eye_near  # crosses the near plane of a camera at z = 3.5
+    bad = ~np.isfinite(tris).all(axis=(1, 2))
+    cam = Camera(eye=(0, 0, 3.5), target=(0, 0, 0), up=(0, 1, 0), width=64, height=48,
+                 near=0.1, far=10)
+    _, plan = build_render_job(tris, "/tmp/unused.png", size=(64, 48), supersample=2,
+                               camera=cam, tile=8, window_samples=16 * 16 * 2)
+    m = FragmentMapper(plan)
+    assert m.nwx * m.nwy > 4
+    unit = 8
+    lo, hi, nbad = unit_boxes(tris, unit)
+    assert nbad == bad.sum()
+    for u in (0, 12, 13, 25):
+        good = tris[u * unit:(u + 1) * unit][~bad[u * unit:(u + 1) * unit]]
+        if len(good):
+            np.testing.assert_array_equal(lo[u], good.reshape(-1, 3).min(0))
+            np.testing.assert_array_equal(hi[u], good.reshape(-1, 3).max(0))
+    touch = m._unit_windows(tris, unit)
+    assert m.skipped == bad.sum()
+    assert not touch[104 // unit].any()
+    assert touch[200 // unit].all()  # near-plane crossing: every window
+    for u in range(len(touch)):
+        zb, _, _, _ = R.zbuffer_window(tris[u * unit:(u + 1) * unit], plan.mvp, plan.W, plan.H,
+                                       plan.shading)
+        drawn = np.isfinite(zb).reshape(plan.H, plan.W)
+        for w in range(m.nwx * m.nwy):
+            _, win = m._window(w)
+            if drawn[win[1]:win[3], win[0]:win[2]].any():
+                assert touch[u, w], (u, w)
+    assert touch.sum() < touch.size / 2  # and not every window for every unit

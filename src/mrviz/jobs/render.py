@@ -34,7 +34,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -43,7 +43,7 @@ from mrviz.blobs import blob_dtype, pack_blobs, unpack_blobs
 from mrviz.camera import Camera
 from mrviz.errors import InputError
 from mrviz.io.image import TILE_FORMATS
-from mrviz.job import Batch, ByteRangeSplit, Job, Step, TaskContext
+from mrviz.job import Batch, ByteRangeSplit, Job, ListSource, PlanInfo, Step, TaskContext
 from mrviz.jobs.image_tiles import (
     TilePartitionerFactory,
     TilePublish,
@@ -53,7 +53,7 @@ from mrviz.jobs.image_tiles import (
     tile_pixel_shape,
     tile_segments,
 )
-from mrviz.kernels import composite, raster, tileblock
+from mrviz.kernels import composite, footprint, raster, tileblock
 from mrviz.kernels.sort import argsort_keys, gather
 
 EFFECTS = ("opaque", "glass", "colormap-glass")
@@ -78,6 +78,19 @@ AUTO_MARGIN = 0.25
 CULL = ("none", "back", "front")
 #: Record dtype of tile-block pieces.
 TILE_BLOB = blob_dtype()
+#: The map's dense window (8 bytes a sample) holds at most ``memory /
+#: WINDOW_SHARE`` samples (a quarter of the task budget).
+WINDOW_SHARE = 32
+#: Map tasks per worker slot when the split size is not given. Each task keeps
+#: one window accumulator over all its triangles, so the shuffle carries one
+#: partial image per task: one per slot (measured on the 12.47 M bunny lattice,
+#: 4096^2 and 8192^2: 1 worker 10-18 % faster than with two tasks, 2 workers
+#: within the noise at 4096^2 and 16 % faster at 8192^2).
+TASKS_PER_WORKER = 1
+#: Triangles per unit of the window-major map's footprint index: the windows a
+#: unit's triangles may touch are found once, and only those units are read
+#: again for a window.
+FOOTPRINT_UNIT = 1 << 13
 
 
 # --------------------------------------------------------------------------- plan
@@ -222,6 +235,46 @@ def split_triangles(split: Any, ctx: TaskContext | None, chunk: int
     yield from split.triangles(ctx, chunk)
 
 
+class TriangleReader:
+    """Triangles ``start .. start + count`` of a split, read again on demand
+    (a soup byte range, or in-memory arrays), for the window-major map.
+
+    Attributes
+    ----------
+    count : int
+        Triangles in the split.
+    nbytes : int
+        The split's input bytes (for progress).
+    """
+
+    def __init__(self, split: Any):
+        self.split = split
+        self.count = int(split.count)
+        self.nbytes = int(split.nbytes)
+
+    def read(self, start: int, count: int
+             ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """``(tris (n, 3, 3), normals (n, 3, 3) or None, scalars (n, 3) or None)``."""
+        sp = self.split
+        if isinstance(sp, ByteRangeSplit):
+            from mrviz.io.soup import split_records
+
+            t, s = split_records(sp.read(start, count))
+            return t, None, s
+        sl = slice(start, start + count)
+        return (sp.tris[sl], None if sp.normals is None else sp.normals[sl],
+                None if sp.scalars is None else sp.scalars[sl])
+
+
+def triangle_reader(split: Any) -> TriangleReader | None:
+    """A :class:`TriangleReader` for splits that can be read again cheaply
+    (soup byte ranges, :class:`ArraySplit`); None for others (triangles made
+    by the map, as an isosurface's)."""
+    if isinstance(split, (ByteRangeSplit, ArraySplit)):
+        return TriangleReader(split)
+    return None
+
+
 def _frag_batch(keys: np.ndarray, depth: np.ndarray, color: np.ndarray) -> Batch:
     v = np.empty(len(keys), raster.FRAG_DTYPE)
     v["depth"] = depth
@@ -231,6 +284,21 @@ def _frag_batch(keys: np.ndarray, depth: np.ndarray, color: np.ndarray) -> Batch
 
 def _block_batch(tile_ids: np.ndarray, words: np.ndarray, offsets: np.ndarray) -> Batch:
     return pack_blobs(tile_ids.astype(np.uint64), words.view(np.uint8), offsets * 4, TILE_BLOB)
+
+
+def window_tiles(ntx: int, nty: int, tiles: int) -> tuple[int, int]:
+    """Tiles per side ``(wtx, wty)`` of the map's dense window: the whole image
+    when it holds at most ``tiles`` tiles, else a block of about that many as
+    square as the image allows (a chunk of a spatially coherent soup then
+    meets fewer windows than a band of whole tile rows would)."""
+    tiles = max(1, int(tiles))
+    if ntx * nty <= tiles:
+        return ntx, nty
+    wtx = min(ntx, max(1, math.isqrt(tiles)))
+    wty = min(nty, max(1, tiles // wtx))
+    if wty == nty:  # the window holds whole columns: widen it instead
+        wtx = min(ntx, max(1, tiles // nty))
+    return wtx, wty
 
 
 class FragmentMapper:
@@ -255,16 +323,10 @@ class FragmentMapper:
         self.tiles = plan.shuffle == "tiles"
         self.sort_first = plan.shuffle == "triangles"
         p = plan
-        budget = p.window_samples or max(p.T * p.T, memory // 32)
+        budget = p.window_samples or max(p.T * p.T, memory // WINDOW_SHARE)
         # emit at most ~memory/32 bytes of fragments (24 bytes each while built) at a time
         self.emit_samples = max(p.T * p.T, memory // 32 // 24)
-        tile_samples = p.T * p.T
-        if p.ntx * p.nty * tile_samples <= budget:
-            self.wtx, self.wty = p.ntx, p.nty
-        elif p.ntx * tile_samples <= budget:
-            self.wtx, self.wty = p.ntx, max(1, budget // (p.ntx * tile_samples))
-        else:
-            self.wtx, self.wty = max(1, budget // tile_samples), 1
+        self.wtx, self.wty = window_tiles(p.ntx, p.nty, budget // (p.T * p.T))
         self.nwx = -(-p.ntx // self.wtx)
         self.nwy = -(-p.nty // self.wty)
         self._zb: np.ndarray | None = None
@@ -336,6 +398,101 @@ class FragmentMapper:
                                            window=win, order=idx, zb=zb, cb=cb)
             self.generated += nf
             yield from self._emit(w)
+
+    @property
+    def window_major(self) -> bool:
+        """Opaque samples in more than one window: :meth:`draw_window_major`
+        gives each tile one block per task (where the split can be read again)."""
+        return self.plan.opaque and not self.sort_first and not self._single
+
+    def draw_window_major(self, reader: TriangleReader, ctx: TaskContext | None = None,
+                          chunk: int = 1 << 20) -> Iterator[Batch]:
+        """Rasterise all of a split window by window; each window's tiles are
+        emitted once, when the window is whole.
+
+        The window buffer is the only image memory. A first pass finds which
+        windows each unit of :data:`FOOTPRINT_UNIT` triangles may touch (the
+        screen box of the unit's world bounding box); then, per window, the
+        units that touch it are read again (runs of at most ``chunk``
+        triangles) and drawn into it, the kernel clipping to the window. The
+        input is read about once per window a unit spans: near once for a
+        spatially coherent soup (a tiled or scanned mesh, or one sorted by
+        ``mrviz convert --order morton``), up to once per window for a soup
+        shuffled at random.
+        """
+        n = reader.count
+        self.triangles += n
+        unit = FOOTPRINT_UNIT
+        per = max(unit, chunk // unit * unit)
+        nw = self.nwx * self.nwy
+        touch = np.zeros((-(-n // unit), nw), bool)
+        for s in range(0, n, per):
+            tris, _, _ = reader.read(s, per)
+            touch[s // unit:s // unit + -(-len(tris) // unit)] = self._unit_windows(tris, unit)
+        nbytes = reader.nbytes
+        for w in range(nw):
+            units = np.flatnonzero(touch[:, w])
+            if len(units) == 0:
+                continue
+            _, win = self._window(w)
+            zb, cb, dirty = self._buffers(win)
+            # runs of consecutive units, each within one aligned read of ``per`` triangles
+            cuts = np.flatnonzero((np.diff(units) != 1) | (np.diff(units % (per // unit)) < 0))
+            for run in np.split(units, cuts + 1):
+                s, e = int(run[0]) * unit, min(n, (int(run[-1]) + 1) * unit)
+                tris, normals, scalars = reader.read(s, e - s)
+                _, _, nf, _ = raster.zbuffer_window(tris, self.plan.mvp, self.plan.W,
+                                                    self.plan.H, self.plan.shading, normals,
+                                                    scalars, window=win, zb=zb, cb=cb)
+                self.generated += nf
+                if ctx is not None:  # a unit's bytes count when it is read for its last window
+                    done = run[~touch[run, w + 1:].any(axis=1)]
+                    tri = int((np.minimum((done + 1) * unit, n) - done * unit).sum())
+                    ctx.advance(tri * nbytes // max(1, n))
+            dirty[:] = 1
+            yield from self._emit(w)
+
+    def _unit_windows(self, tris: np.ndarray, unit: int) -> np.ndarray:
+        """Windows each unit of ``unit`` consecutive triangles may touch.
+
+        Parameters
+        ----------
+        tris : numpy.ndarray, shape (n, 3, 3), float32
+
+        Returns
+        -------
+        numpy.ndarray, shape (ceil(n / unit), nwy * nwx), bool
+            A superset of the windows the kernel draws a unit's triangles into:
+            the screen box of the projected corners of the unit's world
+            bounding box (a box in front of the eye projects inside the hull of
+            its corners), padded by two samples; every window for a box that
+            reaches behind the near plane; none for a unit without a finite
+            triangle (the kernel skips those; they are counted here).
+        """
+        p = self.plan
+        lo, hi, bad = footprint.unit_boxes(tris, unit)
+        self.skipped += int(bad)
+        corners = np.stack([np.where(np.array([i & 1, i & 2, i & 4], bool), hi, lo)
+                            for i in range(8)], axis=1)  # (k, 8, 3)
+        with np.errstate(all="ignore"):  # the infinite boxes of units with no finite triangle
+            c = corners @ p.mvp[:, :3].T + p.mvp[:, 3]  # clip coordinates (k, 8, 4)
+            sx = (c[..., 0] / c[..., 3] + 1.0) * 0.5 * p.W
+            sy = (1.0 - c[..., 1] / c[..., 3]) * 0.5 * p.H
+            front = ((c[..., 2] + c[..., 3] >= 0).all(axis=1) & np.isfinite(sx).all(axis=1)
+                     & np.isfinite(sy).all(axis=1))
+            tw, th = self.wtx * p.T, self.wty * p.T  # window side in samples
+            wx0 = np.where(front, np.clip((np.floor(sx.min(1)) - 2) // tw, 0, self.nwx), 0)
+            wx1 = np.where(front, np.clip((np.floor(sx.max(1)) + 2) // tw, -1, self.nwx - 1),
+                           self.nwx - 1)
+            wy0 = np.where(front, np.clip((np.floor(sy.min(1)) - 2) // th, 0, self.nwy), 0)
+            wy1 = np.where(front, np.clip((np.floor(sy.max(1)) + 2) // th, -1, self.nwy - 1),
+                           self.nwy - 1)
+        wx = np.arange(self.nwx)[None, None, :]
+        wy = np.arange(self.nwy)[None, :, None]
+        hit = ((wx >= wx0[:, None, None]) & (wx <= wx1[:, None, None])
+               & (wy >= wy0[:, None, None]) & (wy <= wy1[:, None, None]))
+        hit[(lo > hi).any(axis=1)] = False  # no finite triangle: drawn nowhere
+        return hit.reshape(len(lo), -1)
 
     def _bin_triangles(self, tris, normals, scalars, alpha) -> Batch:
         """Sort-first: the chunk's triangles as one triangle block per tile
@@ -435,10 +592,14 @@ class RenderMap:
     def __call__(self, split: Any, ctx: TaskContext) -> Iterator[Batch]:
         mapper = FragmentMapper(self.plan, ctx.memory)
         chunk = max(4096, ctx.memory // 16 // 48)
-        for tris, normals, scalars, *alpha in split_triangles(split, ctx, chunk):
-            # a split may add a fourth item: the chunk's fragment alpha
-            yield from mapper.add(tris, normals, scalars, *alpha)
-        yield from mapper.finish()
+        reader = triangle_reader(split)
+        if reader is not None and mapper.window_major:
+            yield from mapper.draw_window_major(reader, ctx, chunk)
+        else:
+            for tris, normals, scalars, *alpha in split_triangles(split, ctx, chunk):
+                # a split may add a fourth item: the chunk's fragment alpha
+                yield from mapper.add(tris, normals, scalars, *alpha)
+            yield from mapper.finish()
         mapper.count(ctx)
 
 
@@ -696,6 +857,8 @@ def _sample_triangles(source: Any, n: int = 4096) -> np.ndarray:
     """Up to ``n`` triangles spread over the source, for estimates (cheap reads)."""
     from mrviz.job import RecordFileSource
 
+    if isinstance(source, TaskSource):
+        source = source.source
     if isinstance(source, RecordFileSource):
         count = source.nbytes // source.dtype.itemsize
         if count == 0:
@@ -762,15 +925,53 @@ class RenderInput:
     has_scalars: bool
 
 
-def open_input(input: Any, split_bytes: int | None = None, faces_per_split: int = 1 << 18
-               ) -> RenderInput:
+@dataclass
+class TaskSource:
+    """A soup's record source whose default splits are whole map tasks:
+    :data:`TASKS_PER_WORKER` per worker slot of the engine's plan (each task
+    keeps one window accumulator over its whole range, so fewer, larger tasks
+    ship fewer partial images). An explicit ``split_bytes`` is used as it is.
+
+    Parameters
+    ----------
+    source : mrviz.job.RecordFileSource
+    """
+
+    source: Any
+
+    @property
+    def nbytes(self) -> int:
+        return self.source.nbytes
+
+    def splits(self, plan: PlanInfo) -> list:
+        if self.source.split_bytes:
+            return self.source.splits(plan)
+        rec = self.source.dtype.itemsize
+        want = -(-self.source.nbytes // max(1, TASKS_PER_WORKER * plan.workers))
+        want = -(-want // rec) * rec  # whole records, rounded up: no short last task
+        return self.source.splits(replace(plan, split_bytes=max(MIN_TASK_BYTES, want)))
+
+
+#: A default map task reads at least this much soup (tiny inputs: fewer tasks).
+MIN_TASK_BYTES = 1 << 20
+
+
+def open_input(input: Any, split_bytes: int | None = None, faces_per_split: int | None = None,
+               workers: int = 1) -> RenderInput:
     """A soup or mesh path, an :class:`mrviz.io.meshes.Mesh`, or a triangle
-    array ``(n, 3, 3)`` as a render input."""
+    array ``(n, 3, 3)`` as a render input. Without ``split_bytes`` /
+    ``faces_per_split`` the input is cut into :data:`TASKS_PER_WORKER` map
+    tasks per worker."""
     from mrviz.io.meshes import MESH_EXTENSIONS, Mesh, read_mesh, vertex_normals
-    from mrviz.job import ListSource
+
+    def per_split(n: int) -> int:
+        if faces_per_split:
+            return int(faces_per_split)
+        return max(4096, -(-n // max(1, TASKS_PER_WORKER * workers)))
 
     if isinstance(input, np.ndarray):
         tris = np.ascontiguousarray(input, np.float32).reshape(-1, 3, 3)
+        faces_per_split = per_split(len(tris))
         splits = [ArraySplit(i, tris[s:s + faces_per_split])
                   for i, s in enumerate(range(0, max(1, len(tris)), faces_per_split))]
         return RenderInput(ListSource(splits), len(tris), _bounds(tris.reshape(-1, 3)), None,
@@ -789,11 +990,12 @@ def open_input(input: Any, split_bytes: int | None = None, faces_per_split: int 
             info = soup_info(path)
             if info.count == 0:
                 raise InputError(f"{path}: the soup has no triangles")
-            src = soup_source(path, split_bytes=split_bytes)
+            src = TaskSource(soup_source(path, split_bytes=split_bytes))
             return RenderInput(src, info.count, info.bounds, info.scalar_range, info.scalar)
     if isinstance(input, Mesh):
         m = input
         nf = len(m.faces)
+        faces_per_split = per_split(nf)
         normals = m.normals if m.normals is not None else (
             vertex_normals(m.vertices, m.faces) if nf else None)
         splits = []
@@ -810,6 +1012,14 @@ def open_input(input: Any, split_bytes: int | None = None, faces_per_split: int 
     if hasattr(input, "splits") and hasattr(input, "nbytes"):
         return RenderInput(input, 0, None, None, False)
     raise InputError(f"render: cannot render a {type(input).__name__}")
+
+
+def _replayable(source: Any) -> bool:
+    """Every split of ``source`` has a :func:`triangle_reader`."""
+    if isinstance(source, TaskSource):
+        return True
+    items = getattr(source, "items", None)
+    return isinstance(source, ListSource) and all(isinstance(s, ArraySplit) for s in items)
 
 
 def _bounds(pts: np.ndarray) -> np.ndarray | None:
@@ -931,7 +1141,10 @@ def build_render_job(
     if tile_format == "jpg" and bg is None:
         bg = (0, 0, 0)  # JPEG has no alpha: tiles over an opaque background, black by default
 
-    inp = open_input(input, split_bytes=split_bytes)
+    if workers is None:
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+    inp = open_input(input, split_bytes=split_bytes, workers=workers)
     if inp.count == 0 and inp.bounds is None and bounds is None and camera is None \
             and not isinstance(input, (str, os.PathLike, np.ndarray)) \
             and hasattr(input, "splits"):
@@ -960,14 +1173,13 @@ def build_render_job(
                         base=color, lut=table, color_mode=mode, vmin=vmin, vmax=vmax,
                         cull=cull)
 
-    if workers is None:
-        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
-            os.cpu_count() or 1)
     mem = int(memory or (512 << 20))
     count = inp.count or int(getattr(inp.source, "nbytes", 0) // 36)
     sample = _sample_triangles(inp.source)
     est = estimate_fragments(camera, ss, sample, count)
-    nmaps = max(1, -(-int(getattr(inp.source, "nbytes", 0)) // int(split_bytes or (64 << 20))))
+    nmaps = max(1, -(-int(getattr(inp.source, "nbytes", 0)) // int(split_bytes or (64 << 20)))
+                if split_bytes or not isinstance(inp.source, (TaskSource, ListSource))
+                else TASKS_PER_WORKER * workers)
     if effect == "opaque":
         est = min(est, float(w * h * ss * ss) * nmaps)
     elif kbuffer:
@@ -993,9 +1205,13 @@ def build_render_job(
         step = Step("render", RenderMap(plan), TILE_BLOB,
                     TilePartitionerFactory(plan, tile_keys=True), RenderReduce(plan))
     elif chosen == "tiles":
+        # a task emits a tile more than once only when it cannot draw window by
+        # window (triangles made by the map over several windows) or for glass
+        # (layers flushed as they come): then the combine merges the repeats
+        repeats = not (effect == "opaque" and _replayable(inp.source))
         step = Step("render", RenderMap(plan), TILE_BLOB,
                     TilePartitionerFactory(plan, tile_keys=True), RenderReduce(plan),
-                    combine=CombineTileBlocks(plan), combine_sorted=True)
+                    combine=CombineTileBlocks(plan) if repeats else None, combine_sorted=True)
     else:
         if effect == "opaque":
             combine, combine_sorted = combine_nearest, False
