@@ -56,10 +56,36 @@ def bench_mrviz(path: str, size: int, workers: int, out_dir: str) -> dict:
     wall = time.perf_counter() - t
     covered = int((read_png(out)[..., 3] > 0).sum()) if ext == ".png" else -1
     st = res.report["steps"][0]
-    return {"wall": wall, "fragments": res.counters["fragments_generated"],
-            "shuffled": res.counters.get("fragments_shuffled", 0), "covered": covered,
+    c = res.counters
+    publish = c.get("publish_time", 0.0)
+    return {"wall": wall, "fragments": c["fragments_generated"],
+            "shuffled": c.get("fragments_shuffled", 0), "covered": covered,
             "unit": res.report["render"]["shuffle"],
-            "cpu": st["map"]["cpu"] + st["reduce"]["cpu"], "peak_rss": res.report.get("peak_rss")}
+            "cpu": st["map"]["cpu"] + st["reduce"]["cpu"], "peak_rss": res.report.get("peak_rss"),
+            # where the time goes (map and reduce parts summed over their tasks)
+            "phases": {"setup": wall - st["map"]["wall"] - st["reduce"]["wall"] - publish,
+                       "map": st["map"]["wall"], "read": c.get("map_read_s", 0.0),
+                       "raster": c.get("map_raster_s", 0.0), "emit": c.get("map_emit_s", 0.0),
+                       "shuffle_bytes": st["map"]["bytes_out"],
+                       "fetch_sort": st["reduce"]["fetch_time"] + st["reduce"]["sort_time"],
+                       "reduce": st["reduce"]["wall"],
+                       "composite": c.get("reduce_composite_s", 0.0),
+                       "encode": c.get("reduce_encode_s", 0.0), "publish": publish}}
+
+
+def bench_command(path: str, size: int, workers: int, out_dir: str) -> dict:
+    """``mrviz render`` as a user times it: a fresh process from the shell to its
+    exit (Python and numba start, the job, the PNG or DZI written)."""
+    import subprocess
+
+    ext = ".png" if size <= 8192 else ".dzi"
+    out = os.path.join(out_dir, f"cmd_{size}_{workers}{ext}")
+    cmd = [sys.executable, "-m", "mrviz.cli", "render", path, "-o", out, "--size",
+           f"{size}x{size}", "--azimuth", "30", "--elevation", "20", "--workers", str(workers),
+           "--no-progress", "--overwrite"]
+    t = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    return {"wall": time.perf_counter() - t}
 
 
 def load_projected(path: str, cam, limit: int | None = None):
@@ -182,6 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workdir", default=os.path.join(tempfile.gettempdir(), "mrviz-bench"))
     ap.add_argument("--repeat", type=int, default=3,
                     help="kernel-alone timings (mrviz and datashader numpy) are best of this")
+    ap.add_argument("--job-repeat", type=int, default=3,
+                    help="whole jobs (the call and the command) are best of this")
     ap.add_argument("--kernel-only", action="store_true",
                     help="only the kernels alone (mrviz's z-buffer, datashader's trimesh); "
                          "no whole jobs, no dask, no VTK")
@@ -215,7 +243,10 @@ def main(argv: list[str] | None = None) -> int:
         cam = camera_for(soup, size)
         row = {"size": size}
         for w in workers:
-            row[f"mrviz{w}"] = bench_mrviz(soup, size, w, args.workdir)
+            row[f"mrviz{w}"] = min((bench_mrviz(soup, size, w, args.workdir)
+                                    for _ in range(args.job_repeat)), key=lambda r: r["wall"])
+            row[f"cmd{w}"] = min((bench_command(soup, size, w, args.workdir)
+                                  for _ in range(args.job_repeat)), key=lambda r: r["wall"])
         use_vtk = not args.no_vtk and size <= args.vtk_max_size
         tris, pr = load_projected(soup, cam)
         row["kernel"] = bench_kernel(tris, soup, size, args.repeat)
@@ -244,7 +275,8 @@ def main(argv: list[str] | None = None) -> int:
 def _print_row(row: dict, n: int, workers: list[int]) -> None:
     size = row["size"]
     print(f"\n== {size} x {size} ({n:,} triangles)")
-    names = [f"mrviz{w}" for w in workers] + ["kernel", "kernel_cull", "ds", "ds_dask", "vtk"]
+    names = ([f"mrviz{w}" for w in workers] + [f"cmd{w}" for w in workers]
+             + ["kernel", "kernel_cull", "ds", "ds_dask", "vtk"])
     for name in names:
         r = row.get(name)
         if r is None:
@@ -259,7 +291,12 @@ def _print_row(row: dict, n: int, workers: list[int]) -> None:
             extra = (f"  {r['fragments'] / r['wall'] / 1e6:6.1f} M fragments/s "
                      f"({r['fragments']:,})")
         print(f"  {name:11s} {r['wall']:8.3f} s  {n / r['wall'] / 1e6:7.2f} M triangles/s  "
-              f"covered {r['covered']:,}{extra}")
+              f"covered {r.get('covered', -1):,}{extra}")
+        if "phases" in r:
+            ph = r["phases"]
+            print("              " + ", ".join(
+                f"{k} {v / 2**20:.0f} MiB" if k == "shuffle_bytes" else f"{k} {v:.2f} s"
+                for k, v in ph.items()))
     m1 = row.get(f"mrviz{workers[0]}") if workers else None
     m2 = row.get(f"mrviz{workers[-1]}") if workers else None
     if m1 and m2 and m1 is not m2:
@@ -273,8 +310,13 @@ def _print_row(row: dict, n: int, workers: list[int]) -> None:
             print(f"  kernel alone, mrviz --cull back / datashader numpy (same faces drawn): "
                   f"{ds / row['kernel_cull']['wall']:.2f}x")
     if m1 and "ds" in row:
-        print(f"  mrviz {workers[0]} worker / datashader numpy: "
-              f"{row['ds']['wall'] / m1['wall']:.2f}x")
+        c1 = row[f"cmd{workers[0]}"]["wall"]
+        print(f"  mrviz {workers[0]} worker / datashader numpy (target >= 1.0): the call "
+              f"{row['ds']['wall'] / m1['wall']:.2f}x, the command {row['ds']['wall'] / c1:.2f}x")
+    if m1 and m2 and m1 is not m2:
+        c1, c2 = row[f"cmd{workers[0]}"]["wall"], row[f"cmd{workers[-1]}"]["wall"]
+        print(f"  {workers[-1]} workers / {workers[0]} (target >= 1.8): the call "
+              f"{m1['wall'] / m2['wall']:.2f}x, the command {c1 / c2:.2f}x")
     if m2 and "ds_dask" in row:
         print(f"  mrviz {workers[-1]} workers / datashader dask: "
               f"{row['ds_dask']['wall'] / m2['wall']:.2f}x")

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -335,6 +336,8 @@ class FragmentMapper:
         self._single = self.nwx * self.nwy == 1
         self._pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self._pending_n = 0
+        #: seconds spent reading input again, rasterising and encoding blocks
+        self.times = {"read": 0.0, "raster": 0.0, "emit": 0.0}
 
     # windows ----------------------------------------------------------------
     def _window(self, w: int) -> tuple[np.ndarray, np.ndarray]:
@@ -379,8 +382,10 @@ class FragmentMapper:
             wt, win = self._window(0)
             zb, cb, dirty = self._buffers(win)
             dirty[:] = 1
+            t = time.perf_counter()
             _, _, nf, sk = raster.zbuffer_window(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,
                                             window=win, zb=zb, cb=cb)
+            self.times["raster"] += time.perf_counter() - t
             self.generated += nf
             self.skipped += sk
             return
@@ -427,7 +432,9 @@ class FragmentMapper:
         nw = self.nwx * self.nwy
         touch = np.zeros((-(-n // unit), nw), bool)
         for s in range(0, n, per):
+            t = time.perf_counter()
             tris, _, _ = reader.read(s, per)
+            self.times["read"] += time.perf_counter() - t
             touch[s // unit:s // unit + -(-len(tris) // unit)] = self._unit_windows(tris, unit)
         nbytes = reader.nbytes
         for w in range(nw):
@@ -440,10 +447,14 @@ class FragmentMapper:
             cuts = np.flatnonzero((np.diff(units) != 1) | (np.diff(units % (per // unit)) < 0))
             for run in np.split(units, cuts + 1):
                 s, e = int(run[0]) * unit, min(n, (int(run[-1]) + 1) * unit)
+                t0 = time.perf_counter()
                 tris, normals, scalars = reader.read(s, e - s)
+                t1 = time.perf_counter()
                 _, _, nf, _ = raster.zbuffer_window(tris, self.plan.mvp, self.plan.W,
                                                     self.plan.H, self.plan.shading, normals,
                                                     scalars, window=win, zb=zb, cb=cb)
+                self.times["read"] += t1 - t0
+                self.times["raster"] += time.perf_counter() - t1
                 self.generated += nf
                 if ctx is not None:  # a unit's bytes count when it is read for its last window
                     done = run[~touch[run, w + 1:].any(axis=1)]
@@ -560,15 +571,18 @@ class FragmentMapper:
         p = self.plan
         rows = max(1, self.emit_samples // (p.T * p.T * int(wt[2] - wt[0])))
         for ty in range(int(wt[1]), int(wt[3]), rows):
+            t = time.perf_counter()
             if self.tiles:
                 tiles, words, offsets = tileblock.encode_window(zb, cb, win, wt, p.T, p.ntx, dirty,
                                                          ty, ty + rows)
-                if len(tiles):
-                    yield _block_batch(tiles, words, offsets)
-                continue
-            k, d, c = raster.emit_dirty_tiles(zb, cb, win, wt, p.T, p.ntx, dirty, ty, ty + rows)
-            if len(k):
-                yield _frag_batch(k, d, c)
+                out = _block_batch(tiles, words, offsets) if len(tiles) else None
+            else:
+                k, d, c = raster.emit_dirty_tiles(zb, cb, win, wt, p.T, p.ntx, dirty, ty,
+                                                  ty + rows)
+                out = _frag_batch(k, d, c) if len(k) else None
+            self.times["emit"] += time.perf_counter() - t
+            if out is not None:
+                yield out
 
     def finish(self) -> Iterator[Batch]:
         """Yield what is still buffered (the single-window z-buffer, pending
@@ -581,6 +595,8 @@ class FragmentMapper:
         ctx.count("fragments_generated", self.generated)
         ctx.count("triangles", self.triangles)
         ctx.count("triangles_skipped", self.skipped)
+        for k, v in self.times.items():
+            ctx.count(f"map_{k}_s", v)
 
 
 class RenderMap:
@@ -841,12 +857,22 @@ class RenderReduce:
                 nfrag += nf
             ctx.count("fragments_generated", nfrag)
         elif p.shuffle == "tiles":
+            composite_s = encode_s = 0.0
             for tid, words, offsets in tile_blocks(chunks, ctx):
-                writer.add(tid, resolve_blocks(p, tid, words, offsets))
+                t0 = time.perf_counter()
+                tile = resolve_blocks(p, tid, words, offsets)
+                t1 = time.perf_counter()
+                writer.add(tid, tile)
+                composite_s += t1 - t0
+                encode_s += time.perf_counter() - t1
+            ctx.count("reduce_composite_s", composite_s)
+            ctx.count("reduce_encode_s", encode_s)
         else:
             for tid, parts in tile_segments(chunks, p.T * p.T, ctx):
                 writer.add(tid, resolve_tile(p, tid, parts))
-        writer.close(ctx)
+        t = time.perf_counter()
+        writer.close(ctx)  # the last strip or block's levels
+        ctx.count("reduce_encode_s", time.perf_counter() - t)
         return iter(())
 
 
