@@ -107,8 +107,12 @@ def test_isosurface_two_reports_into_one_file_is_refused(tmp_path, capsys):
     vol = _raw_volume(tmp_path / "vol.raw")
     x = str(tmp_path / "X")
     _fails(capsys, ["isosurface", vol, "--levels", "10.5", "-o", x, "--render", x + ".png",
-                    *FAST], "X.report.json", "two outputs")
+                    "--report", str(tmp_path / "r.json"), *FAST], "r.json", "two outputs")
     assert sorted(os.listdir(tmp_path)) == ["vol.raw", "vol.raw.json"]
+    # by default each output has its own report, named after its whole name
+    assert main(["isosurface", vol, "--levels", "10.5", "-o", x, "--render", x + ".png",
+                 *FAST]) == 0
+    assert {"X.report.json", "X.png.report.json"} <= set(os.listdir(tmp_path))
 
 
 def test_render_into_a_directory_named_like_the_image(tmp_path, capsys):
@@ -134,14 +138,16 @@ def test_render_into_a_directory_named_like_the_image(tmp_path, capsys):
 
 
 def test_render_never_writes_over_its_input(tmp_path, capsys):
-    mesh = _cube(tmp_path / "cube.ply")
-    before = _tree(mesh)
-    # the report would replace the input (render -o cube.png writes cube.report.json)
-    rep = tmp_path / "cube.report.json"
-    os.rename(mesh, rep)
+    from mrviz.io.soup import write_soup
+
+    # the report would replace the input (render -o cube.png writes cube.png.report.json);
+    # a soup may have any name (its sidecar says what it is)
+    rep = tmp_path / "cube.png.report.json"
+    write_soup(str(rep), np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]]], np.float32))
+    before = _tree(str(rep))
     _fails(capsys, ["render", str(rep), "-o", str(tmp_path / "cube.png"), "--size", "16x16",
                     *FAST], "input")
-    assert _tree(rep) == before
+    assert _tree(str(rep)) == before
 
 
 def test_simplify_soup_over_its_own_ply_is_refused(tmp_path, capsys):

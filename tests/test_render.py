@@ -424,7 +424,7 @@ def test_cli_render_and_convert(tmp_path, data_dir, capsys):
                 "--effect", "colormap-glass", "--colormap", "magma", "--azimuth", "20",
                 "--no-progress"]) == 0
     text = capsys.readouterr().out
-    assert "99,785 triangles" in text and os.path.exists(str(tmp_path / "b.report.json"))
+    assert "99,785 triangles" in text and os.path.exists(str(tmp_path / "b.png.report.json"))
     assert read_png(out).shape == (48, 64, 4)
     assert cli(["render", str(tmp_path / "missing.soup"), "-o", out]) == 2
     err = capsys.readouterr().err.strip().splitlines()

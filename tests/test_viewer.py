@@ -254,7 +254,7 @@ def test_server_serves_only_the_output_and_only_on_loopback(rendered, tmp_path):
         status, body = _get(port, "/bunny.dzi")
         assert status == 200 and b'TileSize="256"' in body
         assert _get(port, "/bunny_files/11/0_0.png")[0] == 200
-        assert _get(port, "/bunny.report.json")[0] == 200
+        assert _get(port, "/bunny.dzi.report.json")[0] == 200
         assert _get(port, "/openseadragon/openseadragon.min.js")[0] == 200
         for path, want in [("/../secret.txt", 403), ("/%2e%2e/secret.txt", 403),
                            ("/bunny_files/../../secret.txt", 403),

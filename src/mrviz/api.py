@@ -59,7 +59,10 @@ def _check_report(report: str | None, inputs: Any, outputs: Iterable[Any],
 
 
 def _finish(result: JobResult, report: str | None) -> JobResult:
-    """After the job: write its report where asked."""
+    """After the job: write its report where asked (it names the output, so
+    that a viewer can tell which output a report belongs to)."""
+    if result.output is not None:
+        result.report.setdefault("output", os.path.basename(os.path.normpath(result.output)))
     if report:
         write_report(result.report, str(report))
     return result
@@ -67,6 +70,16 @@ def _finish(result: JobResult, report: str | None) -> JobResult:
 
 def _input_name(input: Any) -> str | None:
     return str(input) if isinstance(input, (str, os.PathLike)) else None
+
+
+def _expect(input: Any, kinds: tuple[str, ...], command: str) -> str:
+    """The kind of a path input (recognised by its content, its name agreeing;
+    :func:`mrviz.io.sniff.expect`), ``""`` for other inputs."""
+    if not isinstance(input, (str, os.PathLike)):
+        return ""
+    from mrviz.io.sniff import expect
+
+    return expect(os.fspath(input), kinds, command).kind
 
 
 def render(
@@ -77,8 +90,8 @@ def render(
     effect: str = "opaque",
     opacity: float = 0.3,
     colormap: str | None = None,
-    azimuth: float = 0.0,
-    elevation: float = 0.0,
+    azimuth: float | None = None,
+    elevation: float | None = None,
     zoom: float = 1.0,
     ortho: bool = False,
     *,
@@ -119,17 +132,23 @@ def render(
     colormap : str, optional
         Colour by the per-vertex scalar (or, without one, by depth) through
         this colormap (default ``viridis`` for ``colormap-glass``).
-    azimuth, elevation : float
-        Degrees around ``+y`` and above the horizon (0, 0: looking down ``-z``).
+    azimuth, elevation : float, optional
+        Degrees around the up axis and above the horizon (0, 0: looking at the
+        front; default 35, 25: a three-quarter view, see
+        :meth:`mrviz.camera.Camera.around`).
     zoom : float
-        Magnification of the default framing of the bounds.
+        Magnification of the default framing (the projected bounds fill the image).
     ortho : bool
         Orthographic projection.
     engine, workers, reducers, memory, split_bytes, spark_master, dask_scheduler, \
     dask_shuffle, client, max_attempts, progress, tmp_dir, report, overwrite
         The engine keywords (:mod:`mrviz.api`).
     **options
-        ``fov``, ``up`` (world up axis, ``"y"``, ``"z"`` or ``"x"``), ``camera``
+        ``fov``, ``up`` (world up axis, ``"y"``, ``"z"``, ``"x"``, or signed
+        ``"-z"``; default: guessed from the data, :func:`mrviz.camera.infer_up`),
+        ``front`` (the world axis towards the viewer at azimuth 0),
+        ``shading`` (``"auto"``, the default: smooth with sharp creases, or the
+        file's normals; ``"smooth"``; ``"flat"``), ``camera``
         (a :class:`mrviz.camera.Camera`), ``bounds``,
         ``color`` (base RGB), ``ambient``, ``background`` (RGB, ``#rrggbb`` or
         None for transparent), ``kbuffer`` (glass: blend the k nearest layers,
@@ -151,6 +170,7 @@ def render(
     """
     from mrviz.jobs.render import build_render_job, render_summary
 
+    _expect(input, ("mesh", "soup"), "render")
     _check_report(report, input_files(input), image_outputs(output), overwrite)
     job, plan = build_render_job(
         input, output, size, supersample, effect, opacity, colormap, azimuth, elevation,
@@ -172,8 +192,8 @@ def volume_render(
     method: str | None = None,
     size: tuple[int, int] = (512, 512),
     supersample: int = 1,
-    azimuth: float = 0.0,
-    elevation: float = 0.0,
+    azimuth: float | None = None,
+    elevation: float | None = None,
     zoom: float = 1.0,
     ortho: bool = False,
     *,
@@ -244,6 +264,14 @@ def volume_render(
     """
     from mrviz.jobs.volume_render import build_volume_job, volume_summary
 
+    kind = _expect(input, ("tetmesh", "tets", "volume"), "volume-render")
+    if kind == "volume" and scalar is not None:
+        raise InputError(f"--scalar: {input} is a volume, one value per voxel; --scalar picks "
+                         "a point scalar of a volume mesh (.vtu, .vtk, .msh)")
+    if kind in ("tetmesh", "tets") and any(options.get(k) is not None
+                                           for k in ("spacing", "axes")):
+        raise InputError(f"--spacing, --axes: {input} is a volume mesh, whose points carry "
+                         "their own positions; these options are for volumes")
     inputs = input_files(input, tf)
     _check_report(report, inputs, image_outputs(output), overwrite)
     job, plan = build_volume_job(input, output, scalar, tf, method, size, supersample,
@@ -333,6 +361,7 @@ def isosurface(
     """
     from mrviz.jobs.isosurface import isosurface_summary, prepare_isosurface
 
+    _expect(volume, ("volume",), "isosurface")
     outputs = [] if output is None else [str(output)]
     _check_report(report, input_files(volume), outputs, overwrite)
     job, vol, rng = prepare_isosurface(
@@ -408,6 +437,7 @@ def render_isosurface(
     from mrviz.jobs.isosurface_render import build_isosurface_render_job
     from mrviz.jobs.render import render_summary
 
+    _expect(volume, ("volume",), "isosurface")
     outputs = [] if image is None else image_outputs(image)
     _check_report(report, input_files(volume), outputs, overwrite)
     job, plan, summary = build_isosurface_render_job(
@@ -477,6 +507,7 @@ def simplify(
     """
     from mrviz.jobs.simplify import build_simplify_job, simplify_outputs, simplify_summary
 
+    _expect(input, ("mesh", "soup"), "simplify")
     if grid is None and cell is None:
         grid = 64
     if soup is True:
@@ -542,6 +573,7 @@ def reorder(
     from mrviz.io.soup import sidecar_path
     from mrviz.jobs.reorder import build_reorder_job
 
+    _expect(input, ("mesh", "soup"), "convert --order")
     outs = [(output, "soup"), (sidecar_path(output), "soup-sidecar")]
     check_outputs(outs, input_files(input), overwrite)
     _check_report(report, input_files(input), outs, overwrite)

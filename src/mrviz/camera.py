@@ -3,7 +3,9 @@
 The matrices follow OpenGL: the view matrix maps world to eye space (the eye
 looks down ``-z``), the projection maps eye to clip space where the visible
 depth range is ``-w <= z <= w``. :meth:`Camera.around` frames a bounding box
-from an azimuth / elevation / zoom, the way the CLI options do.
+from an up axis, an azimuth / elevation and a zoom, the way the CLI options
+do; by default a three-quarter view with the box's projected corners filling
+the image. :func:`infer_up` guesses the up axis of a surface from its data.
 """
 
 from __future__ import annotations
@@ -12,13 +14,6 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
-
-#: Canonical (y-up) to world axes for each choice of up axis.
-_UP = {
-    "y": np.eye(3),
-    "z": np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),  # canonical z -> world -y, y -> z
-    "x": np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, -1]]),  # canonical y -> world x
-}
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -191,31 +186,48 @@ class Camera:
         bounds: np.ndarray,
         width: int,
         height: int,
-        azimuth: float = 0.0,
-        elevation: float = 0.0,
+        azimuth: float | None = None,
+        elevation: float | None = None,
         zoom: float = 1.0,
         ortho: bool = False,
         fov: float = 30.0,
         up: str = "y",
+        front: str | None = None,
+        fit: str = "box",
+        points: np.ndarray | None = None,
     ) -> Camera:
         """A camera that frames ``bounds``.
 
-        With azimuth and elevation 0 the camera looks down ``-z`` with ``+y``
-        up; azimuth turns it about ``+y`` (degrees, counter-clockwise seen from
-        above), elevation raises it towards ``+y``. The bounding sphere fits
-        the image at zoom 1; zoom ``f`` magnifies ``f`` times (narrower field of
+        The camera looks at the box from ``front`` with ``up`` up (azimuth and
+        elevation 0); azimuth turns it about ``up`` (degrees, counter-clockwise
+        seen from above), elevation raises it towards ``up``. Without azimuth
+        and elevation it takes a three-quarter view (:data:`DEFAULT_AZIMUTH`,
+        :data:`DEFAULT_ELEVATION`), so a 3-D object shows three of its sides.
+        At zoom 1 the box's eight corners, projected, fill the image but for a
+        small margin (``fit="box"``; ``"sphere"``: the bounding sphere fits,
+        whatever the view); zoom ``f`` magnifies ``f`` times (narrower field of
         view, or a smaller orthographic view; the eye does not move).
 
         Parameters
         ----------
         bounds : array, shape (2, 3)
             Min and max corner.
-        up : {"y", "z", "x"}
-            The world axis that is up. With ``"z"`` the default view looks
-            along ``+y`` (from ``-y``) and azimuth turns about ``+z``.
+        up : str
+            The world axis that is up, optionally signed: ``"y"``, ``"z"``,
+            ``"-y"``, ... (:func:`parse_axis`).
+        front : str, optional
+            The world axis pointing from the object towards the viewer at
+            azimuth 0 (perpendicular to ``up``; default :data:`DEFAULT_FRONT`:
+            ``+z`` for y up, ``-y`` for z up, ``-z`` for x up).
+        fit : {"box", "sphere"}
+        points : numpy.ndarray, shape (n, 3), optional
+            With ``fit="box"``: fit these points (the object's vertices, or a
+            sample of them) instead of the box's corners, for a tighter frame.
         """
         from mrviz.errors import InputError
 
+        azimuth = DEFAULT_AZIMUTH if azimuth is None else azimuth
+        elevation = DEFAULT_ELEVATION if elevation is None else elevation
         for name, v in (("azimuth", azimuth), ("elevation", elevation), ("zoom", zoom),
                         ("fov", fov)):
             if not math.isfinite(float(v)):
@@ -228,14 +240,15 @@ class Camera:
             raise ValueError("bounds must be finite")
         if zoom <= 0 or not math.isfinite(zoom):
             raise ValueError("zoom must be positive")
+        if fit not in ("box", "sphere"):
+            raise ValueError(f"fit must be box or sphere, got {fit!r}")
         center = (b[0] + b[1]) / 2.0
         r = float(np.linalg.norm(b[1] - b[0])) / 2.0
         if r == 0.0:
             r = max(1.0, float(np.abs(center).max()) * 1e-3)
+            b = np.array([center - r / math.sqrt(3), center + r / math.sqrt(3)])
         az, el = math.radians(azimuth), math.radians(elevation)
-        if up not in _UP:
-            raise ValueError(f"up must be one of {', '.join(_UP)}, got {up!r}")
-        axes = _UP[up]  # canonical (y-up) coordinates -> world coordinates
+        axes = view_axes(up, front)  # canonical (y up, viewer at +z) -> world
         back = np.array([math.sin(az) * math.cos(el), math.sin(el), math.cos(az) * math.cos(el)])
         upv = np.array([0.0, 1.0, 0.0])
         if abs(math.cos(el)) < 1e-6:
@@ -245,16 +258,27 @@ class Camera:
         aspect = width / height
         half_v = math.radians(fov) / 2.0
         half_h = math.atan(math.tan(half_v) * aspect)
-        dist = r / math.sin(min(half_v, half_h))
-        eye = center + back * dist
-        near = max((dist - r) * 0.9, dist * 1e-4)
-        far = dist + r * 1.1
+        if fit == "sphere":
+            dist = r / math.sin(min(half_v, half_h))
+            target = center
+            oh = 2.0 * r * max(1.0, 1.0 / aspect)
+        else:
+            pts = _corners(b)
+            if points is not None:
+                p = np.asarray(points, np.float64).reshape(-1, 3)
+                p = p[np.isfinite(p).all(axis=1)]
+                if len(p) and np.ptp(p, axis=0).max() > 0:
+                    pts = p
+            dist, target, oh = _fit_points(pts, back, upv, math.tan(half_v), aspect, ortho)
+        eye = target + back * dist
+        depth = (_corners(b) - eye) @ -back
+        near = max(float(depth.min()) * 0.9, dist * 1e-4)
+        far = float(depth.max()) * 1.1 + r * 0.01
         if ortho:
-            oh = 2.0 * r * max(1.0, 1.0 / aspect) / zoom
-            return cls(tuple(eye), tuple(center), tuple(upv), int(width), int(height),
-                       fov=fov, ortho=True, ortho_height=oh, near=near, far=far)
+            return cls(tuple(eye), tuple(target), tuple(upv), int(width), int(height),
+                       fov=fov, ortho=True, ortho_height=oh / zoom, near=near, far=far)
         zfov = math.degrees(2.0 * math.atan(math.tan(half_v) / zoom))
-        return cls(tuple(eye), tuple(center), tuple(upv), int(width), int(height),
+        return cls(tuple(eye), tuple(target), tuple(upv), int(width), int(height),
                    fov=zfov, near=near, far=far)
 
     def depth_range(self, bounds: np.ndarray) -> tuple[float, float]:
@@ -264,3 +288,199 @@ class Camera:
                             for i in (0, 1) for j in (0, 1) for k in (0, 1)])
         d = (corners - np.asarray(self.eye)) @ self.forward
         return max(float(d.min()), self.near), min(float(d.max()), self.far)
+
+
+#: The default view: degrees around the up axis and above the horizon.
+DEFAULT_AZIMUTH = 35.0
+DEFAULT_ELEVATION = 25.0
+#: The share of the image's half-width (or half-height) the projected box fills.
+FIT_MARGIN = 0.92
+#: The viewer's side at azimuth 0 for each up axis.
+DEFAULT_FRONT = {"x": "-z", "y": "z", "z": "-y"}
+
+
+def parse_axis(axis: str, what: str = "--up") -> np.ndarray:
+    """A signed world axis (``"z"``, ``"+z"``, ``"-y"``) as a unit vector (3,)."""
+    from mrviz.errors import InputError
+
+    s = str(axis).strip().lower()
+    sign = -1.0 if s.startswith("-") else 1.0
+    name = s.lstrip("+-")
+    if name not in ("x", "y", "z") or len(s) - len(name) > 1:
+        raise InputError(f"{what}: must be x, y or z, optionally signed (-z), got {axis!r}")
+    v = np.zeros(3)
+    v["xyz".index(name)] = sign
+    return v
+
+
+def view_axes(up: str = "y", front: str | None = None) -> np.ndarray:
+    """The rotation (3, 3) taking the canonical view frame (y up, the viewer
+    on +z, x to the right) to world axes with ``up`` up and ``front`` towards
+    the viewer."""
+    from mrviz.errors import InputError
+
+    u = parse_axis(up)
+    if front is None:
+        f = parse_axis(DEFAULT_FRONT["xyz"[int(np.argmax(np.abs(u)))]])
+    else:
+        f = parse_axis(front, "front")
+    if abs(float(u @ f)) > 0.5:
+        raise InputError(f"the front axis {front} must be perpendicular to the up axis {up}")
+    return np.column_stack([np.cross(u, f), u, f])
+
+
+def _corners(b: np.ndarray) -> np.ndarray:
+    """The eight corners (8, 3) of a box ``(2, 3)``."""
+    return np.array([[b[i, 0], b[j, 1], b[k, 2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+
+
+def _fit_points(c: np.ndarray, back: np.ndarray, upv: np.ndarray, tan_v: float, aspect: float,
+               ortho: bool) -> tuple[float, np.ndarray, float]:
+    """Distance, target and orthographic height at which the points ``c``
+    ``(n, 3)`` (a box's corners, or an object's vertices), projected, fill
+    :data:`FIT_MARGIN` of the image, centred.
+
+    The distance is the least at which every point lies inside the
+    (margin-shrunk) frustum; the target is the points' centre moved across the
+    view so that their projection is centred."""
+    f = -back / np.linalg.norm(back)
+    s = np.cross(f, upv)
+    s /= np.linalg.norm(s)
+    u = np.cross(s, f)
+    center = (c.min(axis=0) + c.max(axis=0)) / 2.0
+    rel = c - center
+    x, y, z = rel @ s, rel @ u, rel @ f
+    cx, cy = (x.max() + x.min()) / 2.0, (y.max() + y.min()) / 2.0
+    target = center + cx * s + cy * u
+    x, y = x - cx, y - cy
+    half_h = max(float(np.abs(x).max()), 1e-12)
+    half_v = max(float(np.abs(y).max()), 1e-12)
+    radius = float(np.linalg.norm(rel, axis=1).max())
+    if ortho:
+        oh = 2.0 * max(half_v, half_h / aspect) / FIT_MARGIN
+        return 3.0 * radius, target, oh
+    th, tv = tan_v * aspect * FIT_MARGIN, tan_v * FIT_MARGIN
+    # The eye at lateral offset e and distance d sees a corner at (x - e) / (d + z)
+    # of the half-width: every corner fits when, for every pair i, j,
+    # 2 t d >= x_i - x_j - t (z_i + z_j); the least such d fits the box exactly
+    # along its binding direction
+    def least(p: np.ndarray, t: float) -> float:
+        # max over pairs of (p_i - t z_i) + (-p_j - t z_j): two maxima, no pairs needed
+        return (float(np.max(p - t * z)) + float(np.max(-p - t * z))) / (2 * t)
+
+    dist = max(least(x, th), least(y, tv), float(np.max(-z)) + 1e-3 * radius, 1e-6)
+    depth = dist + z
+
+    def centred(p: np.ndarray) -> float:
+        # the offset at which the nearest and farthest projected extents balance
+        lo, hi = float(p.min()), float(p.max())
+        for _ in range(60):
+            e = (lo + hi) / 2.0
+            q = (p - e) / depth
+            lo, hi = (e, hi) if q.max() + q.min() > 0 else (lo, e)
+        return (lo + hi) / 2.0
+
+    target = target + centred(x) * s + centred(y) * u
+    return dist, target, 2.0 * radius
+
+
+#: A box axis this much thinner than both others is up (terrain, a plate, a map).
+FLAT_RATIO = 0.25
+#: A flat base: faces within this angle (degrees) of an axis, within this share
+#: of the extent from the box's side ...
+BASE_ANGLE, BASE_DEPTH = 10.0, 0.01
+#: ... covering at least this share of the area, and this many times the next side's.
+BASE_SHARE, BASE_LEAD = 0.01, 2.0
+
+
+def _base_areas(tris: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> dict[str, float]:
+    """Share of the surface area lying flat on each side of the box, keyed by
+    the up axis that side implies (faces flat on the box's ``-z`` side: a base
+    for ``"z"`` up)."""
+    t = np.asarray(tris, np.float64).reshape(-1, 3, 3)
+    t = t[np.isfinite(t).all(axis=(1, 2))]
+    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    area = np.linalg.norm(n, axis=1)
+    total = float(area.sum())
+    out = {}
+    if total <= 0:
+        return out
+    unit = n / np.maximum(area, 1e-300)[:, None]
+    c = t.mean(axis=1)
+    ext = hi - lo
+    flat = np.cos(np.radians(BASE_ANGLE))
+    for a, name in enumerate("xyz"):
+        aligned = np.abs(unit[:, a]) > flat
+        for sign, side in (("", lo[a]), ("-", hi[a])):
+            near = np.abs(c[:, a] - side) <= BASE_DEPTH * max(float(ext[a]), 1e-300)
+            out[sign + name] = float(area[aligned & near].sum()) / total
+    return out
+
+
+def infer_up(tris: np.ndarray | None, bounds: np.ndarray | None, convention: str = "y"
+             ) -> tuple[str, str]:
+    """The up axis a surface implies, and why.
+
+    In order: a box axis under :data:`FLAT_RATIO` of both others (terrain,
+    plates: seen from above at an angle); a flat base (faces lying on one
+    side of the box, at least :data:`BASE_SHARE` of the area and
+    :data:`BASE_LEAD` times any other side's: scanned and modelled objects
+    standing on a plane); one axis starting at 0 while the others straddle it
+    (a model placed on its ground plane); else ``convention`` (the format's:
+    ``z`` for STL, CAD and CFD, ``y`` for graphics formats).
+
+    Parameters
+    ----------
+    tris : numpy.ndarray, shape (n, 3, 3), optional
+        The surface's triangles, or a sample of them.
+    bounds : numpy.ndarray, shape (2, 3), optional
+    convention : str
+
+    Returns
+    -------
+    up : str
+        A signed axis (``"z"``, ``"-y"``).
+    why : str
+        A few words for the user.
+    """
+    if bounds is None or not np.isfinite(np.asarray(bounds, np.float64)).all():
+        return convention, "the format's convention"
+    b = np.asarray(bounds, np.float64).reshape(2, 3)
+    ext = b[1] - b[0]
+    bases = _base_areas(tris, b[0], b[1]) if tris is not None and len(tris) else {}
+    thin = int(np.argmin(ext))
+    others = np.delete(ext, thin)
+    if ext[thin] < FLAT_RATIO * others.min():
+        name = "xyz"[thin]
+        up = "-" + name if bases.get("-" + name, 0) > bases.get(name, 0) else name
+        return up, f"its {name} extent is under {FLAT_RATIO:g} of the others (flat)"
+    if bases:
+        ranked = sorted(bases.items(), key=lambda kv: -kv[1])
+        (best, share), (_, second) = ranked[0], ranked[1]
+        if share >= BASE_SHARE and share >= BASE_LEAD * second:
+            side = ("+" if best.startswith("-") else "-") + best.lstrip("-")
+            return best, f"a flat base on its {side} side ({share:.0%} of the area)"
+    for a in range(3):
+        rest = [o for o in range(3) if o != a]
+        if abs(b[0, a]) <= 0.02 * ext[a] and b[1, a] > 0 and \
+                all(b[0, o] < 0 < b[1, o] for o in rest):
+            return "xyz"[a], f"it stands on the {'xyz'[a]} = 0 plane"
+    return convention, "the format's convention"
+
+
+def view_summary(up: str, why: str, azimuth: float | None, elevation: float | None
+                 ) -> dict:
+    """The ``view`` section of a render's report: the up axis and why, the angles."""
+    return {"up": up, "up_from": why,
+            "azimuth": DEFAULT_AZIMUTH if azimuth is None else float(azimuth),
+            "elevation": DEFAULT_ELEVATION if elevation is None else float(elevation)}
+
+
+def view_line(view: dict | None) -> str:
+    """One line for the user about the default view (empty when there is none)."""
+    if not view or "up" not in view:
+        return ""
+    why = "" if view["up_from"] == "given" else f" ({view['up_from']}; --up to change)"
+    return (f"view: {view['up']} up{why}, azimuth {view['azimuth']:g}, elevation "
+            f"{view['elevation']:g}" + (f", shading {view['shading']}" if view.get("shading")
+                                        else ""))

@@ -3,19 +3,50 @@
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
 import os
 import pkgutil
+import re
 import sys
 
 from mrviz.errors import InputError, JobFailed, Terminated, terminate_as_interrupt
 
 
 class _Parser(argparse.ArgumentParser):
-    """Option errors as one line (``mrviz CMD: error: ...``) and exit status 2."""
+    """Option errors: the command's own usage, then one line (``mrviz CMD:
+    error: ...``, with the closest valid choice when a value is misspelt), and
+    exit status 2."""
 
     def error(self, message: str):  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        m = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
+        if m:
+            choices = re.findall(r"'([^']*)'", m.group(2))
+            close = difflib.get_close_matches(m.group(1), choices, n=1, cutoff=0.5)
+            if close:
+                message += f"; did you mean {close[0]!r}?"
+        self.exit(2, f"{self.format_usage()}{self.prog}: error: {message} "
+                     f"(see {self.prog} --help)\n")
+
+
+def _options(parser: argparse.ArgumentParser) -> list[str]:
+    return [o for a in parser._actions for o in a.option_strings if o.startswith("--")]
+
+
+def unknown_arguments(parser: argparse.ArgumentParser, extras: list[str]) -> str:
+    """The error for arguments the command does not take: each unknown option
+    with the closest one it has (``--azimth``: did you mean ``--azimuth``?)."""
+    parts = []
+    known = _options(parser)
+    for arg in extras:
+        if not arg.startswith("-") or arg == "-":
+            continue
+        name = arg.split("=", 1)[0]
+        close = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+        parts.append(f"{name} (did you mean {close[0]}?)" if close else name)
+    if parts:
+        return (f"unknown option{'s' if len(parts) > 1 else ''} {', '.join(parts)}")
+    return f"unexpected arguments: {' '.join(extras)}"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,11 +66,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command_parser(parser: argparse.ArgumentParser, name: str) -> argparse.ArgumentParser:
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action.choices.get(name, parser)
+    return parser
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit status (2 user error, 1 job failed, 130
     interrupted, 143 terminated)."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extras = parser.parse_known_args(argv)
+    if extras:
+        sub = _command_parser(parser, args.command)
+        sub.error(unknown_arguments(sub, extras))
     from mrviz.kernels.compile_notice import enable
 
     enable()  # "compiling kernels" once on stderr when numba's cache is cold

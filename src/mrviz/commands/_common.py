@@ -120,17 +120,14 @@ def engine_kwargs(args: argparse.Namespace, report: str | None = None) -> dict[s
     }
 
 
-def report_path(args: argparse.Namespace, output: str, directory: bool = False) -> str:
+def report_path(args: argparse.Namespace, output: str) -> str:
     """The one rule for where a command writes its job report: ``--report``, or
-    beside ``output``, its name without the extension (a ``directory`` output:
-    its whole name) + ``.report.json`` (``out.png`` -> ``out.report.json``,
-    ``surfaces`` -> ``surfaces.report.json``)."""
-    import os
+    beside ``output``, its whole name + ``.report.json`` (``out.png`` ->
+    ``out.png.report.json``, ``surfaces`` -> ``surfaces.report.json``), so two
+    outputs that differ only in their extension never share a report."""
+    from mrviz.viewer.page import report_of
 
-    if args.report:
-        return args.report
-    out = os.path.normpath(output)
-    return (out if directory else os.path.splitext(out)[0]) + ".report.json"
+    return args.report or report_of(output)
 
 
 def require_file(path: str) -> str:
@@ -158,7 +155,16 @@ def parse_image_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-CAMERA_OPTIONS = ("size", "supersample", "azimuth", "elevation", "zoom", "ortho", "up",
+def up_axis(text: str) -> str:
+    """``--up``: ``x``, ``y``, ``z``, optionally signed (``-z``, ``+y``)."""
+    s = text.strip().lower()
+    if s.lstrip("+-") not in ("x", "y", "z") or len(s) > 2:
+        raise argparse.ArgumentTypeError(f"must be x, y or z, optionally signed (--up=-z), got "
+                                         f"{text!r}")
+    return s.lstrip("+")
+
+
+CAMERA_OPTIONS = ("size", "supersample", "azimuth", "elevation", "zoom", "ortho", "fov", "up",
                   "background", "tile")
 
 
@@ -171,12 +177,19 @@ def add_camera_args(p: argparse.ArgumentParser, size: tuple[int, int] = (1024, 7
                    help=f"image size WxH in pixels (default {size[0]}x{size[1]})")
     g.add_argument("--supersample", type=positive_int, default=1, metavar="K",
                    help="render KxK samples per pixel and average them (default 1)")
-    g.add_argument("--azimuth", type=float, default=0.0, help="degrees around the up axis")
-    g.add_argument("--elevation", type=float, default=0.0, help="degrees above the horizon")
+    g.add_argument("--azimuth", type=float, default=None,
+                   help="degrees around the up axis (default 35: a three-quarter view; 0 "
+                        "looks at the front)")
+    g.add_argument("--elevation", type=float, default=None,
+                   help="degrees above the horizon (default 25)")
     g.add_argument("--zoom", type=float, default=1.0, help="magnification (default 1)")
     g.add_argument("--ortho", action="store_true", help="orthographic projection")
-    g.add_argument("--up", choices=["x", "y", "z"], default="y",
-                   help="world axis that points up in the image (default y)")
+    g.add_argument("--fov", type=float, default=30.0,
+                   help="vertical field of view in degrees, perspective (default 30)")
+    g.add_argument("--up", type=up_axis, default=None, metavar="AXIS",
+                   help="world axis that points up in the image: x, y or z, or signed as "
+                        "--up=-z (default: what the file says, else guessed from the data: "
+                        "printed, and in the report)")
     g.add_argument("--background", default=None,
                    help="background colour R,G,B or #rrggbb (default transparent)")
     g.add_argument("--tile", type=int, default=None,
@@ -189,7 +202,7 @@ def camera_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     return {k: getattr(args, k) for k in CAMERA_OPTIONS}
 
 
-SURFACE_OPTIONS = ("effect", "opacity", "kbuffer", "colormap")
+SURFACE_OPTIONS = ("effect", "opacity", "kbuffer", "colormap", "shading")
 
 
 def add_surface_args(g: argparse._ArgumentGroup) -> None:
@@ -202,6 +215,11 @@ def add_surface_args(g: argparse._ArgumentGroup) -> None:
     g.add_argument("--colormap", default=None,
                    help="colour by the per-vertex scalar, or by depth, through this colormap "
                         "(viridis, magma, coolwarm, hot, gray)")
+    g.add_argument("--shading", choices=["auto", "smooth", "flat"], default="auto",
+                   help="auto (default): smooth, but sharp at creases of more than 30 degrees "
+                        "(flat walls stay flat), or the file's own normals; smooth: averaged "
+                        "at every vertex; flat: every triangle its own normal (a soup is "
+                        "always flat)")
 
 
 def surface_kwargs(args: argparse.Namespace) -> dict[str, Any]:

@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     if args.weak_scaling:
         return _weak_scaling(args, kw)
     size = None if args.input else (args.size or 256 << 20)
-    report = report_path(args, args.output, directory=True)
+    report = report_path(args, args.output)
     result = mrviz.baseline(args.input, args.output, size=size, seed=args.seed,
                             verify_output=not args.no_verify, **dict(kw, report=report))
     row, checks = result.report["figure4"], result.report["verify"]

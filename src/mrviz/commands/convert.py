@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import os
 
-from mrviz.commands._common import add_engine_args, engine_kwargs, require_file
+from mrviz.commands._common import add_engine_args, engine_kwargs
+from mrviz.errors import InputError
 
 
 def register(subparsers) -> None:
@@ -37,13 +39,22 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from mrviz.io.atomic import check_outputs, input_files
     from mrviz.io.meshes import mesh_to_soup
+    from mrviz.io.sniff import expect
     from mrviz.io.soup import sidecar_path, soup_info
 
-    require_file(args.input)
     if args.order:
         return _reorder(args)
     if args.output.rstrip("/").lower().endswith(".tets"):  # volume meshes (issue 10)
+        expect(args.input, ("tetmesh",), "convert -o MESH.tets")
         return _tets(args)
+    kind = expect(args.input, ("mesh", "soup", "tetmesh"), "convert").kind
+    if kind == "soup":
+        raise InputError(f"{args.input}: already a triangle soup (--order morton sorts its "
+                         "triangles along the Morton curve)")
+    if kind == "tetmesh":
+        raise InputError(f"{args.input}: a volume mesh converts to the .tets format "
+                         f"(-o {os.path.splitext(os.path.basename(args.input))[0]}.tets), not "
+                         "to a triangle soup")
     check_outputs([(args.output, "soup"), (sidecar_path(args.output), "soup-sidecar")],
                   input_files(args.input), args.overwrite)
     n = mesh_to_soup(args.input, args.output, scalar=args.scalar)

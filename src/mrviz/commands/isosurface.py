@@ -81,6 +81,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("isosurface: --glass-outer needs --render OUT.png")
     if args.view and args.render is None:
         raise InputError("isosurface: --view needs --render OUT.png")
+    if args.normals and args.output is None:
+        raise InputError("isosurface: --normals writes normals into the PLY meshes of -o "
+                         "OUTDIR; --render shades with the volume's gradient anyway "
+                         "(--shading flat for facets)")
     _check_outputs(args)
     if args.output is not None:
         if args.normals and args.soup_only:
@@ -93,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _report_path(args: argparse.Namespace, output: str) -> str:
-    return report_path(args, output, directory=not output.endswith((".png", ".dzi")))
+    return report_path(args, output)
 
 
 def _check_outputs(args: argparse.Namespace) -> None:
@@ -146,8 +150,12 @@ def _render(args: argparse.Namespace, levels, count) -> None:
                                **volume_kwargs(args), glass_outer=args.glass_outer or False,
                                **view, **engine_kwargs(args, _report_path(args, args.render)))
     c = result.counters
+    from mrviz.camera import view_line
+
     print(f"wrote {args.render}: {int(c.get('isosurface_triangles', 0)):,} isosurface triangles "
           f"rendered, {int(c.get('fragments_generated', 0)):,} fragments, "
           f"{result.report.get('wall', 0):.2f} s")
+    if view_line(result.report["render"].get("view")):
+        print(view_line(result.report["render"].get("view")))
     print(f"report: {_report_path(args, args.render)}")
     view_if_asked(args, args.render)

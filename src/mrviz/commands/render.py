@@ -54,8 +54,12 @@ def run(args: argparse.Namespace) -> int:
     result = render(args.input, args.output, **camera_kwargs(args), **surface_kwargs(args),
                     shuffle=args.shuffle, tile_format=args.tile_format, cull=args.cull,
                     **engine_kwargs(args, report))
+    from mrviz.camera import view_line
+
     skipped = int(result.counters.get("triangles_skipped", 0))
     print(render_line(result, args.output))
+    if view_line(result.report["render"].get("view")):
+        print(view_line(result.report["render"].get("view")))
     if skipped:
         print(f"skipped {skipped:,} triangles with non-finite coordinates")
     print(f"report: {report}")

@@ -83,7 +83,11 @@ def run(args: argparse.Namespace) -> int:
     else:
         what = (f"{int(c.get('rays', 0)):,} rays, {int(c.get('ray_samples', 0)):,} samples "
                 "(image space)")
+    from mrviz.camera import view_line
+
     print(f"wrote {args.output}: {what}, {result.report.get('wall', 0):.2f} s")
+    if view_line(result.report["volume_render"].get("view")):
+        print(view_line(result.report["volume_render"].get("view")))
     print(f"report: {report}")
     view_if_asked(args, args.output)
     return 0

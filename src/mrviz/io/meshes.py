@@ -483,6 +483,81 @@ def read_mesh(path: str) -> Mesh:
     return {"ply": read_ply, "obj": read_obj, "stl": read_stl}[fmt](path)
 
 
+#: ``shading``: ``auto`` (smooth, split at creases of more than
+#: :data:`FEATURE_ANGLE`, or the file's own normals), ``smooth`` (averaged at
+#: every vertex, or the file's normals), ``flat`` (every face its own normal).
+SHADINGS = ("auto", "smooth", "flat")
+#: Degrees between two faces beyond which their shared edge is a crease
+#: (VTK's ``vtkPolyDataNormals`` default).
+FEATURE_ANGLE = 30.0
+
+
+def weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Faces re-indexed so that vertices at the same position are one
+    (an STL file repeats every vertex in every triangle).
+
+    Returns
+    -------
+    faces : numpy.ndarray, shape (m, 3), int64
+        Indices into ``unique``.
+    unique : numpy.ndarray, shape (k, 3), float32
+    """
+    v = np.ascontiguousarray(vertices, np.float32) + np.float32(0.0)  # -0.0 -> 0.0
+    key = v.view(np.dtype((np.void, 12))).ravel()
+    uniq, inverse = np.unique(key, return_inverse=True)
+    return inverse.reshape(-1)[faces].astype(np.int64), uniq.view(np.float32).reshape(-1, 3)
+
+
+def corner_normals(vertices: np.ndarray, faces: np.ndarray,
+                   feature_angle: float = FEATURE_ANGLE) -> np.ndarray:
+    """Per-corner unit normals, split at creases sharper than ``feature_angle``
+    (180 or more: smooth everywhere); vertices are welded by position first.
+
+    Parameters
+    ----------
+    vertices : numpy.ndarray, shape (n, 3)
+    faces : numpy.ndarray, shape (m, 3), integer
+
+    Returns
+    -------
+    numpy.ndarray, shape (m, 3, 3), float32
+        ``[f, k]``: the normal at corner ``k`` of face ``f`` (zero where undefined).
+    """
+    from mrviz.kernels.normals import crease_corner_normals
+
+    faces = np.asarray(faces, np.int64)
+    m = len(faces)
+    if m == 0:
+        return np.zeros((0, 3, 3), np.float32)
+    welded, _ = weld(vertices, faces)
+    v = np.asarray(vertices, np.float64)
+    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    fn[~np.isfinite(fn).all(axis=1)] = 0.0
+    ids = welded.ravel()
+    order = np.argsort(ids, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(np.bincount(ids, minlength=int(ids.max()) + 1))])
+    out = np.empty((3 * m, 3), np.float32)
+    cos = -2.0 if feature_angle >= 180.0 else float(np.cos(np.radians(feature_angle)))
+    crease_corner_normals(np.ascontiguousarray(fn), (order // 3).astype(np.int64),
+                          starts.astype(np.int64), cos, out)
+    result = np.empty_like(out)
+    result[order] = out
+    return result.reshape(m, 3, 3)
+
+
+def shading_normals(mesh: Mesh, shading: str = "auto") -> np.ndarray | None:
+    """The per-corner normals a render of ``mesh`` uses (:data:`SHADINGS`),
+    shape (m, 3, 3) float32, or None for flat shading."""
+    if shading not in SHADINGS:
+        raise InputError(f"--shading: choose {', '.join(SHADINGS)}, got {shading!r}")
+    if shading == "flat" or len(mesh.faces) == 0:
+        return None
+    if mesh.normals is not None:
+        return mesh.normals[mesh.faces]
+    return corner_normals(mesh.vertices, mesh.faces,
+                          FEATURE_ANGLE if shading == "auto" else 180.0)
+
+
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted per-vertex normals, shape (n, 3) float32 (zero where undefined)."""
     v = vertices.astype(np.float64)

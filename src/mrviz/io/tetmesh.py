@@ -211,13 +211,14 @@ def grid_to_tets(values: np.ndarray, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 
 # --------------------------------------------------------------------------- reading
 
 
-def _point_scalar(mesh, name: str | None, path: str) -> tuple[np.ndarray, str]:
+def _point_scalar(mesh, name: str | None, path: str, flag: str = "--scalar"
+                  ) -> tuple[np.ndarray, str]:
     data = dict(mesh.point_data)
     if not data:
         raise InputError(f"{path}: the mesh has no point data to render")
     if name is None:
         if len(data) > 1:
-            raise InputError(f"{path}: choose a point scalar with --scalar (available: "
+            raise InputError(f"{path}: choose a point scalar with {flag} (available: "
                              f"{', '.join(sorted(data))})")
         name = next(iter(data))
     if name not in data:
@@ -263,7 +264,7 @@ def _check_declared_counts(path: str) -> None:
                                      f"file has {size:,} bytes (corrupt file?)")
 
 
-def read_tetmesh(path: str, scalar: str | None = None) -> TetMesh:
+def read_tetmesh(path: str, scalar: str | None = None, flag: str = "--scalar") -> TetMesh:
     """Read a volume mesh and its point scalar ``scalar``.
 
     Parameters
@@ -273,6 +274,9 @@ def read_tetmesh(path: str, scalar: str | None = None) -> TetMesh:
     scalar : str, optional
         Point data name; may be omitted when there is only one. A vector field
         is rendered as its magnitude.
+    flag : str
+        The option that names the scalar, for messages (``mrviz convert``'s
+        is ``--point-scalar``).
 
     Raises
     ------
@@ -306,7 +310,7 @@ def read_tetmesh(path: str, scalar: str | None = None) -> TetMesh:
         found = ", ".join(sorted(others)) or "no cells"
         raise InputError(f"{path}: no tetrahedra (nor hexahedra, wedges or pyramids) in the "
                          f"mesh (found: {found})")
-    values, name = _point_scalar(mesh, scalar, path)
+    values, name = _point_scalar(mesh, scalar, path, flag)
     pts = np.asarray(mesh.points, np.float64)
     if pts.shape[1] == 2:
         raise InputError(f"{path}: the mesh is 2-D; volume rendering needs 3-D points")

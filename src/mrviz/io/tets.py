@@ -330,9 +330,9 @@ def write_tets(mesh, path: str, leaf_cells: int = LEAF_CELLS) -> int:
 
 
 def convert_mesh(input: str, output: str, scalar: str | None = None,
-                 leaf_cells: int = LEAF_CELLS) -> int:
+                 leaf_cells: int = LEAF_CELLS, flag: str = "--point-scalar") -> int:
     """``mrviz convert MESH.vtu -o MESH.tets``: read a volume mesh (meshio) and
     write it cut into k-d leaves; returns the cell count."""
     from mrviz.io.tetmesh import read_tetmesh
 
-    return write_tets(read_tetmesh(input, scalar), output, leaf_cells)
+    return write_tets(read_tetmesh(input, scalar, flag), output, leaf_cells)

@@ -147,9 +147,13 @@ def build_isosurface_render_job(
         volume, spacing=spacing, origin=origin, axes=axes)
     if image is None:
         raise InputError("render_isosurface: give the image to write")
+    view = dict(view)
+    shading = view.pop("shading", None) or "auto"
+    if shading not in ("auto", "smooth", "flat"):
+        raise InputError(f"--shading: choose auto, smooth or flat, got {shading!r}")
+    normals = bool(normals) and shading != "flat"  # smooth: the field's gradient
     lv, _ = resolve_levels(levels, count, vol)
     params = make_params(lv, normals=normals, ply=False, soup=False, ids=False)
-    view = dict(view)
     alphas = None
     if glass_outer:
         if view.get("effect") in (None, "opaque"):
@@ -164,6 +168,12 @@ def build_isosurface_render_job(
     source = IsoTriangleSource(SlabSource(vol, slabs=slabs, ghost=1 if normals else 0), params,
                                alphas)
     view.setdefault("bounds", volume_bounds(vol))
+    why = "given"
+    if view.get("up") is None:
+        view["up"], why = (vol.up, "the file's orientation" if vol.front else
+                           "the file's \"up\"") if vol.up else (
+            "z", "the convention of scans (slices stacked along z)")
+        view.setdefault("front", vol.front or None)
     several = len(params.unique) > 1
     cmap = view.get("colormap") or ("viridis" if several else None)
     from mrviz.io.atomic import input_files
@@ -171,6 +181,8 @@ def build_isosurface_render_job(
     job, plan = build_render_job(source, image, workers=workers, reducers=reducers,
                                  memory=memory, inputs=input_files(volume), **view)
     plan.fragment_alpha = alphas is not None
+    job.view = dict(job.view, up_from=why, shading="smooth (the field's gradient)"  # type: ignore
+                    if normals else "flat")
     if cmap is not None and len(params.unique):
         # colour each surface by its isovalue (the render job cannot know the
         # scalar range of a source it has not read)

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from mrviz.blobs import blob_dtype, pack_blobs, unpack_blobs
-from mrviz.camera import Camera
+from mrviz.camera import Camera, infer_up, view_summary
 from mrviz.errors import InputError
 from mrviz.io.image import TILE_FORMATS
 from mrviz.job import Batch, ByteRangeSplit, Job, ListSource, PlanInfo, Step, TaskContext
@@ -949,6 +949,10 @@ class RenderInput:
     bounds: np.ndarray | None
     scalar_range: tuple[float, float] | None
     has_scalars: bool
+    #: The shading the normals give, for the report.
+    shading: str = "flat"
+    #: The up axis of the format's convention (STL: z), for :func:`mrviz.camera.infer_up`.
+    convention: str = "y"
 
 
 @dataclass
@@ -983,12 +987,17 @@ MIN_TASK_BYTES = 1 << 20
 
 
 def open_input(input: Any, split_bytes: int | None = None, faces_per_split: int | None = None,
-               workers: int = 1) -> RenderInput:
+               workers: int = 1, shading: str = "auto") -> RenderInput:
     """A soup or mesh path, an :class:`mrviz.io.meshes.Mesh`, or a triangle
-    array ``(n, 3, 3)`` as a render input. Without ``split_bytes`` /
-    ``faces_per_split`` the input is cut into :data:`TASKS_PER_WORKER` map
-    tasks per worker."""
-    from mrviz.io.meshes import MESH_EXTENSIONS, Mesh, read_mesh, vertex_normals
+    array ``(n, 3, 3)`` as a render input, with the normals ``shading`` asks
+    for (:data:`mrviz.io.meshes.SHADINGS`; a soup is always flat). Without
+    ``split_bytes`` / ``faces_per_split`` the input is cut into
+    :data:`TASKS_PER_WORKER` map tasks per worker."""
+    from mrviz.io.meshes import MESH_EXTENSIONS, SHADINGS, Mesh, read_mesh, shading_normals
+
+    if shading not in SHADINGS:
+        raise InputError(f"--shading: choose {', '.join(SHADINGS)}, got {shading!r}")
+    convention = "y"
 
     def per_split(n: int) -> int:
         if faces_per_split:
@@ -997,22 +1006,24 @@ def open_input(input: Any, split_bytes: int | None = None, faces_per_split: int 
 
     if isinstance(input, np.ndarray):
         tris = np.ascontiguousarray(input, np.float32).reshape(-1, 3, 3)
-        faces_per_split = per_split(len(tris))
-        splits = [ArraySplit(i, tris[s:s + faces_per_split])
-                  for i, s in enumerate(range(0, max(1, len(tris)), faces_per_split))]
-        return RenderInput(ListSource(splits), len(tris), _bounds(tris.reshape(-1, 3)), None,
-                           False)
+        input = Mesh(tris.reshape(-1, 3), np.arange(3 * len(tris), dtype=np.int64).reshape(-1, 3))
     if isinstance(input, (str, os.PathLike)):
         path = os.fspath(input)
         if not os.path.exists(path):
             raise InputError(f"{path}: no such file")
-        if os.path.splitext(path)[1].lower() in MESH_EXTENSIONS:
+        ext = os.path.splitext(path)[1].lower()
+        if ext in MESH_EXTENSIONS:
             input = read_mesh(path)
+            convention = "z" if ext == ".stl" else "y"  # STL: CAD and 3-D printing are z-up
             if len(input.faces) == 0:  # an empty or garbled file: refused, as simplify does
                 raise InputError(f"{path}: the mesh has no triangles")
         else:
             from mrviz.io.soup import soup_info, soup_source
 
+            if shading == "smooth":
+                raise InputError(f"--shading smooth: {path} is a triangle soup, whose "
+                                 "triangles share no vertices to smooth across (render the "
+                                 "mesh file it came from)")
             info = soup_info(path)
             if info.count == 0:
                 raise InputError(f"{path}: the soup has no triangles")
@@ -1022,21 +1033,24 @@ def open_input(input: Any, split_bytes: int | None = None, faces_per_split: int 
         m = input
         nf = len(m.faces)
         faces_per_split = per_split(nf)
-        normals = m.normals if m.normals is not None else (
-            vertex_normals(m.vertices, m.faces) if nf else None)
+        corners = shading_normals(m, shading)
+        used_shading = "flat" if corners is None else (
+            "the file's normals" if m.normals is not None else
+            ("smooth" if shading == "smooth" else "auto"))
         splits = []
         for i, s in enumerate(range(0, max(1, nf), faces_per_split)):
             f = m.faces[s:s + faces_per_split]
             splits.append(ArraySplit(
-                i, m.vertices[f], None if normals is None else normals[f],
+                i, m.vertices[f], None if corners is None else corners[s:s + faces_per_split],
                 None if m.scalars is None else m.scalars[f]))
         sr = None
         if m.scalars is not None and np.isfinite(m.scalars).any():
             sr = (float(np.nanmin(m.scalars)), float(np.nanmax(m.scalars)))
         used = m.vertices[np.unique(m.faces)] if nf else m.vertices[:0]
-        return RenderInput(ListSource(splits), nf, _bounds(used), sr, m.scalars is not None)
+        return RenderInput(ListSource(splits), nf, _bounds(used), sr, m.scalars is not None,
+                           used_shading, convention)
     if hasattr(input, "splits") and hasattr(input, "nbytes"):
-        return RenderInput(input, 0, None, None, False)
+        return RenderInput(input, 0, None, None, False, "as the source gives", "y")
     raise InputError(f"render: cannot render a {type(input).__name__}")
 
 
@@ -1090,13 +1104,15 @@ def build_render_job(
     effect: str = "opaque",
     opacity: float = 0.3,
     colormap: str | None = None,
-    azimuth: float = 0.0,
-    elevation: float = 0.0,
+    azimuth: float | None = None,
+    elevation: float | None = None,
     zoom: float = 1.0,
     ortho: bool = False,
     *,
     fov: float = 30.0,
-    up: str = "y",
+    up: str | None = None,
+    front: str | None = None,
+    shading: str = "auto",
     camera: Camera | None = None,
     bounds: Any = None,
     color: tuple = DEFAULT_COLOR,
@@ -1170,7 +1186,7 @@ def build_render_job(
     if workers is None:
         workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
             os.cpu_count() or 1)
-    inp = open_input(input, split_bytes=split_bytes, workers=workers)
+    inp = open_input(input, split_bytes=split_bytes, workers=workers, shading=shading)
     if inp.count == 0 and inp.bounds is None and bounds is None and camera is None \
             and not isinstance(input, (str, os.PathLike, np.ndarray)) \
             and hasattr(input, "splits"):
@@ -1178,11 +1194,19 @@ def build_render_job(
     b = np.asarray(bounds, np.float64) if bounds is not None else inp.bounds
     if b is None or not np.isfinite(b).all():
         b = np.array([[-1.0, -1, -1], [1, 1, 1]])  # empty mesh: a background image
+    view = None
     if camera is None:
-        if up not in ("x", "y", "z"):
-            raise InputError(f"--up: must be x, y or z, got {up!r}")
+        why = "given"
+        # a sample of the triangles: for the up axis and a frame fitted to the object
+        # itself (given bounds are framed as they are)
+        picked = _sample_triangles(inp.source, 1 << 16)
+        if up is None:
+            up, why = infer_up(picked, b, inp.convention)
         camera = Camera.around(b, w, h, azimuth=azimuth, elevation=elevation, zoom=zoom,
-                               ortho=ortho, fov=fov, up=up)
+                               ortho=ortho, fov=fov, up=up, front=front,
+                               points=picked.reshape(-1, 3) if bounds is None and len(picked)
+                               else None)
+        view = view_summary(up, why, azimuth, elevation)
     else:
         camera = camera.resized(w, h)
     mode, vmin, vmax, table = raster.COLOR_BASE, 0.0, 1.0, None
@@ -1249,6 +1273,7 @@ def build_render_job(
                     RenderReduce(plan), combine=combine, combine_sorted=combine_sorted)
     job = Job("render", inp.source, [step], output=str(output), publish=TilePublish(plan),
               output_kind=kind, overwrite=overwrite)
+    job.view = dict(view or {}, shading=inp.shading)  # type: ignore[attr-defined]
     job.estimate = {  # type: ignore[attr-defined]
         "fragments": est, "triangles": count,
         # sort-last (samples in tile blocks, ~8 bytes a covered sample, before
@@ -1272,4 +1297,5 @@ def render_summary(job: Job, plan: RenderPlan) -> dict[str, Any]:
             "sort_last": job.estimate["sort_last_bytes"],
             "sort_first": job.estimate["sort_first_bytes"]},
         "camera": plan.camera,
+        "view": getattr(job, "view", None),
     }

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from mrviz.blobs import blob_dtype, pack_blobs
-from mrviz.camera import Camera
+from mrviz.camera import Camera, view_summary
 from mrviz.errors import InputError
 from mrviz.job import Batch, Job, ListSource, Step, TaskContext
 from mrviz.jobs import image_tiles
@@ -675,7 +675,7 @@ def _open(input: Any, scalar: str | None, spacing, origin, axes=None) -> _Input:
         tf = open_tets(os.fspath(input))
         if scalar is not None and scalar != tf.scalar_name:
             raise InputError(f"{tf.path}: holds the point scalar {tf.scalar_name!r}, not "
-                             f"{scalar!r} (convert again with --scalar {scalar})")
+                             f"{scalar!r} (convert again with --point-scalar {scalar})")
         return _Input("tetsfile", tets=tf, bounds=tf.bounds, scalar_range=tf.scalar_range,
                       name=tf.path)
     if isinstance(input, TetMesh):
@@ -704,6 +704,18 @@ def _open(input: Any, scalar: str | None, spacing, origin, axes=None) -> _Input:
                          f"{int((~np.isfinite(mesh.scalar)).sum())} NaN or infinite values")
     return _Input("tets", mesh=mesh, bounds=mesh.bounds,
                   scalar_range=(float(mesh.scalar.min()), float(mesh.scalar.max())), name=name)
+
+
+def _input_up(inp: _Input, front: str | None) -> tuple[str, str | None, str]:
+    """The up axis (and front) of a volume or mesh to render, and why: what
+    a volume file says (a NIfTI's orientation, a sidecar's ``"up"``), else
+    ``z``, the convention of scans (slices stacked along z) and of CFD and
+    CAD meshes."""
+    vol = getattr(inp.grid, "volume", None) if inp.grid is not None else None
+    if vol is not None and vol.up:
+        return vol.up, front or vol.front or None, (
+            "the file's orientation" if vol.front else "the file's \"up\"")
+    return "z", front, "the convention of scans and CFD meshes"
 
 
 def _camera_array(cam: Camera) -> np.ndarray:
@@ -764,13 +776,14 @@ def build_volume_job(
     method: str | None = None,
     size: tuple[int, int] = (512, 512),
     supersample: int = 1,
-    azimuth: float = 0.0,
-    elevation: float = 0.0,
+    azimuth: float | None = None,
+    elevation: float | None = None,
     zoom: float = 1.0,
     ortho: bool = False,
     *,
     fov: float = 30.0,
-    up: str = "y",
+    up: str | None = None,
+    front: str | None = None,
     camera: Camera | None = None,
     background: Any = None,
     tile: int | None = None,
@@ -843,11 +856,14 @@ def build_volume_job(
     b = inp.bounds
     diag = float(np.linalg.norm(b[1] - b[0]))
     res = tfun.resolve(inp.scalar_range, diag)
+    view = None
     if camera is None:
-        if up not in ("x", "y", "z"):
-            raise InputError(f"--up: must be x, y or z, got {up!r}")
+        why = "given"
+        if up is None:
+            up, front, why = _input_up(inp, front)
         camera = Camera.around(b, w, h, azimuth=azimuth, elevation=elevation, zoom=zoom,
-                               ortho=ortho, fov=fov, up=up)
+                               ortho=ortho, fov=fov, up=up, front=front)
+        view = view_summary(up, why, azimuth, elevation)
     else:
         camera = camera.resized(w, h)
 
@@ -927,6 +943,7 @@ def build_volume_job(
     job = Job("volume-render", ListSource(splits), [st], output=str(output),
               publish=image_tiles.TilePublish(rp), output_kind=kind, overwrite=overwrite)
     job.estimate = estimate  # type: ignore[attr-defined]
+    job.view = view  # type: ignore[attr-defined]
     return job, plan
 
 
@@ -939,6 +956,6 @@ def volume_summary(job: Job, plan: VolumePlan) -> dict[str, Any]:
         "integration": ("exact" if plan.exact or plan.table is None else
                         "pre-integrated table, " + ("nearest" if plan.table.nearest
                                                     else "bilinear")),
-        "kind": rp.kind, "camera": rp.camera,
+        "kind": rp.kind, "camera": rp.camera, "view": getattr(job, "view", None),
         "estimate": job.estimate,  # type: ignore[attr-defined]
     }

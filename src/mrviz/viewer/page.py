@@ -3,7 +3,7 @@
 
 The page (``page.html``) loads OpenSeadragon from ``openseadragon/`` beside
 it and the images and job reports by relative URLs, so a folder holding
-``NAME.dzi``, ``NAME_files/``, ``NAME.report.json``, ``index.html`` and
+``NAME.dzi``, ``NAME_files/``, ``NAME.dzi.report.json``, ``index.html`` and
 ``openseadragon/`` opens from any static web server.
 """
 
@@ -43,17 +43,54 @@ class ViewImage:
     report: str | None
 
 
+REPORT_SUFFIX = ".report.json"
+
+
+def report_of(output: str) -> str:
+    """Where the job report of ``output`` goes: its whole name +
+    ``.report.json`` (``out.png`` -> ``out.png.report.json``)."""
+    return os.path.normpath(str(output)) + REPORT_SUFFIX
+
+
+def find_report(output: str) -> str | None:
+    """The job report of ``output``: :func:`report_of`, or the name reports
+    had before (``out.report.json`` beside ``out.png``) when it is not someone
+    else's: it names this output, or names none and no other output shares
+    the stem."""
+    path = os.path.normpath(str(output))
+    if os.path.isfile(report_of(path)):
+        return report_of(path)
+    stem = os.path.splitext(path)[0]
+    old = stem + REPORT_SUFFIX
+    if stem == path or not os.path.isfile(old):
+        return None
+    try:
+        with open(old) as f:
+            named = json.load(f).get("output")
+    except (OSError, ValueError, AttributeError):
+        return None
+    if named is not None:
+        return old if named == os.path.basename(path) else None
+    folder = os.path.dirname(os.path.abspath(path))
+    base = os.path.basename(stem)
+    others = [n for n in os.listdir(folder) if n != os.path.basename(path)
+              and os.path.splitext(n)[0] == base and n.lower().endswith((".png", ".dzi"))]
+    return None if others else old
+
+
 def image_of(path: str, folder: str, report_to_come: bool = False) -> ViewImage:
     """The :class:`ViewImage` of the output ``path`` as seen from ``folder``.
 
-    Its report is ``NAME.report.json`` when that file exists, or always with
+    Its report is :func:`find_report`'s, or always :func:`report_of` with
     ``report_to_come`` (the command writes it after the job has published)."""
     rel = os.path.relpath(os.path.abspath(path), os.path.abspath(folder)).replace(os.sep, "/")
-    report = os.path.splitext(path)[0] + ".report.json"
     kind = "dzi" if path.lower().endswith(".dzi") else "png"
-    has_report = report_to_come or os.path.isfile(report)
-    return ViewImage(os.path.basename(path), kind, rel,
-                     os.path.splitext(rel)[0] + ".report.json" if has_report else None)
+    report = report_of(path) if report_to_come else find_report(path)
+    url = None
+    if report is not None:
+        url = os.path.relpath(os.path.abspath(report), os.path.abspath(folder)).replace(
+            os.sep, "/")
+    return ViewImage(os.path.basename(path), kind, rel, url)
 
 
 def images_in(folder: str, first: str | None = None, report_to_come: bool = False
