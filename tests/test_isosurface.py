@@ -316,7 +316,7 @@ def test_render_chained_equals_rendering_the_written_surface(tmp_path):
     z, y, x = np.meshgrid(np.arange(20.0), np.arange(18.0), np.arange(16.0), indexing="ij")
     f = 6.5 - np.sqrt((x - 7.2) ** 2 + (y - 8.1) ** 2 + (z - 9.6) ** 2) + 0.4 * np.sin(x)
     np.save(tmp_path / "b.npy", f)
-    view = {"size": (96, 80), "azimuth": 30.0, "elevation": 20.0,
+    view = {"size": (96, 80), "azimuth": 30.0, "elevation": 20.0, "up": "y",
             "bounds": volume_bounds(open_volume(str(tmp_path / "b.npy")))}
     render_isosurface(str(tmp_path / "b.npy"), [0.0], str(tmp_path / "chained.png"),
                       normals=False, engine="inline", slabs=3, **view)
@@ -479,7 +479,7 @@ def test_glass_outer_makes_the_innermost_surface_opaque(tmp_path, capsys):
 
     def image(name, vol, levels, **kw):
         render_isosurface(str(tmp_path / vol), levels, str(tmp_path / name), engine="inline",
-                          size=(80, 80), slabs=3, **kw)
+                          size=(80, 80), slabs=3, azimuth=0, elevation=0, **kw)
         return np.asarray(Image.open(tmp_path / name).convert("RGBA")).astype(float)
 
     im = image("auto.png", "s.npy", [0.0, 8.0], glass_outer=True)
@@ -497,12 +497,14 @@ def test_glass_outer_makes_the_innermost_surface_opaque(tmp_path, capsys):
     # plain glass (all surfaces at opacity 0.3) through the command line
     assert main(["isosurface", str(tmp_path / "s.npy"), "--levels", "0.0", "8.0",
                  "--render", str(tmp_path / "glass.png"), "--size", "80x80", "--effect",
-                 "glass", "--engine", "inline", "--no-progress"]) == 0
+                 "glass", "--azimuth", "0", "--elevation", "0", "--engine", "inline",
+                 "--no-progress"]) == 0
     im = np.asarray(Image.open(tmp_path / "glass.png").convert("RGBA")).astype(float)
     assert abs(im[40, 40, 3] - 255 * (1 - 0.7**4)) <= 1
     assert main(["isosurface", str(tmp_path / "s.npy"), "--levels", "0.0", "8.0",
                  "--render", str(tmp_path / "cli.png"), "--size", "80x80", "--glass-outer",
-                 "--slabs", "3", "--engine", "inline", "--no-progress"]) == 0
+                 "--slabs", "3", "--azimuth", "0", "--elevation", "0", "--engine", "inline",
+                 "--no-progress"]) == 0
     assert open(tmp_path / "cli.png", "rb").read() == open(tmp_path / "auto.png", "rb").read()
     assert main(["isosurface", str(tmp_path / "s.npy"), "--levels", "0.0", "8.0",
                  "--glass-outer", "-o", str(tmp_path / "o"), "--engine", "inline"]) == 2

@@ -163,8 +163,11 @@ def test_tile_blocks_give_the_fragment_records_bytes(engine, tmp_path, effect):
         r2 = render(src, out, engine=engine, workers=2, shuffle="triangles", **kw, **extra)
         assert open(out, "rb").read() == open(ref, "rb").read(), extra
         assert r2.report["render"]["shuffle"] == "triangles"
-        # the reducers rasterise: every fragment the maps made, now made there
-        assert r2.counters["fragments_generated"] == r0.counters["fragments_generated"]
+        # the reducers rasterise: every fragment the maps made, now made there (glass:
+        # opaque z-buffers skip hidden blocks by a hierarchical z whose cells follow each
+        # task's window, a whole image in the maps, a tile in the reducers)
+        if effect["effect"] != "opaque":
+            assert r2.counters["fragments_generated"] == r0.counters["fragments_generated"]
 
 
 @pytest.mark.parametrize("effect", [dict(effect="opaque"), dict(effect="glass"),

@@ -511,7 +511,9 @@ def weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarra
 def corner_normals(vertices: np.ndarray, faces: np.ndarray,
                    feature_angle: float = FEATURE_ANGLE) -> np.ndarray:
     """Per-corner unit normals, split at creases sharper than ``feature_angle``
-    (180 or more: smooth everywhere); vertices are welded by position first.
+    (180 or more: smooth everywhere), each the angle-weighted mean of the face
+    normals around its vertex (:mod:`mrviz.kernels.normals`); vertices are
+    welded by position first.
 
     Parameters
     ----------
@@ -530,16 +532,24 @@ def corner_normals(vertices: np.ndarray, faces: np.ndarray,
     if m == 0:
         return np.zeros((0, 3, 3), np.float32)
     welded, _ = weld(vertices, faces)
-    v = np.asarray(vertices, np.float64)
-    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-    fn[~np.isfinite(fn).all(axis=1)] = 0.0
+    t = np.asarray(vertices, np.float64)[faces]  # (m, 3, 3)
+    fn = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    length = np.linalg.norm(fn, axis=1, keepdims=True)
+    good = np.isfinite(fn).all(axis=1) & (length[:, 0] > 0)
+    fn = np.where(good[:, None], fn / np.where(length > 0, length, 1.0), 0.0)
+    # the angle of each corner: between its two edges
+    e1 = np.roll(t, -1, axis=1) - t
+    e2 = np.roll(t, 1, axis=1) - t
+    cosang = np.einsum("fkc,fkc->fk", e1, e2) / np.maximum(
+        np.linalg.norm(e1, axis=2) * np.linalg.norm(e2, axis=2), 1e-300)
+    angle = np.nan_to_num(np.arccos(np.clip(cosang, -1.0, 1.0))).ravel()
     ids = welded.ravel()
     order = np.argsort(ids, kind="stable")
     starts = np.concatenate([[0], np.cumsum(np.bincount(ids, minlength=int(ids.max()) + 1))])
     out = np.empty((3 * m, 3), np.float32)
     cos = -2.0 if feature_angle >= 180.0 else float(np.cos(np.radians(feature_angle)))
     crease_corner_normals(np.ascontiguousarray(fn), (order // 3).astype(np.int64),
-                          starts.astype(np.int64), cos, out)
+                          np.ascontiguousarray(angle[order]), starts.astype(np.int64), cos, out)
     result = np.empty_like(out)
     result[order] = out
     return result.reshape(m, 3, 3)
