@@ -97,9 +97,10 @@ def test_convert_names_its_own_scalar_option(tmp_path, capsys):
      "usage: mrviz isosurface", "--spacng (did you mean --spacing?)"),
     (["volume-render", "v.nii", "-o", "x.png", "--tf", "bone", "--setp", "1"],
      "usage: mrviz volume-render", "--setp (did you mean --step?)"),
-    (["render", "m.ply", "-o", "x.png", "--effect", "glas"], "usage: mrviz render",
+    # a misspelt value: one line, with the closest choice
+    (["render", "m.ply", "-o", "x.png", "--effect", "glas"], "mrviz render: error:",
      "did you mean 'glass'?"),
-    (["rendr", "m.ply"], "usage: mrviz ", "did you mean 'render'?"),
+    (["rendr", "m.ply"], "mrviz: error:", "did you mean 'render'?"),
 ])
 def test_a_typo_gets_the_commands_usage_and_the_closest_option(capsys, argv, usage, hint):
     with pytest.raises(SystemExit) as e:

@@ -14,9 +14,15 @@ from mrviz.errors import InputError, JobFailed, Terminated, terminate_as_interru
 
 
 class _Parser(argparse.ArgumentParser):
-    """Option errors: the command's own usage, then one line (``mrviz CMD:
-    error: ...``, with the closest valid choice when a value is misspelt), and
-    exit status 2."""
+    """Option errors as one line (``mrviz CMD: error: ...``, with the closest
+    valid choice when a value is misspelt) and exit status 2; an option the
+    command does not have also gets the command's usage first
+    (:meth:`unknown`)."""
+
+    def unknown(self, extras: list[str]):
+        """Arguments the command does not take: its usage, then the error."""
+        self.exit(2, f"{self.format_usage()}{self.prog}: error: "
+                     f"{unknown_arguments(self, extras)} (see {self.prog} --help)\n")
 
     def error(self, message: str):  # type: ignore[override]
         m = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
@@ -25,8 +31,7 @@ class _Parser(argparse.ArgumentParser):
             close = difflib.get_close_matches(m.group(1), choices, n=1, cutoff=0.5)
             if close:
                 message += f"; did you mean {close[0]!r}?"
-        self.exit(2, f"{self.format_usage()}{self.prog}: error: {message} "
-                     f"(see {self.prog} --help)\n")
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _options(parser: argparse.ArgumentParser) -> list[str]:
@@ -79,8 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, extras = parser.parse_known_args(argv)
     if extras:
-        sub = _command_parser(parser, args.command)
-        sub.error(unknown_arguments(sub, extras))
+        _command_parser(parser, args.command).unknown(extras)  # type: ignore[attr-defined]
     from mrviz.kernels.compile_notice import enable
 
     enable()  # "compiling kernels" once on stderr when numba's cache is cold
