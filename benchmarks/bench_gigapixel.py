@@ -34,13 +34,15 @@ from _common import PAPER_TRI_PER_CORE_S, tiled_bunny_soup, uptime
 
 
 def run_render(soup: str, out: str, size: int, engine: str, workers: int,
-               memory: int | None, tile_format: str = "png", shuffle: str = "auto") -> dict:
+               memory: int | None, tile_format: str = "png", shuffle: str = "auto",
+               window_samples: int | None = None) -> dict:
     from mrviz.api import render
 
     t = time.perf_counter()
     res = render(soup, out, size=(size, size), azimuth=30, elevation=20, engine=engine,
                  workers=workers, memory=memory, tile_format=tile_format, shuffle=shuffle,
-                 background=None if tile_format == "png" else (0, 0, 0), overwrite=True)
+                 background=None if tile_format == "png" else (0, 0, 0), overwrite=True,
+                 window_samples=window_samples)
     return summarize(res.report, res.counters, time.perf_counter() - t)
 
 
@@ -54,7 +56,7 @@ def summarize(report: dict, counters: dict, wall: float) -> dict:
             "maps": st["maps"], "reducers": st["reducers"],
             "map_wall": st["map"]["wall"], "reduce_wall": st["reduce"]["wall"],
             "map_cpu": st["map"]["cpu"], "reduce_cpu": st["reduce"]["cpu"],
-            "map_task_wall": sum(st["map"].get("task_wall") or [0]),
+            "map_task_wall": float(st["map"].get("task_wall") or 0.0),
             "raster": c.get("map_raster_s", 0.0), "read": c.get("map_read_s", 0.0),
             "emit": c.get("map_emit_s", 0.0), "composite": c.get("reduce_composite_s", 0.0),
             "encode": c.get("reduce_encode_s", 0.0),
@@ -179,6 +181,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tile-format", choices=["png", "jpeg"], default="png")
     ap.add_argument("--shuffle", choices=["auto", "tiles", "triangles", "fragments"],
                     default="auto")
+    ap.add_argument("--window-samples", type=int, default=None,
+                    help="samples of a map task's window (default: a quarter of the budget)")
     ap.add_argument("--no-check", action="store_true", help="skip the pyramid check")
     ap.add_argument("--no-local", action="store_true", help="skip the local engine's run")
     ap.add_argument("--spark-cluster", action="store_true",
@@ -198,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     local = None
     if not args.no_local:
         r = run_render(soup, out, args.size, "local", args.workers, args.memory,
-                       args.tile_format, args.shuffle)
+                       args.tile_format, args.shuffle, args.window_samples)
         local = r["wall"]
         show(f"local engine, {args.workers} workers, {args.tile_format} tiles", r, n, args.size,
              args.workers)
