@@ -1244,9 +1244,18 @@ def build_render_job(
         # one tile's triangles stay a small share of a task's memory
         per_tile = sort_first / max(1, probe.ntx * probe.nty)
         # (the sample estimate of sort-last ignores occlusion and overstates
-        # it several times over: triangles must win by a wide margin)
-        chosen = "triangles" if (len(sample) and sort_first < AUTO_MARGIN * est * 8.0
-                                 and est * 8.0 > AUTO_MIN_SHUFFLE
+        # it several times over: triangles must win by a wide margin). The
+        # estimate is the one the rule was tuned on, samples capped per 64 MiB
+        # of input, although a task now ships one image: sort-first's reducers
+        # rasterise in tiles that stay in cache, faster per fragment than a
+        # map's large window (1 GP, 133 M triangles, 2 workers: the tile-block
+        # unit took 113 s, sort-first 84 s)
+        old_maps = max(1, -(-int(getattr(inp.source, "nbytes", 0)) // (64 << 20)))
+        auto_est = estimate_fragments(camera, ss, sample, count)
+        if effect == "opaque" or kbuffer:
+            auto_est = min(auto_est, float(w * h * ss * ss) * old_maps * int(kbuffer or 1))
+        chosen = "triangles" if (len(sample) and sort_first < AUTO_MARGIN * auto_est * 8.0
+                                 and auto_est * 8.0 > AUTO_MIN_SHUFFLE
                                  and per_tile < mem / 16) else "tiles"
     plan = RenderPlan(w, h, ss, tile_px, camera.matrix(), shading, effect, float(opacity),
                       int(kbuffer or 0), kind, block, nred, bg, window_samples,
