@@ -1,5 +1,5 @@
 """What the benchmarks share: where the real data is, the tiled-bunny soup,
-the machine's load, best-of timing and peak RSS.
+the machine's load, best-of timing, peak RSS and a Dask cluster.
 
 Run a benchmark as a script (``python benchmarks/bench_x.py``); its folder is
 then on ``sys.path`` and ``from _common import ...`` finds this module.
@@ -7,10 +7,13 @@ then on ``sys.path`` and ``from _common import ...`` finds this module.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import resource
+import signal
+import subprocess
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -55,6 +58,60 @@ def best_of(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
         out = fn()
         best = min(best, time.perf_counter() - t)
     return best, out
+
+
+def time_cli(args: list[str]) -> float:
+    """Wall seconds of ``mrviz ARGS`` in a fresh Python process, as a user
+    times the command from the shell (exits on a failure, with its stderr)."""
+    import sys
+
+    cmd = [sys.executable, "-m", "mrviz.cli", *args]
+    t = time.perf_counter()
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    if p.returncode:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{p.stderr}")
+    return wall
+
+
+@contextlib.contextmanager
+def dask_cluster(workers: int, directory: str, memory_limit: str = "2GiB") -> Iterator[str]:
+    """A ``dask scheduler`` and ``workers`` ``dask worker`` processes of one
+    thread each on 127.0.0.1, started from their command-line tools (what a
+    Dask user keeps running), their files in a temporary directory under
+    ``directory``; yields the scheduler file, stops them and removes it after."""
+    import shutil
+    import tempfile
+
+    from distributed import Client
+
+    directory = tempfile.mkdtemp(prefix="dask-cluster-", dir=directory)
+    sfile = os.path.join(directory, "scheduler.json")
+    quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    procs = [subprocess.Popen(["dask", "scheduler", "--host", "127.0.0.1", "--port", "0",
+                               "--no-dashboard", "--scheduler-file", sfile], **quiet)]
+    try:
+        while not os.path.exists(sfile):
+            time.sleep(0.05)
+        for k in range(workers):
+            procs.append(subprocess.Popen(
+                ["dask", "worker", "--scheduler-file", sfile, "--nthreads", "1",
+                 "--no-dashboard", "--memory-limit", memory_limit,
+                 "--local-directory", os.path.join(directory, f"dask-worker-{k}")], **quiet))
+        with Client(scheduler_file=sfile, timeout=60) as client:
+            client.wait_for_workers(workers, timeout=120)
+        yield sfile
+    finally:
+        for p in reversed(procs):
+            with contextlib.suppress(ProcessLookupError):
+                p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        shutil.rmtree(directory, ignore_errors=True)
 
 
 def peak_rss(children: bool = False) -> int:

@@ -8,13 +8,21 @@ For each size (default 1 GiB and 4 GiB) it measures and prints side by side:
 * plain PySpark: numpy blocks per map task, ``partitionBy`` with one blob per
   (map task, partition), a numpy sort per partition, files written — the
   plain-Spark peer (its context start-up is not timed);
-* the baseline job on the local engine with 1 and 2 workers, and on the Spark
-  engine (``local[2]``).
+* the baseline job on the local engine with 1 and 2 workers, on the Spark
+  engine (``local[2]``), and on the Dask engine (a LocalCluster of 2 worker
+  processes, started by the warm-up and reused as a Dask user's running
+  cluster would be) with both shuffles: files and memory.
 
-and the ratios the engine issue sets as targets. Usage::
+and the ratios the engine issues set as targets. With ``--cli`` it also times
+``mrviz baseline --input`` as a user does, a fresh process from the shell:
+local with 2 workers, Dask with its own LocalCluster (cluster start-up
+included), Dask on a running ``dask scheduler`` with two ``dask worker``
+processes (both shuffles), and Spark ``local[2]`` (JVM start-up included).
+Usage::
 
     python benchmarks/bench_engine.py                  # 1G and 4G
     python benchmarks/bench_engine.py --sizes 256M     # quick
+    python benchmarks/bench_engine.py --sizes 1G --cli # + the commands as a user runs them
 """
 
 from __future__ import annotations
@@ -128,18 +136,57 @@ def plain_spark(path: str, out_dir: str, workers: int, nred: int,
     return wall
 
 
+# --------------------------------------------------------------------------- the commands
+
+
+def cli_times(inp: str, work: str, nred: int, no_spark: bool, no_dask: bool,
+              memory: int | None) -> dict:
+    """Wall seconds of ``mrviz baseline --input`` in a fresh process per engine."""
+    from _common import dask_cluster, time_cli
+
+    def run(name: str, extra: list[str]) -> float:
+        out = os.path.join(work, f"cli-{name}")
+        wall = time_cli(["baseline", "--input", inp, "-o", out, "--reducers", str(nred),
+                         "--no-verify", "--no-progress", *extra]
+                        + (["--memory", str(memory)] if memory else []))
+        shutil.rmtree(out)
+        os.remove(out + ".report.json")
+        print(f"  cli {name}: {wall:.2f} s", flush=True)
+        return wall
+
+    row = {"cli_local2_s": run("local2", ["--engine", "local", "--workers", "2"])}
+    if not no_dask:
+        row["cli_dask_own_s"] = run("dask_own", ["--engine", "dask", "--workers", "2"])
+        with dask_cluster(2, work) as sfile:
+            warm = os.path.join(work, "warm.bin")
+            B.generate(warm, 8 << 20)  # the running cluster's workers load the kernels once
+            mrviz.run(B.baseline_job(warm, os.path.join(work, "warm-out")), engine="dask",
+                      dask_scheduler=sfile, reducers=2)
+            for shuffle in ("file", "memory"):
+                key = "cli_dask_s" if shuffle == "file" else "cli_dask_mem_s"
+                row[key] = run(f"dask_{shuffle}", ["--engine", "dask", "--dask-scheduler",
+                                                   sfile, "--dask-shuffle", shuffle])
+    if not no_spark:
+        row["cli_spark_s"] = run("spark", ["--engine", "spark", "--workers", "2"])
+    return row
+
+
 # --------------------------------------------------------------------------- main
 
 
-def warm_up(tmp: str, no_spark: bool) -> None:
+def warm_up(tmp: str, no_spark: bool, no_dask: bool, memory: int | None) -> None:
     """A tiny baseline job on each engine first, so that no timed run pays for
-    compiling the numba kernels into their cache or for starting Spark's JVM."""
+    compiling the numba kernels into their cache, starting Spark's JVM or the
+    Dask cluster."""
     work = tempfile.mkdtemp(prefix="mrviz-warm-", dir=tmp)
     inp = os.path.join(work, "input.bin")
     B.generate(inp, 8 << 20)
-    for engine in ("inline", "local") + (() if no_spark else ("spark",)):
-        mrviz.run(B.baseline_job(inp, os.path.join(work, f"out-{engine}")), engine=engine,
-                  workers=2, reducers=2)
+    runs = [("inline", "file"), ("local", "file")]
+    runs += [] if no_spark else [("spark", "file")]
+    runs += [] if no_dask else [("dask", "file"), ("dask", "memory")]
+    for engine, shuffle in runs:
+        mrviz.run(B.baseline_job(inp, os.path.join(work, f"out-{engine}-{shuffle}")),
+                  engine=engine, workers=2, reducers=2, memory=memory, dask_shuffle=shuffle)
     shutil.rmtree(work)
 
 
@@ -149,10 +196,14 @@ def main(argv=None) -> int:
     ap.add_argument("--tmp", default=os.environ.get("MRVIZ_TMPDIR", tempfile.gettempdir()))
     ap.add_argument("--memory", type=parse_size, default=None, help="task budget (512M)")
     ap.add_argument("--no-spark", action="store_true")
+    ap.add_argument("--no-dask", action="store_true")
+    ap.add_argument("--cli", action="store_true",
+                    help="also time the command per engine in a fresh process")
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args(argv)
     os.environ.setdefault("SPARK_LOCAL_IP", "127.0.0.1")
-    warm_up(args.tmp, args.no_spark)
+    print(f"load average {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f}", flush=True)
+    warm_up(args.tmp, args.no_spark, args.no_dask, args.memory)
     rows = []
     for size in args.sizes:
         work = tempfile.mkdtemp(prefix="mrviz-bench-", dir=args.tmp)
@@ -163,14 +214,16 @@ def main(argv=None) -> int:
             os.path.join(work, "raw.bin"), size)
         row["sort_numpy_s"], row["sort_radix_s"] = sort_keys(inp)
         nred = max(2, size // (170 << 20))
-        runs = [("local1", "local", 1), ("local2", "local", 2)]
+        runs = [("local1", "local", 1, "file"), ("local2", "local", 2, "file")]
         if not args.no_spark:
-            runs.append(("spark", "spark", 2))
-        for name, engine, workers in runs:
+            runs.append(("spark", "spark", 2, "file"))
+        if not args.no_dask:
+            runs += [("dask", "dask", 2, "file"), ("dask_mem", "dask", 2, "memory")]
+        for name, engine, workers, shuffle in runs:
             out = os.path.join(work, f"out-{name}")
             job = B.baseline_job(inp, out)
             r = mrviz.run(job, engine=engine, workers=workers, reducers=nred,
-                          memory=args.memory)
+                          memory=args.memory, dask_shuffle=shuffle)
             fig = B.figure4_row(r, size)
             row[f"{name}_s"] = r.wall
             row[f"{name}_MBs"] = size / r.wall / 1e6
@@ -181,12 +234,15 @@ def main(argv=None) -> int:
             shutil.rmtree(out)
             print(f"  {name}: {r.wall:.2f} s, {size / r.wall / 1e6:.0f} MB/s, ok={ok}",
                   flush=True)
+        if args.cli:
+            row.update(cli_times(inp, work, nred, args.no_spark, args.no_dask, args.memory))
         if not args.no_spark:
             out = os.path.join(work, "out-peer")
             wall = min(plain_spark(inp, out, 2, nred) for _ in range(1))
             row["plain_spark_s"] = wall
             row["plain_spark_MBs"] = size / wall / 1e6
         shutil.rmtree(work)
+        row["load"] = os.getloadavg()[:2]
         rows.append(row)
         _print_row(row)
     if args.json:
@@ -201,7 +257,7 @@ def _print_row(r: dict) -> None:
     print(f"raw sequential write+fsync {r['raw_write_MBs']:8.0f} MB/s   "
           f"read {r['raw_read_MBs']:8.0f} MB/s")
     print(f"in-memory key sort: numpy {r['sort_numpy_s']:.2f} s, radix {r['sort_radix_s']:.2f} s")
-    for name in ("local1", "local2", "spark", "plain_spark"):
+    for name in ("local1", "local2", "spark", "dask", "dask_mem", "plain_spark"):
         if f"{name}_s" in r:
             extra = (f"  peak RSS {r[name + '_peak_rss'] / 2**20:.0f} MiB"
                      if r.get(name + "_peak_rss") else "")
@@ -216,6 +272,27 @@ def _print_row(r: dict) -> None:
               "(target >= 2.5)")
         print(f"  spark engine / plain spark  {r['spark_MBs'] / r['plain_spark_MBs']:.2f}  "
               "(target >= 0.9)")
+    for name in ("dask", "dask_mem"):
+        if f"{name}_s" in r:
+            print(f"  {name + ' time / local2':<27} {r[name + '_s'] / r['local2_s']:.2f}  "
+                  "(target <= 1.5)")
+            if "spark_s" in r:
+                print(f"  {name + ' / spark engine':<27} {r[name + '_MBs'] / r['spark_MBs']:.2f}  "
+                      "(target >= 1.0)")
+    if "cli_local2_s" in r:
+        print("the command in a fresh process (mrviz baseline --input ... --no-verify):")
+        names = {"cli_local2_s": "local, 2 workers", "cli_dask_own_s": "dask, own LocalCluster",
+                 "cli_dask_s": "dask, running cluster, file shuffle",
+                 "cli_dask_mem_s": "dask, running cluster, memory shuffle",
+                 "cli_spark_s": "spark local[2]"}
+        for key, label in names.items():
+            if key in r:
+                extra = "" if key == "cli_local2_s" else \
+                    f"  {r[key] / r['cli_local2_s']:.2f}x local's time (dask target <= 1.5)"
+                if key.startswith("cli_dask") and "cli_spark_s" in r:
+                    extra += f", {r['cli_spark_s'] / r[key]:.2f}x spark's speed (target >= 1.0)"
+                print(f"  {label:<38} {r[key]:7.2f} s{extra}")
+    print(f"load average {r['load'][0]:.2f} {r['load'][1]:.2f}")
     sys.stdout.flush()
 
 

@@ -31,7 +31,7 @@ import tempfile
 import time
 
 import numpy as np
-from _common import PAPER_TRI_PER_CORE_S, tiled_bunny_soup
+from _common import PAPER_TRI_PER_CORE_S, dask_cluster, tiled_bunny_soup, time_cli, uptime
 
 
 def camera_for(path: str, size: int):
@@ -44,15 +44,21 @@ def camera_for(path: str, size: int):
     return Camera.from_dict(plan.camera)
 
 
-def bench_mrviz(path: str, size: int, workers: int, out_dir: str) -> dict:
+#: ``--engines`` names: (engine, Dask shuffle)
+ENGINES = {"local": ("local", "file"), "spark": ("spark", "file"), "dask": ("dask", "file"),
+           "dask-memory": ("dask", "memory")}
+
+
+def bench_mrviz(path: str, size: int, workers: int, out_dir: str, engine: str = "local") -> dict:
     from mrviz.api import render
     from mrviz.io.image import read_png
 
     ext = ".png" if size <= 8192 else ".dzi"
-    out = os.path.join(out_dir, f"mrviz_{size}_{workers}{ext}")
+    out = os.path.join(out_dir, f"mrviz_{size}_{workers}_{engine}{ext}")
+    name, shuffle = ENGINES[engine]
     t = time.perf_counter()
-    res = render(path, out, size=(size, size), azimuth=30, elevation=20, engine="local",
-                 workers=workers)
+    res = render(path, out, size=(size, size), azimuth=30, elevation=20, engine=name,
+                 workers=workers, dask_shuffle=shuffle)
     wall = time.perf_counter() - t
     covered = int((read_png(out)[..., 3] > 0).sum()) if ext == ".png" else -1
     st = res.report["steps"][0]
@@ -199,12 +205,47 @@ def bench_vtk(tris: np.ndarray, cam, size: int) -> dict:
     return {"wall": wall, "covered": covered}
 
 
+def bench_cli(soup: str, size: int, workers: int, engines: list[str], out_dir: str) -> dict:
+    """Wall seconds of ``mrviz render`` in a fresh process per engine (Spark:
+    its JVM start included; ``dask-own``: its own LocalCluster's start
+    included; ``dask``, ``dask-memory``: on a running ``dask scheduler`` with
+    ``workers`` ``dask worker`` processes)."""
+    out = os.path.join(out_dir, f"cli_{size}.png")
+    base = ["render", soup, "-o", out, "--size", f"{size}x{size}", "--azimuth", "30",
+            "--elevation", "20", "--workers", str(workers), "--no-progress", "--overwrite"]
+    row = {"local": time_cli([*base, "--engine", "local"])}
+    if "spark" in engines:
+        row["spark"] = time_cli([*base, "--engine", "spark"])
+    if any(e.startswith("dask") for e in engines):
+        row["dask-own"] = time_cli([*base, "--engine", "dask"])
+        with dask_cluster(workers, out_dir) as sfile:
+            time_cli(["render", soup, "-o", out, "--size", "256x256", "--engine", "dask",
+                      "--dask-scheduler", sfile, "--overwrite"])  # workers load the kernels
+            for e in ("dask", "dask-memory"):
+                row[e] = time_cli([*base, "--engine", "dask", "--dask-scheduler", sfile,
+                                   "--dask-shuffle", ENGINES[e][1]])
+    for name, wall in row.items():
+        print(f"  cli {name}: {wall:.2f} s" + ("" if name == "local" else
+              f"  {wall / row['local']:.2f}x local's time" + (
+                  f", {row['spark'] / wall:.2f}x spark's speed"
+                  if "spark" in row and name.startswith("dask") else "")), flush=True)
+    return row
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="1 M triangles, sizes 512..2048")
     ap.add_argument("--triangles", type=int, default=None)
     ap.add_argument("--sizes", default=None, help="comma-separated image sides")
     ap.add_argument("--workers", default="1,2")
+    ap.add_argument("--engines", default="local",
+                    help="comma-separated: local, spark, dask, dask-memory; engines other than "
+                         "local run with the last --workers count (Spark's context and Dask's "
+                         "LocalCluster started by the warm-up, as a running cluster)")
+    ap.add_argument("--cli", action="store_true",
+                    help="also time `mrviz render` per engine in a fresh process (the "
+                         "--engines, with Dask both with its own LocalCluster and on a "
+                         "running dask scheduler + workers)")
     ap.add_argument("--workdir", default=os.path.join(tempfile.gettempdir(), "mrviz-bench"))
     ap.add_argument("--repeat", type=int, default=3,
                     help="kernel-alone timings (mrviz and datashader numpy) are best of this")
@@ -229,6 +270,10 @@ def main(argv: list[str] | None = None) -> int:
     sizes = [int(s) for s in (args.sizes or ("512,1024,2048" if args.quick
                                              else "1024,4096,8192,16384")).split(",")]
     workers = [] if args.no_jobs else [int(w) for w in args.workers.split(",")]
+    others = [] if args.no_jobs else [e for e in args.engines.split(",") if e != "local"]
+    for e in others:
+        if e not in ENGINES:
+            ap.error(f"--engines: unknown engine {e!r} (choose from {', '.join(ENGINES)})")
     os.makedirs(args.workdir, exist_ok=True)
     soup = os.path.join(args.workdir, f"bunny_tiled_{tri_target}.soup")
     n = tiled_bunny_soup(soup, tri_target)
@@ -237,7 +282,9 @@ def main(argv: list[str] | None = None) -> int:
     if workers:
         # fill numba's cache and the page cache first, as the peers get a compile
         # call and a loaded mesh before they are timed
-        bench_mrviz(soup, 256, workers[-1], args.workdir)
+        for e in ["local", *others]:
+            bench_mrviz(soup, 256, workers[-1], args.workdir, e)
+    print(f"load average {uptime()}", flush=True)
     rows = []
     for size in sizes:
         cam = camera_for(soup, size)
@@ -247,6 +294,10 @@ def main(argv: list[str] | None = None) -> int:
                                     for _ in range(args.job_repeat)), key=lambda r: r["wall"])
             row[f"cmd{w}"] = min((bench_command(soup, size, w, args.workdir)
                                   for _ in range(args.job_repeat)), key=lambda r: r["wall"])
+        for e in others:
+            row[f"mrviz_{e}"] = bench_mrviz(soup, size, workers[-1], args.workdir, e)
+        if args.cli and workers:
+            row["cli"] = bench_cli(soup, size, workers[-1], others, args.workdir)
         use_vtk = not args.no_vtk and size <= args.vtk_max_size
         tris, pr = load_projected(soup, cam)
         row["kernel"] = bench_kernel(tris, soup, size, args.repeat)
@@ -266,17 +317,17 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"vtk: {e}")
         del tris, pr
         rows.append(row)
-        _print_row(row, n, workers)
+        _print_row(row, n, workers, others)
         sys.stdout.flush()
     _print_summary(rows)
     return 0
 
 
-def _print_row(row: dict, n: int, workers: list[int]) -> None:
+def _print_row(row: dict, n: int, workers: list[int], others: list[str] = ()) -> None:
     size = row["size"]
-    print(f"\n== {size} x {size} ({n:,} triangles)")
+    print(f"\n== {size} x {size} ({n:,} triangles), load average {uptime()}")
     names = ([f"mrviz{w}" for w in workers] + [f"cmd{w}" for w in workers]
-             + ["kernel", "kernel_cull", "ds", "ds_dask", "vtk"])
+             + [f"mrviz_{e}" for e in others] + ["kernel", "kernel_cull", "ds", "ds_dask", "vtk"])
     for name in names:
         r = row.get(name)
         if r is None:
@@ -301,6 +352,15 @@ def _print_row(row: dict, n: int, workers: list[int]) -> None:
     m2 = row.get(f"mrviz{workers[-1]}") if workers else None
     if m1 and m2 and m1 is not m2:
         print(f"  scaling {workers[0]} -> {workers[-1]} workers: {m1['wall'] / m2['wall']:.2f}x")
+    for e in others:
+        r = row.get(f"mrviz_{e}")
+        if m2 and r:
+            target = "  (target <= 1.5)" if e.startswith("dask") else ""
+            print(f"  {e} time / local time, {workers[-1]} workers: "
+                  f"{r['wall'] / m2['wall']:.2f}{target}")
+            if e.startswith("dask") and row.get("mrviz_spark"):
+                print(f"  {e} speed / spark speed: {row['mrviz_spark']['wall'] / r['wall']:.2f}"
+                      "  (target >= 1.0)")
     if "ds" in row:
         ds = row["ds"]["wall"]
         print(f"  kernel alone, mrviz / datashader numpy (1 core each): "

@@ -223,6 +223,38 @@ def test_own_local_cluster_failed_job_is_one_line_and_leaves_nothing(tmp_path):
     assert sorted(os.listdir(tmp_path)) == ["f"]
 
 
+UNGUARDED = textwrap.dedent("""
+    # no __main__ guard, read from standard input; a worker is killed mid-map
+    import os, signal, threading, time, mrviz, jobs_for_tests as J
+    from mrviz.engines.dask import _OWN
+    flags = os.environ["FLAGS"]
+    box = {}
+    run = lambda: box.update(r=mrviz.run(J.pause_job("map", flags), engine="dask", workers=2))
+    t = threading.Thread(target=run)
+    t.start()
+    while not os.path.exists(os.path.join(flags, "map")):
+        time.sleep(0.02)
+    os.kill(int(open(os.path.join(flags, "map")).read()), signal.SIGKILL)
+    t.join()
+    _OWN["cluster"].client.wait_for_workers(2, timeout=60)  # the nanny started a new one
+    again = mrviz.run(J.pause_job("map", flags), engine="dask", workers=2)
+    print("records", sum(len(o) for o in box["r"].outputs), sum(len(o) for o in again.outputs))
+""")
+
+
+def test_own_local_cluster_restarts_a_killed_worker_for_an_unguarded_script(tmp_path):
+    """Worker processes, the nanny's restart included, never import the
+    caller's ``__main__`` (here standard input, which they could not)."""
+    (tmp_path / "flags").mkdir()
+    r = subprocess.run([sys.executable, "-"], input=UNGUARDED, cwd=tmp_path,
+                       env=_env(tmp_path, FLAGS=str(tmp_path / "flags")), capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.split() == ["records", "80000", "80000"]
+    assert r.stderr == ""
+    assert sorted(os.listdir(tmp_path)) == ["flags"]
+
+
 def test_bad_input_and_bad_schedulers_exit_2_with_one_line(tmp_path):
     (tmp_path / "bad.bin").write_bytes(b"x" * 100)
     for args, needle in [

@@ -86,11 +86,17 @@ def volume_kwargs(args: argparse.Namespace) -> dict[str, Any]:
 def prestart_engine(args: argparse.Namespace, modules: tuple[str, ...]) -> None:
     """On the local engine, start the worker pool's fork server now with the
     job's ``modules`` preloaded, so it loads while this process imports, opens
-    its input and plans (call it before importing numpy or the job)."""
-    if args.engine == "local":
+    its input and plans (call it before importing numpy or the job). The Dask
+    engine's own LocalCluster forks its workers from the same server, with
+    ``distributed`` preloaded too."""
+    import os
+
+    own_dask = args.engine == "dask" and not (args.dask_scheduler
+                                              or os.environ.get("MRVIZ_DASK_SCHEDULER"))
+    if args.engine == "local" or own_dask:
         from mrviz.engines.forkserver import prestart
 
-        prestart(modules)
+        prestart((*modules, "distributed") if own_dask else modules)
 
 
 def engine_kwargs(args: argparse.Namespace, report: str | None = None) -> dict[str, Any]:

@@ -13,6 +13,7 @@ from mrviz.commands._common import (
     add_engine_args,
     engine_kwargs,
     parse_size,
+    prestart_engine,
     report_path,
     require_file,
 )
@@ -80,6 +81,7 @@ def markdown_table(rows: list[dict]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    prestart_engine(args, ("mrviz.jobs.baseline",))
     import mrviz
     from mrviz.engines.report import format_report
 

@@ -10,6 +10,7 @@ from mrviz.commands._common import (
     add_surface_args,
     camera_kwargs,
     engine_kwargs,
+    prestart_engine,
     render_line,
     report_path,
     require_file,
@@ -47,6 +48,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    prestart_engine(args, ("mrviz.jobs.render",))
     from mrviz.api import render
 
     require_file(args.input)

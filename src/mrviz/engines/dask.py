@@ -55,6 +55,7 @@ from typing import Any
 
 from mrviz.engines.driver import FileDriver
 from mrviz.engines.localfs import TaskSpec, execute
+from mrviz.engines.outputs import check_job_output
 from mrviz.engines.report import new_stats
 from mrviz.engines.settings import Settings
 from mrviz.engines.tasks import run_map, run_map_only, run_reduce
@@ -138,7 +139,8 @@ class OwnCluster:
 
     Its workers (and the nanny's restarts of killed ones) fork from the local
     engine's warm fork server, with numpy, numba's kernels and distributed
-    loaded once, and never re-import the caller's ``__main__``."""
+    loaded once, and never import the caller's ``__main__``
+    (:func:`_workers_without_caller_main`)."""
 
     def __init__(self, workers: int, memory: int, directory: str | None = None):
         import dask
@@ -148,6 +150,7 @@ class OwnCluster:
         from mrviz.engines.local import _caller_main_hidden
 
         dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"})
+        _workers_without_caller_main()
         _quiet_logs()
         self.scratch = tempfile.mkdtemp(prefix="mrviz-dask-", dir=directory)
         # (the scheduler's HTTP server on a free port: 8787 may be another cluster's)
@@ -174,6 +177,34 @@ class OwnCluster:
         with contextlib.suppress(Exception):
             self.cluster.close(timeout=10)
         shutil.rmtree(self.scratch, ignore_errors=True)
+
+
+#: The name distributed's Nanny gives the worker processes it starts.
+_NANNY_PROCESS = "Dask Worker process (from Nanny)"
+
+
+def _workers_without_caller_main() -> None:
+    """Worker processes that a Nanny starts (at first, and again after one
+    died) do not import the caller's ``__main__``: multiprocessing would run
+    an unguarded script again in each of them, or fail for ``python - <
+    script``. A worker needs nothing of it (cloudpickle sends objects of
+    ``__main__`` by value). Done by dropping the main module from
+    multiprocessing's preparation data of those processes only."""
+    from multiprocessing import spawn
+
+    if getattr(spawn.get_preparation_data, "_mrviz", False):
+        return
+    original = spawn.get_preparation_data
+
+    def get_preparation_data(name):
+        data = original(name)
+        if name == _NANNY_PROCESS:
+            data.pop("init_main_from_path", None)
+            data.pop("init_main_from_name", None)
+        return data
+
+    get_preparation_data._mrviz = True
+    spawn.get_preparation_data = get_preparation_data
 
 
 def _local_cluster(settings: Settings):
@@ -373,10 +404,18 @@ class DaskDriver(FileDriver):
 
     # the job -----------------------------------------------------------------
     def run(self, job: Job):
+        """Run ``job``; the report's ``wall`` leaves out connecting to the
+        cluster or starting the LocalCluster (``report["dask"]["startup"]``),
+        as the Spark engine's leaves out its context."""
         self._tag = f"mrviz-{job.name}-{uuid.uuid4().hex[:8]}"
+        check_job_output(job)  # before a cluster starts for nothing
+        t = time.perf_counter()
+        self.client = dask_client(self.settings)
+        if self.settings.workers is None:
+            self.settings = replace(self.settings, workers=_cluster_threads(self.client))
+        self._startup = time.perf_counter() - t
         result = super().run(job)
         s = self.settings
-        result.report["settings"]["workers"] = s.workers
         result.report["dask"] = {
             "scheduler": self.client.scheduler.address,
             "shuffle": s.dask_shuffle,
@@ -387,11 +426,6 @@ class DaskDriver(FileDriver):
         return result
 
     def _run_steps(self, job: Job, work: str, output_tmp: str):
-        t = time.perf_counter()
-        self.client = dask_client(self.settings)
-        if self.settings.workers is None:
-            self.settings = replace(self.settings, workers=_cluster_threads(self.client))
-        self._startup = time.perf_counter() - t
         self._check_visible(work)
         if self.settings.dask_shuffle == "memory":
             return self._run_steps_in_memory(job, work, output_tmp)
