@@ -75,6 +75,18 @@ def test_memory_shuffle_gives_the_inline_bytes(cluster, make):
     assert r.report["steps"][0]["map"]["tasks"] == ref.report["steps"][0]["map"]["tasks"]
 
 
+@pytest.mark.parametrize("shuffle", SHUFFLES)
+def test_steps_too_large_to_embed_travel_as_one_future(cluster, monkeypatch, shuffle):
+    """Steps above ``EMBED_STEPS_BYTES`` (a volume's tables) go to the
+    workers once, as a future every worker holds."""
+    import mrviz.engines.dask as D
+
+    monkeypatch.setattr(D, "EMBED_STEPS_BYTES", 0)
+    ref = mrviz.run(J.chain_job(), engine="inline")
+    r = mrviz.run(J.chain_job(), engine="dask", workers=2, dask_shuffle=shuffle)
+    assert _same(ref.outputs, r.outputs)
+
+
 def test_memory_shuffle_external_sort_gives_the_same_bytes(cluster):
     """Partitions larger than the task budget: the reduce sorts spilled runs."""
     big = J.splits(n_splits=4, n=300_000, key_range=1 << 40)

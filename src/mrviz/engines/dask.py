@@ -70,6 +70,8 @@ __all__ = ["DaskDriver", "OwnCluster", "close_all", "dask_client", "worker_memor
 WORKER_BASE_MEMORY = 512 << 20
 #: Seconds to wait for a scheduler to answer (``$MRVIZ_DASK_CONNECT_TIMEOUT``).
 CONNECT_TIMEOUT = 10.0
+#: Steps pickled to at most this many bytes travel inside every task.
+EMBED_STEPS_BYTES = 64 << 10
 #: Seconds a failed job waits for its cancelled tasks still running on a
 #: cluster to return before it removes their work directory
 #: (``$MRVIZ_DASK_DRAIN_WAIT``).
@@ -272,10 +274,22 @@ def _loads(blob: bytes):
     return cloudpickle.loads(blob)
 
 
+@dataclass(frozen=True)
+class _StepsBlob:
+    """A job's steps pickled, sent inside every task (when they are small)."""
+
+    blob: bytes
+
+
+def _steps(steps) -> list:
+    """The steps a task was given: the steps future's value, or a blob."""
+    return _loads(steps.blob) if isinstance(steps, _StepsBlob) else steps
+
+
 def _file_task(spec: TaskSpec, steps) -> dict:
     """A task of the file shuffle: the local engine's task, its manifest back."""
     try:
-        return execute(spec, steps)
+        return execute(spec, _steps(steps))
     except InputError as e:  # bad input is not retried
         return {"input_error": str(e)}
 
@@ -321,7 +335,7 @@ def _memory_map(spec: TaskSpec, steps, prev: tuple | None = None) -> tuple[dict,
     output this map reads (None for the first step: ``spec.split``). Returns
     (manifest, runs): ``{partition: [Batch, ...] in run order}``, or for a
     map-only step its list of batches."""
-    step = steps[spec.step]
+    step = _steps(steps)[spec.step]
     t0, c0 = time.perf_counter(), time.process_time()
     stats = new_stats()
     split = spec.split
@@ -357,7 +371,7 @@ def _pick(map_output: tuple, part: int) -> list[Batch]:
 def _memory_reduce(spec: TaskSpec, steps, *parts: list[Batch]) -> tuple[dict, list[Batch]]:
     """A reduce task of the memory shuffle over its partition's runs from each
     map task (``parts``, in map-task order); returns (manifest, output batches)."""
-    step = steps[spec.step]
+    step = _steps(steps)[spec.step]
     t0, c0 = time.perf_counter(), time.process_time()
     stats = new_stats()
     segments = [_BatchSegment(b) for runs in parts for b in runs]
@@ -370,6 +384,24 @@ def _memory_reduce(spec: TaskSpec, steps, *parts: list[Batch]) -> tuple[dict, li
     except InputError as e:
         return {"input_error": str(e)}, []
     return _manifest(stats, ctx, t0, c0, nbytes=sum(b.nbytes for b in out)), out
+
+
+def _register_sizeof() -> None:
+    """Tell Dask a :class:`Batch`'s size (its arrays' bytes; by default Dask
+    would count the object's few dozen bytes, never spill held map outputs and
+    pause a worker for memory it cannot see). Runs wherever this module is
+    imported: in the driver, and in each worker with its first task."""
+    try:
+        from dask.sizeof import sizeof
+    except ImportError:  # the engine says what is missing when it is used
+        return
+
+    @sizeof.register(Batch)
+    def _batch_nbytes(batch: Batch) -> int:
+        return int(batch.nbytes)
+
+
+_register_sizeof()
 
 
 def _first(output: tuple) -> dict:
@@ -471,13 +503,21 @@ class DaskDriver(FileDriver):
 
     # tasks -------------------------------------------------------------------
     def _steps_on_cluster(self, steps):
-        """The steps as one future (sent once, unpickled once per worker;
-        recomputable from its bytes if every worker holding it is lost)."""
+        """What the tasks are given as the steps: their pickle inside every
+        task when it is small (most jobs: a few KiB), else one future that
+        every worker holds (unpickled once per worker; recomputable from its
+        bytes). Not a future on one worker: the scheduler would then run every
+        task there, for locality, until work stealing moved some."""
         if self._steps_key != id(steps):
             import cloudpickle
 
-            self._steps_future = self.client.submit(
-                _loads, cloudpickle.dumps(steps), key=f"{self._tag}-steps", pure=False)
+            blob = cloudpickle.dumps(steps)
+            if len(blob) <= EMBED_STEPS_BYTES:
+                self._steps_future = _StepsBlob(blob)
+            else:
+                self._steps_future = self.client.submit(
+                    _loads, blob, key=f"{self._tag}-steps", pure=False)
+                self.client.replicate([self._steps_future])
             self._steps_key = id(steps)
         return self._steps_future
 
@@ -618,6 +658,10 @@ class DaskDriver(FileDriver):
                 picks[p].append(self.client.submit(
                     _pick, hf, p, key=f"{self._key(spec)}-p{p}", pure=False))
                 nbytes[p] += int(n)
+        # only the picks are wanted now: Dask frees each map output once its
+        # picks (views of its arrays) exist, and keeps its task to recompute
+        # them should a worker holding them be lost
+        map_outputs.clear()
         rspecs = [TaskSpec("reduce", i, p, work, output_tmp, s.memory, maps=len(map_specs),
                            nbytes=nbytes[p]) for p in range(nparts)]
 
