@@ -81,7 +81,9 @@ def test_hexahedra_wedges_pyramids_split_conformingly(tmp_path):
     path = _write(tmp_path, "mixed.vtu", pts,
                   [("hexahedron", hexes), ("wedge", wedge), ("pyramid", pyr)], {"s": s})
     m = read_tetmesh(path, "s")
-    assert len(m.tets) == 2 * 12 + 8 + 2
+    # on their own corners (no centroid point): 5 or 6 per hexahedron, 3 for the wedge
+    assert len(m.points) == len(pts)
+    assert 2 * 5 + 3 + 2 <= len(m.tets) <= 2 * 6 + 3 + 2
     vol = volumes(m.points, m.tets)
     assert (vol > 0).all()
     pyr_vol = 1.0 * 0.5 / 3.0  # base 1 x 1, height 0.5
@@ -96,6 +98,41 @@ def test_hexahedra_wedges_pyramids_split_conformingly(tmp_path):
     a_pyr_sides = 2 * 0.5 * 1.0 * np.hypot(0.5, 0.5) + 2 * 0.5 * 1.0 * np.hypot(0.5, 0.5)
     outer = 10.0 - 1.0 - 1.0 + 2 * 0.5 + a_wedge_sides + a_pyr_sides
     assert boundary_area(m.points, faces, cells) == pytest.approx(outer)
+
+
+def test_hexahedra_split_conformingly_whatever_the_labels():
+    """Cubes with their corners labelled in 400 random orders (so the
+    smallest-label rule cuts their faces in many ways): each split has the
+    cube's volume and tiles it (the boundary is the cube's surface, six
+    units); where a face-to-face triangulation of the cuts exists (46 of the
+    64 cuts) it uses the cube's own corners, 5 or 6 tetrahedra, else a
+    centroid point and 12."""
+    from mrviz.io.tetmesh import _HEX_QUADS, _cut_bits, _split_tables, split_cells
+
+    table = _split_tables("hexahedron")
+    assert len(table) == 46 and {len(t) for t in table.values()} == {5, 6}
+    cube = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],
+                     [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float)
+    rng = np.random.default_rng(7)
+    seen = set()
+    own = 0
+    for _ in range(400):
+        hexa = rng.permutation(8)  # point hexa[i] is the cube's corner i
+        pts = np.empty((8, 3))
+        pts[hexa] = cube
+        bits = int(_cut_bits(hexa[None, :], _HEX_QUADS)[0])
+        seen.add(bits)
+        p, _, t = split_cells(pts, np.zeros(8), {"hexahedron": hexa[None, :]})
+        if bits in table:
+            assert len(p) == 8 and len(t) == len(table[bits])
+            own += 1
+        else:
+            assert len(p) == 9 and len(t) == 12
+        vol = volumes(p, t)
+        assert (vol > 1e-12).all() and vol.sum() == pytest.approx(1.0)
+        faces, cells, _ = tet_faces(p, t)
+        assert boundary_area(p, faces, cells) == pytest.approx(6.0)
+    assert len(seen) > 20 and own > 200
 
 
 def test_mesh_without_volume_cells_is_an_input_error(tmp_path):

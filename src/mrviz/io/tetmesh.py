@@ -2,10 +2,14 @@
 
 Hexahedra, wedges and pyramids are split into tetrahedra *conformingly*: every
 quadrilateral face is cut along the diagonal through its smallest global point
-index (so the two cells sharing it cut it the same way), a pyramid becomes the
-two tetrahedra on its cut base, and a hexahedron or wedge gets a new point at
-its centroid (scalar: the mean of its corners) joined to the triangles of its
-cut faces (12 and 8 tetrahedra). Higher-order cells use their corner points.
+index (so the two cells sharing it cut it the same way). A pyramid becomes the
+two tetrahedra on its cut base. A hexahedron becomes 5 or 6 tetrahedra and a
+wedge 3, on its own corners, chosen from the triangulations of the cube (or
+prism) whose faces are cut as its are (:func:`_split_tables`); for the few
+cuts no such triangulation has (6 of the 64 for a hexahedron, 2 of the 8 for
+a wedge), the cell gets a new point at its centroid (scalar: the mean of its
+corners) joined to the triangles of its cut faces (12 and 8 tetrahedra), as
+VTK's ordered triangulator does. Higher-order cells use their corner points.
 
 :meth:`TetMesh.faces` lists every face once with the two cells it separates,
 as :func:`mrviz.kernels.tet_faces.raster_faces` takes them.
@@ -14,6 +18,7 @@ as :func:`mrviz.kernels.tet_faces.raster_faces` takes them.
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import os
 import re
@@ -131,6 +136,77 @@ def _cut_quads(cells: np.ndarray, quads: list[tuple[int, int, int, int]]) -> np.
     return np.stack(out, axis=1)
 
 
+_UNIT_HEX = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1),
+             (0, 1, 1)]
+_UNIT_WEDGE = [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (0, 1, 1)]
+
+
+@functools.cache
+def _split_tables(kind: str) -> dict[int, np.ndarray]:
+    """Triangulations without new points of the unit cube (``hexahedron``) or
+    prism (``wedge``), by how they cut the quadrilateral faces: bit ``i`` is
+    0 when quad ``i`` of ``_HEX_QUADS`` / ``_WEDGE_QUADS`` is cut along
+    ``v0-v2``, 1 along ``v1-v3``; the fewest tetrahedra for each cut (local
+    corner indices, (k, 4)).
+
+    Found by an exact cover of points spread inside the cell by the
+    non-degenerate tetrahedra of its corners (0.1 s, once).
+    """
+    import itertools
+
+    corners = np.array(_UNIT_HEX if kind == "hexahedron" else _UNIT_WEDGE, np.float64)
+    quads = _HEX_QUADS if kind == "hexahedron" else _WEDGE_QUADS
+    cell_faces = quads + ([] if kind == "hexahedron" else _WEDGE_TRIS)
+    pts = np.random.default_rng(0).dirichlet(np.full(len(corners), 0.7), 3000) @ corners
+    tets, inside = [], []
+    for c in itertools.combinations(range(len(corners)), 4):
+        m = corners[list(c[1:])] - corners[c[0]]
+        if abs(np.linalg.det(m)) < 1e-9:
+            continue
+        lam = np.linalg.solve(m.T, (pts - corners[c[0]]).T).T
+        tets.append(c)
+        inside.append((lam > 1e-9).all(1) & (lam.sum(1) < 1 - 1e-9))
+    masks = np.array(inside)
+    found: dict[int, np.ndarray] = {}
+
+    def cover(chosen: list[int], covered: np.ndarray) -> None:
+        if covered.all():
+            ts = [tets[i] for i in chosen]
+            # face to face: every triangle inside the cell is shared by two
+            tris: dict[tuple, int] = {}
+            for t in ts:
+                for f in itertools.combinations(sorted(t), 3):
+                    tris[f] = tris.get(f, 0) + 1
+            if any(n != 2 and not any(set(f) <= set(c) for c in cell_faces)
+                   for f, n in tris.items()):
+                return
+            bits = 0
+            for qi, q in enumerate(quads):
+                diag02 = any(q[0] in t and q[2] in t and sum(v in q for v in t) == 3
+                             for t in ts)
+                bits |= (0 if diag02 else 1) << qi
+            if bits not in found or len(found[bits]) > len(ts):
+                found[bits] = np.array(ts, np.int64)
+            return
+        p = int(np.argmin(covered))
+        for i in np.flatnonzero(masks[:, p]):
+            if not (masks[i] & covered).any():
+                chosen.append(int(i))
+                cover(chosen, covered | masks[i])
+                chosen.pop()
+
+    cover([], np.zeros(len(pts), bool))
+    return found
+
+
+def _cut_bits(cells: np.ndarray, quads: list[tuple[int, int, int, int]]) -> np.ndarray:
+    """The cut of each cell's quads as :func:`_split_tables` numbers them, (n,) int64."""
+    bits = np.zeros(len(cells), np.int64)
+    for i, q in enumerate(quads):
+        bits |= (np.argmin(cells[:, list(q)], axis=1) % 2).astype(np.int64) << i
+    return bits
+
+
 def split_cells(points: np.ndarray, scalar: np.ndarray, blocks: dict[str, np.ndarray]
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Tetrahedra of tetra / hexahedron / wedge / pyramid blocks (see the module doc).
@@ -154,6 +230,14 @@ def split_cells(points: np.ndarray, scalar: np.ndarray, blocks: dict[str, np.nda
             apex = np.repeat(cells[:, 4:5], 2, axis=1)[..., None]
             tets.append(np.concatenate([tris, apex], axis=2).reshape(-1, 4))
         else:
+            table = _split_tables(kind)
+            bits = _cut_bits(cells, _HEX_QUADS if kind == "hexahedron" else _WEDGE_QUADS)
+            has = np.isin(bits, np.array(list(table), np.int64))
+            for b in np.unique(bits[has]):
+                tets.append(cells[bits == b][:, table[int(b)]].reshape(-1, 4))
+            cells = cells[~has]  # the rest: a centroid point and the cut faces' triangles
+            if len(cells) == 0:
+                continue
             if kind == "hexahedron":
                 tris = _cut_quads(cells, _HEX_QUADS)
             else:
