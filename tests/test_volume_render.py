@@ -197,7 +197,8 @@ def test_same_bytes_on_every_engine(engine, data_dir, tmp_path):
     grid = smooth_field()
     kd = str(tmp_path / "reactor.tets")
     write_tets(m, kd, 8000)
-    for name, inp, kw in [("tets", m, {"faces_per_split": 50000}), ("cells", kd, {}),
+    for name, inp, kw in [("tets", m, {"faces_per_split": 50000, "method": "faces"}),
+                          ("cells", kd, {}), ("mesh-cells", m, {}),
                           ("bricks", grid, {"brick": 4, "layers_per_split": 4,
                                             "method": "bricks"}),
                           ("rays", grid, {"method": "rays"})]:
@@ -214,8 +215,8 @@ def test_same_image_for_one_and_many_tasks(data_dir, tmp_path):
     m = read_tetmesh(os.path.join(data_dir, "reactor_tets.vtu"), "Temp")
     opts = dict(size=(24, 16), azimuth=-30, elevation=10, engine="inline")
     a, ra = str(tmp_path / "a.png"), str(tmp_path / "b.png")
-    volume_render(m, a, faces_per_split=1 << 20, reducers=1, **opts)
-    volume_render(m, ra, faces_per_split=3000, reducers=4, tile=8, **opts)
+    volume_render(m, a, faces_per_split=1 << 20, reducers=1, method="faces", **opts)
+    volume_render(m, ra, faces_per_split=3000, reducers=4, tile=8, method="faces", **opts)
     assert (read_png(a) == read_png(ra)).all()
     v = smooth_field()
     b1, b2, b3 = (str(tmp_path / f"g{i}.png") for i in range(3))
@@ -249,18 +250,20 @@ def test_pre_integrated_table_agrees_with_the_exact_integrator(tf, scale, lookup
     a, b = str(tmp_path / "table.png"), str(tmp_path / "exact.png")
     ra = volume_render(v, a, **opts)
     rb = volume_render(v, b, exact=True, **opts)
-    assert ra.report["volume_render"]["integration"] == f"pre-integrated table, {lookup}"
+    assert ra.report["volume_render"]["integration"].startswith(
+        f"pre-integrated table, {lookup}")
     assert rb.report["volume_render"]["integration"] == "exact"
     ia, ib = read_png(a).astype(int), read_png(b).astype(int)
     assert ib[..., :3].max() > 100
     assert np.abs(ia - ib).max() <= 1
 
 
-def hollow_field(n=24):
-    """Zero in an outer shell and a ball of 1 in the middle (of the cube 0..n-1)."""
+def hollow_field(n=64, radius=6.0):
+    """Zero but for a ball of radius ``radius`` in the middle of the cube
+    0..n-1 (rising to 1 inside): most 8^3 blocks and their neighbours are empty."""
     z, y, x = np.mgrid[0:n, 0:n, 0:n].astype(float)
     r = np.sqrt((x - n / 2) ** 2 + (y - n / 2) ** 2 + (z - n / 2) ** 2)
-    return np.clip((n / 4 - r) / 2.0, 0.0, 1.0)
+    return np.clip((radius - r) / 2.0, 0.0, 1.0)
 
 
 HOLLOW_TF = TF.from_points([[0, 1, 1, 1, 0.0], [0.2, 1, 1, 1, 0.0], [1, 1, 0.5, 0.2, 0.6]])
@@ -283,10 +286,78 @@ def test_empty_space_is_skipped_and_the_image_is_the_reference(method, tmp_path)
     chords = box_lengths(plan.camera, (0, 0, 0), (n - 1,) * 3).sum()
     c = res.counters
     assert c["ray_samples"] < 0.5 * chords / plan.step
-    est = res.report["volume_render"]["estimate"]
+    est = res.report["volume_render"]["estimate"] if method == "bricks" else c
     assert 0 < est["blocks_transparent"] < est["blocks"]
     if method == "bricks":  # wholly transparent bricks are never read
         assert c["bricks_empty"] > 0
+
+
+def test_skipping_empty_space_changes_nothing(tmp_path):
+    """Exact integration with and without the empty-block flags: the segments a
+    ray skips are exactly empty, so the pixels agree to rounding."""
+    from mrviz.kernels import raycast
+
+    v = hollow_field()
+    out = str(tmp_path / "s.png")
+    _, plan = build_volume_job(v, out, tf=HOLLOW_TF, size=(64, 64), azimuth=20, elevation=10)
+    n = v.shape[0]
+    g = plan.camera
+    cam = plan.cam
+    flat = np.ascontiguousarray(v).reshape(-1)
+    res = HOLLOW_TF.resolve((0.0, 1.0), 1.0)
+    from mrviz.kernels.preintegrate import build_table
+
+    t = build_table(res.xs, res.rgb, res.sigma, 0.5)
+    rects = np.array([[0, 64, 0, 64]], np.int64)
+    args = (flat, n, n, n, 1.0, 0.0, cam, np.arange(3), np.ones(3), np.zeros(3), rects, 8, 3,
+            g.width, g.height, 0.5, t.table.reshape(-1), t.table.shape[0], t.lo, t.inv_h,
+            False, True, res.xs, res.rgb, res.sigma, 1e-9)
+    nb = -(-(n - 1) // 8)
+    keys_all, rgba_all, taken_all = raycast.cast_rays(*args, np.ones(nb ** 3, np.uint8),
+                                                      nb, nb, nb, 8)
+    from mrviz.jobs.volume_render import scan_samples
+    from mrviz.kernels.preintegrate import opaque_cells
+
+    bmin, bmax, _ = scan_samples(np.asarray(v), 1.0, 0.0, 8)
+    flags = opaque_cells(bmin, bmax, res.xs, res.rgb, res.sigma)
+    assert 0 < (flags == 0).sum() < flags.size
+    keys, rgba, taken = raycast.cast_rays(*args, flags.reshape(-1), nb, nb, nb, 8)
+    assert taken < 0.7 * taken_all
+    a = dict(zip(keys_all.tolist(), rgba_all.tolist(), strict=True))
+    b = dict(zip(keys.tolist(), rgba.tolist(), strict=True))
+    assert len(a) > 20 and set(a) == set(b)
+    assert max(abs(x - y) for k in a for x, y in zip(a[k], b[k], strict=True)) < 1e-6
+
+
+@pytest.mark.parametrize("method", ["rays", "bricks"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_voxels_are_transparent(method, bad, tmp_path):
+    """A plane of NaN (or inf) across a constant cube, face on: the samples whose
+    cell touches it (z in [k0 - 1, k0 + 1)) are not finite, and every segment
+    that touches one is transparent, so each ray loses the 2.5 voxels between
+    the finite samples at z = k0 + 1 and k0 - 1.5 (half-voxel steps)."""
+    sigma, nz, k0 = 0.3, 9, 4
+    v = np.full((nz, 3, 3), 0.5)
+    v[k0] = bad
+    cam = Camera(eye=(1, 1, 20), target=(1, 1, 0), up=(0, 1, 0), width=16, height=16,
+                 ortho=True, ortho_height=4, near=1, far=40)
+    img, res = render(method, v, tmp_path, tf=TF.constant((1, 1, 1), sigma), size=(16, 16),
+                      camera=cam, brick=4)
+    want = round(255 * (1 - math.exp(-sigma * (nz - 1 - 2.5))))
+    assert (np.abs(img[4:12, 4:12, 3].astype(int) - want) <= 1).all()
+    if method == "rays":
+        assert res.counters["nonfinite_samples"] == 9
+
+
+def test_threads_give_the_same_bytes(tmp_path):
+    v = smooth_field()
+    opts = dict(tf=SMOOTH_TF, size=(40, 36), azimuth=30, elevation=25, engine="inline",
+                method="rays")
+    a, b = str(tmp_path / "a.png"), str(tmp_path / "b.png")
+    volume_render(v, a, workers=1, **opts)
+    volume_render(v, b, workers=2, **opts)
+    with open(a, "rb") as f1, open(b, "rb") as f2:
+        assert f1.read() == f2.read()
 
 
 def test_rays_end_early_once_opaque(tmp_path):
@@ -350,10 +421,11 @@ def test_bad_input_is_one_clear_input_error(data_dir, tmp_path):
         volume_render(reactor, out, scalar="Temp", tf=str(bad_tf), engine="inline")
     with pytest.raises(InputError, match="unknown transfer function preset"):
         volume_render(reactor, out, scalar="Temp", tf="rainbow", engine="inline")
-    nan = smooth_field()
-    nan[3, 4, 5] = np.nan
-    with pytest.raises(InputError, match="1 NaN"):
-        volume_render(nan, out, engine="inline")
+    with pytest.raises(InputError, match="no finite sample"):
+        volume_render(np.full((3, 4, 5), np.nan), out, engine="inline")
+    above = TF.from_points([[10, 1, 1, 1, 0.0], [11, 1, 1, 1, 2.0]])  # data are about -1..2
+    with pytest.raises(InputError, match="no opacity over the data's range"):
+        volume_render(smooth_field(), out, tf=above, engine="inline")
     with pytest.raises(InputError, match="bricks method needs a structured volume"):
         volume_render(reactor, out, scalar="Temp", method="bricks", engine="inline")
     with pytest.raises(InputError, match="must end in .png or .dzi"):
@@ -409,7 +481,7 @@ def test_cells_of_kd_leaves_give_the_faces_oracles_image(data_dir, tmp_path):
     m, path = _reactor_tets(data_dir, tmp_path, 4000)
     opts = dict(size=(64, 48), azimuth=30, elevation=25, background="black", engine="inline")
     a, b = str(tmp_path / "faces.png"), str(tmp_path / "cells.png")
-    volume_render(m, a, **opts)
+    volume_render(m, a, method="faces", **opts)
     res = volume_render(path, b, **opts)
     assert res.report["volume_render"]["method"] == "cells"
     c = res.counters
@@ -454,7 +526,7 @@ def test_box_leaves_written_one_at_a_time_render_like_one_mesh(tmp_path):
     w.close()
     opts = dict(tf=SMOOTH_TF, size=(40, 32), azimuth=35, elevation=20, engine="inline")
     a, b = str(tmp_path / "whole.png"), str(tmp_path / "boxes.png")
-    volume_render(whole, a, **opts)
+    volume_render(whole, a, method="faces", **opts)
     res = volume_render(str(tmp_path / "boxes.tets"), b, **opts)
     assert res.counters["cells"] == len(whole.tets)
     assert np.abs(read_png(a).astype(int) - read_png(b).astype(int)).max() <= 1
@@ -498,6 +570,33 @@ def test_a_leaf_dealt_to_several_tasks_in_row_bands_gives_the_same_bytes(data_di
     assert (read_png(a) == read_png(b)).all()
 
 
+def test_a_mesh_file_renders_with_cells_in_memory_or_through_a_temporary_tets(
+        data_dir, tmp_path, monkeypatch):
+    """A .vtu goes straight to the cells method: k-d leaves in memory, or in a
+    temporary .tets (removed after the job) when the mesh is larger than the
+    task budget; both give the faces oracle's image."""
+    reactor = os.path.join(data_dir, "reactor_tets.vtu")
+    opts = dict(scalar="Temp", size=(48, 40), azimuth=30, elevation=25, engine="inline",
+                background="black")
+    names = [str(tmp_path / f"{k}.png") for k in ("faces", "mem", "disk")]
+    volume_render(reactor, names[0], method="faces", **opts)
+    rm = volume_render(reactor, names[1], **opts)
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    import mrviz.jobs.volume_render as VR
+
+    monkeypatch.setattr(VR, "_mesh_bytes", lambda mesh: 1 << 40)  # larger than any budget
+    rd = volume_render(reactor, names[2], tmp_dir=str(scratch), **opts)
+    assert rm.report["volume_render"]["method"] == rd.report["volume_render"]["method"] == "cells"
+    assert "in memory" in rm.report["volume_render"]["method_choice"]
+    assert "temporary .tets" in rd.report["volume_render"]["method_choice"]
+    assert list(scratch.iterdir()) == []
+    ref = read_png(names[0]).astype(int)
+    assert ref[..., :3].max() > 60
+    for n in names[1:]:
+        assert np.abs(read_png(n).astype(int) - ref).max() <= 1
+
+
 def test_tets_bad_input_is_one_clear_error(tmp_path):
     from mrviz.io.tets import open_tets
 
@@ -508,5 +607,5 @@ def test_tets_bad_input_is_one_clear_error(tmp_path):
     (d / "header.json").write_text("{\"format\": \"other\"}")
     with pytest.raises(InputError, match="not a .tets header"):
         volume_render(str(d), str(tmp_path / "o.png"), engine="inline")
-    with pytest.raises(InputError, match="cells method reads a .tets mesh"):
+    with pytest.raises(InputError, match="cells method renders tetrahedral meshes"):
         volume_render(smooth_field(), str(tmp_path / "o.png"), method="cells", engine="inline")

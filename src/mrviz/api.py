@@ -277,10 +277,16 @@ def volume_render(
     job, plan = build_volume_job(input, output, scalar, tf, method, size, supersample,
                                  azimuth, elevation, zoom, ortho, workers=workers,
                                  reducers=reducers, memory=memory, overwrite=overwrite,
-                                 **options)
-    result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
-                  dask_scheduler, dask_shuffle, client, max_attempts, progress, tmp_dir)
-    result.report["volume_render"] = volume_summary(job, plan)
+                                 tmp_dir=tmp_dir, **options)
+    try:
+        result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                      dask_scheduler, dask_shuffle, client, max_attempts, progress, tmp_dir)
+    finally:
+        if getattr(job, "temporary", None):  # a mesh's leaves written for this job
+            import shutil
+
+            shutil.rmtree(job.temporary, ignore_errors=True)
+    result.report["volume_render"] = volume_summary(job, plan, result.counters)
     if _input_name(input):
         result.report.setdefault("input", _input_name(input))
     return _finish(result, report)

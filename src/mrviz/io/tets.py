@@ -329,6 +329,73 @@ def write_tets(mesh, path: str, leaf_cells: int = LEAF_CELLS) -> int:
         raise
 
 
+@dataclass
+class MemoryTets:
+    """A mesh cut into k-d leaves in memory, read like a :class:`TetsFile`
+    (``mrviz volume-render MESH.vtu`` renders with the cells method without a
+    ``.tets`` on disk). A map task's split holds only its own leaves
+    (:meth:`only`); each finds its leaves' faces itself.
+
+    Attributes
+    ----------
+    path, scalar_name, leaves, bounds, scalar_range, source
+        As :class:`TetsFile`.
+    data : dict
+        Leaf index -> (points (m, 3) float64, scalar (m,) float64, local tets
+        (n, 4) int64) for the leaves held.
+    """
+
+    path: str
+    scalar_name: str
+    leaves: list[Leaf]
+    bounds: np.ndarray
+    scalar_range: tuple
+    source: str = ""
+    data: dict = field(default_factory=dict)
+
+    cells = TetsFile.cells
+    nbytes = TetsFile.nbytes
+    boxes = TetsFile.boxes
+
+    def only(self, ids: list[int]) -> MemoryTets:
+        """The same header with the data of leaves ``ids`` only (for a split)."""
+        return MemoryTets(self.path, self.scalar_name, self.leaves, self.bounds,
+                          self.scalar_range, self.source, {i: self.data[i] for i in ids})
+
+    def leaf(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.data[i]
+
+    def leaf_points(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        pts, sca, _ = self.data[i]
+        return pts, sca
+
+    def leaf_faces(self, i: int) -> tuple[np.ndarray, np.ndarray, int]:
+        from mrviz.io.tetmesh import tet_faces
+
+        pts, _, t = self.data[i]
+        return tet_faces(pts, t)
+
+
+def leaves_in_memory(mesh, leaf_cells: int = LEAF_CELLS) -> MemoryTets:
+    """An in-memory :class:`mrviz.io.tetmesh.TetMesh` cut into k-d leaves of
+    at most ``leaf_cells`` (as :func:`write_tets`, without writing them)."""
+    tets = np.asarray(mesh.tets, np.int64)
+    pts = np.asarray(mesh.points, np.float64)
+    cent = pts[tets].mean(axis=1)
+    leaves, data = [], {}
+    for idx in kd_leaves(cent, leaf_cells):
+        t = tets[np.sort(idx)]
+        gid, local = np.unique(t, return_inverse=True)  # ascending global ids
+        p, sc = pts[gid], np.asarray(mesh.scalar, np.float64)[gid]
+        data[len(leaves)] = (p, sc, local.reshape(-1, 4).astype(np.int64))
+        leaves.append(Leaf(len(t), len(gid), 0, 0, tuple(p.min(0).tolist()),
+                           tuple(p.max(0).tolist()), 2 * len(t)))
+    used = np.unique(tets)
+    srange = (float(np.min(mesh.scalar[used])), float(np.max(mesh.scalar[used])))
+    return MemoryTets(mesh.source or "tetrahedral mesh", mesh.scalar_name, leaves,
+                      np.asarray(mesh.bounds, np.float64), srange, mesh.source, data)
+
+
 def convert_mesh(input: str, output: str, scalar: str | None = None,
                  leaf_cells: int = LEAF_CELLS, flag: str = "--point-scalar") -> int:
     """``mrviz convert MESH.vtu -o MESH.tets``: read a volume mesh (meshio) and

@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -82,6 +83,8 @@ RAYS_MAX_BUDGETS = 2.0
 RAY_TASKS_PER_WORKER = 2
 #: Sample rows in one band of an image-space task.
 RAY_BAND = 16
+#: Voxel types the ray casters sample in place (anything else is read as float32).
+NATIVE_DTYPES = tuple(np.dtype(t) for t in ("uint8", "int16", "uint16", "float32", "float64"))
 
 
 # --------------------------------------------------------------------------- grids
@@ -136,7 +139,9 @@ class GridVolume:
 
         if self.array is not None:
             a = np.ascontiguousarray(self.array)
-            return (a if a.dtype.kind == "f" else a.astype(np.float32)), 1.0, 0.0
+            if a.dtype.newbyteorder("=") not in NATIVE_DTYPES or not a.dtype.isnative:
+                a = a.astype(np.float32)
+            return a, 1.0, 0.0
         v = self.volume
         if not np.dtype(v.dtype).isnative:
             return v.read_slab(0, v.shape[0]).astype(np.float32), 1.0, 0.0
@@ -149,33 +154,35 @@ class GridVolume:
         data = np.frombuffer(mm, np.dtype(v.dtype), int(np.prod(v.shape)), v.offset - start)
         return data.reshape(v.shape), float(a), float(b)
 
-    def scan_blocks(self, where: str, cell: int = 8) -> tuple[np.ndarray, np.ndarray]:
-        """Scalar range of every block of ``cell`` voxels per side, in one pass.
+    def scan_blocks(self, cell: int = 8) -> tuple[np.ndarray, np.ndarray, int]:
+        """Range of the finite values of every block of ``cell`` voxels per
+        side, in one pass (values scaled as :meth:`read_raw` gives them).
 
         Returns
         -------
         bmin, bmax : numpy.ndarray, shape (nbz, nby, nbx), float32
-
-        Raises
-        ------
-        InputError
-            NaN or infinite samples.
+            ``bmin > bmax`` where a block has no finite sample.
+        nonfinite : int
+            NaN and infinite samples.
         """
         n0, n1, n2 = self.shape
         nb = [max(1, -(-(n - 1) // cell)) for n in (n0, n1, n2)]
         bmin = np.full(nb, np.inf, np.float32)
         bmax = np.full(nb, -np.inf, np.float32)
+        bad = 0
         # layers of blocks, at least ~32 MB a read
         per = cell * max(1, (32 << 20) // max(1, cell * n1 * n2 * 4))
         for z in range(0, max(1, n0 - 1), per):
             z1 = min(n0, z + per + 1)
             planes = self.read_raw(z, z1)
-            bad = preintegrate.block_minmax(planes, z, cell, bmin, bmax,
-                                  z1 - z if z1 == n0 else z1 - z - 1)
-            if bad:
-                raise InputError(f"{where}: the volume has {bad} NaN or infinite samples "
-                                 f"(in slices {z}..{z1 - 1})")
-        return bmin, bmax
+            bad += preintegrate.block_minmax(planes, z, cell, bmin, bmax,
+                                             z1 - z if z1 == n0 else z1 - z - 1)
+        return bmin, bmax, bad
+
+    @property
+    def dtype(self) -> np.dtype:
+        """Type of the samples as stored (before any scaling)."""
+        return np.dtype(self.array.dtype if self.array is not None else self.volume.dtype)
 
     @property
     def axis_world(self) -> np.ndarray:
@@ -230,6 +237,93 @@ def open_grid(input: Any, spacing=None, origin=None, axes: str | None = None) ->
                 volume=vol)
 
 
+@dataclass
+class GridShade:
+    """A grid's transfer function as the ray casters take it.
+
+    Attributes
+    ----------
+    xs, rgb, sigma : numpy.ndarray
+        The resolved transfer function.
+    table : mrviz.kernels.preintegrate.PreTable
+    opaque : numpy.ndarray, shape (nbz, nby, nbx), uint8
+        Blocks of :data:`SKIP_CELL` voxels that may emit or absorb.
+    """
+
+    xs: np.ndarray
+    rgb: np.ndarray
+    sigma: np.ndarray
+    table: Any
+    opaque: np.ndarray
+
+
+def scan_samples(data: np.ndarray, a: float, b: float, cell: int = SKIP_CELL,
+                 pool: ThreadPoolExecutor | None = None, threads: int = 1
+                 ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Range of the finite values ``a * data + b`` of every block of ``cell``
+    voxels per side (:func:`mrviz.kernels.preintegrate.block_minmax`), in
+    layers of blocks shared by ``threads`` threads of ``pool``.
+
+    Parameters
+    ----------
+    data : numpy.ndarray, shape (n0, n1, n2), any real dtype (a memory map is fine)
+
+    Returns
+    -------
+    bmin, bmax : numpy.ndarray, shape (nbz, nby, nbx), float32
+        ``bmin > bmax`` where a block has no finite sample.
+    nonfinite : int
+    """
+    n0, n1, n2 = data.shape
+    nb = [max(1, -(-(n - 1) // cell)) for n in (n0, n1, n2)]
+    parts = max(1, min(nb[0], 4 * threads if pool is not None else 1))
+    cuts = np.linspace(0, nb[0], parts + 1).round().astype(np.int64)
+
+    def one(c: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, int]:
+        c0, c1 = c
+        k0, k1 = c0 * cell, min(c1 * cell, n0 - 1)
+        lo = np.full(nb, np.inf, np.float32)
+        hi = np.full(nb, -np.inf, np.float32)
+        bad = preintegrate.block_minmax(data[k0:k1 + 1], k0, cell, lo, hi,
+                                        k1 - k0 + 1 if k1 == n0 - 1 else k1 - k0)
+        return lo, hi, bad
+
+    chunks = [(int(c0), int(c1)) for c0, c1 in zip(cuts[:-1], cuts[1:], strict=True) if c1 > c0]
+    res = list(pool.map(one, chunks)) if pool is not None else [one(c) for c in chunks]
+    bmin = np.minimum.reduce([r[0] for r in res])
+    bmax = np.maximum.reduce([r[1] for r in res])
+    if (a, b) != (1.0, 0.0):
+        empty = bmin > bmax
+        lo, hi = a * bmin.astype(np.float64) + b, a * bmax.astype(np.float64) + b
+        bmin, bmax = np.minimum(lo, hi).astype(np.float32), np.maximum(lo, hi).astype(np.float32)
+        bmin[empty], bmax[empty] = np.inf, -np.inf
+    return bmin, bmax, int(sum(r[2] for r in res))
+
+
+def shade_grid(name: str, tf: Any, diag: float, step: float, bmin: np.ndarray,
+               bmax: np.ndarray) -> GridShade:
+    """Resolve ``tf`` over the grid's data range (the blocks' finite values),
+    tabulate it for ``step`` and flag the blocks that may emit or absorb.
+
+    Raises
+    ------
+    InputError
+        No finite sample at all, or a transfer function with no opacity
+        anywhere in the data's range (the image would be empty).
+    """
+    has = bmin <= bmax
+    if not has.any():
+        raise InputError(f"{name}: the volume has no finite sample (all NaN or infinite)")
+    rng = (float(bmin[has].min()), float(bmax[has].max()))
+    res = tf.resolve(rng, diag)
+    if preintegrate.max_sigma(res.xs, res.rgb, res.sigma, rng[0], rng[1]) <= 0.0:
+        raise InputError(f"{name}: the transfer function has no opacity over the data's range "
+                         f"{rng[0]:g} .. {rng[1]:g} (the image would be empty)")
+    table = preintegrate.build_table(res.xs, res.rgb, res.sigma, float(step))
+    opaque = preintegrate.opaque_cells(bmin, bmax, res.xs, res.rgb, res.sigma)
+    return GridShade(res.xs, res.rgb, res.sigma, table, opaque)
+
+
 # --------------------------------------------------------------------------- plan and splits
 
 
@@ -256,6 +350,18 @@ class VolumePlan:
         Integrate every ray segment exactly (the oracle) instead of the table.
     opaque : numpy.ndarray or None, shape (nbz, nby, nbx), uint8
         Grids: blocks of ``SKIP_CELL`` voxels that may emit or absorb.
+    tf : mrviz.kernels.transfer.TransferFunction or None
+        Grids cast in image space (``rays``): the transfer function, resolved
+        in the map task once its scan of the volume knows the data range
+        (``xs``, ``rgb``, ``sigma``, ``table`` and ``opaque`` are then None
+        here: the driver never reads the volume).
+    diag : float
+        Bounding-box diagonal (resolves opacity per diagonal).
+    name : str
+        The input, for messages.
+    threads : int
+        Image-space grids: threads of the map task (one process, one
+        mapping of the volume).
     """
 
     render: RenderPlan
@@ -269,12 +375,20 @@ class VolumePlan:
     table: Any = None
     exact: bool = False
     opaque: Any = None
+    tf: Any = None
+    diag: float = 0.0
+    name: str = ""
+    threads: int = 1
 
-    def cast_args(self) -> tuple:
-        """The transfer-function arguments the ray casters take, in order."""
-        t = self.table
-        return (self.step, t.table, t.lo, t.inv_h, t.nearest, self.exact, self.xs, self.rgb,
-                self.sigma, self.tmin, self.opaque, SKIP_CELL)
+    def cast_args(self, shade: GridShade | None = None) -> tuple:
+        """The transfer-function arguments the ray casters take, in order
+        (``shade``: the task's own, for image-space grids)."""
+        sh = shade or GridShade(self.xs, self.rgb, self.sigma, self.table, self.opaque)
+        t = sh.table
+        nbz, nby, nbx = sh.opaque.shape
+        return (self.step, t.table.reshape(-1), t.table.shape[0], t.lo, t.inv_h, t.nearest,
+                self.exact, sh.xs, sh.rgb, sh.sigma, self.tmin, sh.opaque.reshape(-1), nbx, nby,
+                nbz, SKIP_CELL)
 
     @property
     def value_dtype(self) -> np.dtype:
@@ -394,6 +508,19 @@ def partial_blocks(rp: RenderPlan, keys: np.ndarray, depth: np.ndarray | None,
     return pack_blobs(tiles.astype(np.uint64), words.view(np.uint8), offsets * 4, PARTIAL_BLOB)
 
 
+class _NoPool:
+    """``ThreadPoolExecutor``'s ``map`` in the calling thread (one thread)."""
+
+    def __enter__(self) -> _NoPool:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        return None
+
+    def map(self, fn, items):
+        return [fn(i) for i in items]
+
+
 class VolumeMap:
     """``map(split, ctx)`` of the volume render step (picklable)."""
 
@@ -461,22 +588,43 @@ class VolumeMap:
                     yield Batch(keys, vals)
 
     def _rays(self, split: RaySplit, ctx: TaskContext) -> Iterator[Batch]:
+        """Scan the volume, resolve the transfer function over its range, and
+        cast the split's rays: ``plan.threads`` threads over interleaved
+        bands, one mapping of the volume (the kernels release the GIL)."""
         p = self.plan
         rp = p.render
         g = split.grid
         data, a, b = g.samples(populate=True)
-        n0, n1, n2 = data.shape
-        keys, rgba, taken = raycast.cast_rays(
-            data.reshape(-1), n2, n1, n0, n1 * n2, a, b, p.cam, g.axis_world,
-            1.0 / np.asarray(g.spacing, np.float64), np.asarray(g.origin, np.float64),
-            split.rects, rp.T, rp.ntx, rp.W, rp.H, *p.cast_args())
+        threads = max(1, int(p.threads))
+        with ThreadPoolExecutor(threads) if threads > 1 else _NoPool() as pool:
+            if p.tf is not None:  # resolved here, not in the driver
+                bmin, bmax, bad = scan_samples(data, a, b, SKIP_CELL, pool, threads)
+                shade = shade_grid(p.name, p.tf, p.diag, p.step, bmin, bmax)
+                ctx.count("nonfinite_samples", bad)
+            else:
+                shade = GridShade(p.xs, p.rgb, p.sigma, p.table, p.opaque)
+            ctx.count("blocks", shade.opaque.size)
+            ctx.count("blocks_transparent", int((shade.opaque == 0).sum()))
+            ctx.count("table_nodes", shade.table.table.shape[0])
+            ctx.count("table_nearest", int(shade.table.nearest))
+            n0, n1, n2 = data.shape
+            args = (data.reshape(-1), n2, n1, n0, a, b, p.cam, g.axis_world,
+                    1.0 / np.asarray(g.spacing, np.float64), np.asarray(g.origin, np.float64))
+            rest = (rp.T, rp.ntx, rp.W, rp.H, *p.cast_args(shade))
+
+            def cast(rects: np.ndarray) -> tuple:
+                return raycast.cast_rays(*args, rects, *rest)
+
+            parts = [np.ascontiguousarray(split.rects[i::threads]) for i in range(threads)]
+            out = list(pool.map(cast, parts))
         ctx.advance(split.nbytes)
         r = split.rects
         ctx.count("rays", int(((r[:, 1] - r[:, 0]) * (r[:, 3] - r[:, 2])).sum()))
-        ctx.count("ray_samples", taken)
+        ctx.count("ray_samples", sum(o[2] for o in out))
+        keys = np.concatenate([o[0] for o in out])
         ctx.count("partials", len(keys))
         if len(keys):
-            yield partial_blocks(rp, keys, None, rgba)
+            yield partial_blocks(rp, keys, None, np.concatenate([o[1] for o in out]))
 
     def _voxel_faces(self, split: LayerSplit, ctx: TaskContext) -> Iterator[Batch]:
         g = split.grid
@@ -525,8 +673,9 @@ class VolumeMap:
                     sub = np.ascontiguousarray(data[kb:ke + 1, jb:je + 1, ib:ie + 1])
                     ctx.advance(sub.nbytes)
                     keys, dep, rgba, taken = raycast.cast_brick(
-                        sub, box_lo, a, b, box_lo, box_hi, top, p.cam, axis_world, inv_sp, org,
-                        rect, rp.W, rp.H, rp.T, rp.ntx, *p.cast_args())
+                        sub.reshape(-1), sub.shape[2], sub.shape[1], sub.shape[0], box_lo, a, b,
+                        box_lo, box_hi, top, p.cam, axis_world, inv_sp, org, rect, rp.W, rp.H,
+                        rp.T, rp.ntx, *p.cast_args())
                     ctx.count("rays", int((rect[1] - rect[0]) * (rect[3] - rect[2])))
                     ctx.count("ray_samples", taken)
                     ctx.count("partials", len(keys))
@@ -690,10 +839,7 @@ def _open(input: Any, scalar: str | None, spacing, origin, axes=None) -> _Input:
         if min(g.shape) < 2:
             raise InputError(f"{name}: a volume needs at least 2 samples along every axis, "
                              f"got shape {list(g.shape)}")
-        bmin, bmax = g.scan_blocks(name, SKIP_CELL)
-        return _Input("grid", grid=g, bounds=g.bounds,
-                      scalar_range=(float(bmin.min()), float(bmax.max())), name=name,
-                      blocks=(bmin, bmax))
+        return _Input("grid", grid=g, bounds=g.bounds, name=name)
     else:
         raise InputError(f"volume_render: cannot render a {type(input).__name__}")
     name = mesh.source or "tetrahedral mesh"
@@ -745,7 +891,10 @@ def _choose_method(inp: _Input, memory: int) -> tuple[str, str]:
     while the volume is at most :data:`RAYS_MAX_BUDGETS` task budgets, else
     sort-last bricks (each brick read once)."""
     if inp.kind == "tets":
-        return "faces", "tetrahedral mesh (convert it to .tets for the cells method)"
+        if _mesh_bytes(inp.mesh) <= memory:
+            return "cells", "tetrahedral mesh: k-d leaves made in memory, composited in the map"
+        return "cells", ("tetrahedral mesh larger than the task budget: k-d leaves written to "
+                         "a temporary .tets, composited in the map")
     if inp.kind == "tetsfile":
         return "cells", ".tets mesh: leaves composited in the map"
     vbytes = float(np.prod(inp.grid.shape)) * 4
@@ -757,15 +906,47 @@ def _choose_method(inp: _Input, memory: int) -> tuple[str, str]:
                       f"({memory / 2**20:.0f} MiB)")
 
 
-def _ray_splits(g: GridVolume, rp: RenderPlan, workers: int) -> list[RaySplit]:
-    """Bands of :data:`RAY_BAND` sample rows dealt round-robin to
-    ``RAY_TASKS_PER_WORKER * workers`` tasks (any number of tasks, whatever
-    the output tiles; interleaved bands balance the load)."""
+def _mesh_bytes(mesh: Any) -> int:
+    """Bytes of a mesh cut into leaves with its faces (about two per cell)."""
+    return int(len(mesh.points) * 32 + len(mesh.tets) * (32 + 2 * 40))
+
+
+def _mesh_leaves(inp: _Input, memory: int, tmp_dir: str | None) -> tuple[_Input, str | None]:
+    """A mesh's k-d leaves for the cells method: in memory when the mesh fits
+    the task budget, else written to a temporary ``.tets`` (returned, for the
+    caller to remove)."""
+    from mrviz.io.tets import leaves_in_memory, open_tets, write_tets
+
+    mesh = inp.mesh
+    if _mesh_bytes(mesh) <= memory:
+        tf: Any = leaves_in_memory(mesh)
+        tmp = None
+    else:
+        import tempfile
+
+        tmp = tempfile.mkdtemp(prefix="mrviz-tets-", dir=tmp_dir or os.environ.get(
+            "MRVIZ_TMPDIR") or None)
+        try:
+            path = os.path.join(tmp, "mesh.tets")
+            write_tets(mesh, path)
+            tf = open_tets(path)
+        except BaseException:
+            import shutil
+
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    return _Input("tetsfile", tets=tf, bounds=inp.bounds, scalar_range=inp.scalar_range,
+                  name=inp.name), tmp
+
+
+def _ray_splits(g: GridVolume, rp: RenderPlan) -> list[RaySplit]:
+    """One image-space task: all bands of :data:`RAY_BAND` sample rows, cast
+    by the task's threads (dealt round-robin: load balance). One process
+    maps the volume once; two processes each mapping and faulting in the
+    same pages ran 40 % slower per sample on a 512^3 grid."""
     bands = np.array([(0, rp.W, y, min(rp.H, y + RAY_BAND)) for y in range(0, rp.H, RAY_BAND)],
                      np.int64)
-    n = max(1, min(len(bands), RAY_TASKS_PER_WORKER * max(1, workers)))
-    vbytes = int(np.prod(g.shape)) * 4
-    return [RaySplit(i, g, np.ascontiguousarray(bands[i::n]), vbytes // n) for i in range(n)]
+    return [RaySplit(0, g, bands, int(np.prod(g.shape)) * np.dtype(g.dtype).itemsize)]
 
 
 def build_volume_job(
@@ -799,6 +980,7 @@ def build_volume_job(
     reducers: int | None = None,
     memory: int | None = None,
     overwrite: bool = False,
+    tmp_dir: str | None = None,
 ) -> tuple[Job, VolumePlan]:
     """Validate the options and build the volume render job (parameters as
     :func:`volume_render`)."""
@@ -850,13 +1032,25 @@ def build_volume_job(
     if method in ("bricks", "rays") and inp.kind != "grid":
         raise InputError(f"{inp.name}: the {method} method needs a structured volume; "
                          "tetrahedral meshes use --method faces or cells")
-    if method == "cells" and inp.kind != "tetsfile":
-        raise InputError(f"{inp.name}: the cells method reads a .tets mesh (mrviz convert "
-                         "MESH.vtu -o MESH.tets)")
+    if method == "cells" and inp.kind == "grid":
+        raise InputError(f"{inp.name}: the cells method renders tetrahedral meshes; "
+                         "volumes use --method rays, bricks or faces")
+    temporary = None
+    if method == "cells" and inp.kind == "tets":
+        inp, temporary = _mesh_leaves(inp, mem, tmp_dir)
     b = inp.bounds
     diag = float(np.linalg.norm(b[1] - b[0]))
-    res = tfun.resolve(inp.scalar_range, diag)
     view = None
+    shade = None
+    if inp.kind == "grid" and method != "rays":
+        # the sort-last and faces splits need the blocks here; image space
+        # scans in its map task (the driver never reads the volume)
+        bmin, bmax, _ = inp.grid.scan_blocks(SKIP_CELL)
+        step_ = step if step is not None else 0.5 * float(min(inp.grid.spacing))
+        shade = shade_grid(inp.name, tfun, diag, float(step_), bmin, bmax)
+        res = transfer.ResolvedTF(shade.xs, shade.rgb, shade.sigma)
+    elif inp.kind != "grid":
+        res = tfun.resolve(inp.scalar_range, diag)
     if camera is None:
         why = "given"
         if up is None:
@@ -873,8 +1067,9 @@ def build_volume_job(
         period = 1
         if method == "cells":
             period = max(1, -(-LEAF_TASKS_PER_WORKER * max(1, workers) // len(tf.leaves)))
-        splits = [LeafSplit(len(tf.leaves) * ph + i, tf, [i], mem, period, ph)
-                  for ph in range(period) for i in range(len(tf.leaves))]
+        own = getattr(tf, "only", None)  # leaves in memory: a split holds its own
+        splits = [LeafSplit(len(tf.leaves) * ph + i, own([i]) if own else tf, [i], mem, period,
+                            ph) for ph in range(period) for i in range(len(tf.leaves))]
         npix = float(w * h * ss * ss)
         if method == "cells":
             est = npix * max(1.0, len(tf.leaves) ** (1.0 / 3.0)) * 1.5
@@ -927,16 +1122,18 @@ def build_volume_job(
     shading = raster.Shading(camera.eye, camera.forward, ortho=camera.ortho)
     rp = RenderPlan(w, h, ss, tile_px, camera.matrix(), shading, "volume", 0.0, 0, kind,
                        block, nred, bg, None, camera.to_dict())
-    plan = VolumePlan(rp, method, res.xs, res.rgb, res.sigma, _camera_array(camera),
-                      float(step), exact=bool(exact))
-    if inp.kind == "grid":
-        plan.table = preintegrate.build_table(res.xs, res.rgb, res.sigma, float(step))
-        plan.opaque = preintegrate.opaque_cells(inp.blocks[0], inp.blocks[1], res.xs, res.rgb,
-                                                res.sigma)
+    if method == "rays":  # resolved in the map task
+        plan = VolumePlan(rp, method, None, None, None, _camera_array(camera), float(step),
+                          exact=bool(exact), tf=tfun, diag=diag, name=inp.name,
+                          threads=max(1, int(workers)))
+        splits = _ray_splits(inp.grid, rp)
+    else:
+        plan = VolumePlan(rp, method, res.xs, res.rgb, res.sigma, _camera_array(camera),
+                          float(step), exact=bool(exact), name=inp.name)
+    if shade is not None:
+        plan.table, plan.opaque = shade.table, shade.opaque
         estimate["blocks_transparent"] = int((plan.opaque == 0).sum())
         estimate["blocks"] = int(plan.opaque.size)
-        if method == "rays":
-            splits = _ray_splits(inp.grid, rp, workers)
     st = Step("volume-render", VolumeMap(plan), plan.value_dtype,
               image_tiles.TilePartitionerFactory(rp, tile_keys=method in ("bricks", "rays")),
               VolumeReduce(plan))
@@ -944,18 +1141,31 @@ def build_volume_job(
               publish=image_tiles.TilePublish(rp), output_kind=kind, overwrite=overwrite)
     job.estimate = estimate  # type: ignore[attr-defined]
     job.view = view  # type: ignore[attr-defined]
+    job.temporary = temporary  # type: ignore[attr-defined]
     return job, plan
 
 
-def volume_summary(job: Job, plan: VolumePlan) -> dict[str, Any]:
-    """The ``volume_render`` section of the job report: method, integration, plan."""
+def volume_summary(job: Job, plan: VolumePlan, counters: dict | None = None
+                   ) -> dict[str, Any]:
+    """The ``volume_render`` section of the job report: method, integration,
+    plan (``counters``: the job's, where image-space tasks say which table
+    they built)."""
     rp = plan.render
+    c = counters or {}
+    if plan.table is not None:
+        nodes, nearest = plan.table.table.shape[0], plan.table.nearest
+    else:
+        nodes, nearest = int(c.get("table_nodes", 0)), bool(c.get("table_nearest", 0))
+    integration = "exact"
+    if not plan.exact and nodes:
+        integration = ("pre-integrated table, " + ("nearest" if nearest else "bilinear")
+                       + f", {nodes} nodes")
+    elif not plan.exact:
+        integration = "exact (faces)"
     return {
         "size": [rp.width, rp.height], "supersample": rp.ss, "tile": rp.tile_px,
         "method": plan.method, "method_choice": job.estimate["method_choice"],  # type: ignore
-        "integration": ("exact" if plan.exact or plan.table is None else
-                        "pre-integrated table, " + ("nearest" if plan.table.nearest
-                                                    else "bilinear")),
+        "integration": integration,
         "kind": rp.kind, "camera": rp.camera, "view": getattr(job, "view", None),
         "estimate": job.estimate,  # type: ignore[attr-defined]
     }

@@ -20,9 +20,10 @@ transfer functions at fine steps, as on large grids), else bilinearly (steep
 ramps, coarse steps).
 
 Empty space: :func:`opaque_cells` marks which blocks of the grid can emit or
-absorb anything: a block whose scalar range ``[min, max]`` lies where the
-extinction is zero is transparent (between two samples inside it the scalar
-stays in that range, so every segment there is exactly empty).
+absorb anything: a block whose scalar range ``[min, max]``, joined with its
+neighbours', lies where the extinction is zero is transparent (between two
+samples inside it or its neighbours the scalar stays in that range, so every
+segment there is exactly empty).
 """
 
 from __future__ import annotations
@@ -35,10 +36,16 @@ from numba import njit
 
 from mrviz.kernels.volume_integrate import _segment, _tf_at
 
-#: Scalar nodes per axis of a pre-integration table (512^2 x 16 bytes = 4 MiB,
-#: a ray reads a narrow band around the diagonal, as its scalar changes little
-#: per step).
+#: Most scalar nodes per axis of a pre-integration table (512^2 x 16 bytes =
+#: 4 MiB; a ray reads a narrow band around the diagonal, as its scalar changes
+#: little per step).
 TABLE_NODES = 512
+#: Node counts tried, fewest first (128: 256 KiB, within a core's L2 cache).
+NODE_CHOICES = (128, 256, TABLE_NODES)
+#: Largest error of a bilinear lookup at a table cell's centre that lets a
+#: smaller table be used (on a 1024^2 MRI view with the grey and viridis ramps
+#: it kept images within 0.1/255 of the exact integrator).
+MIDPOINT_TOLERANCE = 2e-5
 #: Largest change of a segment's opacity or colour that nearest-node lookup may
 #: make (else the table is read bilinearly).
 NEAREST_TOLERANCE = 2e-4
@@ -68,7 +75,7 @@ class PreTable:
 
 
 def build_table(xs: np.ndarray, rgb: np.ndarray, sigma: np.ndarray, step: float,
-                nodes: int = TABLE_NODES) -> PreTable:
+                nodes: int | None = None) -> PreTable:
     """Tabulate segment colour and opacity for a resolved transfer function.
 
     Parameters
@@ -77,13 +84,23 @@ def build_table(xs: np.ndarray, rgb: np.ndarray, sigma: np.ndarray, step: float,
         See :class:`mrviz.kernels.transfer.ResolvedTF`.
     step : float
         Segment length (world units).
+    nodes : int, optional
+        Scalar nodes per axis. Default: the fewest of :data:`NODE_CHOICES`
+        whose bilinear lookup is within :data:`MIDPOINT_TOLERANCE` of the
+        exact integrator at the centres of the table's cells (where bilinear
+        interpolation is worst), else :data:`TABLE_NODES`. A small table
+        stays in the caches.
     """
     xs = np.ascontiguousarray(xs, np.float64)
     rgb = np.ascontiguousarray(rgb, np.float64)
     sigma = np.ascontiguousarray(sigma, np.float64)
     lo, hi = float(xs[0]), float(xs[-1])
-    h = (hi - lo) / (nodes - 1) if hi > lo else 1.0
-    tab = _build(xs, rgb, sigma, float(step), lo, h, int(nodes))
+    for n in ((int(nodes),) if nodes else NODE_CHOICES):
+        h = (hi - lo) / (n - 1) if hi > lo else 1.0
+        tab = _build(xs, rgb, sigma, float(step), lo, h, n)
+        if nodes or _midpoint_error(tab, xs, rgb, sigma, float(step), lo, h) <= \
+                MIDPOINT_TOLERANCE:
+            break
     ds = np.diff(xs)
     with np.errstate(divide="ignore", invalid="ignore"):
         dsig = np.where(ds > 0, np.abs(np.diff(sigma)) / ds, 0.0)
@@ -94,6 +111,28 @@ def build_table(xs: np.ndarray, rgb: np.ndarray, sigma: np.ndarray, step: float,
                                  float(dcol.max(initial=0.0)) * float(sigma.max()))
     return PreTable(tab, lo, 1.0 / h, float(step),
                     bool(worst <= NEAREST_TOLERANCE and not steps_jump))
+
+
+@njit(cache=True, nogil=True)
+def _midpoint_error(tab, xs, rgb, sig, step, lo, h):
+    """Largest difference between the bilinear value at the centre of each
+    table cell and the exact integrator there."""
+    n = tab.shape[0]
+    acc = np.empty(4)
+    worst = 0.0
+    for i in range(n - 1):
+        for j in range(n - 1):
+            acc[0] = 0.0
+            acc[1] = 0.0
+            acc[2] = 0.0
+            acc[3] = 1.0
+            _segment(lo + (i + 0.5) * h, lo + (j + 0.5) * h, step, xs, rgb, sig, acc)
+            for c in range(4):
+                mid = 0.25 * (float(tab[i, j, c]) + float(tab[i + 1, j, c])
+                              + float(tab[i, j + 1, c]) + float(tab[i + 1, j + 1, c]))
+                ex = acc[c] if c < 3 else 1.0 - acc[3]
+                worst = max(worst, abs(mid - ex))
+    return worst
 
 
 @njit(cache=True, nogil=True)
@@ -165,33 +204,48 @@ def max_sigma(xs, rgb, sig, a, b):
 
 @njit(cache=True, nogil=True)
 def opaque_cells(bmin, bmax, xs, rgb, sig):
-    """1 where a block's scalar range meets non-zero extinction, else 0.
+    """0 where a block and its 26 neighbours hold only scalars of zero
+    extinction, else 1.
+
+    Dilated by one block, so that a segment between two samples that lie in
+    a transparent block or its neighbours is empty: a ray can skip from where
+    it meets the block to the block's last sample.
 
     Parameters
     ----------
     bmin, bmax : numpy.ndarray, shape (nz, ny, nx), float32
-        Scalar range of each block (its samples, boundary included).
+        Scalar range of each block (its finite samples, boundary included;
+        ``bmin > bmax``: none).
 
     Returns
     -------
     numpy.ndarray, shape (nz, ny, nx), uint8
     """
+    nz, ny, nx = bmin.shape
     out = np.zeros(bmin.shape, np.uint8)
-    fm = bmin.ravel()
-    fx = bmax.ravel()
-    fo = out.ravel()
-    for q in range(fm.shape[0]):
-        if max_sigma(xs, rgb, sig, float(fm[q]), float(fx[q])) > 0.0:
-            fo[q] = 1
+    for z in range(nz):
+        for y in range(ny):
+            for x in range(nx):
+                lo = np.inf
+                hi = -np.inf
+                for c in range(max(0, z - 1), min(nz, z + 2)):
+                    for b in range(max(0, y - 1), min(ny, y + 2)):
+                        for a in range(max(0, x - 1), min(nx, x + 2)):
+                            if bmin[c, b, a] <= bmax[c, b, a]:
+                                lo = min(lo, float(bmin[c, b, a]))
+                                hi = max(hi, float(bmax[c, b, a]))
+                if lo <= hi and max_sigma(xs, rgb, sig, lo, hi) > 0.0:
+                    out[z, y, x] = 1
     return out
 
 
 @njit(cache=True, nogil=True)
 def block_minmax(planes, k0, cell, bmin, bmax, count_planes):
-    """Fold sample planes into per-block scalar ranges.
+    """Fold sample planes into per-block ranges of their finite values.
 
     Block ``(c, b, a)`` holds samples ``a*cell .. a*cell + cell`` along x (and
-    likewise along y, z; neighbours share their boundary samples).
+    likewise along y, z; neighbours share their boundary samples). A block
+    with no finite sample keeps ``bmin > bmax``.
 
     Parameters
     ----------
@@ -216,8 +270,6 @@ def block_minmax(planes, k0, cell, bmin, bmax, count_planes):
             for i in range(n2):
                 if not math.isfinite(float(planes[kk, j, i])):
                     bad += 1
-    if bad:
-        return bad
     cz0 = k0 // cell
     cz1 = min(nbz - 1, (k0 + m - 1) // cell)
     for cz in range(cz0, cz1 + 1):
@@ -237,8 +289,9 @@ def block_minmax(planes, k0, cell, bmin, bmax, count_planes):
                     for j in range(ja, jb + 1):
                         for i in range(ia, ib + 1):
                             v = float(planes[k, j, i])
-                            lo = min(lo, v)
-                            hi = max(hi, v)
+                            if bad == 0 or math.isfinite(v):
+                                lo = min(lo, v)
+                                hi = max(hi, v)
                 bmin[cz, cy, cx] = lo
                 bmax[cz, cy, cx] = hi
     return bad

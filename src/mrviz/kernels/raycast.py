@@ -1,4 +1,4 @@
-"""Ray casting of structured grids (numba, single-threaded).
+"""Ray casting of structured grids (numba; ``nogil``, so threads can cast bands at once).
 
 One ray march, :func:`_march`, serves both splits of a grid render:
 
@@ -18,10 +18,17 @@ every piece when ``exact`` is set, are integrated exactly
 (:func:`mrviz.kernels.volume_integrate._segment`, the oracle).
 
 Empty space: the grid is cut into blocks of ``cell`` voxels per side with a
-flag each (``opaque``, from :func:`mrviz.kernels.preintegrate.opaque_cells`);
-inside a transparent block a ray jumps to its last sample in the block
-without sampling. Front to back, a ray stops when its transmittance falls
-below ``tmin``.
+flag each (``opaque``, from :func:`mrviz.kernels.preintegrate.opaque_cells`).
+The flags are dilated by one block (a block is transparent only when the
+scalar range of it and its 26 neighbours is), so every segment between two
+samples in a transparent block or its neighbours is empty: a ray that reaches
+a transparent block goes on from its last sample, and skipping changes
+nothing in the image. Front to back, a ray stops when its
+transmittance falls below ``tmin``.
+
+Non-finite values: a sample whose interpolated value is NaN or infinite (a
+NaN or infinite voxel among its cell's corners) makes the two segments that
+touch it transparent.
 
 Coordinates: kernel axes ``x, y, z`` are array axes ``2, 1, 0`` of
 ``data[z, y, x]``; index position = ``(world[axis_world[c]] - org[c]) *
@@ -37,7 +44,7 @@ import math
 import numpy as np
 from numba import njit
 
-from mrviz.kernels.volume_integrate import segment
+from mrviz.kernels.volume_integrate import _segment
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -85,75 +92,62 @@ def _clip_box(o, d, axis_world, inv_sp, org, box_lo, box_hi, oi, di, t0):
     return t0, t1
 
 
-@njit(cache=True, nogil=True)
-def _block_exit(oi, di, tp, cell, top, opaque):
-    """Whether the block at ``oi + tp di`` is opaque, and where the ray leaves it."""
-    nbz, nby, nbx = opaque.shape
-    bx = min(max(int((oi[0] + tp * di[0]) / cell), 0), nbx - 1)
-    by = min(max(int((oi[1] + tp * di[1]) / cell), 0), nby - 1)
-    bz = min(max(int((oi[2] + tp * di[2]) / cell), 0), nbz - 1)
-    te = np.inf
-    for c in range(3):
-        b = bx if c == 0 else (by if c == 1 else bz)
-        if di[c] > 0.0:
-            te = min(te, (min((b + 1) * cell, top[c]) - oi[c]) / di[c])
-        elif di[c] < 0.0:
-            te = min(te, (b * cell - oi[c]) / di[c])
-    return opaque[bz, by, bx] != 0, te
+#: numba's fast-math flags for the march: fused multiply-adds, reciprocal and
+#: approximate functions; not ``nnan``/``ninf``, which would drop the tests for
+#: non-finite samples.
+_FASTMATH = {"contract", "arcp", "afn"}
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _trilinear_flat(flat, px, py, pz, nx, nxy, ix, iy, iz):
-    """Trilinear value at an index position inside the grid (``ix, iy, iz``:
-    the last cell index per axis); unsigned offsets skip numba's wraparound."""
-    i = min(max(int(px), 0), ix)
-    j = min(max(int(py), 0), iy)
-    k = min(max(int(pz), 0), iz)
-    fx = px - i
-    fy = py - j
-    fz = pz - k
-    o = np.uint64(k * nxy + j * nx + i)
-    one = np.uint64(1)
-    ux = np.uint64(nx)
-    a0 = float(flat[o])
-    a1 = float(flat[o + one])
-    a2 = float(flat[o + ux])
-    a3 = float(flat[o + ux + one])
-    o += np.uint64(nxy)
-    b0 = float(flat[o])
-    b1 = float(flat[o + one])
-    b2 = float(flat[o + ux])
-    b3 = float(flat[o + ux + one])
-    c00 = a0 + (a1 - a0) * fx
-    c01 = a2 + (a3 - a2) * fx
-    c10 = b0 + (b1 - b0) * fx
-    c11 = b2 + (b3 - b2) * fx
+@njit(cache=True, nogil=True, _nrt=False, fastmath=_FASTMATH)
+def _sample(flat, nx, nxy, ix, iy, iz, px, py, pz):
+    """Trilinear value at local index position ``(px, py, pz)`` (a call: for
+    the few samples off the march's cached cell)."""
+    ci = min(max(int(px), 0), ix)
+    cj = min(max(int(py), 0), iy)
+    ck = min(max(int(pz), 0), iz)
+    uo = np.uint64(ck * nxy + cj * nx + ci)
+    u1 = np.uint64(1)
+    unx = np.uint64(nx)
+    unx1 = np.uint64(nx + 1)
+    fx = px - ci
+    fy = py - cj
+    fz = pz - ck
+    c00 = float(flat[uo]) + (float(flat[uo + u1]) - float(flat[uo])) * fx
+    c01 = float(flat[uo + unx]) + (float(flat[uo + unx1]) - float(flat[uo + unx])) * fx
+    uo += np.uint64(nxy)
+    c10 = float(flat[uo]) + (float(flat[uo + u1]) - float(flat[uo])) * fx
+    c11 = float(flat[uo + unx]) + (float(flat[uo + unx1]) - float(flat[uo + unx])) * fx
     c0 = c00 + (c01 - c00) * fy
     c1 = c10 + (c11 - c10) * fy
     return c0 + (c1 - c0) * fz
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _march(flat, nx, ny, nz, nxy, lo, a, b, oi, di, t0, t1, dt, tab, tlo, tinv, nearest, exact,
-           xs, rgb, sig, tmin, opaque, cell, top, acc):
+@njit(cache=True, nogil=True, _nrt=False, fastmath=_FASTMATH)
+def _march(flat, nx, ny, nz, lox, loy, loz, a, b, ox, oy, oz, dx, dy, dz, t0, t1, dt, ftab, nodes,
+           tlo, tinv, nearest, exact, xs, rgb, sig, tmin, oflat, nbx, nby, nbz, cell, topx, topy,
+           topz, acc):
     """Integrate ``t0 .. t1`` of one ray front to back into ``acc`` (r, g, b, T).
 
-    ``flat``: samples ``[z, y, x]`` at ``z * nxy + y * nx + x`` (at least 2
-    per axis; ``nxy >= nx * ny`` is the plane stride); ``lo``: global index
-    of sample 0; ``top``: the grid's last sample index per axis (block
-    bounds); returns the samples taken.
+    The ray is ``o + t d`` in global index coordinates; ``flat`` holds samples
+    ``[z, y, x]`` at ``z * nx * ny + y * nx + x`` of a box whose sample 0 is
+    global index ``lo`` (at least 2 samples per axis); ``ftab`` the flattened
+    pre-integration table of ``nodes`` x ``nodes`` entries; ``oflat`` the
+    flattened ``(nbz, nby, nbx)`` block flags; ``top`` the whole grid's last
+    sample index per axis. Compiled without reference counting (called once
+    a ray, no arrays made): no atomic count per array argument. Returns the
+    samples taken.
     """
+    nxy = nx * ny
     ix = nx - 2
     iy = ny - 2
     iz = nz - 2
-    ox = oi[0] - lo[0]
-    oy = oi[1] - lo[1]
-    oz = oi[2] - lo[2]
-    dx = di[0]
-    dy = di[1]
-    dz = di[2]
-    last_node = tab.shape[0] - 1  # tables have at least 2 nodes
+    u1 = np.uint64(1)
+    unx = np.uint64(nx)
+    unx1 = np.uint64(nx + 1)
+    unxy = np.uint64(nxy)
+    last_node = nodes - 1  # tables have at least 2 nodes
     top_node = float(last_node)
+    row = np.uint64(4 * nodes)
     e1 = np.uint64(1)
     e2 = np.uint64(2)
     e3 = np.uint64(3)
@@ -161,62 +155,91 @@ def _march(flat, nx, ny, nz, nxy, lo, a, b, oi, di, t0, t1, dt, tab, tlo, tinv, 
     e5 = np.uint64(5)
     e6 = np.uint64(6)
     e7 = np.uint64(7)
-    i = 0
-    fu = 0.0
-    chained = False  # i, fu hold the node of sp (the last lookup's back scalar)
-    flat_tab = tab.reshape(-1)
-    row = np.uint64(4 * tab.shape[0])
+    invc = 1.0 / cell
+    sx = dx * dt
+    sy = dy * dt
+    sz = dz * dt
+    # local origin of the ray (sample positions relative to flat's sample 0)
+    qx = ox - lox
+    qy = oy - loy
+    qz = oz - loz
     r = acc[0]
     g = acc[1]
     bl = acc[2]
     tr = acc[3]
-    tp = t0
-    sp = a * _trilinear_flat(flat, ox + tp * dx, oy + tp * dy, oz + tp * dz, nx, nxy, ix, iy,
-                             iz) + b
-    k = math.floor(t0 / dt) + 1.0
-    regular = False  # tp is a sample point k * dt (so a full step follows)
-    block_end = -np.inf
     taken = 0
-    one = np.uint64(1)
-    ux = np.uint64(nx)
-    uxy = np.uint64(nxy)
-    cell_o = np.uint64(0xFFFFFFFFFFFFFFFF)
+    none = np.uint64(0xFFFFFFFFFFFFFFFF)
+    cell_o = none
     a0 = a1 = a2 = a3 = b0 = b1 = b2 = b3 = 0.0
-    while True:
-        if tp >= block_end:
-            is_opaque, te = _block_exit(oi, di, tp, cell, top, opaque)
-            block_end = te
-            if not is_opaque:
-                kk = math.floor(min(te, t1) / dt)
-                if kk * dt > tp:
-                    tp = kk * dt
-                    k = kk + 1.0
-                    regular = True
-                    chained = False
-                    sp = a * _trilinear_flat(flat, ox + tp * dx, oy + tp * dy, oz + tp * dz, nx,
-                                             nxy, ix, iy, iz) + b
+    # the front sample, at t0
+    tp = t0
+    sp = a * _sample(flat, nx, nxy, ix, iy, iz, qx + t0 * dx, qy + t0 * dy, qz + t0 * dz) + b
+    taken += 1
+    fp = math.isfinite(sp)
+    chained = False  # ii, fu hold sp's table coordinate
+    ii = 0
+    fu = 0.0
+    k = math.floor(t0 / dt) + 1.0
+    klast = math.floor(t1 / dt)
+    kexit = -1.0  # the block of sample k is known while k <= kexit
+    ended = False
+    while k <= klast:
         tn = k * dt
-        last = tn >= t1
-        if last:
-            tn = t1
-        px = ox + tn * dx
-        py = oy + tn * dy
-        pz = oz + tn * dz
+        px = qx + k * sx
+        py = qy + k * sy
+        pz = qz + k * sz
+        if k > kexit:  # a new block: where the ray leaves it, and may it emit?
+            gx = px + lox
+            gy = py + loy
+            gz = pz + loz
+            bx = min(max(int(gx * invc), 0), nbx - 1)
+            by = min(max(int(gy * invc), 0), nby - 1)
+            bz = min(max(int(gz * invc), 0), nbz - 1)
+            te = np.inf
+            if dx > 0.0:
+                te = min(te, (min((bx + 1) * cell, topx) - ox) / dx)
+            elif dx < 0.0:
+                te = min(te, (bx * cell - ox) / dx)
+            if dy > 0.0:
+                te = min(te, (min((by + 1) * cell, topy) - oy) / dy)
+            elif dy < 0.0:
+                te = min(te, (by * cell - oy) / dy)
+            if dz > 0.0:
+                te = min(te, (min((bz + 1) * cell, topz) - oz) / dz)
+            elif dz < 0.0:
+                te = min(te, (bz * cell - oz) / dz)
+            kexit = max(k, math.floor(te / dt))
+            if oflat[(bz * nby + by) * nbx + bx] == 0:
+                # a transparent block: every segment from a sample in it or
+                # in a neighbour to another is empty (the flags are dilated
+                # by one block), so go on from the block's last sample
+                k = min(kexit, klast)
+                tp = k * dt
+                sp = a * _sample(flat, nx, nxy, ix, iy, iz, qx + k * sx, qy + k * sy,
+                                 qz + k * sz) + b
+                taken += 1
+                fp = math.isfinite(sp)
+                u = min(max((sp - tlo) * tinv, 0.0), top_node)
+                ii = min(int(u), last_node - 1)
+                fu = u - ii
+                chained = not exact
+                k += 1.0
+                continue
         ci = min(max(int(px), 0), ix)
         cj = min(max(int(py), 0), iy)
         ck = min(max(int(pz), 0), iz)
-        o = np.uint64(ck * nxy + cj * nx + ci)
-        if o != cell_o:  # a new cell: load its 8 corners (half-voxel steps reuse them)
-            cell_o = o
-            a0 = float(flat[o])
-            a1 = float(flat[o + one])
-            a2 = float(flat[o + ux])
-            a3 = float(flat[o + ux + one])
-            o += uxy
-            b0 = float(flat[o])
-            b1 = float(flat[o + one])
-            b2 = float(flat[o + ux])
-            b3 = float(flat[o + ux + one])
+        uo = np.uint64(ck * nxy + cj * nx + ci)
+        if uo != cell_o:  # a new cell: its 8 corners (half-voxel steps reuse them)
+            cell_o = uo
+            a0 = float(flat[uo])
+            a1 = float(flat[uo + u1])
+            a2 = float(flat[uo + unx])
+            a3 = float(flat[uo + unx1])
+            uo += unxy
+            b0 = float(flat[uo])
+            b1 = float(flat[uo + u1])
+            b2 = float(flat[uo + unx])
+            b3 = float(flat[uo + unx1])
         fx = px - ci
         fy = py - cj
         fz = pz - ck
@@ -228,56 +251,70 @@ def _march(flat, nx, ny, nz, nxy, lo, a, b, oi, di, t0, t1, dt, tab, tlo, tinv, 
         c1 = c10 + (c11 - c10) * fy
         sn = a * (c0 + (c1 - c0) * fz) + b
         taken += 1
-        if regular and not last and not exact:
+        fn = math.isfinite(sn)
+        if not (fn and fp):  # a non-finite end: the segment is transparent
+            chained = False
+        elif chained and not exact:  # a full step: the table
+            v = min(max((sn - tlo) * tinv, 0.0), top_node)
             if nearest:  # nearest nodes: one 16-byte read
-                q = (np.uint64(min(max(int((sp - tlo) * tinv + 0.5), 0), last_node)) * row
-                     + np.uint64(4 * min(max(int((sn - tlo) * tinv + 0.5), 0), last_node)))
-                r += tr * flat_tab[q]
-                g += tr * flat_tab[q + e1]
-                bl += tr * flat_tab[q + e2]
-                tr *= 1.0 - flat_tab[q + e3]
+                q = (np.uint64(int(ii + fu + 0.5)) * row + np.uint64(4 * int(v + 0.5)))
+                r += tr * ftab[q]
+                g += tr * ftab[q + e1]
+                bl += tr * ftab[q + e2]
+                tr *= 1.0 - ftab[q + e3]
+                jj = min(int(v), last_node - 1)
+                fv = v - jj
             else:  # bilinear; the back node is the next segment's front node
-                if not chained:
-                    u = min(max((sp - tlo) * tinv, 0.0), top_node)
-                    i = min(int(u), last_node - 1)
-                    fu = u - i
-                v = min(max((sn - tlo) * tinv, 0.0), top_node)
-                j = min(int(v), last_node - 1)
-                fv = v - j
-                q = np.uint64(i) * row + np.uint64(4 * j)
+                jj = min(int(v), last_node - 1)
+                fv = v - jj
+                q = np.uint64(ii) * row + np.uint64(4 * jj)
                 w00 = (1.0 - fu) * (1.0 - fv)
                 w01 = (1.0 - fu) * fv
                 w10 = fu * (1.0 - fv)
                 w11 = fu * fv
                 q1 = q + row
-                r += tr * (w00 * flat_tab[q] + w01 * flat_tab[q + e4] + w10 * flat_tab[q1]
-                           + w11 * flat_tab[q1 + e4])
-                g += tr * (w00 * flat_tab[q + e1] + w01 * flat_tab[q + e5]
-                           + w10 * flat_tab[q1 + e1] + w11 * flat_tab[q1 + e5])
-                bl += tr * (w00 * flat_tab[q + e2] + w01 * flat_tab[q + e6]
-                            + w10 * flat_tab[q1 + e2] + w11 * flat_tab[q1 + e6])
-                tr *= 1.0 - (w00 * flat_tab[q + e3] + w01 * flat_tab[q + e7]
-                             + w10 * flat_tab[q1 + e3] + w11 * flat_tab[q1 + e7])
-                i = j
-                fu = fv
-                chained = True
-        else:
+                r += tr * (w00 * ftab[q] + w01 * ftab[q + e4] + w10 * ftab[q1]
+                           + w11 * ftab[q1 + e4])
+                g += tr * (w00 * ftab[q + e1] + w01 * ftab[q + e5] + w10 * ftab[q1 + e1]
+                           + w11 * ftab[q1 + e5])
+                bl += tr * (w00 * ftab[q + e2] + w01 * ftab[q + e6] + w10 * ftab[q1 + e2]
+                            + w11 * ftab[q1 + e6])
+                tr *= 1.0 - (w00 * ftab[q + e3] + w01 * ftab[q + e7] + w10 * ftab[q1 + e3]
+                             + w11 * ftab[q1 + e7])
+            ii = jj
+            fu = fv
+        else:  # the first (shorter) piece, or every piece when exact: the oracle
             acc[0] = r
             acc[1] = g
             acc[2] = bl
             acc[3] = tr
-            segment(sp, sn, tn - tp, xs, rgb, sig, acc)  # a call: keeps the loop small
-            chained = False
+            _segment(sp, sn, tn - tp, xs, rgb, sig, acc)
             r = acc[0]
             g = acc[1]
             bl = acc[2]
             tr = acc[3]
-        if last or tr < tmin:
+            if not exact:
+                u = min(max((sn - tlo) * tinv, 0.0), top_node)
+                ii = min(int(u), last_node - 1)
+                fu = u - ii
+                chained = True
+        if tr < tmin:
+            ended = True
             break
-        tp = tn
         sp = sn
+        fp = fn
+        tp = tn
         k += 1.0
-        regular = True
+    if not ended and t1 > tp:  # the last (shorter) piece
+        sn = a * _sample(flat, nx, nxy, ix, iy, iz, qx + t1 * dx, qy + t1 * dy, qz + t1 * dz) + b
+        taken += 1
+        acc[0] = r
+        acc[1] = g
+        acc[2] = bl
+        acc[3] = tr
+        if fp and math.isfinite(sn):
+            _segment(sp, sn, t1 - tp, xs, rgb, sig, acc)
+        return taken
     acc[0] = r
     acc[1] = g
     acc[2] = bl
@@ -285,23 +322,58 @@ def _march(flat, nx, ny, nz, nxy, lo, a, b, oi, di, t0, t1, dt, tab, tlo, tinv, 
     return taken
 
 
+@njit(cache=True, nogil=True, _nrt=False)
+def _camera_ray(cam, x, y, width, height, o, d):
+    """:func:`_ray` as a call (once a ray: one copy of its code in each caster)."""
+    return _ray(cam, x, y, width, height, o, d)
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _index_ray(o, d, axis_world, inv_sp, org, lo, hi, t0):
+    """The index-space ray ``oi + t di`` of world ray ``o + t d`` and its
+    parameter range ``(t0, t1)`` in the index box ``[lo, hi]`` (``t1 <= t0``:
+    no hit); returns ``(ox, oy, oz, dx, dy, dz, t0, t1)``."""
+    ox = (o[axis_world[0]] - org[0]) * inv_sp[0]
+    oy = (o[axis_world[1]] - org[1]) * inv_sp[1]
+    oz = (o[axis_world[2]] - org[2]) * inv_sp[2]
+    dx = d[axis_world[0]] * inv_sp[0]
+    dy = d[axis_world[1]] * inv_sp[1]
+    dz = d[axis_world[2]] * inv_sp[2]
+    t1 = np.inf
+    for c in range(3):
+        oc = ox if c == 0 else (oy if c == 1 else oz)
+        dc = dx if c == 0 else (dy if c == 1 else dz)
+        if dc == 0.0:
+            if oc < lo[c] or oc > hi[c]:
+                t1 = -np.inf
+            continue
+        ta = (lo[c] - oc) / dc
+        tb = (hi[c] - oc) / dc
+        if ta > tb:
+            ta, tb = tb, ta
+        t0 = max(t0, ta)
+        t1 = min(t1, tb)
+    return ox, oy, oz, dx, dy, dz, t0, t1
+
+
 @njit(cache=True, nogil=True)
-def cast_rays(flat, nx, ny, nz, nxy, a, b, cam, axis_world, inv_sp, org, rects, tile, ntx, width,
-              height, dt, tab, tlo, tinv, nearest, exact, xs, rgb, sig, tmin, opaque, cell):
-    """Ray-cast whole image tiles through a whole grid (image-space split).
+def cast_rays(flat, nx, ny, nz, a, b, cam, axis_world, inv_sp, org, rects, tile, ntx, width,
+              height, dt, ftab, nodes, tlo, tinv, nearest, exact, xs, rgb, sig, tmin, oflat, nbx,
+              nby, nbz, cell):
+    """Ray-cast sample rectangles through a whole grid (image-space split).
 
     Parameters
     ----------
-    flat : numpy.ndarray, shape (nz * nxy,), any real dtype
-        The grid's samples, ``[z, y, x]`` at ``z * nxy + y * nx + x``. A plane
-        stride ``nxy`` that is an odd number of cache lines keeps the planes a
-        ray crosses from falling into the same cache sets (a power-of-two
-        grid otherwise thrashes them); a memory map is fine: only the pages
-        the rays reach are read.
-    nx, ny, nz, nxy : int
-        Samples per axis and the plane stride.
+    flat : numpy.ndarray, shape (nz * ny * nx,), any real dtype
+        The grid's samples ``[z, y, x]`` at ``(z * ny + y) * nx + x``, in
+        their own type (uint8, int16, uint16, float32, float64; a memory map
+        is fine: only the pages the rays reach are read). Flat arrays are
+        passed in (a reshape in a kernel compiles numba's large shape-error
+        formatting). Values are ``a * data + b``, applied after
+        interpolation (exact: both are linear). A sample whose interpolated
+        value is not finite (a NaN or infinite voxel among its cell's
+        corners) makes the segments that touch it transparent.
     a, b : float
-        Values are ``a * flat + b``.
     cam : numpy.ndarray, shape (17,)
     axis_world, inv_sp, org : numpy.ndarray, shape (3,)
     rects : numpy.ndarray, shape (m, 4), int64
@@ -312,14 +384,15 @@ def cast_rays(flat, nx, ny, nz, nxy, a, b, cam, axis_world, inv_sp, org, rects, 
         Image size in samples.
     dt : float
         Sampling step (world units).
-    tab, tlo, tinv, nearest : pre-integration table
-        (:class:`~mrviz.kernels.preintegrate.PreTable`) and its lookup: nearest
-        nodes, else bilinear
+    ftab, nodes, tlo, tinv, nearest : pre-integration table
+        (:class:`~mrviz.kernels.preintegrate.PreTable`: its ``(nodes, nodes,
+        4)`` float32 table flattened) and its lookup: nearest nodes, else
+        bilinear
     exact : bool
         Integrate every piece exactly instead of looking it up.
     xs, rgb, sig : the resolved transfer function
-    opaque : numpy.ndarray, shape (nbz, nby, nbx), uint8
-        Blocks of ``cell`` voxels that may emit or absorb.
+    oflat, nbx, nby, nbz : numpy.ndarray, shape (nbz * nby * nbx,), uint8
+        Blocks of ``cell`` voxels that may emit or absorb, flattened.
 
     Returns
     -------
@@ -330,8 +403,8 @@ def cast_rays(flat, nx, ny, nz, nxy, a, b, cam, axis_world, inv_sp, org, rects, 
     samples : int
         Ray samples taken.
     """
+    lo = np.zeros(3)
     top = np.array([nx - 1.0, ny - 1.0, nz - 1.0])
-    zero = np.zeros(3)
     cap = 0
     for q in range(rects.shape[0]):
         cap += max(0, rects[q, 1] - rects[q, 0]) * max(0, rects[q, 3] - rects[q, 2])
@@ -340,8 +413,6 @@ def cast_rays(flat, nx, ny, nz, nxy, a, b, cam, axis_world, inv_sp, org, rects, 
     acc = np.empty(4)
     o = np.empty(3)
     d = np.empty(3)
-    oi = np.empty(3)
-    di = np.empty(3)
     m = 0
     taken = 0
     for q in range(rects.shape[0]):
@@ -349,20 +420,23 @@ def cast_rays(flat, nx, ny, nz, nxy, a, b, cam, axis_world, inv_sp, org, rects, 
             ty = y // tile
             for x in range(rects[q, 0], rects[q, 1]):
                 tx = x // tile
-                base = (ty * ntx + tx) * tile * tile
-                tn = _ray(cam, x, y, width, height, o, d)
-                t0, t1 = _clip_box(o, d, axis_world, inv_sp, org, zero, top, oi, di, tn)
+                tn = _camera_ray(cam, x, y, width, height, o, d)
+                ox, oy, oz, dx, dy, dz, t0, t1 = _index_ray(o, d, axis_world, inv_sp, org, lo,
+                                                            top, tn)
                 if not (t1 > t0):
                     continue
                 acc[0] = 0.0
                 acc[1] = 0.0
                 acc[2] = 0.0
                 acc[3] = 1.0
-                taken += _march(flat, nx, ny, nz, nxy, zero, a, b, oi, di, t0, t1, dt, tab, tlo,
-                                tinv, nearest, exact, xs, rgb, sig, tmin, opaque, cell, top, acc)
+                taken += _march(flat, nx, ny, nz, 0.0, 0.0, 0.0, a, b, ox, oy, oz, dx, dy, dz,
+                                t0, t1, dt, ftab, nodes, tlo, tinv, nearest, exact, xs, rgb,
+                                sig, tmin, oflat, nbx, nby, nbz, cell, top[0], top[1], top[2],
+                                acc)
                 if acc[3] >= 1.0:
                     continue
-                keys[m] = np.uint64(base + (y - ty * tile) * tile + (x - tx * tile))
+                keys[m] = np.uint64(((ty * ntx + tx) * tile + (y - ty * tile)) * tile
+                                    + (x - tx * tile))
                 out[m, 0] = acc[0]
                 out[m, 1] = acc[1]
                 out[m, 2] = acc[2]
@@ -372,15 +446,15 @@ def cast_rays(flat, nx, ny, nz, nxy, a, b, cam, axis_world, inv_sp, org, rects, 
 
 
 @njit(cache=True, nogil=True)
-def cast_brick(data, lo, a, b, box_lo, box_hi, top, cam, axis_world, inv_sp, org, rect, width,
-               height, tile, ntx, dt, tab, tlo, tinv, nearest, exact, xs, rgb, sig, tmin, opaque,
-               cell):
+def cast_brick(flat, nx, ny, nz, lo, a, b, box_lo, box_hi, top, cam, axis_world, inv_sp, org,
+               rect, width, height, tile, ntx, dt, ftab, nodes, tlo, tinv, nearest, exact, xs, rgb,
+               sig, tmin, oflat, nbx, nby, nbz, cell):
     """Ray-cast one brick of a grid into a partial image (front to back).
 
     Parameters
     ----------
-    data : numpy.ndarray, shape (nz, ny, nx), C-contiguous
-        The brick's samples, boundary samples included.
+    flat, nx, ny, nz : numpy.ndarray, shape (nz * ny * nx,)
+        The brick's samples ``[z, y, x]``, boundary samples included.
     lo : numpy.ndarray, shape (3,), float64
         Global index ``(x, y, z)`` of ``data[0, 0, 0]``.
     box_lo, box_hi : numpy.ndarray, shape (3,), float64
@@ -397,8 +471,6 @@ def cast_brick(data, lo, a, b, box_lo, box_hi, top, cam, axis_world, inv_sp, org
     keys (m,) uint64, depth (m,) float32 (entry distance), rgba (m, 4)
     float32 premultiplied (records with alpha 0 are not emitted), samples int.
     """
-    nz, ny, nx = data.shape
-    flat = data.reshape(-1)
     cap = max(0, rect[1] - rect[0]) * max(0, rect[3] - rect[2])
     keys = np.empty(cap, np.uint64)
     dep = np.empty(cap, np.float32)
@@ -406,22 +478,22 @@ def cast_brick(data, lo, a, b, box_lo, box_hi, top, cam, axis_world, inv_sp, org
     acc = np.empty(4)
     o = np.empty(3)
     d = np.empty(3)
-    oi = np.empty(3)
-    di = np.empty(3)
     m = 0
     taken = 0
     for y in range(rect[2], rect[3]):
         for x in range(rect[0], rect[1]):
-            tn = _ray(cam, x, y, width, height, o, d)
-            t0, t1 = _clip_box(o, d, axis_world, inv_sp, org, box_lo, box_hi, oi, di, tn)
+            tn = _camera_ray(cam, x, y, width, height, o, d)
+            ox, oy, oz, dx, dy, dz, t0, t1 = _index_ray(o, d, axis_world, inv_sp, org, box_lo,
+                                                        box_hi, tn)
             if not (t1 > t0):
                 continue
             acc[0] = 0.0
             acc[1] = 0.0
             acc[2] = 0.0
             acc[3] = 1.0
-            taken += _march(flat, nx, ny, nz, nx * ny, lo, a, b, oi, di, t0, t1, dt, tab, tlo,
-                            tinv, nearest, exact, xs, rgb, sig, tmin, opaque, cell, top, acc)
+            taken += _march(flat, nx, ny, nz, lo[0], lo[1], lo[2], a, b, ox, oy, oz, dx, dy, dz,
+                            t0, t1, dt, ftab, nodes, tlo, tinv, nearest, exact, xs, rgb, sig,
+                            tmin, oflat, nbx, nby, nbz, cell, top[0], top[1], top[2], acc)
             if acc[3] >= 1.0:
                 continue
             if tile > 0:
@@ -438,4 +510,3 @@ def cast_brick(data, lo, a, b, box_lo, box_hi, top, cam, axis_world, inv_sp, org
             out[m, 3] = 1.0 - acc[3]
             m += 1
     return keys[:m], dep[:m], out[:m], taken
-

@@ -42,8 +42,10 @@ from numba import njit
 
 from mrviz.kernels.composite import sorted_run
 
-#: Rays stop when the transmittance drops below this (error <= TMIN in alpha).
-TMIN = 1e-4
+#: Rays stop when the transmittance drops below this: what is left behind
+#: could change a pixel's colour and alpha by at most TMIN, under half a level
+#: of an 8-bit image.
+TMIN = 1.0 / 512.0
 
 _GL_X = np.array([-0.9061798459386640, -0.5384693101056831, 0.0,
                   0.5384693101056831, 0.9061798459386640])
@@ -66,7 +68,7 @@ def _tf_piece(xs, s):
     return lo - 1
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, _nrt=False)
 def _tf_at(xs, rgb, sig, s):
     """Colour and sigma ``(r, g, b, sigma)`` at scalar ``s`` (constant beyond the ends)."""
     n = xs.shape[0]
@@ -140,6 +142,12 @@ def _piece(r0, g0, b0, sa, r1, g1, b1, sb, ell, acc):
     acc[3] = w * tr
 
 
+@njit(cache=True, nogil=True, _nrt=False)
+def _piece_call(r0, g0, b0, sa, r1, g1, b1, sb, ell, acc):
+    """:func:`_piece` as a call (the rare paths: one copy of its code)."""
+    _piece(r0, g0, b0, sa, r1, g1, b1, sb, ell, acc)
+
+
 @njit(cache=True, nogil=True)
 def segment(s0, s1, length, xs, rgb, sig, acc):
     """Integrate a segment of ``length`` along which the scalar goes linearly
@@ -192,7 +200,7 @@ def _segment_split(s0, s1, length, xs, rgb, sig, acc):
     n = xs.shape[0]
     if s0 == s1 or n == 1 or (s0 <= xs[0] and s1 <= xs[0]) or \
             (s0 >= xs[n - 1] and s1 >= xs[n - 1]):
-        _piece(ra, ga, ba, sa, ra, ga, ba, sa, length, acc)
+        _piece_call(ra, ga, ba, sa, ra, ga, ba, sa, length, acc)
         return
     lo = min(s0, s1)
     hi = max(s0, s1)
@@ -217,7 +225,7 @@ def _segment_split(s0, s1, length, xs, rgb, sig, acc):
             rb, gb, bb, sb = _tf_at(xs, rgb, sig, s1)
         ell = (t - t_prev) * length
         if ell > 0.0:
-            _piece(ra, ga, ba, sa, rb, gb, bb, sb, ell, acc)
+            _piece_call(ra, ga, ba, sa, rb, gb, bb, sb, ell, acc)
         ra, ga, ba, sa = rb, gb, bb, sb
         t_prev = t
 
