@@ -1,42 +1,43 @@
-"""Benchmark of ``mrviz.volume_render`` (issue 6) against VTK's volume mappers.
+"""Benchmark of ``mrviz volume-render`` (issue 19) against VTK's volume mappers.
 
-Inputs
+mrviz is timed as a user times it: the command in a fresh process from the
+shell (``mrviz volume-render ...``), best of ``--repeat`` after one untimed
+warm-up run (numba's cache and the page cache warm). Its job report gives the
+job's own wall time, the ray samples (grids) and the map CPU, hence samples
+per second per core. VTK renders offscreen (EGL / llvmpipe) in this process
+with 2 threads, timed around ``Render()`` after a warm-up render (its reading
+and setup are not counted), at the same sample distance and with the same
+transfer function (VTK's opacity per unit distance ``1 - exp(-sigma)`` for our
+extinction ``sigma`` at every control point).
 
-* the reactor mesh ``../shared/data/reactor_tets.vtu`` (44,832 tets, scalar Temp);
-* a synthetic tetrahedral mesh: the voxels of an ``n^3``-sample grid split
-  into 6 tets each (``n = 97``: 5.3M tets), with a smooth field;
-* a synthetic ``512^3`` float32 grid (the same kind of field) written as ``.npy``.
+Inputs (``--inputs``, default all but ``big``):
 
-Runs, in one process (VTK renders offscreen through EGL on Mesa's llvmpipe):
+``head`` / ``head-color``
+    the real MRI ``t1_head_256.nii.gz`` (256^3 uint8) with the grey ramp of
+    the issue (VTK opacity 0 -> 0.5 per unit length, given to mrviz as a TF
+    file of the equivalent extinction) / the ``viridis`` preset;
+``reactor``
+    the real CFD mesh ``reactor_tets.vtu`` (44,832 tets, scalar Temp), given
+    to mrviz as the ``.vtu`` (cells method, k-d leaves in memory);
+``tets5m``
+    a synthetic 5.3 M-tet mesh (the voxels of a 97^3 field, 6 tets each)
+    written as a ``.vtu``;
+``grid512``
+    a synthetic 512^3 float32 field as ``.npy``;
+``big``
+    a synthetic 1024^3 uint16 raw volume (2 GiB) at 2048^2; prints the
+    peak RSS of the command's process tree (VTK is not run: it needs the
+    volume whole in memory, 2 GiB plus its own copies).
 
-* tets at 1024^2 and 4096^2: mrviz ``faces`` on the local engine with 1 and 2
-  workers; VTK ``vtkProjectedTetrahedraMapper`` and
-  ``vtkUnstructuredGridVolumeRayCastMapper`` (timed around ``Render()``, after
-  one warm-up render, so their setup is not counted);
-* the grid at 1024^2: mrviz ``bricks`` and ``faces`` (voxels as faces, the
-  paper's method) with 1 and 2 workers; VTK ``vtkFixedPointVolumeRayCastMapper``
-  and ``vtkSmartVolumeMapper``;
+Every row prints the command's wall, the job's wall, samples per core-second,
+each VTK mapper's time and image difference (mean |RGB| 0..255), and the
+ratio fastest-VTK / mrviz; with ``--workers 1 2`` also 2 workers over one.
 
-and prints cells/s, fragments/s (faces), rays/s (bricks), the ratios (mrviz 1
-worker against the fastest VTK mapper, bricks against faces, 2 workers against
-1) and, as a second independent check, the mean absolute RGB difference
-(0..255) between mrviz's image and each VTK mapper's on the same camera and
-transfer function (VTK's opacity per unit distance ``1 - exp(-sigma)`` for
-our extinction ``sigma``; its ray casters sample, PT approximates, so a few
-levels of difference are expected). mrviz times are the whole job's wall time
-(worker start, face extraction, map, shuffle, reduce, PNG).
+Example (the issue's table, about 10 minutes)::
 
-Full scale (hours on 2 cores; the 4096^2 faces runs shuffle ~5 GB, the
-512^3 voxel-faces run far more: it is the paper's slow path)::
+    python benchmarks/bench_volume_render.py --sizes 1024 4096 --json out.json
 
-    python benchmarks/bench_volume_render.py --out bench_volume_results.json
-
-Quick check of the whole pipeline at a reduced size (17^3-sample synthetic
-mesh, 64^3 grid, 128^2 / 256^2 images)::
-
-    python benchmarks/bench_volume_render.py --quick
-
-Peers: ``pip install vtk`` (skipped with a note when missing).
+Peers: ``pip install vtk``.
 """
 
 from __future__ import annotations
@@ -45,45 +46,75 @@ import argparse
 import json
 import math
 import os
+import subprocess
 import sys
 import tempfile
 import time
 
 import numpy as np
-from _common import DATA
+from _common import DATA, uptime
 
-HERE = os.path.dirname(os.path.abspath(__file__))
+HEAD = os.path.join(DATA, "t1_head_256.nii.gz")
 REACTOR = os.path.join(DATA, "reactor_tets.vtu")
-#: Default of --vtk-max-work: cells x pixels above which the VTK tet mappers are not run.
-VTK_MAX_WORK = 6e12
+INPUTS = ("head", "head-color", "reactor", "tets5m", "grid512", "big")
 
 
-def field(n: int) -> np.ndarray:
-    """A smooth test field on an ``n^3`` grid, values about -1.5 .. 1.5, float32."""
+def field(n: int, k0: int = 0, k1: int | None = None) -> np.ndarray:
+    """Planes ``k0 .. k1 - 1`` of a smooth test field on an ``n^3`` grid,
+    values about -1.5 .. 1.5, float32."""
     t = np.linspace(0.0, 1.0, n, dtype=np.float32)
-    z, y, x = t[:, None, None], t[None, :, None], t[None, None, :]
+    z, y, x = t[k0:k1, None, None], t[None, :, None], t[None, None, :]
     return (np.sin(6 * x) * np.cos(5 * y) + 0.5 * np.sin(7 * z + 2 * x)).astype(np.float32)
+
+
+def grey_tf(path: str, lo: float, hi: float, top_opacity: float = 0.5, n: int = 17) -> str:
+    """A TF file: grey ramp over ``lo .. hi``, VTK opacity ``0 -> top_opacity``
+    per unit length as the extinction ``-ln(1 - opacity)`` at ``n`` points."""
+    pts = []
+    for t in np.linspace(0.0, 1.0, n):
+        pts.append([lo + t * (hi - lo), t, t, t, -math.log(1.0 - top_opacity * t)])
+    with open(path, "w") as f:
+        json.dump({"points": pts, "scalar": "data", "length": "world"}, f)
+    return path
 
 
 # --------------------------------------------------------------------------- mrviz
 
 
-def run_mrviz(inp, out, size, workers, **kw) -> dict:
-    from mrviz.api import volume_render
+def mrviz_command(inp: str, out: str, size: int, workers: int, extra: list[str]) -> list[str]:
+    return ["mrviz", "volume-render", inp, "-o", out, "--size", f"{size}x{size}",
+            "--workers", str(workers), "--background", "black", "--no-progress",
+            "--overwrite", *extra]
 
-    t = time.perf_counter()
-    res = volume_render(inp, out, size=size, engine="local", workers=workers,
-                        background="black", **kw)
-    wall = time.perf_counter() - t
-    c = res.counters
-    st = res.report["steps"][0]
-    return {"wall": wall, "job_wall": res.report.get("wall"),
-            "map_wall": st["map"]["wall"], "map_cpu": st["map"]["cpu"],
-            "reduce_wall": st["reduce"]["wall"], "method": res.report["volume_render"]["method"],
-            "ray_samples": int(c.get("ray_samples", 0)),
+
+def time_command(cmd: list[str], repeat: int, rss: bool = False) -> dict:
+    """Best wall of ``repeat`` runs of ``cmd`` from a fresh process after one
+    warm-up, with the best run's job report (and peak RSS of the tree)."""
+    out = cmd[cmd.index("-o") + 1]
+    report = os.path.splitext(out)[0] + ".report.json"
+    best = None
+    for i in range(repeat + 1):
+        wrap = ["/usr/bin/time", "-f", "%M"] if rss else []
+        t = time.perf_counter()
+        p = subprocess.run(wrap + cmd, capture_output=True, text=True)
+        wall = time.perf_counter() - t
+        if p.returncode != 0:
+            raise SystemExit(f"{' '.join(cmd)} failed ({p.returncode}):\n{p.stderr[-2000:]}")
+        if i == 0:
+            continue  # the warm-up
+        if best is None or wall < best["wall"]:
+            with open(report) as f:
+                rep = json.load(f)
+            best = {"wall": wall, "report": rep}
+    rep = best["report"]
+    st = rep["steps"][0]
+    c = rep["counters"]
+    return {"wall": best["wall"], "job_wall": rep["wall"], "map_cpu": st["map"]["cpu"],
+            "map_wall": st["map"]["wall"], "reduce_wall": st["reduce"]["wall"],
+            "samples": int(c.get("ray_samples", 0)),
             "fragments": int(c.get("fragments_generated", 0)),
-            "rays": int(c.get("rays", 0)), "partials": int(c.get("partials", 0)),
-            "faces": int(c.get("faces", 0)), "peak_rss": res.report.get("peak_rss")}
+            "peak_rss": rep.get("peak_rss"), "method": rep["volume_render"]["method"],
+            "integration": rep["volume_render"]["integration"]}
 
 
 # --------------------------------------------------------------------------- VTK
@@ -114,16 +145,15 @@ def _vtk_props(res, unit: float = 1.0):
     return prop
 
 
-def run_vtk(data, mapper_name: str, cam, res, repeat: int = 2, step: float | None = None
-            ) -> tuple[float, np.ndarray]:
-    """Seconds per ``Render()`` and the (h, w, 3) uint8 image.
-
-    ``step``: the ray casters' sampling distance (world units), fixed (no
-    automatic adjustment), so they take the samples mrviz takes.
-    """
+def run_vtk(data, mapper_name: str, cam, res, repeat: int = 3, step: float | None = None
+            ) -> tuple[float, float, np.ndarray]:
+    """Best seconds of ``repeat`` ``Render()`` calls, their CPU seconds, and
+    the (h, w, 3) uint8 image. ``step``: the ray casters' sample distance
+    (world units), fixed (no automatic adjustment)."""
     import vtk
     from vtk.util import numpy_support as ns
 
+    vtk.vtkMultiThreader.SetGlobalMaximumNumberOfThreads(2)
     mapper = getattr(vtk, mapper_name)()
     mapper.SetInputData(data)
     if step is not None and hasattr(mapper, "SetSampleDistance"):
@@ -152,12 +182,13 @@ def run_vtk(data, mapper_name: str, cam, res, repeat: int = 2, step: float | Non
         c.SetParallelScale(cam.ortho_height / 2)
     ren.ResetCameraClippingRange()
     win.Render()  # warm-up: uploads, sorting structures
-    t = time.perf_counter()
-    c = time.process_time()
+    best, cpu = float("inf"), 0.0
     for _ in range(repeat):
+        t, c0 = time.perf_counter(), time.process_time()
         win.Render()
-    sec = (time.perf_counter() - t) / repeat
-    run_vtk.cpu = (time.process_time() - c) / repeat  # all of VTK's threads
+        sec = time.perf_counter() - t
+        if sec < best:
+            best, cpu = sec, time.process_time() - c0
     w2i = vtk.vtkWindowToImageFilter()
     w2i.SetInput(win)
     w2i.ReadFrontBufferOff()
@@ -165,7 +196,7 @@ def run_vtk(data, mapper_name: str, cam, res, repeat: int = 2, step: float | Non
     img = ns.vtk_to_numpy(w2i.GetOutput().GetPointData().GetScalars())
     img = img.reshape(cam.height, cam.width, -1)[::-1, :, :3]  # VTK rows go up
     win.Finalize()
-    return sec, img
+    return best, cpu, img
 
 
 def vtk_ugrid(mesh):
@@ -188,20 +219,22 @@ def vtk_ugrid(mesh):
     return ug
 
 
-def vtk_image(values):
+def vtk_image(values: np.ndarray, spacing=(1.0, 1.0, 1.0)):
+    """A vtkImageData of ``values[z, y, x]`` in its own dtype."""
     import vtk
     from vtk.util import numpy_support as ns
 
     nz, ny, nx = values.shape
     img = vtk.vtkImageData()
     img.SetDimensions(nx, ny, nz)
-    s = ns.numpy_to_vtk(np.ascontiguousarray(values, np.float32).ravel(), deep=1)
+    img.SetSpacing(*spacing)
+    s = ns.numpy_to_vtk(np.ascontiguousarray(values).ravel(), deep=1)
     s.SetName("s")
     img.GetPointData().SetScalars(s)
     return img
 
 
-# --------------------------------------------------------------------------- driver
+# --------------------------------------------------------------------------- rows
 
 
 def _diff(png: str, ref: np.ndarray) -> float:
@@ -210,281 +243,169 @@ def _diff(png: str, ref: np.ndarray) -> float:
     return float(np.abs(read_png(png)[..., :3].astype(int) - ref.astype(int)).mean())
 
 
-def bench_tets(name, mesh, sizes, tmp, rows, use_vtk, tf, vtk_max_work=VTK_MAX_WORK,
-               faces_too=False):
-    """mrviz ``cells`` on the mesh converted to ``.tets`` (the conversion timed
-    apart, as VTK's data loading is), beside VTK's tet mappers; ``faces`` (the
-    oracle) too when asked: the mean difference to it is printed."""
-    from mrviz.io.tets import write_tets
+def bench_input(name, inp, size, workers, tmp, extra, vtk_data, mappers, repeat, step=None,
+                rss=False):
+    """One row: the command at each worker count, then each VTK mapper on the
+    same camera and transfer function (from the job's own plan)."""
     from mrviz.jobs.volume_render import build_volume_job
+    from mrviz.kernels import transfer
 
-    tets = os.path.join(tmp, f"{name.split()[0]}.tets")
-    t = time.perf_counter()
-    write_tets(mesh, tets)
-    convert = time.perf_counter() - t
-    print(f"  {name}: converted to .tets in {convert:.2f}s")
-    ug = vtk_ugrid(mesh) if use_vtk else None
-    volume_render_warm(tets, tmp, tf, methods=("cells",))
-    for size in sizes:
-        out = os.path.join(tmp, f"{name.split()[0]}_{size[0]}.png")
-        r1 = run_mrviz(tets, out, size, 1, tf=tf)
-        r2 = run_mrviz(tets, out, size, 2, tf=tf)
-        row = {"input": name, "method": "cells", "cells": len(mesh.tets), "size": list(size),
-               "convert_seconds": convert, "mrviz_w1": r1, "mrviz_w2": r2,
-               "cells_per_s_w1": len(mesh.tets) / r1["wall"],
-               "fragments_per_s_w1": r1["fragments"] / r1["wall"],
-               "w2_over_w1": r1["wall"] / r2["wall"]}
-        if faces_too:
-            ref = os.path.join(tmp, f"{name.split()[0]}_{size[0]}_faces.png")
-            rf = run_mrviz(mesh, ref, size, 2, tf=tf)
-            row["faces_w2"] = rf
-            row["cells_vs_faces_mean_abs_rgb_diff"] = _diff(out, _read_rgb(ref))
-            print(f"  faces (the oracle) w2 {rf['wall']:.2f}s; cells vs faces mean |RGB diff| "
-                  f"{row['cells_vs_faces_mean_abs_rgb_diff']:.3f}/255")
-        work = len(mesh.tets) * size[0] * size[1]
-        if use_vtk and work > vtk_max_work:
-            row["vtk_skipped"] = (f"{len(mesh.tets):,} cells x {size[0]}^2 pixels is above "
-                                  f"--vtk-max-work {vtk_max_work:.0e}")
-            print(f"  VTK skipped: {row['vtk_skipped']}")
-        elif use_vtk:
-            _, plan = build_volume_job(tets, out, size=size, tf=tf)
-            res = _resolved(tf, mesh)
-            for mp in ("vtkProjectedTetrahedraMapper", "vtkUnstructuredGridVolumeRayCastMapper"):
-                try:
-                    sec, img = run_vtk(ug, mp, plan.camera, res)
-                    row[mp] = {"seconds": sec, "cpu": run_vtk.cpu,
-                               "mean_abs_rgb_diff": _diff(out, img)}
-                except Exception as e:  # a peer failing is reported, not fatal
-                    row[mp] = {"error": str(e)[:200]}
-            best = min((v["seconds"] for k, v in row.items() if k.startswith("vtk")
-                        and "seconds" in v), default=None)
-            row["vtk_best_over_mrviz_w1"] = best and best / r1["wall"]
-            row["vtk_best_over_mrviz_w2"] = best and best / r2["wall"]
-        rows.append(row)
-        _print_row(row)
+    out = os.path.join(tmp, f"{name}_{size}.png")
+    row = {"input": name, "size": size, "load": uptime()}
+    for w in workers:
+        row[f"mrviz_w{w}"] = time_command(mrviz_command(inp, out, size, w, extra), repeat, rss)
+    wmax = max(workers)
+    png = out
+    if vtk_data is not None:
+        tf = extra[extra.index("--tf") + 1] if "--tf" in extra else "viridis"
+        kw = {"scalar": extra[extra.index("--scalar") + 1]} if "--scalar" in extra else {}
+        _, plan = build_volume_job(inp, os.path.join(tmp, "plan.png"), size=(size, size),
+                                   tf=tf, overwrite=True, **kw)
+        data, rng, diag = vtk_data
+        res = transfer.get(tf).resolve(rng, diag)
+        for mp in mappers:
+            try:
+                sec, cpu, img = run_vtk(data, mp, plan.camera, res, repeat,
+                                        step=plan.step if step is None else step)
+                row[mp] = {"seconds": sec, "cpu": cpu, "mean_abs_rgb_diff": _diff(png, img)}
+            except Exception as e:  # a peer failing is reported, not fatal
+                row[mp] = {"error": str(e)[:200]}
+        best = min((v["seconds"] for k, v in row.items() if k.startswith("vtk")
+                    and "seconds" in v), default=None)
+        if best:
+            row["vtk_best"] = best
+            row["ratio"] = best / row[f"mrviz_w{wmax}"]["wall"]
+    if len(workers) > 1:
+        row["w2_over_w1"] = row[f"mrviz_w{min(workers)}"]["wall"] / row[f"mrviz_w{wmax}"]["wall"]
+    print_row(row, workers)
+    return row
 
 
-def _read_rgb(png):
-    from mrviz.io.image import read_png
-
-    return read_png(png)[..., :3]
-
-
-def field_block(n, k0, k1, j0, j1, i0, i1):
-    """Samples ``[k0:k1, j0:j1, i0:i1]`` of :func:`field` (n) without the rest."""
-    t = np.linspace(0.0, 1.0, n, dtype=np.float32)
-    z, y, x = t[k0:k1, None, None], t[None, j0:j1, None], t[None, None, i0:i1]
-    return (np.sin(6 * x) * np.cos(5 * y) + 0.5 * np.sin(7 * z + 2 * x)).astype(np.float32)
-
-
-def write_synthetic_tets(path, n, leaf=32):
-    """The voxels of an ``n^3``-sample field as 6 tets each, written to ``.tets``
-    leaf by leaf (boxes of ``leaf^3`` voxels): the mesh is never whole in memory."""
-    from mrviz.io.tetmesh import grid_to_tets
-    from mrviz.io.tets import TetsWriter
-
-    w = TetsWriter(path, "s", f"synthetic {n}^3")
-    try:
-        for k0 in range(0, n - 1, leaf):
-            for j0 in range(0, n - 1, leaf):
-                for i0 in range(0, n - 1, leaf):
-                    k1, j1, i1 = (min(n, v + leaf + 1) for v in (k0, j0, i0))
-                    sub = field_block(n, k0, k1, j0, j1, i0, i1)
-                    t = grid_to_tets(sub, spacing=(1.0,) * 3, origin=(i0, j0, k0))
-                    w.add_leaf(t.points, t.scalar, t.tets)
-        return w.close()
-    except BaseException:
-        w.abort()
-        raise
-
-
-def bench_huge(n, size, tmp, rows, tf, workers=2, memory=None):
-    """A tet mesh larger than one task's memory, written to ``.tets`` leaf by
-    leaf and rendered from it; prints the whole job's peak RSS."""
-    path = os.path.join(tmp, f"synthetic_{n}.tets")
-    t = time.perf_counter()
-    cells = write_synthetic_tets(path, n)
-    gen = time.perf_counter() - t
-    nbytes = sum(os.path.getsize(os.path.join(path, f)) for f in os.listdir(path))
-    print(f"  synthetic {n}^3: {cells:,} tets, {nbytes / 2**30:.2f} GiB of .tets written in "
-          f"{gen:.1f}s")
-    out = os.path.join(tmp, f"huge_{size}.png")
-    kw = {"memory": memory} if memory else {}
-    r = run_mrviz(path, out, (size, size), workers, tf=tf, **kw)
-    row = {"input": f"synthetic {n}^3 .tets", "method": "cells", "cells": cells,
-           "tets_bytes": nbytes, "size": [size, size], "mrviz": r}
-    print(f"  rendered at {size}^2 with {workers} workers: {r['wall']:.1f}s, map "
-          f"{r['map_wall']:.1f}s ({r['map_cpu']:.1f}s cpu), peak RSS "
-          f"{(r['peak_rss'] or 0) / 2**20:.0f} MiB (all processes), "
-          f"{r['fragments']:,} fragments")
-    rows.append(row)
-
-
-def bench_grid(npy, values, size, tmp, rows, use_vtk, tf, faces_too=True):
-    from mrviz.jobs.volume_render import build_volume_job
-
-    walls = {}
-    volume_render_warm(npy, tmp, tf)
-    for method in ("rays", "bricks", "faces") if faces_too else ("rays", "bricks"):
-        out = os.path.join(tmp, f"grid_{method}.png")
-        r1 = run_mrviz(npy, out, size, 1, method=method, tf=tf)
-        r2 = run_mrviz(npy, out, size, 2, method=method, tf=tf)
-        walls[method] = r1["wall"]
-        row = {"input": "grid " + "x".join(map(str, values.shape[::-1])), "method": method,
-               "cells": int(np.prod(np.array(values.shape) - 1)),
-               "size": list(size), "mrviz_w1": r1, "mrviz_w2": r2,
-               "cells_per_s_w1": float(np.prod(np.array(values.shape) - 1)) / r1["wall"],
-               "w2_over_w1": r1["wall"] / r2["wall"]}
-        if method in ("bricks", "rays"):
-            row["rays_per_s_w1"] = r1["rays"] / r1["wall"]
-        else:
-            row["fragments_per_s_w1"] = r1["fragments"] / r1["wall"]
-        if use_vtk and method == "rays":
-            _, plan = build_volume_job(npy, out, size=size, tf=tf)
-            from mrviz.kernels import transfer as TFN
-
-            res = TFN.get(tf).resolve((float(values.min()), float(values.max())),
-                                      float(np.linalg.norm(np.array(values.shape) - 1)))
-            img_data = vtk_image(values)
-            for mp in ("vtkFixedPointVolumeRayCastMapper", "vtkSmartVolumeMapper"):
-                try:
-                    sec, img = run_vtk(img_data, mp, plan.camera, res, step=plan.step)
-                    row[mp] = {"seconds": sec, "cpu": run_vtk.cpu,
-                               "mean_abs_rgb_diff": _diff(out, img)}
-                except Exception as e:
-                    row[mp] = {"error": str(e)[:200]}
-            best = min((v["seconds"] for k, v in row.items() if k.startswith("vtk")
-                        and "seconds" in v), default=None)
-            row["vtk_best_over_mrviz_w1"] = best and best / r1["wall"]
-            row["vtk_best_over_mrviz_w2"] = best and best / r2["wall"]
-        rows.append(row)
-        _print_row(row)
-    if "rays" in walls and "bricks" in walls:
-        print(f"  rays speed-up over bricks (1 worker): {walls['bricks'] / walls['rays']:.1f}x")
-    if "faces" in walls:
-        print(f"  bricks speed-up over faces (1 worker): {walls['faces'] / walls['bricks']:.1f}x")
-        rows.append({"bricks_over_faces": walls["faces"] / walls["bricks"]})
-
-
-def volume_render_warm(inp, tmp, tf, methods=("rays", "bricks")):
-    """One small untimed render per method (numba's cache and the page cache),
-    as the VTK mappers get a warm-up render."""
-    from mrviz.api import volume_render
-
-    for method in methods:
-        volume_render(inp, os.path.join(tmp, "warm.png"), size=(32, 32), engine="inline",
-                      method=method, tf=tf)
-
-
-def _resolved(tf, mesh):
-    from mrviz.kernels import transfer as TFN
-
-    b = mesh.bounds
-    return TFN.get(tf).resolve((float(mesh.scalar.min()), float(mesh.scalar.max())),
-                               float(np.linalg.norm(b[1] - b[0])))
-
-
-def _print_row(row):
-    r1, r2 = row["mrviz_w1"], row["mrviz_w2"]
-    rate = (f"{row['fragments_per_s_w1'] / 1e6:.2f} Mfrag/s" if "fragments_per_s_w1" in row
-            else f"{row['rays_per_s_w1'] / 1e6:.2f} Mrays/s")
-    line = (f"{row['input']:>14} {row['method']:>6} {row['size'][0]:>5}^2  "
-            f"w1 {r1['wall']:7.2f}s  w2 {r2['wall']:7.2f}s  w2/w1 {row['w2_over_w1']:.2f}x  "
-            f"{row['cells_per_s_w1'] / 1e6:.2f} Mcells/s  {rate}")
-    line += (f"\n{'':>22}mrviz w2: map {r2['map_wall']:.2f}s wall, {r2['map_cpu']:.2f}s cpu "
-             f"(all tasks), reduce {r2['reduce_wall']:.2f}s wall, method {r2['method']}")
-    if r2.get("ray_samples"):
-        line += f", {r2['ray_samples'] / 1e6:.0f}M samples"
+def print_row(row, workers):
+    line = f"{row['input']:>10} {row['size']:>5}^2  load {row['load']}"
+    for w in workers:
+        r = row[f"mrviz_w{w}"]
+        rate = ""
+        if r["samples"]:
+            rate = f", {r['samples'] / 1e6:.1f} M samples, " \
+                   f"{r['samples'] / max(r['map_cpu'], 1e-9) / 1e6:.1f} M samples/core-s"
+        line += (f"\n    mrviz {w} worker(s): command {r['wall']:.2f} s, job {r['job_wall']:.2f} s"
+                 f" (map {r['map_wall']:.2f} s wall {r['map_cpu']:.2f} s cpu, reduce "
+                 f"{r['reduce_wall']:.2f} s){rate}; {r['method']}, {r['integration']}")
+        if r.get("peak_rss"):
+            line += f"; peak RSS (job report) {r['peak_rss'] / 2**20:.0f} MiB"
     for k, v in row.items():
         if k.startswith("vtk") and isinstance(v, dict):
-            line += (f"\n{'':>22}{k}: " + (f"{v['seconds']:.2f}s"
-                                           + (f" ({v['cpu']:.2f}s cpu)" if "cpu" in v else "")
-                                           + f", mean |RGB diff| {v['mean_abs_rgb_diff']:.1f}/255"
-                                           if "seconds" in v else v["error"]))
-    if row.get("vtk_best_over_mrviz_w1"):
-        line += f"\n{'':>22}fastest VTK / mrviz w1 = {row['vtk_best_over_mrviz_w1']:.2f}x"
-    if row.get("vtk_best_over_mrviz_w2"):
-        line += f"\n{'':>22}fastest VTK / mrviz w2 = {row['vtk_best_over_mrviz_w2']:.2f}x"
+            line += (f"\n    {k}: " + (f"{v['seconds']:.3f} s ({v['cpu']:.2f} s cpu), mean |RGB "
+                                        f"diff| {v['mean_abs_rgb_diff']:.2f}/255"
+                                        if "seconds" in v else v["error"]))
+    if row.get("ratio"):
+        line += f"\n    fastest VTK / mrviz command = {row['ratio']:.2f}x"
+    if row.get("w2_over_w1"):
+        line += f"\n    {max(workers)} workers / 1 = {row['w2_over_w1']:.2f}x"
     print(line, flush=True)
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def write_vtu(mesh, path: str) -> None:
+    import meshio
+
+    meshio.write(path, meshio.Mesh(mesh.points, [("tetra", mesh.tets)],
+                                   point_data={"s": mesh.scalar}), binary=True)
+
+
+def write_big(path: str, n: int = 1024) -> None:
+    """A synthetic ``n^3`` uint16 raw volume, written plane by plane."""
+    from mrviz.io.volume import check_dtype
+
+    check_dtype("<u2", path)
+    with open(path + ".json", "w") as f:
+        json.dump({"shape": [n, n, n], "dtype": "<u2"}, f)
+    with open(path, "wb") as f:
+        for k in range(0, n, 64):
+            v = field(n, k, min(n, k + 64))
+            f.write(((v + 1.5) * (65535 / 3.0)).clip(0, 65535).astype("<u2").tobytes())
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="reduced sizes (a minute or two)")
-    ap.add_argument("--out", default=None, help="write the results as JSON here")
-    ap.add_argument("--tf", default="viridis")
+    ap.add_argument("--inputs", nargs="+", choices=INPUTS,
+                    default=["head", "head-color", "reactor", "tets5m", "grid512"])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1024])
+    ap.add_argument("--workers", type=int, nargs="+", default=[2])
+    ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--no-vtk", action="store_true")
-    ap.add_argument("--tet-n", type=int, default=None,
-                    help="samples per side of the synthetic tet mesh (6 (n-1)^3 tets; default 97)")
-    ap.add_argument("--tet-sizes", type=int, nargs="+", default=None,
-                    help="image sides for the tet meshes (default 1024 4096)")
-    ap.add_argument("--grid", type=int, default=None, help="grid side (default 512)")
-    ap.add_argument("--no-tets", action="store_true", help="only the structured grid")
-    ap.add_argument("--no-grid", action="store_true", help="skip the structured grid")
-    ap.add_argument("--huge", type=int, default=None, metavar="N",
-                    help="also a synthetic N^3-sample tet mesh (6 (N-1)^3 tets; 205: 50.9M) "
-                         "written as .tets leaf by leaf and rendered at --huge-size")
-    ap.add_argument("--huge-size", type=int, default=2048)
-    ap.add_argument("--huge-memory", default=None, help="--memory of the huge render")
-    ap.add_argument("--no-grid-faces", action="store_true",
-                    help="skip the grid's voxels-as-faces runs (the paper's slow path)")
-    ap.add_argument("--grid-only", default=None, metavar="VOLUME",
-                    help="a volume file (e.g. a NIfTI MRI) instead of the synthetic grid")
-    ap.add_argument("--vtk-max-work", type=float, default=VTK_MAX_WORK,
-                    help="skip the VTK tet mappers above cells x pixels (default 6e12: "
-                         "5.3M tets at 1024^2 runs, at 4096^2 it does not)")
+    ap.add_argument("--tmp", default=None, help="scratch folder (default: a temporary one)")
+    ap.add_argument("--json", default=None, help="append the rows as JSON here")
     args = ap.parse_args(argv)
-    from mrviz.engines.forkserver import prestart
-
-    prestart(("mrviz.jobs.volume_render",))  # as `mrviz volume-render` does
-
-    from mrviz.io.tetmesh import grid_to_tets, read_tetmesh
-
     use_vtk = not args.no_vtk and vtk_available()
-    if not use_vtk:
-        print("VTK peers skipped (pip install vtk)")
-    tet_sizes = [(128, 128), (256, 256)] if args.quick else [(1024, 1024), (4096, 4096)]
-    if args.tet_sizes:
-        tet_sizes = [(t, t) for t in args.tet_sizes]
-    nsyn = args.tet_n or (17 if args.quick else 97)
-    ngrid = args.grid or (64 if args.quick else 512)
-    gsize = (128, 128) if args.quick else (1024, 1024)
-    rows: list[dict] = []
-    with tempfile.TemporaryDirectory(prefix="bench_volume_") as tmp:
-        if not args.no_tets:
-            reactor = read_tetmesh(REACTOR, "Temp")
-            bench_tets("reactor", reactor, tet_sizes, tmp, rows, use_vtk, args.tf,
-                       args.vtk_max_work, faces_too=True)
-            syn = grid_to_tets(field(nsyn))
-            print(f"synthetic mesh: {len(syn.tets):,} tets")
-            bench_tets(f"synthetic {nsyn}^3", syn, tet_sizes, tmp, rows, use_vtk, args.tf,
-                       args.vtk_max_work)
-            del syn
-        if args.huge:
-            from mrviz.commands._common import parse_size
+    print(f"load {uptime()}; VTK {'on' if use_vtk else 'skipped'}", flush=True)
+    rows = []
+    grid_mappers = ("vtkFixedPointVolumeRayCastMapper", "vtkSmartVolumeMapper")
+    tet_mappers = ("vtkProjectedTetrahedraMapper", "vtkUnstructuredGridVolumeRayCastMapper")
+    with tempfile.TemporaryDirectory(prefix="bench_volume_", dir=args.tmp) as tmp:
+        for name in args.inputs:
+            vtk_data, mappers, extra, step, sizes = None, grid_mappers, [], None, args.sizes
+            if name in ("head", "head-color"):
+                from mrviz.io.volume import open_volume
 
-            bench_huge(args.huge, args.huge_size, tmp, rows, args.tf,
-                       memory=parse_size(args.huge_memory) if args.huge_memory else None)
-        if args.no_grid:
-            pass
-        elif args.grid_only:
-            from mrviz.io.volume import open_volume
+                vol = open_volume(HEAD)
+                a = np.asarray(vol.memmap())
+                rng = (float(a.min()), float(a.max()))
+                tf = grey_tf(os.path.join(tmp, "grey.json"), *rng) if name == "head" \
+                    else "viridis"
+                extra = ["--tf", tf]
+                inp = HEAD
+                if use_vtk:
+                    vtk_data = (vtk_image(a, vol.array_spacing()), rng,
+                                float(np.linalg.norm(np.array(a.shape) - 1)))
+            elif name == "reactor":
+                from mrviz.io.tetmesh import read_tetmesh
 
-            vol = open_volume(args.grid_only)
-            values = vol.read_slab(0, vol.shape[0]).astype(np.float32)
-            npy = os.path.join(tmp, "grid.npy")  # VTK and mrviz see the same float32 samples
-            np.save(npy, values)
-        else:
-            values = field(ngrid)
-            npy = os.path.join(tmp, "grid.npy")
-            np.save(npy, values)
-        if not args.no_grid:
-            bench_grid(npy, values, gsize, tmp, rows, use_vtk, args.tf,
-                       faces_too=not args.no_grid_faces)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(rows, f, indent=1, default=float)
-        print(f"results: {args.out}")
+                inp, extra, sizes = REACTOR, ["--scalar", "Temp"], [1024]
+                mappers = tet_mappers
+                if use_vtk:
+                    m = read_tetmesh(REACTOR, "Temp")
+                    vtk_data = (vtk_ugrid(m), (float(m.scalar.min()), float(m.scalar.max())),
+                                float(np.linalg.norm(m.bounds[1] - m.bounds[0])))
+            elif name == "tets5m":
+                from mrviz.io.tetmesh import grid_to_tets
+
+                m = grid_to_tets(field(97))
+                inp, sizes, mappers = os.path.join(tmp, "tets5m.vtu"), [1024], tet_mappers
+                write_vtu(m, inp)
+                print(f"  wrote {inp}: {len(m.tets):,} tets", flush=True)
+                if use_vtk:
+                    vtk_data = (vtk_ugrid(m), (float(m.scalar.min()), float(m.scalar.max())),
+                                float(np.linalg.norm(m.bounds[1] - m.bounds[0])))
+            elif name == "grid512":
+                v = field(512)
+                inp = os.path.join(tmp, "grid512.npy")
+                np.save(inp, v)
+                if use_vtk:
+                    vtk_data = (vtk_image(v), (float(v.min()), float(v.max())),
+                                float(np.linalg.norm(np.array(v.shape) - 1)))
+            else:  # big
+                inp = os.path.join(tmp, "big.raw")
+                t = time.perf_counter()
+                write_big(inp)
+                print(f"  wrote {inp} (2 GiB) in {time.perf_counter() - t:.1f} s", flush=True)
+                sizes, mappers = [2048], ()
+            for size in sizes:
+                rows.append(bench_input(name, inp, size, args.workers, tmp, extra,
+                                        vtk_data if mappers else None, mappers, args.repeat,
+                                        step, rss=name == "big"))
+            del vtk_data
+    if args.json:
+        old = []
+        if os.path.exists(args.json):
+            with open(args.json) as f:
+                old = json.load(f)
+        with open(args.json, "w") as f:
+            json.dump(old + rows, f, indent=1, default=float)
+        print(f"results: {args.json}")
     return 0
 
 
