@@ -85,11 +85,11 @@ def main(argv: list[str] | None = None) -> int:
     args, extras = parser.parse_known_args(argv)
     if extras:
         _command_parser(parser, args.command).unknown(extras)  # type: ignore[attr-defined]
-    from mrviz.kernels.compile_notice import enable
+    from mrviz.kernels.compile_notice import enabled
 
-    enable()  # "compiling kernels" once on stderr when numba's cache is cold
     try:
-        with terminate_as_interrupt():
+        # "compiling kernels" once on stderr when numba's cache is cold
+        with enabled(), terminate_as_interrupt():
             return int(args.func(args) or 0)
     except Terminated:
         print("mrviz: terminated", file=sys.stderr)

@@ -1,8 +1,10 @@
 """Say once, on stderr, that numba is compiling kernels (a cold cache: the
 first run after an install or an upgrade), whichever process compiles first.
 
-The CLI calls :func:`enable` in its process; it sets ``MRVIZ_COMPILE_NOTICE``
-to a marker path that worker processes inherit, and every process that imports
+The CLI runs each command inside :func:`enabled`; it sets ``MRVIZ_COMPILE_NOTICE``
+to a marker path that worker processes inherit (and removes both when the
+command ends, so a later command in the same process, or a process it starts
+afterwards, is told afresh), and every process that imports
 :mod:`mrviz.kernels` listens for numba's ``numba:compile`` event (numba fires
 it only when a kernel is not in its disk cache). The first listener to create
 the marker file prints the line; the others stay silent.
@@ -10,7 +12,7 @@ the marker file prints the line; the others stay silent.
 
 from __future__ import annotations
 
-import atexit
+import contextlib
 import os
 import sys
 import tempfile
@@ -20,14 +22,23 @@ ENV = "MRVIZ_COMPILE_NOTICE"
 MESSAGE = "mrviz: compiling kernels (first run only; numba caches them for later runs)"
 
 
-def enable() -> None:
-    """Turn the notice on for this process and the workers it starts."""
-    if ENV in os.environ:
+@contextlib.contextmanager
+def enabled():
+    """Turn the notice on for this process and the workers it starts, for the
+    ``with`` block (a no-op inside an outer one)."""
+    global _announced
+    if os.environ.get(ENV):
+        yield
         return
     marker = os.path.join(tempfile.gettempdir(), f".mrviz-compile-{uuid.uuid4().hex[:12]}")
     os.environ[ENV] = marker
-    atexit.register(_remove, marker)
+    _announced = False
     listen()
+    try:
+        yield
+    finally:
+        os.environ.pop(ENV, None)
+        _remove(marker)
 
 
 def listen() -> None:
