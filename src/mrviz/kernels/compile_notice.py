@@ -3,8 +3,8 @@ first run after an install or an upgrade), whichever process compiles first.
 
 The CLI runs each command inside :func:`enabled`; it sets ``MRVIZ_COMPILE_NOTICE``
 to a marker path that worker processes inherit (and removes both when the
-command ends, so a later command in the same process, or a process it starts
-afterwards, is told afresh), and every process that imports
+command ends, so a process started afterwards is told afresh; a process says
+it at most once), and every process that imports
 :mod:`mrviz.kernels` listens for numba's ``numba:compile`` event (numba fires
 it only when a kernel is not in its disk cache). The first listener to create
 the marker file prints the line; the others stay silent.
@@ -26,13 +26,11 @@ MESSAGE = "mrviz: compiling kernels (first run only; numba caches them for later
 def enabled():
     """Turn the notice on for this process and the workers it starts, for the
     ``with`` block (a no-op inside an outer one)."""
-    global _announced
     if os.environ.get(ENV):
         yield
         return
     marker = os.path.join(tempfile.gettempdir(), f".mrviz-compile-{uuid.uuid4().hex[:12]}")
     os.environ[ENV] = marker
-    _announced = False
     listen()
     try:
         yield
