@@ -40,6 +40,10 @@ __all__ = ["JobResult", "baseline", "isosurface", "render", "render_isosurface",
            "run", "simplify", "volume_render"]
 
 
+#: The many-view options of the image calls (:mod:`mrviz.jobs.views`).
+VIEW_OPTIONS = ("orbit", "elevations", "views", "fps", "dzi")
+
+
 def _run(job: Job, engine: str, workers: int | None, reducers: int | None,
          memory: int | None, split_bytes: int | None, spark_master: str | None,
          dask_scheduler: str | None, dask_shuffle: str, client: Any, max_attempts: int,
@@ -171,6 +175,28 @@ def render(
     from mrviz.jobs.render import build_render_job, render_summary
 
     _expect(input, ("mesh", "soup"), "render")
+    views = {k: options.pop(k) for k in VIEW_OPTIONS if k in options}
+    if str(output).lower().endswith((".cdb", ".mp4")) or any(
+            views.get(k) is not None for k in ("orbit", "elevations", "views")):
+        from mrviz.jobs.views import build_views_job, view_list, views_summary
+
+        vl = view_list(views.get("orbit"), views.get("elevations"), views.get("views"),
+                       azimuth, elevation, zoom)
+        _check_report(report, input_files(input, views.get("views")),
+                      [(str(output), "views")], overwrite)
+        job, vplan, vps = build_views_job(
+            input, output, vl, size=size, supersample=supersample, effect=effect,
+            opacity=opacity, colormap=colormap, ortho=ortho, zoom=zoom,
+            dzi=bool(views.get("dzi")), fps=float(views.get("fps") or 24.0),
+            workers=workers, reducers=reducers, memory=memory, split_bytes=split_bytes,
+            overwrite=overwrite, inputs=input_files(input, views.get("views")), **options)
+        result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                      dask_scheduler, dask_shuffle, client, max_attempts, progress, tmp_dir)
+        result.report["render"] = render_summary(job, vplan.plans[0]) | {"view": vps[0].view}
+        result.report["views"] = views_summary(job, vplan, vps, result)
+        if _input_name(input):
+            result.report.setdefault("input", _input_name(input))
+        return _finish(result, report)
     _check_report(report, input_files(input), image_outputs(output), overwrite)
     job, plan = build_render_job(
         input, output, size, supersample, effect, opacity, colormap, azimuth, elevation,

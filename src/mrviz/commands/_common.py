@@ -239,3 +239,26 @@ def render_line(result: Any, output: str) -> str:
             f"{int(c.get('fragments_generated', 0)):,} fragments generated, "
             f"{int(c.get('fragments_shuffled', 0)):,} shuffled, "
             f"{result.report.get('wall', 0):.2f} s")
+
+
+def add_views_args(p: argparse.ArgumentParser) -> None:
+    """The many-view options of every image command (:mod:`mrviz.jobs.views`):
+    one job renders every view, its input read once."""
+    g = p.add_argument_group("many views (output OUT.cdb, a Cinema database, or OUT.mp4)")
+    g.add_argument("--orbit", type=int, default=None, metavar="N",
+                   help="N views evenly spaced over 360 degrees around the up axis (from "
+                        "--azimuth, default 0)")
+    g.add_argument("--elevations", default=None, metavar="E1,E2,...",
+                   help="the orbit at each of these elevations (default: --elevation)")
+    g.add_argument("--views", default=None, metavar="FILE",
+                   help="a CSV file of phi,theta[,zoom] rows (degrees), one view a row")
+    g.add_argument("--fps", type=float, default=24.0,
+                   help="frames a second of an .mp4 (default 24)")
+    g.add_argument("--dzi", action="store_true",
+                   help="with OUT.cdb: each view as a Deep Zoom pyramid (--tile-format)")
+
+
+def views_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """The keywords of :func:`add_views_args`' options, for the API calls."""
+    return {"orbit": args.orbit, "elevations": args.elevations, "views": args.views,
+            "fps": args.fps, "dzi": args.dzi}

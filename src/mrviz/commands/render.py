@@ -8,6 +8,7 @@ from mrviz.commands._common import (
     add_camera_args,
     add_engine_args,
     add_surface_args,
+    add_views_args,
     camera_kwargs,
     engine_kwargs,
     prestart_engine,
@@ -15,6 +16,7 @@ from mrviz.commands._common import (
     report_path,
     require_file,
     surface_kwargs,
+    views_kwargs,
 )
 from mrviz.viewer import add_view_option, view_if_asked
 
@@ -26,7 +28,9 @@ def register(subparsers) -> None:
                     "map = rasterise, combine = per-task z-buffer, reduce = per-tile "
                     "z-buffer or glass blending.")
     p.add_argument("input", help="triangle soup (with its .json sidecar) or .ply/.obj/.stl mesh")
-    p.add_argument("-o", "--output", required=True, help="OUT.png or OUT.dzi")
+    p.add_argument("-o", "--output", required=True,
+                   help="OUT.png or OUT.dzi; OUT.cdb (a Cinema database) or OUT.mp4 (a movie) "
+                        "for many views")
     add_surface_args(add_camera_args(p))
     g = p.add_argument_group("shuffle and output")
     g.add_argument("--shuffle", choices=["auto", "tiles", "triangles", "fragments"],
@@ -42,6 +46,7 @@ def register(subparsers) -> None:
     g.add_argument("--tile-format", choices=["png", "jpeg"], default="png",
                    help="DZI tile files (default png; jpeg tiles are drawn over the "
                         "background, black unless --background is given)")
+    add_views_args(p)
     add_view_option(p)
     add_engine_args(p)
     p.set_defaults(func=run)
@@ -55,11 +60,15 @@ def run(args: argparse.Namespace) -> int:
     report = report_path(args, args.output)
     result = render(args.input, args.output, **camera_kwargs(args), **surface_kwargs(args),
                     shuffle=args.shuffle, tile_format=args.tile_format, cull=args.cull,
-                    **engine_kwargs(args, report))
+                    **views_kwargs(args), **engine_kwargs(args, report))
     from mrviz.camera import view_line
 
     skipped = int(result.counters.get("triangles_skipped", 0))
     print(render_line(result, args.output))
+    if result.report.get("views"):
+        from mrviz.jobs.views import views_line
+
+        print(views_line(result.report["views"]))
     if view_line(result.report["render"].get("view")):
         print(view_line(result.report["render"].get("view")))
     if skipped:

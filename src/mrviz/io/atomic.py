@@ -17,6 +17,8 @@ kind, or the user said ``overwrite``. What identifies a previous output:
 * ``soup``: a triangle-soup sidecar beside it; ``soup-sidecar``: the sidecar
   itself (a JSON object of the soup format);
 * ``report``: a JSON job report (an object with ``job``, ``engine``, ``steps``);
+* ``cdb``: a Cinema database (a directory, its marker); ``mp4``: a movie whose
+  comment says ``written by mrviz`` (:mod:`mrviz.io.movie`);
 * ``viewer-page``: the ``index.html`` written beside a DZI (its mrviz comment);
   ``openseadragon``: the vendored viewer directory beside it (``VENDORED.md``).
 """
@@ -120,6 +122,10 @@ def output_kind(path: str) -> str | None:
         return "ply"
     if path.lower().endswith(".dzi") and head.lstrip().startswith(b"<?xml"):
         return "dzi" if f"<!-- {DZI_COMMENT} -->".encode() in head else None
+    if path.lower().endswith(".mp4"):
+        from mrviz.io.movie import is_movie
+
+        return "mp4" if is_movie(path) else None
     if head.startswith(b"<!DOCTYPE html>") and b"<!-- mrviz Deep Zoom viewer" in head:
         return "viewer-page"
     if head.lstrip().startswith(b"{"):

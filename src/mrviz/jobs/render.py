@@ -1096,6 +1096,250 @@ def parse_background(bg: Any) -> tuple | None:
     return vals
 
 
+@dataclass
+class RenderSetup:
+    """What every view of one render shares: the validated options, the opened
+    input and its samples (built once by :func:`render_setup`; each view's
+    plan by :func:`plan_view`)."""
+
+    inp: RenderInput
+    #: The framed box (given, or the input's), shape (2, 3).
+    bounds: np.ndarray
+    #: ``bounds=`` was given (framed as it is, not fitted to the triangles).
+    bounds_given: bool
+    #: Triangles for the up axis and the tight frame ``(m, 3, 3)``, and a
+    #: smaller sample for the estimates ``(k, 3, 3)``.
+    picked: np.ndarray
+    sample: np.ndarray
+    count: int
+    up: str | None
+    why: str
+    width: int
+    height: int
+    ss: int
+    kind: str
+    effect: str
+    opacity: float
+    colormap: str | None
+    ortho: bool
+    fov: float
+    front: str | None
+    color: tuple
+    ambient: float
+    cull: str
+    kbuffer: int | None
+    tile: int | None
+    reducers: int | None
+    workers: int
+    memory: int
+    split_bytes: int | None
+    window_samples: int | None
+    shuffle: str
+    tile_format: str
+    background: tuple | None
+
+
+def render_setup(
+    input: Any,
+    kind: str,
+    size: tuple[int, int] = (1024, 768),
+    supersample: int = 1,
+    effect: str = "opaque",
+    opacity: float = 0.3,
+    colormap: str | None = None,
+    zoom: float = 1.0,
+    ortho: bool = False,
+    *,
+    outputs: Any,
+    output: str,
+    inputs: Any = None,
+    overwrite: bool = False,
+    camera: Camera | None = None,
+    fov: float = 30.0,
+    up: str | None = None,
+    front: str | None = None,
+    shading: str = "auto",
+    bounds: Any = None,
+    color: tuple = DEFAULT_COLOR,
+    ambient: float = 0.25,
+    background: Any = None,
+    kbuffer: int | None = None,
+    tile: int | None = None,
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
+    split_bytes: int | None = None,
+    window_samples: int | None = None,
+    shuffle: str = "auto",
+    tile_format: str = "png",
+    cull: str = "none",
+) -> RenderSetup:
+    """Validate the options, check ``outputs`` (``(path, kind)`` pairs, see
+    :func:`mrviz.io.atomic.check_outputs`), open the input and sample it: what
+    :func:`plan_view` needs for any view. ``kind`` is the image kind of each
+    view (``"png"`` or ``"dzi"``); ``output`` names the output in messages."""
+    from mrviz.io.atomic import check_outputs, input_files
+    from mrviz.kernels.colormap import NAMES
+
+    try:
+        w, h = (int(v) for v in size)
+    except (TypeError, ValueError):
+        raise InputError(f"--size: need width and height, got {size!r}") from None
+    if w < 1 or h < 1:
+        raise InputError(f"--size: width and height must be positive, got {w}x{h}")
+    ss = int(supersample)
+    if not 1 <= ss <= MAX_SUPERSAMPLE:
+        raise InputError(f"--supersample: must be 1..{MAX_SUPERSAMPLE}, got {supersample}")
+    if w * h > MAX_PIXELS or max(w, h) * ss > raster.MAX_SIDE:
+        raise InputError(
+            f"--size: {w}x{h} (supersample {ss}) is too large: at most {raster.MAX_SIDE} samples "
+            f"per side and {MAX_PIXELS} pixels")
+    if effect not in EFFECTS:
+        raise InputError(f"--effect: unknown effect {effect!r} (choose from {', '.join(EFFECTS)})")
+    if not (0.0 < float(opacity) <= 1.0):
+        raise InputError(f"--opacity: must be in (0, 1], got {opacity}")
+    if colormap is not None and colormap not in NAMES and colormap != "grey":
+        raise InputError(f"--colormap: unknown colormap {colormap!r} (choose from "
+                         f"{', '.join(NAMES)})")
+    if not (math.isfinite(zoom) and zoom > 0):
+        raise InputError(f"--zoom: must be positive, got {zoom}")
+    if kbuffer is not None and int(kbuffer) < 1:
+        raise InputError(f"--kbuffer: must be at least 1, got {kbuffer}")
+    if cull not in CULL:
+        raise InputError(f"--cull: unknown mode {cull!r} (choose from {', '.join(CULL)})")
+    if shuffle not in SHUFFLE_UNITS:
+        raise InputError(f"--shuffle: unknown unit {shuffle!r} (choose from "
+                         f"{', '.join(SHUFFLE_UNITS)})")
+    tile_format = {"jpeg": "jpg"}.get(str(tile_format).lower(), str(tile_format).lower())
+    if tile_format not in TILE_FORMATS:
+        raise InputError(f"--tile-format: unknown format {tile_format!r} (choose png or jpeg)")
+    if tile is not None and not (8 <= int(tile) <= 4096):
+        raise InputError(f"--tile: must be 8..4096 pixels, got {tile}")
+    if kind == "png" and w * h > PNG_MAX_PIXELS:
+        raise InputError(f"{output}: {w}x{h} is too large for one PNG "
+                         f"(at most {PNG_MAX_PIXELS} pixels); write a .dzi pyramid instead")
+    check_outputs(outputs, input_files(input) if inputs is None else inputs, overwrite)
+    bg = parse_background(background)
+    if tile_format == "jpg" and bg is None:
+        bg = (0, 0, 0)  # JPEG has no alpha: tiles over an opaque background, black by default
+
+    if workers is None:
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+    inp = open_input(input, split_bytes=split_bytes, workers=workers, shading=shading)
+    if inp.count == 0 and inp.bounds is None and bounds is None and camera is None \
+            and not isinstance(input, (str, os.PathLike, np.ndarray)) \
+            and hasattr(input, "splits"):
+        raise InputError("render: a Source input needs bounds= or camera= to frame the view")
+    b = np.asarray(bounds, np.float64) if bounds is not None else inp.bounds
+    if b is None or not np.isfinite(b).all():
+        b = np.array([[-1.0, -1, -1], [1, 1, 1]])  # empty mesh: a background image
+    why = "given"
+    picked = np.empty((0, 3, 3), np.float32)
+    if camera is None:
+        # a sample of the triangles: for the up axis and a frame fitted to the object
+        # itself (given bounds are framed as they are)
+        picked = _sample_triangles(inp.source, 1 << 16)
+        if up is None:
+            up, why = infer_up(picked, b, inp.convention)
+    count = inp.count or int(getattr(inp.source, "nbytes", 0) // 36)
+    return RenderSetup(
+        inp, b, bounds is not None, picked, _sample_triangles(inp.source), count, up, why, w, h,
+        ss, kind, effect, float(opacity), colormap, bool(ortho), float(fov), front,
+        tuple(color), float(ambient), cull, kbuffer, tile, reducers, int(workers),
+        int(memory or (512 << 20)), split_bytes, window_samples, shuffle, tile_format, bg)
+
+
+@dataclass
+class ViewPlan:
+    """One view's plan and what its planning estimated (:func:`plan_view`)."""
+
+    plan: RenderPlan
+    #: Estimated covered samples (capped by the image times the map tasks when opaque).
+    fragments: float
+    #: Estimated sort-first shuffle bytes.
+    sort_first_bytes: float
+    #: The view and why, for the report (None for a given camera).
+    view: dict | None
+
+
+def plan_view(setup: RenderSetup, azimuth: float | None = None,
+              elevation: float | None = None, zoom: float = 1.0,
+              camera: Camera | None = None) -> ViewPlan:
+    """The plan of one view of ``setup``'s input: its camera (``camera``, or
+    :meth:`mrviz.camera.Camera.around` the input at ``azimuth``, ``elevation``
+    and ``zoom``), shading, tile size, reducers and shuffle unit. The same view
+    planned twice gives the same plan, so a view of a many-view job writes the
+    bytes of the single render of that view."""
+    from mrviz.kernels.colormap import lut
+
+    st = setup
+    inp, b, w, h, ss = st.inp, st.bounds, st.width, st.height, st.ss
+    effect, kbuffer, mem, workers = st.effect, st.kbuffer, st.memory, st.workers
+    if not (math.isfinite(zoom) and zoom > 0):
+        raise InputError(f"--zoom: must be positive, got {zoom}")
+    view = None
+    if camera is None:
+        picked = st.picked
+        camera = Camera.around(b, w, h, azimuth=azimuth, elevation=elevation, zoom=zoom,
+                               ortho=st.ortho, fov=st.fov, up=st.up, front=st.front,
+                               points=picked.reshape(-1, 3) if not st.bounds_given
+                               and len(picked) else None)
+        view = view_summary(st.up, st.why, azimuth, elevation)
+    else:
+        camera = camera.resized(w, h)
+    mode, vmin, vmax, table = raster.COLOR_BASE, 0.0, 1.0, None
+    cmap = st.colormap or ("viridis" if effect == "colormap-glass" else None)
+    if cmap is not None:
+        table = lut(cmap)
+        if inp.has_scalars and inp.scalar_range is not None:
+            mode = raster.COLOR_SCALAR
+            vmin, vmax = inp.scalar_range
+        else:
+            mode = raster.COLOR_DEPTH
+            vmin, vmax = camera.depth_range(b)
+    shading = raster.Shading(camera.eye, camera.forward, ortho=camera.ortho, ambient=st.ambient,
+                             base=st.color, lut=table, color_mode=mode, vmin=vmin, vmax=vmax,
+                             cull=st.cull)
+
+    count, sample, split_bytes = st.count, st.sample, st.split_bytes
+    est = estimate_fragments(camera, ss, sample, count)
+    nmaps = max(1, -(-int(getattr(inp.source, "nbytes", 0)) // int(split_bytes or (64 << 20)))
+                if split_bytes or not isinstance(inp.source, (TaskSource, ListSource))
+                else TASKS_PER_WORKER * workers)
+    if effect == "opaque":
+        est = min(est, float(w * h * ss * ss) * nmaps)
+    elif kbuffer:
+        est = min(est, float(w * h * ss * ss) * nmaps * int(kbuffer))
+    tile_px, block, nred = choose_tile_and_reducers(w, h, ss, st.kind, est * FRAG_BYTES,
+                                                    workers, mem, st.tile, st.reducers)
+    probe = RenderPlan(w, h, ss, tile_px, camera.matrix(), shading)
+    sort_first = estimate_sort_first_bytes(probe, sample, count)
+    shuffle = chosen = st.shuffle
+    if shuffle == "auto":
+        # the smaller shuffle, where the shuffle is large enough to matter, while
+        # one tile's triangles stay a small share of a task's memory
+        per_tile = sort_first / max(1, probe.ntx * probe.nty)
+        # (the sample estimate of sort-last ignores occlusion and overstates
+        # it several times over: triangles must win by a wide margin). The
+        # estimate is the one the rule was tuned on, samples capped per 64 MiB
+        # of input, although a task now ships one image: sort-first's reducers
+        # rasterise in tiles that stay in cache, faster per fragment than a
+        # map's large window (1 GP, 133 M triangles, 2 workers: the tile-block
+        # unit took 113 s, sort-first 84 s)
+        old_maps = max(1, -(-int(getattr(inp.source, "nbytes", 0)) // (64 << 20)))
+        auto_est = estimate_fragments(camera, ss, sample, count)
+        if effect == "opaque" or kbuffer:
+            auto_est = min(auto_est, float(w * h * ss * ss) * old_maps * int(kbuffer or 1))
+        chosen = "triangles" if (len(sample) and sort_first < AUTO_MARGIN * auto_est * 8.0
+                                 and auto_est * 8.0 > AUTO_MIN_SHUFFLE
+                                 and per_tile < mem / 16) else "tiles"
+    plan = RenderPlan(w, h, ss, tile_px, camera.matrix(), shading, effect, st.opacity,
+                      int(kbuffer or 0), st.kind, block, nred, st.background, st.window_samples,
+                      camera.to_dict(), shuffle=chosen, tile_format=st.tile_format)
+    return ViewPlan(plan, est, sort_first, view)
+
+
 def build_render_job(
     input: Any,
     output: str,
@@ -1133,133 +1377,22 @@ def build_render_job(
 ) -> tuple[Job, RenderPlan]:
     """Validate the options and build the render :class:`~mrviz.job.Job`
     (see :func:`render` for the parameters)."""
-    from mrviz.io.atomic import check_outputs, image_outputs, input_files
-    from mrviz.kernels.colormap import NAMES, lut
+    from mrviz.io.atomic import image_outputs
 
-    try:
-        w, h = (int(v) for v in size)
-    except (TypeError, ValueError):
-        raise InputError(f"--size: need width and height, got {size!r}") from None
-    if w < 1 or h < 1:
-        raise InputError(f"--size: width and height must be positive, got {w}x{h}")
-    ss = int(supersample)
-    if not 1 <= ss <= MAX_SUPERSAMPLE:
-        raise InputError(f"--supersample: must be 1..{MAX_SUPERSAMPLE}, got {supersample}")
-    if w * h > MAX_PIXELS or max(w, h) * ss > raster.MAX_SIDE:
-        raise InputError(
-            f"--size: {w}x{h} (supersample {ss}) is too large: at most {raster.MAX_SIDE} samples "
-            f"per side and {MAX_PIXELS} pixels")
-    if effect not in EFFECTS:
-        raise InputError(f"--effect: unknown effect {effect!r} (choose from {', '.join(EFFECTS)})")
-    if not (0.0 < float(opacity) <= 1.0):
-        raise InputError(f"--opacity: must be in (0, 1], got {opacity}")
-    if colormap is not None and colormap not in NAMES and colormap != "grey":
-        raise InputError(f"--colormap: unknown colormap {colormap!r} (choose from "
-                         f"{', '.join(NAMES)})")
-    if not (math.isfinite(zoom) and zoom > 0):
-        raise InputError(f"--zoom: must be positive, got {zoom}")
-    if kbuffer is not None and int(kbuffer) < 1:
-        raise InputError(f"--kbuffer: must be at least 1, got {kbuffer}")
-    if cull not in CULL:
-        raise InputError(f"--cull: unknown mode {cull!r} (choose from {', '.join(CULL)})")
-    if shuffle not in SHUFFLE_UNITS:
-        raise InputError(f"--shuffle: unknown unit {shuffle!r} (choose from "
-                         f"{', '.join(SHUFFLE_UNITS)})")
-    tile_format = {"jpeg": "jpg"}.get(str(tile_format).lower(), str(tile_format).lower())
-    if tile_format not in TILE_FORMATS:
-        raise InputError(f"--tile-format: unknown format {tile_format!r} (choose png or jpeg)")
-    if tile is not None and not (8 <= int(tile) <= 4096):
-        raise InputError(f"--tile: must be 8..4096 pixels, got {tile}")
     ext = os.path.splitext(str(output))[1].lower()
     if ext not in (".png", ".dzi"):
         raise InputError(f"{output}: output must end in .png or .dzi")
     kind = ext[1:]
-    if kind == "png" and w * h > PNG_MAX_PIXELS:
-        raise InputError(f"{output}: {w}x{h} is too large for one PNG "
-                         f"(at most {PNG_MAX_PIXELS} pixels); write a .dzi pyramid instead")
-    check_outputs(image_outputs(output), input_files(input) if inputs is None else inputs,
-                  overwrite)
-    bg = parse_background(background)
-    if tile_format == "jpg" and bg is None:
-        bg = (0, 0, 0)  # JPEG has no alpha: tiles over an opaque background, black by default
-
-    if workers is None:
-        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
-            os.cpu_count() or 1)
-    inp = open_input(input, split_bytes=split_bytes, workers=workers, shading=shading)
-    if inp.count == 0 and inp.bounds is None and bounds is None and camera is None \
-            and not isinstance(input, (str, os.PathLike, np.ndarray)) \
-            and hasattr(input, "splits"):
-        raise InputError("render: a Source input needs bounds= or camera= to frame the view")
-    b = np.asarray(bounds, np.float64) if bounds is not None else inp.bounds
-    if b is None or not np.isfinite(b).all():
-        b = np.array([[-1.0, -1, -1], [1, 1, 1]])  # empty mesh: a background image
-    view = None
-    if camera is None:
-        why = "given"
-        # a sample of the triangles: for the up axis and a frame fitted to the object
-        # itself (given bounds are framed as they are)
-        picked = _sample_triangles(inp.source, 1 << 16)
-        if up is None:
-            up, why = infer_up(picked, b, inp.convention)
-        camera = Camera.around(b, w, h, azimuth=azimuth, elevation=elevation, zoom=zoom,
-                               ortho=ortho, fov=fov, up=up, front=front,
-                               points=picked.reshape(-1, 3) if bounds is None and len(picked)
-                               else None)
-        view = view_summary(up, why, azimuth, elevation)
-    else:
-        camera = camera.resized(w, h)
-    mode, vmin, vmax, table = raster.COLOR_BASE, 0.0, 1.0, None
-    cmap = colormap or ("viridis" if effect == "colormap-glass" else None)
-    if cmap is not None:
-        table = lut(cmap)
-        if inp.has_scalars and inp.scalar_range is not None:
-            mode = raster.COLOR_SCALAR
-            vmin, vmax = inp.scalar_range
-        else:
-            mode = raster.COLOR_DEPTH
-            vmin, vmax = camera.depth_range(b)
-    shading = raster.Shading(camera.eye, camera.forward, ortho=camera.ortho, ambient=ambient,
-                        base=color, lut=table, color_mode=mode, vmin=vmin, vmax=vmax,
-                        cull=cull)
-
-    mem = int(memory or (512 << 20))
-    count = inp.count or int(getattr(inp.source, "nbytes", 0) // 36)
-    sample = _sample_triangles(inp.source)
-    est = estimate_fragments(camera, ss, sample, count)
-    nmaps = max(1, -(-int(getattr(inp.source, "nbytes", 0)) // int(split_bytes or (64 << 20)))
-                if split_bytes or not isinstance(inp.source, (TaskSource, ListSource))
-                else TASKS_PER_WORKER * workers)
-    if effect == "opaque":
-        est = min(est, float(w * h * ss * ss) * nmaps)
-    elif kbuffer:
-        est = min(est, float(w * h * ss * ss) * nmaps * int(kbuffer))
-    tile_px, block, nred = choose_tile_and_reducers(w, h, ss, kind, est * FRAG_BYTES, workers,
-                                                    mem, tile, reducers)
-    probe = RenderPlan(w, h, ss, tile_px, camera.matrix(), shading)
-    sort_first = estimate_sort_first_bytes(probe, sample, count)
-    chosen = shuffle
-    if shuffle == "auto":
-        # the smaller shuffle, where the shuffle is large enough to matter, while
-        # one tile's triangles stay a small share of a task's memory
-        per_tile = sort_first / max(1, probe.ntx * probe.nty)
-        # (the sample estimate of sort-last ignores occlusion and overstates
-        # it several times over: triangles must win by a wide margin). The
-        # estimate is the one the rule was tuned on, samples capped per 64 MiB
-        # of input, although a task now ships one image: sort-first's reducers
-        # rasterise in tiles that stay in cache, faster per fragment than a
-        # map's large window (1 GP, 133 M triangles, 2 workers: the tile-block
-        # unit took 113 s, sort-first 84 s)
-        old_maps = max(1, -(-int(getattr(inp.source, "nbytes", 0)) // (64 << 20)))
-        auto_est = estimate_fragments(camera, ss, sample, count)
-        if effect == "opaque" or kbuffer:
-            auto_est = min(auto_est, float(w * h * ss * ss) * old_maps * int(kbuffer or 1))
-        chosen = "triangles" if (len(sample) and sort_first < AUTO_MARGIN * auto_est * 8.0
-                                 and auto_est * 8.0 > AUTO_MIN_SHUFFLE
-                                 and per_tile < mem / 16) else "tiles"
-    plan = RenderPlan(w, h, ss, tile_px, camera.matrix(), shading, effect, float(opacity),
-                      int(kbuffer or 0), kind, block, nred, bg, window_samples,
-                      camera.to_dict(), shuffle=chosen, tile_format=tile_format)
+    setup = render_setup(
+        input, kind, size, supersample, effect, opacity, colormap, zoom, ortho,
+        outputs=image_outputs(output), output=output, inputs=inputs, overwrite=overwrite,
+        camera=camera, fov=fov, up=up, front=front, shading=shading, bounds=bounds,
+        color=color, ambient=ambient, background=background, kbuffer=kbuffer, tile=tile,
+        workers=workers, reducers=reducers, memory=memory, split_bytes=split_bytes,
+        window_samples=window_samples, shuffle=shuffle, tile_format=tile_format, cull=cull)
+    vp = plan_view(setup, azimuth, elevation, zoom, camera)
+    plan, inp, count = vp.plan, setup.inp, setup.count
+    est, sort_first, chosen, view = vp.fragments, vp.sort_first_bytes, plan.shuffle, vp.view
     if chosen == "triangles":
         step = Step("render", RenderMap(plan), TILE_BLOB,
                     TilePartitionerFactory(plan, tile_keys=True), RenderReduce(plan))
@@ -1293,6 +1426,8 @@ def build_render_job(
         "map_output_bytes": {"triangles": sort_first, "tiles": est * 8.0}.get(
             chosen, est * FRAG_BYTES)}
     return job, plan
+
+
 
 
 def render_summary(job: Job, plan: RenderPlan) -> dict[str, Any]:

@@ -1,0 +1,301 @@
+"""Many views in one job (``mrviz render --orbit/--elevations/--views``):
+every image of the Cinema database is the single render of its view, byte for
+byte; the input is read once; ``data.csv`` obeys Spec D (checked by a reader
+of the spec's rules written here, and by pycinema, an existing Cinema
+reader); the movie's frames are the views; bad input is one line and exit 2
+with nothing left behind."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+from conftest import unavailable
+
+import mrviz
+from mrviz.cli import main
+from mrviz.io.image import read_png
+from mrviz.io.meshes import read_mesh
+from mrviz.io.soup import write_soup
+
+SIZE = (64, 48)
+
+
+@pytest.fixture(scope="module")
+def soup(tmp_path_factory, data_dir) -> str:
+    m = read_mesh(os.path.join(data_dir, "bunny.obj"))
+    path = str(tmp_path_factory.mktemp("views") / "bunny.soup")
+    write_soup(path, m.vertices[m.faces].astype(np.float32))
+    return path
+
+
+@pytest.fixture(scope="module")
+def singles(soup, tmp_path_factory) -> dict:
+    """The single render of each view of a 3-azimuth, 2-elevation orbit (inline engine)."""
+    out = tmp_path_factory.mktemp("singles")
+    imgs = {}
+    for theta in (10.0, 40.0):
+        for phi in (0.0, 120.0, 240.0):
+            path = str(out / f"{phi}_{theta}.png")
+            mrviz.render(soup, path, size=SIZE, azimuth=phi, elevation=theta, engine="inline",
+                         background="30,30,30")
+            with open(path, "rb") as f:
+                imgs[(phi, theta)] = f.read()
+    return imgs
+
+
+# --------------------------------------------------------------------------- Spec D, read here
+
+
+def read_spec_d(cdb: str) -> tuple[list[str], list[list[str]]]:
+    """Read ``cdb/data.csv`` by the rules of Cinema Spec D and RFC 4180
+    (written from the specifications, not from mrviz's writer): UTF-8, records
+    ended by CRLF, fields quoted with '"' when they hold a comma, quote or line
+    end, a header of unique names, ``FILE`` last, every record as long as the
+    header, every file under the database."""
+    assert cdb.endswith(".cdb") and os.path.isdir(cdb)
+    raw = open(os.path.join(cdb, "data.csv"), "rb").read()
+    text = raw.decode("utf-8")  # raises if not UTF-8
+    assert not text.startswith("\ufeff")
+    records, field, rec, i, quoted = [], "", [], 0, False
+    while i < len(text):
+        ch = text[i]
+        if quoted:
+            if ch == '"' and text[i + 1:i + 2] == '"':
+                field += '"'
+                i += 2
+                continue
+            if ch == '"':
+                quoted = False
+            else:
+                field += ch
+        elif ch == '"' and field == "":
+            quoted = True
+        elif ch == ",":
+            rec.append(field)
+            field = ""
+        elif ch == "\r":
+            assert text[i + 1:i + 2] == "\n", "a record must end in CRLF"
+            rec.append(field)
+            records.append(rec)
+            rec, field = [], ""
+            i += 1
+        else:
+            assert ch not in '\n"', f"bare {ch!r} at byte {i}"
+            field += ch
+        i += 1
+    assert field == "" and rec == [], "the last record must end in CRLF"
+    header, rows = records[0], records[1:]
+    assert len(set(header)) == len(header), header
+    assert header[-1] == "FILE" and "FILE" not in header[:-1]
+    for r in rows:
+        assert len(r) == len(header)
+        assert os.path.isfile(os.path.join(cdb, r[-1])), r[-1]
+        assert not os.path.isabs(r[-1]) and ".." not in r[-1].split("/")
+    return header, rows
+
+
+def _float_cell(s: str) -> float:
+    assert "." in s or "e" in s, f"{s!r} is not written as a float"
+    return float(s)
+
+
+# --------------------------------------------------------------------------- the database
+
+
+def test_orbit_images_are_the_single_renders_and_the_input_is_read_once(
+        engine, soup, singles, tmp_path):
+    out = str(tmp_path / "orbit.cdb")
+    res = mrviz.render(soup, out, size=SIZE, orbit=3, elevations="10,40", engine=engine,
+                       workers=2, background="30,30,30")
+    header, rows = read_spec_d(out)
+    assert header == ["phi", "theta", "FILE"]
+    got = [(_float_cell(r[0]), _float_cell(r[1])) for r in rows]
+    assert got == [(p, t) for t in (10.0, 40.0) for p in (0.0, 120.0, 240.0)]
+    for (phi, theta), r in zip(got, rows, strict=True):
+        with open(os.path.join(out, r[2]), "rb") as f:
+            assert f.read() == singles[(phi, theta)], (phi, theta)
+    v = res.report["views"]
+    size = os.path.getsize(soup)
+    assert v["count"] == 6 and v["groups"] == 1
+    assert v["bytes_read"] == size  # once, not six times
+    bytes_in = res.report["steps"][0]["map"]["bytes_in"]
+    assert abs(bytes_in - size) <= 0.05 * size
+    from mrviz.io.soup import soup_info
+
+    assert res.counters["triangles"] == soup_info(soup).count  # once, not once a view
+    assert os.path.isfile(os.path.join(out, "index.html"))
+
+
+@pytest.mark.parametrize("size, groups", [((600, 600), 2), ((1024, 768), 3)])
+def test_views_in_groups_when_their_windows_do_not_fit(soup, tmp_path, size, groups):
+    """A 16 MiB budget: two 600^2 windows fit half of it (two views a read);
+    a 1024x768 view needs more than one window (drawn window by window, one
+    view a read). The report says how often the input was read; the bytes
+    are the single render's."""
+    ref = str(tmp_path / "ref.png")
+    mrviz.render(soup, ref, size=size, azimuth=90.0, elevation=20.0, engine="inline",
+                 memory=16 << 20)
+    out = str(tmp_path / "g.cdb")
+    res = mrviz.render(soup, out, size=size, views=[(0, 20), (90, 20), (180, 20)],
+                       engine="inline", memory=16 << 20)
+    v = res.report["views"]
+    assert v["groups"] == groups and v["input_reads"] >= groups
+    _, rows = read_spec_d(out)
+    assert open(os.path.join(out, rows[1][-1]), "rb").read() == open(ref, "rb").read()
+
+
+def test_views_file_with_zoom_column(soup, singles, tmp_path):
+    vf = tmp_path / "views.csv"
+    vf.write_text("phi,theta,zoom\n0,10,1\n120,10,1\n240,40,2\n")
+    out = str(tmp_path / "z.cdb")
+    assert main(["render", soup, "-o", out, "--views", str(vf), "--size", "64x48",
+                 "--background", "30,30,30", "--engine", "inline", "--no-progress"]) == 0
+    header, rows = read_spec_d(out)
+    assert header == ["phi", "theta", "zoom", "FILE"]
+    assert open(os.path.join(out, rows[1][-1]), "rb").read() == singles[(120.0, 10.0)]
+    zoomed = read_png(os.path.join(out, rows[2][-1]))
+    assert not np.array_equal(zoomed, read_png(os.path.join(out, rows[0][-1])))
+
+
+def test_pycinema_reads_the_database(soup, tmp_path):
+    try:
+        import pycinema.filters as pf
+    except Exception:  # noqa: BLE001 - pycinema or its Qt/OpenGL stack missing
+        # not in the dev extra (it brings Qt and pins pandas < 3): the reader of
+        # the spec above is the check CI always runs
+        pytest.skip("pycinema is not installed (pip install pycinema)")
+    out = str(tmp_path / "p.cdb")
+    mrviz.render(soup, out, size=SIZE, orbit=4, engine="inline")
+    reader = pf.CinemaDatabaseReader()
+    reader.inputs.path.set(out, False)
+    reader.update()
+    table = reader.outputs.table.get()
+    assert table[0][:3] == ["phi", "theta", "FILE"]
+    assert [float(r[0]) for r in table[1:]] == [0.0, 90.0, 180.0, 270.0]
+    images = pf.ImageReader()
+    images.inputs.table.set(reader.outputs.table, False)
+    images.update()
+    got = images.outputs.images.get()
+    assert len(got) == 4
+    for im, row in zip(got, table[1:], strict=True):
+        mine = read_png(row[2] if os.path.isabs(row[2]) else os.path.join(
+            os.path.dirname(out), row[2]))
+        assert np.array_equal(np.asarray(im.channels["rgba"]), mine)
+
+
+# --------------------------------------------------------------------------- the view list
+
+
+def test_orbit_angles_and_the_order_of_the_views():
+    from mrviz.jobs.views import view_list
+
+    vs = view_list(orbit=7, elevations="0,30")
+    assert len(vs) == 14
+    assert [v.phi for v in vs[:7]] == [360.0 * i / 7 for i in range(7)]
+    assert {v.theta for v in vs[:7]} == {0.0} and {v.theta for v in vs[7:]} == {30.0}
+    vs = view_list(orbit=4, azimuth=300.0)
+    assert [v.phi for v in vs] == [300.0, 30.0, 120.0, 210.0]
+
+
+# --------------------------------------------------------------------------- the movie
+
+
+def _frames(path: str) -> list[np.ndarray]:
+    import imageio_ffmpeg
+
+    gen = imageio_ffmpeg.read_frames(path)
+    meta = next(gen)
+    w, h = meta["size"]
+    return [np.frombuffer(f, np.uint8).reshape(h, w, 3) for f in gen]
+
+
+def test_movie_frames_are_the_views(soup, singles, tmp_path):
+    try:
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:
+        unavailable("imageio-ffmpeg is not installed (pip install 'mrviz[movie]')")
+    out = str(tmp_path / "o.mp4")
+    assert main(["render", soup, "-o", out, "--orbit", "3", "--elevations", "10,40",
+                 "--size", "64x48", "--fps", "12", "--background", "30,30,30",
+                 "--engine", "inline", "--no-progress"]) == 0
+    frames = _frames(out)
+    assert len(frames) == 6
+    order = [(p, t) for t in (10.0, 40.0) for p in (0.0, 120.0, 240.0)]
+    import io
+
+    from PIL import Image
+
+    for f, key in zip(frames, order, strict=True):
+        want = np.asarray(Image.open(io.BytesIO(singles[key])).convert("RGB"), np.float64)
+        err = np.abs(f.astype(np.float64) - want).mean()
+        others = min(np.abs(f.astype(np.float64) - np.asarray(
+            Image.open(io.BytesIO(singles[k])).convert("RGB"), np.float64)).mean()
+            for k in order if k != key)
+        assert err < 4.0 and err < others / 2, (key, err, others)
+    from mrviz.io.atomic import output_kind
+
+    assert output_kind(out) == "mp4"
+    # the movie of the database, by phi at the first theta
+    cdb = str(tmp_path / "m.cdb")
+    mrviz.render(soup, cdb, size=SIZE, orbit=3, elevations="10,40", engine="inline",
+                 background="30,30,30")
+    by = str(tmp_path / "by.mp4")
+    assert main(["movie", cdb, "-o", by, "--by", "phi", "--fps", "6"]) == 0
+    assert len(_frames(by)) == 3
+    assert main(["movie", cdb, "-o", str(tmp_path / "all.mp4")]) == 0
+    assert len(_frames(str(tmp_path / "all.mp4"))) == 6
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def _fails(capsys, argv, *needles) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    for n in needles:
+        assert n in err, err
+    return err
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--orbit", "0"], "--orbit"),
+    (["--orbit", "-3"], "--orbit"),
+    (["--views", "BAD"], "line 3"),
+    (["--views", "NEG"], "phi"),
+    (["--views", "NAN"], "finite"),
+    (["--elevations", "10,nan"], "finite"),
+    (["--elevations", "10,,20"], "--elevations"),
+    (["--orbit", "4", "--views", "BAD"], "--orbit and --views"),
+])
+def test_bad_views_are_one_line_and_leave_nothing(soup, tmp_path, capsys, args, needle):
+    (tmp_path / "BAD").write_text("phi,theta\n0,10\n30\n")
+    (tmp_path / "NEG").write_text("-30,10\n")
+    (tmp_path / "NAN").write_text("0,nan\n")
+    args = [str(tmp_path / a) if a in ("BAD", "NEG", "NAN") else a for a in args]
+    before = sorted(os.listdir(tmp_path))
+    _fails(capsys, ["render", soup, "-o", str(tmp_path / "x.cdb"), *args, "--size", "32x32",
+                    "--engine", "inline", "--no-progress"], needle)
+    assert sorted(os.listdir(tmp_path)) == before
+
+
+def test_bad_outputs_are_one_line_and_leave_nothing(soup, tmp_path, capsys, monkeypatch):
+    theirs = tmp_path / "theirs.cdb"
+    theirs.mkdir()
+    (theirs / "data.csv").write_text("a,FILE\n1,x.png\n")
+    before = sorted(os.listdir(tmp_path))
+    common = ["--size", "32x32", "--engine", "inline", "--no-progress"]
+    _fails(capsys, ["render", soup, "-o", str(tmp_path / "x.gif"), "--orbit", "3", *common],
+           ".cdb", ".mp4")
+    _fails(capsys, ["render", soup, "-o", str(theirs), "--orbit", "3", *common], "--overwrite")
+    assert (theirs / "data.csv").read_text() == "a,FILE\n1,x.png\n"
+    _fails(capsys, ["render", soup, "-o", str(tmp_path / "odd.mp4"), "--orbit", "3",
+                    "--size", "33x32", "--engine", "inline", "--no-progress"], "even")
+    import sys
+
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # the extra not installed
+    _fails(capsys, ["render", soup, "-o", str(tmp_path / "m.mp4"), "--orbit", "3", *common],
+           "mrviz[movie]")
+    assert sorted(os.listdir(tmp_path)) == before
