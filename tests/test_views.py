@@ -299,3 +299,105 @@ def test_bad_outputs_are_one_line_and_leave_nothing(soup, tmp_path, capsys, monk
     _fails(capsys, ["render", soup, "-o", str(tmp_path / "m.mp4"), "--orbit", "3", *common],
            "mrviz[movie]")
     assert sorted(os.listdir(tmp_path)) == before
+
+
+# --------------------------------------------------------------------------- the viewer
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from test_viewer import CHROMIUM, CHROMIUM_ARGS
+
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        unavailable("playwright is not installed (pip install playwright)")
+    if not os.path.exists(CHROMIUM):
+        unavailable(f"{CHROMIUM} is absent (apt-get install chromium)")
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+def _shown(page) -> np.ndarray:
+    """The pixels of the image the page shows (its own decoded bytes, drawn 1:1)."""
+    import base64
+    import io
+
+    from PIL import Image
+
+    url = page.evaluate("""() => { const im = document.getElementById('image');
+        const c = document.createElement('canvas'); c.width = im.naturalWidth;
+        c.height = im.naturalHeight; c.getContext('2d').drawImage(im, 0, 0);
+        return c.toDataURL('image/png'); }""")
+    return np.asarray(Image.open(io.BytesIO(base64.b64decode(url.split(",", 1)[1])))
+                      .convert("RGBA"))
+
+
+@pytest.mark.parametrize("server", ["static", "mrviz view"])
+def test_cinema_viewer_sliders_drag_and_preload(soup, tmp_path, browser, server):
+    """The database's index.html under a plain static server (no mrviz code
+    answers) and the page ``mrviz view`` serves: every image requested and
+    answered, the image shown for a parameter set is that row's file, the
+    sliders and a drag change phi and theta."""
+    from functools import partial
+    from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+    from threading import Thread
+
+    out = str(tmp_path / "v.cdb")
+    mrviz.render(soup, out, size=SIZE, orbit=6, elevations="0,30,60", engine="inline",
+                 background="30,30,30")
+    _, rows = read_spec_d(out)
+    if server == "static":
+        class Quiet(SimpleHTTPRequestHandler):
+            def log_message(self, *args):
+                pass
+
+        httpd = ThreadingHTTPServer(("127.0.0.1", 0), partial(Quiet, directory=out))
+        Thread(target=httpd.serve_forever, daemon=True).start()
+        url = f"http://127.0.0.1:{httpd.server_address[1]}/index.html"
+    else:
+        from mrviz.viewer.server import start
+
+        httpd = start(out)
+        url = httpd.url
+    page = browser.new_page(viewport={"width": 900, "height": 600})
+    responses, errors = [], []
+    page.on("response", lambda r: responses.append((r.status, r.url)))
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.on("console", lambda m: m.type == "error" and errors.append(m.text))
+    try:
+        page.goto(url + "#phi=120&theta=30")
+        page.wait_for_function("window.mrvizCinemaReady === true", timeout=20000)
+        page.wait_for_function("document.getElementById('image').complete")
+        row = next(r for r in rows if float(r[0]) == 120.0 and float(r[1]) == 30.0)
+        assert page.evaluate("mrvizCinema.current().file") == row[2]
+        assert np.array_equal(_shown(page), read_png(os.path.join(out, row[2])))
+        got = {u.split("/", 3)[-1] for s, u in responses if s == 200 and u.endswith(".png")}
+        assert got == {r[2] for r in rows}  # every image preloaded
+        assert all(s == 200 for s, _ in responses), responses
+        assert page.locator("input[type=range]").count() == 2
+
+        # the theta slider to its last value: the row at phi 120, theta 60
+        page.evaluate("""() => { const s = document.getElementById('param-theta');
+            s.value = s.max; s.dispatchEvent(new Event('input')); }""")
+        row = next(r for r in rows if float(r[0]) == 120.0 and float(r[1]) == 60.0)
+        page.wait_for_function("document.getElementById('image').complete")
+        assert page.evaluate("mrvizCinema.current().file") == row[2]
+        assert np.array_equal(_shown(page), read_png(os.path.join(out, row[2])))
+
+        # a drag to the left by a sixth of the image: phi one step on (60 degrees)
+        box = page.locator("#image").bounding_box()
+        x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+        page.mouse.move(x, y)
+        page.mouse.down()
+        page.mouse.move(x - box["width"] / 6, y, steps=4)
+        page.mouse.up()
+        row = next(r for r in rows if float(r[0]) == 180.0 and float(r[1]) == 60.0)
+        assert page.evaluate("mrvizCinema.current().file") == row[2]
+        assert not errors, errors
+    finally:
+        page.close()
+        httpd.shutdown()
+        httpd.server_close()

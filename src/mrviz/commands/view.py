@@ -12,7 +12,8 @@ def register(subparsers) -> None:
                     "OpenSeadragon viewer (navigator, zoom to full resolution, the render's "
                     "facts from its job report), print the URL and open the browser. "
                     "Ctrl-C stops it.")
-    p.add_argument("path", help="OUT.dzi, OUT.png, or a folder holding them")
+    p.add_argument("path", help="OUT.dzi, OUT.png, a folder holding them, or a Cinema "
+                                "database OUT.cdb (a slider per parameter, drag to turn)")
     p.add_argument("--port", type=int, default=0,
                    help="port on 127.0.0.1 (default: a free one)")
     p.add_argument("--no-browser", action="store_true",

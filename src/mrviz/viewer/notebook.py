@@ -9,12 +9,13 @@ _servers: dict[str, Any] = {}  # one background viewer server per output, for th
 
 
 def show(result_or_path: Any, height: int = 600) -> Any:
-    """Display a PNG inline or a DZI in an embedded viewer.
+    """Display a PNG inline, a DZI or a Cinema database in an embedded viewer.
 
     Parameters
     ----------
     result_or_path : JobResult or str or os.PathLike
-        A job result (its published output is shown) or a ``.png`` / ``.dzi``.
+        A job result (its published output is shown), a ``.png`` / ``.dzi``,
+        or a ``.cdb`` (its sliders and drag-to-turn page).
     height : int
         Height of the embedded viewer in pixels.
 
@@ -40,8 +41,9 @@ def show(result_or_path: Any, height: int = 600) -> Any:
         if not os.path.isfile(path):
             raise InputError(f"{path}: no such file")
         return Image(filename=path)
-    if not low.endswith(".dzi"):
-        raise InputError(f"{path}: show displays a .png or a .dzi")
+    cinema = os.path.isfile(os.path.join(path, "data.csv"))
+    if not low.endswith(".dzi") and not cinema:
+        raise InputError(f"{path}: show displays a .png, a .dzi or a Cinema database (.cdb)")
     from mrviz.viewer.server import start
 
     key = os.path.abspath(path)

@@ -38,11 +38,15 @@ class Target:
     Parameters
     ----------
     path : str
-        A ``.dzi``, a ``.png``, or a folder holding them (a job's output folder).
+        A ``.dzi``, a ``.png``, or a folder holding them (a job's output folder),
+        or a Cinema database (a folder with ``data.csv``: its slider page).
     """
 
     def __init__(self, path: str):
         p = os.path.abspath(path)
+        if os.path.isdir(p) and os.path.isfile(os.path.join(p, "data.csv")):
+            self._cinema(p)
+            return
         if os.path.isdir(p):
             self.root = os.path.realpath(p)
             self.images = images_in(self.root)
@@ -70,6 +74,21 @@ class Target:
                 self._files.add(im.report)
             if im.kind == "dzi":
                 self._trees.append(os.path.splitext(im.url)[0] + "_files/")
+
+    def _cinema(self, path: str) -> None:
+        """A Cinema database: its viewer page (made from its data.csv) and its images."""
+        from mrviz.io.cinema import read_database
+        from mrviz.viewer.cinema import page_html as cinema_page
+        from mrviz.viewer.cinema import table_of
+
+        self.root = os.path.realpath(path)
+        self.images = []
+        self.title = os.path.basename(self.root)
+        table, files = table_of(*read_database(path))
+        self.page = cinema_page(table, files, self.title).encode("utf-8")
+        self._files = set(files)
+        self._trees = [os.path.splitext(f)[0] + "_files/" for f in files
+                       if f.lower().endswith(".dzi")]
 
     def allows(self, rel: str) -> bool:
         """Whether the page may fetch ``rel`` (a '/'-separated path under the root)."""
