@@ -301,6 +301,152 @@ def test_bad_outputs_are_one_line_and_leave_nothing(soup, tmp_path, capsys, monk
     assert sorted(os.listdir(tmp_path)) == before
 
 
+# ------------------------------------------------------------------- isovalue and time sweeps
+
+
+@pytest.fixture(scope="module")
+def shells(tmp_path_factory) -> str:
+    """Two nested ellipsoids: isovalue 0 (the outer) and 8 (the inner)."""
+    g = np.arange(40) - 19.5
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    path = str(tmp_path_factory.mktemp("shells") / "s.npy")
+    np.save(path, (16.0 - np.sqrt(x * x + 1.4 * y * y + 1.2 * z * z)).astype(np.float32))
+    return path
+
+
+def _iso_single(vol: str, levels: list, path: str, phi: float, **kw) -> bytes:
+    mrviz.render_isosurface(vol, levels, path, engine="inline", size=SIZE, slabs=3,
+                            azimuth=phi, background="30,30,30", **kw)
+    with open(path, "rb") as f:
+        return f.read()
+
+
+@pytest.mark.parametrize("eng", ["inline", "local"])
+def test_isovalue_sweep_is_one_image_per_isovalue_and_view(shells, tmp_path, eng):
+    """``isosurface --render OUT.cdb --levels 0 8 --orbit 3``: six images,
+    isovalue-major, each the single render of that isovalue from that view
+    (``--levels L --azimuth PHI``); the volume read as often as for one view;
+    the surfaces extracted once, not once a view."""
+    out = str(tmp_path / "iso.cdb")
+    res = mrviz.render_isosurface(shells, [0.0, 8.0], out, engine=eng, workers=2, size=SIZE,
+                                  slabs=3, orbit=3, background="30,30,30")
+    header, rows = read_spec_d(out)
+    assert header == ["phi", "theta", "isovalue", "FILE"]
+    got = [(_float_cell(r[2]), _float_cell(r[0])) for r in rows]
+    assert got == [(lv, p) for lv in (0.0, 8.0) for p in (0.0, 120.0, 240.0)]
+    images = set()
+    for (lv, phi), r in zip(got, rows, strict=True):
+        with open(os.path.join(out, r[-1]), "rb") as f:
+            data = f.read()
+        assert data == _iso_single(shells, [lv], str(tmp_path / f"{lv}_{phi}.png"), phi)
+        images.add(data)
+    assert len(images) == 6  # six different pictures
+    one = mrviz.render_isosurface(shells, [0.0, 8.0], str(tmp_path / "one.cdb"), engine=eng,
+                                  workers=2, size=SIZE, slabs=3, views=[(0.0, 25.0)])
+    assert res.report["views"]["bytes_read"] == one.report["views"]["bytes_read"] > 0
+    assert res.counters["isosurface_triangles"] == one.counters["isosurface_triangles"] > 0
+    assert res.report["views"]["count"] == 6 and res.report["views"]["groups"] == 1
+
+
+def test_glass_outer_orbit_draws_every_surface_in_each_view(shells, tmp_path):
+    """With --glass-outer the surfaces are drawn together: one image a view,
+    the single render of both isovalues (no isovalue column)."""
+    out = str(tmp_path / "glass.cdb")
+    assert main(["isosurface", shells, "--levels", "0", "8", "--render", out, "--orbit", "2",
+                 "--glass-outer", "--size", "64x48", "--slabs", "3", "--background",
+                 "30,30,30", "--engine", "inline", "--no-progress"]) == 0
+    header, rows = read_spec_d(out)
+    assert header == ["phi", "theta", "FILE"] and len(rows) == 2
+    for r in rows:
+        phi = _float_cell(r[0])
+        ref = _iso_single(shells, [0.0, 8.0], str(tmp_path / f"g{phi}.png"), phi,
+                          glass_outer=True)
+        assert open(os.path.join(out, r[-1]), "rb").read() == ref
+
+
+@pytest.fixture(scope="module")
+def steps(tmp_path_factory, data_dir) -> str:
+    """A directory of three time steps: the bunny stretched along y by 1, 1.3, 1.6."""
+    m = read_mesh(os.path.join(data_dir, "bunny.obj"))
+    t = m.vertices[m.faces].astype(np.float32)
+    folder = tmp_path_factory.mktemp("steps")
+    for k in range(3):
+        tk = t.copy()
+        tk[..., 1] *= 1.0 + 0.3 * k
+        write_soup(str(folder / f"step_{k}.soup"), tk)
+    return str(folder)
+
+
+def test_time_steps_are_one_image_per_input_and_view(steps, tmp_path):
+    """``mrviz render DIR -o OUT.cdb --orbit 2``: one image per time step and
+    view (step-major, in name order), each the single render of that input;
+    every input read once."""
+    out = str(tmp_path / "t.cdb")
+    assert main(["render", steps, "-o", out, "--orbit", "2", "--size", "64x48", "--background",
+                 "30,30,30", "--engine", "local", "--workers", "2", "--no-progress"]) == 0
+    header, rows = read_spec_d(out)
+    assert header == ["phi", "theta", "time", "FILE"]
+    got = [(_float_cell(r[2]), _float_cell(r[0])) for r in rows]
+    assert got == [(k, p) for k in (0.0, 1.0, 2.0) for p in (0.0, 180.0)]
+    names = sorted(n for n in os.listdir(steps) if n.endswith(".soup"))
+    for (k, phi), r in zip(got, rows, strict=True):
+        ref = str(tmp_path / "ref.png")
+        mrviz.render(os.path.join(steps, names[int(k)]), ref, size=SIZE, azimuth=phi,
+                     elevation=25.0, engine="inline", background="30,30,30", overwrite=True)
+        assert open(os.path.join(out, r[-1]), "rb").read() == open(ref, "rb").read(), (k, phi)
+    import json
+
+    rep = json.load(open(out + ".report.json"))
+    total = sum(os.path.getsize(os.path.join(steps, n)) for n in names)
+    assert rep["views"]["bytes_read"] == total  # each step once, not once a view
+    assert rep["inputs"] == [os.path.join(steps, n) for n in names]
+
+
+def test_time_step_movie_frames_in_order(steps, tmp_path):
+    """Two inputs given on the command line to an .mp4: one frame a step, in
+    the order given (here the reverse of the names)."""
+    try:
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:
+        unavailable("imageio-ffmpeg is not installed (pip install 'mrviz[movie]')")
+    names = sorted(n for n in os.listdir(steps) if n.endswith(".soup"))
+    order = [names[2], names[0]]
+    out = str(tmp_path / "t.mp4")
+    assert main(["render", *(os.path.join(steps, n) for n in order), "-o", out,
+                 "--size", "64x48", "--engine", "inline", "--no-progress"]) == 0
+    frames = _frames(out)
+    assert len(frames) == 2
+    refs = []
+    for name in order:
+        ref = str(tmp_path / f"{name}.png")
+        mrviz.render(os.path.join(steps, name), ref, size=SIZE, engine="inline",
+                     background="0,0,0")
+        refs.append(read_png(ref)[..., :3].astype(np.float64))
+    for i, f in enumerate(frames):
+        err = [np.abs(f.astype(np.float64) - r).mean() for r in refs]
+        assert err[i] < 4.0 and err[i] < err[1 - i] / 2, err  # H.264 is lossy
+
+
+def test_bad_sweeps_are_one_line_and_leave_nothing(steps, shells, tmp_path, capsys):
+    before = sorted(os.listdir(tmp_path))
+    names = sorted(n for n in os.listdir(steps) if n.endswith(".soup"))
+    two = [os.path.join(steps, n) for n in names[:2]]
+    common = ["--size", "32x32", "--engine", "inline", "--no-progress"]
+    _fails(capsys, ["render", *two, "-o", str(tmp_path / "x.png"), *common], "several inputs",
+           ".cdb")
+    (tmp_path / "empty").mkdir()
+    before = sorted(os.listdir(tmp_path))
+    _fails(capsys, ["render", str(tmp_path / "empty"), "-o", str(tmp_path / "x.cdb"), *common],
+           "empty", "none")
+    _fails(capsys, ["render", two[0], str(tmp_path / "missing.soup"), "-o",
+                    str(tmp_path / "x.cdb"), *common], "missing.soup")
+    _fails(capsys, ["isosurface", shells, "--levels", "0", "-o", str(tmp_path / "o"),
+                    "--orbit", "3", *common], "--render")
+    _fails(capsys, ["isosurface", shells, "--levels", "0", "--render", str(tmp_path / "x.cdb"),
+                    "--orbit", "0", *common], "--orbit")
+    assert sorted(os.listdir(tmp_path)) == before
+
+
 # --------------------------------------------------------------------------- the viewer
 
 

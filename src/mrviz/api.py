@@ -119,13 +119,20 @@ def render(
 
     Parameters
     ----------
-    input : str, Mesh, numpy.ndarray or Source
+    input : str, Mesh, numpy.ndarray, Source, or a list of them
         A triangle soup (``.soup`` or any name with a soup sidecar), a mesh file
         (``.ply``, ``.obj``, ``.stl``), a :class:`mrviz.io.meshes.Mesh`, a
         triangle array ``(n, 3, 3)``, or a Source whose splits have a
         ``triangles(ctx, chunk)`` method (give ``bounds=`` or ``camera=``).
+        A list (or a directory among them) is a series of time steps: one
+        image per input and view, in the order given, each framed as its own
+        single render (``bounds=`` frames them all alike); needs a ``.cdb``
+        or ``.mp4`` output.
     output : str
-        ``OUT.png``, or ``OUT.dzi`` for a Deep Zoom pyramid (``OUT_files/``).
+        ``OUT.png``, or ``OUT.dzi`` for a Deep Zoom pyramid (``OUT_files/``);
+        ``OUT.cdb`` (a Cinema database) or ``OUT.mp4`` (a movie) for many
+        views (``orbit``, ``elevations``, ``views``, ``fps``, ``dzi`` in
+        ``options``: :mod:`mrviz.jobs.views`).
     size : (int, int)
         Image width and height in pixels.
     supersample : int
@@ -174,27 +181,43 @@ def render(
     """
     from mrviz.jobs.render import build_render_job, render_summary
 
-    _expect(input, ("mesh", "soup"), "render")
     views = {k: options.pop(k) for k in VIEW_OPTIONS if k in options}
-    if str(output).lower().endswith((".cdb", ".mp4")) or any(
+    steps = None
+    if isinstance(input, (list, tuple)):  # time steps
+        from mrviz.jobs.views import time_steps
+
+        steps = time_steps(input)
+        if not steps:
+            raise InputError("render: no inputs")
+        if len(steps) == 1:
+            input, steps = steps[0], None
+        elif not str(output).lower().endswith((".cdb", ".mp4")):
+            raise InputError(f"{output}: several inputs (time steps) need an output ending "
+                             "in .cdb (a Cinema database) or .mp4 (a movie)")
+    for inp in steps or [input]:
+        _expect(inp, ("mesh", "soup"), "render")
+    if steps is not None or str(output).lower().endswith((".cdb", ".mp4")) or any(
             views.get(k) is not None for k in ("orbit", "elevations", "views")):
         from mrviz.jobs.views import build_views_job, view_list, views_summary
 
         vl = view_list(views.get("orbit"), views.get("elevations"), views.get("views"),
                        azimuth, elevation, zoom)
-        _check_report(report, input_files(input, views.get("views")),
-                      [(str(output), "views")], overwrite)
+        files = input_files(*(steps or [input]), views.get("views"))
+        _check_report(report, files, [(str(output), "views")], overwrite)
         job, vplan, vps = build_views_job(
-            input, output, vl, size=size, supersample=supersample, effect=effect,
-            opacity=opacity, colormap=colormap, ortho=ortho, zoom=zoom,
-            dzi=bool(views.get("dzi")), fps=float(views.get("fps") or 24.0),
-            workers=workers, reducers=reducers, memory=memory, split_bytes=split_bytes,
-            overwrite=overwrite, inputs=input_files(input, views.get("views")), **options)
+            steps if steps is not None else input, output, vl, size=size,
+            supersample=supersample, effect=effect, opacity=opacity, colormap=colormap,
+            ortho=ortho, zoom=zoom, dzi=bool(views.get("dzi")),
+            fps=float(views.get("fps") or 24.0), workers=workers, reducers=reducers,
+            memory=memory, split_bytes=split_bytes, overwrite=overwrite, inputs=files,
+            **options)
         result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
                       dask_scheduler, dask_shuffle, client, max_attempts, progress, tmp_dir)
         result.report["render"] = render_summary(job, vplan.plans[0]) | {"view": vps[0].view}
         result.report["views"] = views_summary(job, vplan, vps, result)
-        if _input_name(input):
+        if steps is not None:
+            result.report.setdefault("inputs", [str(s) for s in steps])
+        elif _input_name(input):
             result.report.setdefault("input", _input_name(input))
         return _finish(result, report)
     _check_report(report, input_files(input), image_outputs(output), overwrite)
@@ -443,7 +466,10 @@ def render_isosurface(
     volume, levels, count, slabs, spacing, origin, axes
         As for :func:`isosurface`.
     image : str
-        ``OUT.png`` or ``OUT.dzi``.
+        ``OUT.png`` or ``OUT.dzi``; ``OUT.cdb`` or ``OUT.mp4`` for one image
+        per isovalue and view (``orbit``, ``elevations``, ``views``, ``fps``,
+        ``dzi``: see :func:`render`), the volume read once; with
+        ``glass_outer`` one image a view holding every surface.
     normals : bool
         Shade with the volume-gradient normals (default) instead of flat faces.
     glass_outer : bool or {"auto", "high", "low"}
@@ -470,6 +496,27 @@ def render_isosurface(
     from mrviz.jobs.render import render_summary
 
     _expect(volume, ("volume",), "isosurface")
+    views = {k: view.pop(k) for k in VIEW_OPTIONS if k in view}
+    if image is not None and (str(image).lower().endswith((".cdb", ".mp4")) or any(
+            views.get(k) is not None for k in ("orbit", "elevations", "views"))):
+        from mrviz.jobs.isosurface_render import build_isosurface_views_job
+        from mrviz.jobs.views import view_list, views_summary
+
+        vl = view_list(views.get("orbit"), views.get("elevations"), views.get("views"),
+                       view.get("azimuth"), view.get("elevation"), view.get("zoom", 1.0))
+        files = input_files(volume, views.get("views"))
+        _check_report(report, files, [(str(image), "views")], overwrite)
+        job, vplan, vps, summary = build_isosurface_views_job(
+            volume, levels, image, vl, normals, count=count, slabs=slabs, spacing=spacing,
+            origin=origin, axes=axes, glass_outer=glass_outer, dzi=bool(views.get("dzi")),
+            fps=float(views.get("fps") or 24.0), overwrite=overwrite, workers=workers,
+            reducers=reducers, memory=memory, split_bytes=split_bytes, **view)
+        result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                      dask_scheduler, dask_shuffle, client, max_attempts, progress, tmp_dir)
+        result.report["render"] = render_summary(job, vplan.plans[0]) | {"view": vps[0].view}
+        result.report["views"] = views_summary(job, vplan, vps, result)
+        result.report["isosurface"] = summary
+        return _finish(result, report)
     outputs = [] if image is None else image_outputs(image)
     _check_report(report, input_files(volume), outputs, overwrite)
     job, plan, summary = build_isosurface_render_job(

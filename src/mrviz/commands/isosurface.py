@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import os
 import warnings
 
 from mrviz.commands._common import (
     add_camera_args,
     add_engine_args,
     add_surface_args,
+    add_views_args,
     add_volume_args,
     camera_kwargs,
     engine_kwargs,
@@ -17,6 +19,7 @@ from mrviz.commands._common import (
     report_path,
     require_file,
     surface_kwargs,
+    views_kwargs,
     volume_kwargs,
 )
 from mrviz.errors import InputError
@@ -54,7 +57,9 @@ def register(subparsers) -> None:
     p.add_argument("--render", default=None, metavar="OUT.png",
                    help="render the isosurfaces into OUT.png (or OUT.dzi) in the same job, "
                         "without writing them (several isovalues get distinct colours; "
-                        "--effect glass for see-through surfaces)")
+                        "--effect glass for see-through surfaces); OUT.cdb (a Cinema "
+                        "database) or OUT.mp4: one image per isovalue and view (--orbit, "
+                        "--views), the volume read once")
     p.add_argument("--glass-outer", nargs="?", const="auto", default=None,
                    choices=["auto", "high", "low"], metavar="INNER",
                    help="with --render: the innermost surface opaque, all others glass "
@@ -63,6 +68,7 @@ def register(subparsers) -> None:
                         "of the first and last slices")
     add_volume_args(p)
     add_surface_args(add_camera_args(p))
+    add_views_args(p)
     add_view_option(p)
     add_engine_args(p)
     p.set_defaults(func=run)
@@ -79,6 +85,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("isosurface: give -o OUTDIR for the surfaces, --render OUT.png, or both")
     if args.glass_outer and args.render is None:
         raise InputError("isosurface: --glass-outer needs --render OUT.png")
+    if (args.orbit is not None or args.elevations is not None or args.views is not None) \
+            and args.render is None:
+        raise InputError("isosurface: --orbit, --elevations and --views need --render OUT.cdb "
+                         "(or OUT.mp4)")
     if args.view and args.render is None:
         raise InputError("isosurface: --view needs --render OUT.png")
     if args.normals and args.output is None:
@@ -108,7 +118,9 @@ def _check_outputs(args: argparse.Namespace) -> None:
     if args.output is not None:
         outs += [(args.output, "isosurface"), (_report_path(args, args.output), "report")]
     if args.render is not None:
-        outs += image_outputs(args.render) + [(_report_path(args, args.render), "report")]
+        ext = os.path.splitext(args.render)[1].lower()
+        outs += ([(args.render, ext[1:])] if ext in (".cdb", ".mp4") else
+                 image_outputs(args.render)) + [(_report_path(args, args.render), "report")]
     check_outputs(outs, input_files(args.volume), args.overwrite)
 
 
@@ -148,13 +160,18 @@ def _render(args: argparse.Namespace, levels, count) -> None:
     view = {k: v for k, v in view.items() if v is not None}
     result = render_isosurface(args.volume, levels, args.render, count=count, slabs=args.slabs,
                                **volume_kwargs(args), glass_outer=args.glass_outer or False,
-                               **view, **engine_kwargs(args, _report_path(args, args.render)))
+                               **view, **views_kwargs(args),
+                               **engine_kwargs(args, _report_path(args, args.render)))
     c = result.counters
     from mrviz.camera import view_line
 
     print(f"wrote {args.render}: {int(c.get('isosurface_triangles', 0)):,} isosurface triangles "
           f"rendered, {int(c.get('fragments_generated', 0)):,} fragments, "
           f"{result.report.get('wall', 0):.2f} s")
+    if result.report.get("views"):
+        from mrviz.jobs.views import views_line
+
+        print(views_line(result.report["views"]))
     if view_line(result.report["render"].get("view")):
         print(view_line(result.report["render"].get("view")))
     print(f"report: {_report_path(args, args.render)}")

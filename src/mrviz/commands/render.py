@@ -27,7 +27,10 @@ def register(subparsers) -> None:
         description="Rasterise a triangle soup or a PLY/OBJ/STL mesh as a MapReduce job: "
                     "map = rasterise, combine = per-task z-buffer, reduce = per-tile "
                     "z-buffer or glass blending.")
-    p.add_argument("input", help="triangle soup (with its .json sidecar) or .ply/.obj/.stl mesh")
+    p.add_argument("input", nargs="+",
+                   help="triangle soup (with its .json sidecar) or .ply/.obj/.stl mesh; several "
+                        "(or a directory of them) are time steps, one image per input and view "
+                        "in the order given (-o OUT.cdb or OUT.mp4)")
     p.add_argument("-o", "--output", required=True,
                    help="OUT.png or OUT.dzi; OUT.cdb (a Cinema database) or OUT.mp4 (a movie) "
                         "for many views")
@@ -54,11 +57,17 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     prestart_engine(args, ("mrviz.jobs.render",))
+    import os
+
     from mrviz.api import render
 
-    require_file(args.input)
+    for path in args.input:
+        if not os.path.isdir(path):  # a directory: its files are time steps
+            require_file(path)
     report = report_path(args, args.output)
-    result = render(args.input, args.output, **camera_kwargs(args), **surface_kwargs(args),
+    inp = args.input[0] if len(args.input) == 1 and not os.path.isdir(args.input[0]) \
+        else args.input
+    result = render(inp, args.output, **camera_kwargs(args), **surface_kwargs(args),
                     shuffle=args.shuffle, tile_format=args.tile_format, cull=args.cull,
                     **views_kwargs(args), **engine_kwargs(args, report))
     from mrviz.camera import view_line

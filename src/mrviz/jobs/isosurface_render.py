@@ -48,6 +48,13 @@ class IsoTriangleSplit:
         return self.slab.nbytes
 
     def triangles(self, ctx: TaskContext | None = None, chunk: int = 1 << 20):
+        for _, *c in self.layered_triangles(ctx, chunk):
+            yield tuple(c)
+
+    def layered_triangles(self, ctx: TaskContext | None = None, chunk: int = 1 << 20):
+        """``(u, tris, normals, scalars[, alpha])``: :meth:`triangles` with the
+        index ``u`` of each chunk's isovalue (in ``params.unique``), for a
+        many-view job's one image per isovalue (:mod:`mrviz.jobs.views`)."""
         memory = ctx.memory if ctx is not None else 512 << 20
         n_tri = 0
         for u, rec in iso_chunks(self.slab, self.params, memory, ctx):
@@ -58,9 +65,9 @@ class IsoTriangleSplit:
                 else None
             sc = np.full((n, 3), self.params.unique[u], np.float32)
             if self.alphas is None:
-                yield tris, nrm, sc
+                yield u, tris, nrm, sc
             else:
-                yield tris, nrm, sc, self.alphas[u]
+                yield u, tris, nrm, sc, self.alphas[u]
         if ctx is not None:
             ctx.count("isosurface_triangles", n_tri)
 
@@ -113,40 +120,24 @@ def volume_bounds(volume: Volume) -> np.ndarray:
     return np.array([np.minimum(lo, hi), np.maximum(lo, hi)])
 
 
-def build_isosurface_render_job(
-    volume: Any,
-    levels: Any,
-    image: str | None,
-    normals: bool = True,
-    *,
-    count: int | None = None,
-    slabs: int | None = None,
-    spacing: tuple[float, float, float] | None = None,
-    origin: tuple[float, float, float] | None = None,
-    axes: str | None = None,
-    glass_outer: bool | str = False,
-    workers: int | None = None,
-    reducers: int | None = None,
-    memory: int | None = None,
-    **view: Any,
-) -> tuple[Job, Any, dict[str, Any]]:
-    """The render job whose map runs marching cubes and rasterises its triangles.
+@dataclass
+class _IsoSetup:
+    vol: Volume
+    params: IsoParams
+    alphas: tuple[int, ...] | None
+    source: IsoTriangleSource
+    view: dict
+    why: str
+    normals: bool
 
-    Returns
-    -------
-    job : Job
-    plan : mrviz.jobs.render.RenderPlan
-    summary : dict
-        The ``isosurface`` section of the report (isovalues, volume, image).
-    """
-    from mrviz.jobs.render import build_render_job
-    from mrviz.kernels import raster
-    from mrviz.kernels.colormap import lut
 
+def _iso_setup(volume: Any, levels: Any, normals: bool, count: int | None, slabs: int | None,
+               spacing: Any, origin: Any, axes: str | None, glass_outer: bool | str,
+               view: dict) -> _IsoSetup:
+    """The volume, isovalues, triangle source and render options of an
+    isosurface render (one image, or many views)."""
     vol = volume if isinstance(volume, Volume) else open_volume(
         volume, spacing=spacing, origin=origin, axes=axes)
-    if image is None:
-        raise InputError("render_isosurface: give the image to write")
     view = dict(view)
     shading = view.pop("shading", None) or "auto"
     if shading not in ("auto", "smooth", "flat"):
@@ -174,25 +165,143 @@ def build_isosurface_render_job(
                            "the file's \"up\"") if vol.up else (
             "z", "the convention of scans (slices stacked along z)")
         view.setdefault("front", vol.front or None)
+    return _IsoSetup(vol, params, alphas, source, view, why, normals)
+
+
+def isovalue_shading(plan: Any, lo: float, hi: float, cmap: str | None) -> Any:
+    """``plan``'s shading coloured by isovalue through ``cmap`` over ``lo..hi``
+    (the render job cannot know the scalar range of a source it has not
+    read); ``plan.shading`` unchanged without a colormap."""
+    from mrviz.kernels import raster
+    from mrviz.kernels.colormap import lut
+
+    if cmap is None:
+        return plan.shading
+    if hi <= lo:
+        hi = lo + 1.0
+    sh = plan.shading
+    return raster.Shading(sh.eye, sh.forward, ortho=sh.ortho, ambient=sh.ambient, base=sh.base,
+                          lut=lut(cmap), color_mode=raster.COLOR_SCALAR, vmin=lo, vmax=hi)
+
+
+def build_isosurface_render_job(
+    volume: Any,
+    levels: Any,
+    image: str | None,
+    normals: bool = True,
+    *,
+    count: int | None = None,
+    slabs: int | None = None,
+    spacing: tuple[float, float, float] | None = None,
+    origin: tuple[float, float, float] | None = None,
+    axes: str | None = None,
+    glass_outer: bool | str = False,
+    workers: int | None = None,
+    reducers: int | None = None,
+    memory: int | None = None,
+    **view: Any,
+) -> tuple[Job, Any, dict[str, Any]]:
+    """The render job whose map runs marching cubes and rasterises its triangles.
+
+    Returns
+    -------
+    job : Job
+    plan : mrviz.jobs.render.RenderPlan
+    summary : dict
+        The ``isosurface`` section of the report (isovalues, volume, image).
+    """
+    from mrviz.jobs.render import build_render_job
+
+    if image is None:
+        raise InputError("render_isosurface: give the image to write")
+    iso = _iso_setup(volume, levels, normals, count, slabs, spacing, origin, axes, glass_outer,
+                     view)
+    params, view = iso.params, iso.view
     several = len(params.unique) > 1
     cmap = view.get("colormap") or ("viridis" if several else None)
     from mrviz.io.atomic import input_files
 
-    job, plan = build_render_job(source, image, workers=workers, reducers=reducers,
+    job, plan = build_render_job(iso.source, image, workers=workers, reducers=reducers,
                                  memory=memory, inputs=input_files(volume), **view)
-    plan.fragment_alpha = alphas is not None
-    job.view = dict(job.view, up_from=why, shading="smooth (the field's gradient)"  # type: ignore
-                    if normals else "flat")
-    if cmap is not None and len(params.unique):
-        # colour each surface by its isovalue (the render job cannot know the
-        # scalar range of a source it has not read)
-        sh = plan.shading
-        lo, hi = float(params.unique[0]), float(params.unique[-1])
-        if hi <= lo:
-            hi = lo + 1.0
-        plan.shading = raster.Shading(sh.eye, sh.forward, ortho=sh.ortho, ambient=sh.ambient,
-                                 base=sh.base, lut=lut(cmap), color_mode=raster.COLOR_SCALAR,
-                                 vmin=lo, vmax=hi)
-    summary = {"levels": [float(v) for v in params.levels], "volume": vol.name,
+    plan.fragment_alpha = iso.alphas is not None
+    job.view = dict(job.view, up_from=iso.why,  # type: ignore
+                    shading="smooth (the field's gradient)" if iso.normals else "flat")
+    if len(params.unique):
+        plan.shading = isovalue_shading(plan, float(params.unique[0]), float(params.unique[-1]),
+                                        cmap)
+    summary = {"levels": [float(v) for v in params.levels], "volume": iso.vol.name,
                "rendered": str(image)}
     return job, plan, summary
+
+
+def build_isosurface_views_job(
+    volume: Any,
+    levels: Any,
+    output: str,
+    views: list,
+    normals: bool = True,
+    *,
+    count: int | None = None,
+    slabs: int | None = None,
+    spacing: tuple[float, float, float] | None = None,
+    origin: tuple[float, float, float] | None = None,
+    axes: str | None = None,
+    glass_outer: bool | str = False,
+    dzi: bool = False,
+    fps: float = 24.0,
+    overwrite: bool = False,
+    **view: Any,
+) -> tuple[Job, Any, list, dict[str, Any]]:
+    """Many views of the isosurfaces in one job, the volume read once: one
+    image per isovalue and view (isovalue-major), each the single render of
+    that isovalue (``--levels L``) from that view; with ``glass_outer`` one
+    image per view holding every surface (the single render of all levels).
+
+    Returns
+    -------
+    job : Job
+    vplan : mrviz.jobs.views.ViewsPlan
+    view_plans : list of mrviz.jobs.render.ViewPlan
+    summary : dict
+        The ``isosurface`` section of the report.
+    """
+    from mrviz.io.atomic import input_files
+    from mrviz.jobs.render import plan_view, render_setup
+    from mrviz.jobs.views import ALL_LAYERS, assemble_views_job, check_views_output, views_table
+
+    size = tuple(view.pop("size", (1024, 768)))
+    iso = _iso_setup(volume, levels, normals, count, slabs, spacing, origin, axes, glass_outer,
+                     view)
+    params, view = iso.params, iso.view
+    outputs = check_views_output(output, size, fps, dzi, view)  # type: ignore[arg-type]
+    zoom = float(view.pop("zoom", 1.0))
+    for k in ("azimuth", "elevation"):
+        view.pop(k, None)
+    setup = render_setup(iso.source, "dzi" if dzi else "png", size, outputs=outputs,
+                         output=output, inputs=input_files(volume), overwrite=overwrite,
+                         zoom=zoom, **view)
+    unique = [float(u) for u in params.unique]
+    together = iso.alphas is not None or len(unique) <= 1
+    vps, layers = [], []
+    for u in [ALL_LAYERS] if together else range(len(unique)):
+        # each image coloured as the single render of its isovalue(s)
+        lo, hi = ((unique[0], unique[-1]) if u == ALL_LAYERS else (unique[u], unique[u])) \
+            if unique else (0.0, 1.0)
+        several = u == ALL_LAYERS and len(unique) > 1
+        cmap = view.get("colormap") or ("viridis" if several else None)
+        for v in views:
+            vp = plan_view(setup, v.phi, v.theta, v.zoom)
+            vp.plan.fragment_alpha = iso.alphas is not None
+            if unique:
+                vp.plan.shading = isovalue_shading(vp.plan, lo, hi, cmap)
+            vps.append(vp)
+            layers.append(u)
+    table = views_table(views, None if together else ("isovalue", unique))
+    job, vplan = assemble_views_job(iso.source, output, setup, vps, layers, table, outputs,
+                                    fps=fps, overwrite=overwrite,
+                                    meta={"isovalues": unique})
+    job.view = {"up_from": iso.why,  # type: ignore[attr-defined]
+                "shading": "smooth (the field's gradient)" if iso.normals else "flat"}
+    summary = {"levels": [float(v) for v in params.levels], "volume": iso.vol.name,
+               "rendered": str(output), "images": len(vps)}
+    return job, vplan, vps, summary

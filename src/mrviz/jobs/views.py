@@ -1,7 +1,12 @@
-"""Many views in one pass: an orbit, a list of cameras, as one render job.
+"""Many views in one pass: an orbit, a list of cameras, isovalues, time
+steps, as one render job.
 
-A view is one image: a camera (``phi`` = azimuth, ``theta`` = elevation,
-``zoom``) of one input. The job keeps the render step of
+A view is a camera (``phi`` = azimuth, ``theta`` = elevation, ``zoom``); an
+image is a view of one *layer* of the input: an isovalue of an isosurface
+render (:func:`mrviz.jobs.isosurface_render.build_isosurface_views_job`), a
+time step of several inputs (:class:`LayerSource`), or the whole input. A map
+task reads its split once and routes each chunk of triangles to the images
+of its layer (:func:`layered_chunks`). The job keeps the render step of
 :mod:`mrviz.jobs.render` and carries the view in the shuffle key: view ``v``'s
 tile ``t`` has the key ``offsets[v] + t``, so one sorted key space holds every
 view's tiles, each view with its own plan (its camera, tile size and
@@ -63,6 +68,8 @@ VIEW_OUTPUTS = (".cdb", ".mp4")
 VIEWS_SHARE = 2
 #: At most this many views in one job.
 MAX_VIEWS = 100_000
+#: The layer of an image drawn from every layer of the input.
+ALL_LAYERS = -1
 
 
 # --------------------------------------------------------------------------- view lists
@@ -231,17 +238,24 @@ class ViewsPlan:
         View ``v``'s tile ``t`` has the shuffle key ``offsets[v] + t``.
     reducers : int
         Reducer count used when the engine is not told one.
+    layers : numpy.ndarray, shape (n,), int64
+        The layer of the input each image draws (:func:`layered_chunks`): an
+        isovalue's index, a time step's; :data:`ALL_LAYERS` draws every layer.
     """
 
     plans: list[RenderPlan]
     offsets: np.ndarray
     reducers: int
+    layers: np.ndarray
 
     @staticmethod
-    def of(plans: list[RenderPlan], reducers: int) -> ViewsPlan:
+    def of(plans: list[RenderPlan], reducers: int, layers: Sequence[int] | None = None
+           ) -> ViewsPlan:
         tiles = np.array([p.ntx * p.nty for p in plans], np.uint64)
         offsets = np.concatenate([[0], np.cumsum(tiles)]).astype(np.uint64)
-        return ViewsPlan(plans, offsets, reducers)
+        lay = np.full(len(plans), ALL_LAYERS, np.int64) if layers is None else \
+            np.asarray(layers, np.int64)
+        return ViewsPlan(plans, offsets, reducers, lay)
 
     def view_of(self, keys: np.ndarray) -> np.ndarray:
         """The view ``(n,)`` int64 of each key ``(n,)`` uint64."""
@@ -286,11 +300,20 @@ def view_groups(plans: Sequence[RenderPlan], memory: int) -> list[list[int]]:
 
 class _Progress:
     """A task context whose progress counts ``1 / passes`` of what is read
-    (a split read once per group of views)."""
+    (a split read once per group of views) and whose counters count the
+    first pass only (the split's own facts, as its isosurface triangles)."""
 
     def __init__(self, ctx: TaskContext, passes: int):
         self.ctx, self.passes = ctx, max(1, passes)
         self._carry = 0
+        self.first = True
+
+    def __getattr__(self, name: str) -> Any:  # memory, output_dir, ...
+        return getattr(self.ctx, name)
+
+    def count(self, name: str, value: float) -> None:
+        if self.first:
+            self.ctx.count(name, value)
 
     def advance(self, nbytes: int) -> None:
         self._carry += int(nbytes)
@@ -315,6 +338,53 @@ class _CountingReader:
         return out
 
 
+@dataclass(frozen=True)
+class LayerSplit:
+    """A split of one layer of a layered input (a time step of several
+    inputs): every triangle it holds belongs to layer ``layer``."""
+
+    split: Any
+    layer: int
+    index: int
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.split.nbytes)
+
+
+@dataclass
+class LayerSource:
+    """Several sources as one, layer ``k`` being ``sources[k]`` (time steps:
+    one input each); its splits are :class:`LayerSplit`, numbered across."""
+
+    sources: list[Any]
+
+    @property
+    def nbytes(self) -> int:
+        return int(sum(int(getattr(s, "nbytes", 0) or 0) for s in self.sources))
+
+    def splits(self, plan: PlanInfo) -> list[LayerSplit]:
+        out: list[LayerSplit] = []
+        for k, src in enumerate(self.sources):
+            out += [LayerSplit(sp, k, len(out) + i) for i, sp in enumerate(src.splits(plan))]
+        return out
+
+
+def layered_chunks(split: Any, ctx: Any, chunk: int) -> Iterator[tuple]:
+    """``(layer, tris, normals, scalars[, alpha])`` chunks of a split: a
+    :class:`LayerSplit`'s layer; an isovalue's index for splits with
+    ``layered_triangles`` (:class:`~mrviz.jobs.isosurface_render.IsoTriangleSplit`);
+    else layer 0."""
+    if isinstance(split, LayerSplit):
+        for c in split_triangles(split.split, ctx, chunk):
+            yield (split.layer, *c)
+    elif hasattr(split, "layered_triangles"):
+        yield from split.layered_triangles(ctx, chunk)
+    else:
+        for c in split_triangles(split, ctx, chunk):
+            yield (0, *c)
+
+
 def _shifted(batch: Batch, offset: int) -> Batch:
     if offset:
         batch.keys += np.uint64(offset)
@@ -328,15 +398,21 @@ class ViewsMap:
         self.vplan = vplan
 
     def __call__(self, split: Any, ctx: TaskContext) -> Iterator[Batch]:
-        plans, offsets = self.vplan.plans, self.vplan.offsets
+        plans, offsets, layers = self.vplan.plans, self.vplan.offsets, self.vplan.layers
         groups = view_groups(plans, ctx.memory)
+        inner = split
+        if isinstance(split, LayerSplit):  # only the images of its layer
+            inner = split.split
+            groups = [g for g in ([v for v in gr if layers[v] in (split.layer, ALL_LAYERS)]
+                                  for gr in groups) if g]
         progress = _Progress(ctx, len(groups))
         chunk = max(4096, ctx.memory // 16 // 48)
         nbytes = int(getattr(split, "nbytes", 0))
-        reader = triangle_reader(split)
+        reader = triangle_reader(inner)
         generated = skipped = triangles = 0
         times = {"read": 0.0, "raster": 0.0, "emit": 0.0}
         for gi, group in enumerate(groups):
+            progress.first = gi == 0
             mappers = [FragmentMapper(plans[v], ctx.memory) for v in group]
             if len(group) == 1 and reader is not None and mappers[0].window_major:
                 counting = _CountingReader(reader)
@@ -344,21 +420,31 @@ class ViewsMap:
                                                       chunk):
                     yield _shifted(b, int(offsets[group[0]]))
                 ctx.count("bytes_read", counting.read_bytes)
+                if gi == 0:
+                    triangles, skipped = mappers[0].triangles, mappers[0].skipped
             else:
-                for tris, normals, scalars, *alpha in split_triangles(split, progress, chunk):
-                    for m, v in zip(mappers, group, strict=True):
-                        for b in m.add(tris, normals, scalars, *alpha):
-                            yield _shifted(b, int(offsets[v]))
+                lay = [int(layers[v]) for v in group]
+                for layer, *c in layered_chunks(split, progress, chunk):
+                    if gi == 0:
+                        triangles += len(c[0])
+                    for m, v, lv in zip(mappers, group, lay, strict=True):
+                        if lv == layer or lv == ALL_LAYERS:
+                            for b in m.add(*c):
+                                yield _shifted(b, int(offsets[v]))
                 for m, v in zip(mappers, group, strict=True):
                     for b in m.finish():
                         yield _shifted(b, int(offsets[v]))
                 ctx.count("bytes_read", nbytes)
+                if gi == 0:  # the triangles skipped, once a layer (of the first group's)
+                    firsts: dict[int, FragmentMapper] = {}
+                    for m, lv in zip(mappers, lay, strict=True):
+                        firsts.setdefault(lv, m)
+                    skipped = (firsts[ALL_LAYERS].skipped if ALL_LAYERS in firsts
+                               else sum(m.skipped for m in firsts.values()))
             for m in mappers:
                 generated += m.generated
                 for k, t in m.times.items():
                     times[k] += t
-            if gi == 0:  # the split's triangles, counted once (not once a view)
-                triangles, skipped = mappers[0].triangles, mappers[0].skipped
         ctx.count("fragments_generated", generated)
         ctx.count("triangles", triangles)
         ctx.count("triangles_skipped", skipped)
@@ -527,21 +613,10 @@ class ViewsPublish:
 # --------------------------------------------------------------------------- the job
 
 
-def build_views_job(input: Any, output: str, views: list[View], *,
-                    size: tuple[int, int] = (1024, 768), supersample: int = 1,
-                    effect: str = "opaque", opacity: float = 0.3,
-                    colormap: str | None = None, ortho: bool = False,
-                    dzi: bool = False, fps: float = 24.0, overwrite: bool = False,
-                    inputs: Any = None, **options: Any) -> tuple[Job, ViewsPlan, list]:
-    """Validate and build the many-view render job (see :func:`mrviz.render`).
-
-    Returns
-    -------
-    job : Job
-    vplan : ViewsPlan
-    view_plans : list of mrviz.jobs.render.ViewPlan
-        Each view's plan and estimates (for the report).
-    """
+def check_views_output(output: str, size: tuple[int, int], fps: float, dzi: bool,
+                       options: dict) -> list[tuple[str, str]]:
+    """The outputs of a many-view job (``[(output, kind)]``) after refusing
+    what cannot be written; a movie gets a black background (no alpha)."""
     ext = os.path.splitext(str(output))[1].lower()
     if ext not in VIEW_OUTPUTS:
         raise InputError(f"{output}: many views need an output ending in .cdb (a Cinema "
@@ -554,27 +629,45 @@ def build_views_job(input: Any, output: str, views: list[View], *,
         check_movie(size, fps)
         if options.get("background") is None:
             options["background"] = (0, 0, 0)  # H.264 has no alpha
-    kind = "dzi" if dzi else "png"
-    outputs = [(str(output), "cdb" if ext == ".cdb" else "mp4")]
-    setup = render_setup(input, kind, size, supersample, effect, opacity, colormap,
-                         float(options.pop("zoom", 1.0)), ortho, outputs=outputs,
-                         output=output, inputs=inputs, overwrite=overwrite, **options)
-    vps = [plan_view(setup, v.phi, v.theta, v.zoom) for v in views]
+    return [(str(output), "cdb" if ext == ".cdb" else "mp4")]
+
+
+def views_table(views: Sequence[View], layer: tuple[str, list] | None = None) -> dict:
+    """The parameter columns of the database: ``phi``, ``theta``, ``zoom``
+    when it varies, and ``layer`` = ``(name, values)`` (the isovalues, the
+    time steps) when given, one image per layer value and view, layer-major."""
+    nl = len(layer[1]) if layer else 1
+    table: dict[str, list] = {"phi": [v.phi for v in views] * nl,
+                              "theta": [v.theta for v in views] * nl}
+    if len({v.zoom for v in views}) > 1:
+        table["zoom"] = [v.zoom for v in views] * nl
+    if layer is not None:
+        table[layer[0]] = [x for x in layer[1] for _ in views]
+    return table
+
+
+def assemble_views_job(source: Any, output: str, setup: Any, vps: list, layers: Sequence[int],
+                       table: dict, outputs: list, *, fps: float = 24.0,
+                       overwrite: bool = False, meta: dict | None = None,
+                       job_name: str = "render") -> tuple[Job, ViewsPlan]:
+    """The many-view job of ``vps`` (one :class:`~mrviz.jobs.render.ViewPlan`
+    an image, ``layers[i]`` the layer image ``i`` draws) over ``source``;
+    ``setup`` (a :class:`~mrviz.jobs.render.RenderSetup`) gives the workers,
+    memory, reducers and image kind."""
     plans = [replace(vp.plan, shuffle="tiles") for vp in vps]
     est = sum(vp.fragments for vp in vps)
     nred = int(setup.reducers or max(setup.workers,
                                      math.ceil(est * 8.0 * 2.3 / max(1, setup.memory)), 1))
-    vplan = ViewsPlan.of(plans, nred)
-    repeats = not (effect == "opaque" and _replayable(setup.inp.source))
+    vplan = ViewsPlan.of(plans, nred, layers)
+    replay = (all(_replayable(s) for s in source.sources) if isinstance(source, LayerSource)
+              else _replayable(source))
+    repeats = not (setup.effect == "opaque" and replay)
     step = Step("render", ViewsMap(vplan), TILE_BLOB, ViewsPartitionerFactory(vplan),
                 ViewsReduce(vplan), combine=ViewsCombine(vplan) if repeats else None,
                 combine_sorted=True)
-    table = {"phi": [v.phi for v in views], "theta": [v.theta for v in views]}
-    if len({v.zoom for v in views}) > 1:
-        table["zoom"] = [v.zoom for v in views]
-    meta = {"size": [setup.width, setup.height], "kind": kind,
-            "title": os.path.basename(os.path.normpath(str(output)))}
-    job = Job("render", setup.inp.source, [step], output=str(output),
+    meta = {"size": [setup.width, setup.height], "kind": setup.kind,
+            "title": os.path.basename(os.path.normpath(str(output)))} | (meta or {})
+    job = Job(job_name, source, [step], output=str(output),
               publish=ViewsPublish(vplan, table, str(output), fps, meta),
               output_kind=outputs[0][1], overwrite=overwrite)
     job.estimate = {  # type: ignore[attr-defined]
@@ -582,6 +675,66 @@ def build_views_job(input: Any, output: str, views: list[View], *,
         "sort_first_bytes": sum(vp.sort_first_bytes for vp in vps), "shuffle_asked": "tiles",
         "map_output_bytes": est * 8.0}
     job.views_setup = setup  # type: ignore[attr-defined]
+    return job, vplan
+
+
+def time_steps(inputs: Sequence[Any]) -> list[Any]:
+    """The time steps of several inputs in the order given; a directory
+    stands for its meshes and soups (``.ply``, ``.obj``, ``.stl``, ``.soup``)
+    in name order."""
+    out: list[Any] = []
+    for inp in inputs:
+        if isinstance(inp, (str, os.PathLike)) and os.path.isdir(inp):
+            names = sorted(n for n in os.listdir(inp)
+                           if n.lower().endswith((".ply", ".obj", ".stl", ".soup")))
+            if not names:
+                raise InputError(f"{os.fspath(inp)}: a directory of time steps needs .ply, "
+                                 ".obj, .stl or .soup files; it has none")
+            out += [os.path.join(os.fspath(inp), n) for n in names]
+        else:
+            out.append(inp)
+    return out
+
+
+def build_views_job(input: Any, output: str, views: list[View], *,
+                    size: tuple[int, int] = (1024, 768), supersample: int = 1,
+                    effect: str = "opaque", opacity: float = 0.3,
+                    colormap: str | None = None, ortho: bool = False,
+                    dzi: bool = False, fps: float = 24.0, overwrite: bool = False,
+                    inputs: Any = None, **options: Any) -> tuple[Job, ViewsPlan, list]:
+    """Validate and build the many-view render job (see :func:`mrviz.render`).
+
+    ``input`` is one input, or a list of them: time steps, one image per
+    step and view (step-major), each step framed as its own single render
+    (give ``bounds=`` for one frame for all). ``inputs`` are the input files
+    (for the output checks).
+
+    Returns
+    -------
+    job : Job
+    vplan : ViewsPlan
+    view_plans : list of mrviz.jobs.render.ViewPlan
+        Each image's plan and estimates (for the report).
+    """
+    outputs = check_views_output(output, size, fps, dzi, options)
+    kind = "dzi" if dzi else "png"
+    steps = time_steps(input) if isinstance(input, (list, tuple)) else [input]
+    zoom = float(options.pop("zoom", 1.0))
+    setups = [render_setup(inp, kind, size, supersample, effect, opacity, colormap, zoom, ortho,
+                           outputs=outputs, output=output, inputs=inputs, overwrite=overwrite,
+                           **options) for inp in steps]
+    vps = [plan_view(st, v.phi, v.theta, v.zoom) for st in setups for v in views]
+    layers = [k for k in range(len(steps)) for _ in views]
+    several = isinstance(input, (list, tuple))
+    table = views_table(views, ("time", list(range(len(steps)))) if several else None)
+    source = LayerSource([st.inp.source for st in setups]) if several else setups[0].inp.source
+    meta = {"time": [os.path.basename(os.fspath(s)) if isinstance(s, (str, os.PathLike))
+                     else str(k) for k, s in enumerate(steps)]} if several else {}
+    setup = setups[0]
+    if several:
+        setup = replace(setup, count=sum(st.count for st in setups))
+    job, vplan = assemble_views_job(source, output, setup, vps, layers if several else None,
+                                    table, outputs, fps=fps, overwrite=overwrite, meta=meta)
     return job, vplan, vps
 
 
@@ -606,6 +759,6 @@ def views_summary(job: Job, vplan: ViewsPlan, vps: list, result: Any) -> dict[st
 def views_line(summary: dict[str, Any]) -> str:
     """One line on a many-view render: views, passes, how often the input was read."""
     reads = summary.get("input_reads")
-    return (f"{summary['count']:,} views of {summary['size'][0]}x{summary['size'][1]} in one "
+    return (f"{summary['count']:,} images of {summary['size'][0]}x{summary['size'][1]} in one "
             f"job, {summary['groups']:,} group(s) of views, the input read "
             + (f"{reads:.2f} times" if reads is not None else "once a pass"))
