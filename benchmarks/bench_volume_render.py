@@ -29,9 +29,12 @@ Inputs (``--inputs``, default all but ``big``):
     peak RSS of the command's process tree (VTK is not run: it needs the
     volume whole in memory, 2 GiB plus its own copies).
 
-Every row prints the command's wall, the job's wall, samples per core-second,
-each VTK mapper's time and image difference (mean |RGB| 0..255), and the
-ratio fastest-VTK / mrviz; with ``--workers 1 2`` also 2 workers over one.
+Every row prints the command's wall, the job's wall (for grids split into
+the task's scan + table and its cast), samples per core-second, the map
+task alone in this process (no command, no engine: the kernel's share; grids
+on 1 and 2 threads), each VTK mapper's time and image difference (mean |RGB|
+0..255), and the ratio fastest-VTK / mrviz; with ``--workers 1 2`` also 2
+workers over one.
 
 Example (the issue's table, about 10 minutes)::
 
@@ -91,7 +94,7 @@ def time_command(cmd: list[str], repeat: int, rss: bool = False) -> dict:
     """Best wall of ``repeat`` runs of ``cmd`` from a fresh process after one
     warm-up, with the best run's job report (and peak RSS of the tree)."""
     out = cmd[cmd.index("-o") + 1]
-    report = os.path.splitext(out)[0] + ".report.json"
+    report = out + ".report.json"  # beside the output, its whole name + .report.json
     best = None
     for i in range(repeat + 1):
         wrap = ["/usr/bin/time", "-f", "%M"] if rss else []
@@ -112,6 +115,7 @@ def time_command(cmd: list[str], repeat: int, rss: bool = False) -> dict:
     return {"wall": best["wall"], "job_wall": rep["wall"], "map_cpu": st["map"]["cpu"],
             "map_wall": st["map"]["wall"], "reduce_wall": st["reduce"]["wall"],
             "samples": int(c.get("ray_samples", 0)),
+            "scan_seconds": c.get("scan_seconds"), "cast_seconds": c.get("cast_seconds"),
             "fragments": int(c.get("fragments_generated", 0)),
             "peak_rss": rep.get("peak_rss"), "method": rep["volume_render"]["method"],
             "integration": rep["volume_render"]["integration"]}
@@ -234,6 +238,41 @@ def vtk_image(values: np.ndarray, spacing=(1.0, 1.0, 1.0)):
     return img
 
 
+# --------------------------------------------------------------------------- kernel alone
+
+
+def kernel_alone(inp: str, size: int, tmp: str, extra: list[str], threads: int,
+                 repeat: int) -> dict:
+    """The job's map tasks in this process (no engine, no command): best wall
+    of ``repeat`` after a warm-up, with its CPU seconds and counters. Grids
+    (one image-space task) on ``threads`` threads; meshes, every leaf split in
+    turn on one thread."""
+    from mrviz.job import TaskContext
+    from mrviz.jobs.volume_render import VolumeMap, build_volume_job
+
+    tf = extra[extra.index("--tf") + 1] if "--tf" in extra else "viridis"
+    kw = {"scalar": extra[extra.index("--scalar") + 1]} if "--scalar" in extra else {}
+    job, plan = build_volume_job(inp, os.path.join(tmp, "kernel.png"), size=(size, size),
+                                 tf=tf, overwrite=True, workers=threads, **kw)
+    fn = VolumeMap(plan)
+    best = None
+    for i in range(repeat + 1):
+        ctx = TaskContext("volume-render", "map", 0, 1, tmp, tmp, 512 << 20)
+        t, c = time.perf_counter(), time.process_time()
+        for split in job.source.items:
+            for _ in fn(split, ctx):
+                pass
+        wall, cpu = time.perf_counter() - t, time.process_time() - c
+        if i and (best is None or wall < best["wall"]):
+            best = {"wall": wall, "cpu": cpu, "threads": threads, "counters": ctx.counters}
+    job_tmp = getattr(job, "temporary", None)
+    if job_tmp:
+        import shutil
+
+        shutil.rmtree(job_tmp, ignore_errors=True)
+    return best
+
+
 # --------------------------------------------------------------------------- rows
 
 
@@ -244,7 +283,7 @@ def _diff(png: str, ref: np.ndarray) -> float:
 
 
 def bench_input(name, inp, size, workers, tmp, extra, vtk_data, mappers, repeat, step=None,
-                rss=False):
+                rss=False, kernel=True):
     """One row: the command at each worker count, then each VTK mapper on the
     same camera and transfer function (from the job's own plan)."""
     from mrviz.jobs.volume_render import build_volume_job
@@ -256,6 +295,8 @@ def bench_input(name, inp, size, workers, tmp, extra, vtk_data, mappers, repeat,
         row[f"mrviz_w{w}"] = time_command(mrviz_command(inp, out, size, w, extra), repeat, rss)
     wmax = max(workers)
     png = out
+    for th in ([1, wmax] if name not in ("reactor", "tets5m") else [1]) if kernel else []:
+        row[f"kernel_t{th}"] = kernel_alone(inp, size, tmp, extra, th, repeat)
     if vtk_data is not None:
         tf = extra[extra.index("--tf") + 1] if "--tf" in extra else "viridis"
         kw = {"scalar": extra[extra.index("--scalar") + 1]} if "--scalar" in extra else {}
@@ -292,8 +333,23 @@ def print_row(row, workers):
         line += (f"\n    mrviz {w} worker(s): command {r['wall']:.2f} s, job {r['job_wall']:.2f} s"
                  f" (map {r['map_wall']:.2f} s wall {r['map_cpu']:.2f} s cpu, reduce "
                  f"{r['reduce_wall']:.2f} s){rate}; {r['method']}, {r['integration']}")
+        if r.get("cast_seconds") is not None:
+            line += (f"\n      in the task: scan+table {r['scan_seconds']:.3f} s, cast "
+                     f"{r['cast_seconds']:.3f} s")
         if r.get("peak_rss"):
             line += f"; peak RSS (job report) {r['peak_rss'] / 2**20:.0f} MiB"
+    for k, v in row.items():
+        if k.startswith("kernel_t"):
+            c = v["counters"]
+            n = c.get("ray_samples", 0)
+            line += (f"\n    map task in-process, {v['threads']} thread(s): {v['wall']:.3f} s wall "
+                     f"{v['cpu']:.2f} s cpu")
+            if n:
+                line += (f" (scan+table {c.get('scan_seconds', 0):.3f} s, cast "
+                         f"{c.get('cast_seconds', 0):.3f} s), "
+                         f"{n / max(v['cpu'], 1e-9) / 1e6:.1f} M samples/core-s")
+            else:
+                line += f", {c.get('fragments_generated', 0) / 1e6:.1f} M fragments"
     for k, v in row.items():
         if k.startswith("vtk") and isinstance(v, dict):
             line += (f"\n    {k}: " + (f"{v['seconds']:.3f} s ({v['cpu']:.2f} s cpu), mean |RGB "
@@ -337,6 +393,8 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, nargs="+", default=[2])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--no-vtk", action="store_true")
+    ap.add_argument("--no-kernel", action="store_true",
+                    help="skip the map task in-process (the kernel alone)")
     ap.add_argument("--tmp", default=None, help="scratch folder (default: a temporary one)")
     ap.add_argument("--json", default=None, help="append the rows as JSON here")
     args = ap.parse_args(argv)
@@ -396,7 +454,8 @@ def main(argv=None) -> int:
             for size in sizes:
                 rows.append(bench_input(name, inp, size, args.workers, tmp, extra,
                                         vtk_data if mappers else None, mappers, args.repeat,
-                                        step, rss=name == "big"))
+                                        step, rss=name == "big",
+                                        kernel=not args.no_kernel and name != "big"))
             del vtk_data
     if args.json:
         old = []

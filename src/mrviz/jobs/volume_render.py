@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -594,6 +595,7 @@ class VolumeMap:
         p = self.plan
         rp = p.render
         g = split.grid
+        t_start = time.perf_counter()
         data, a, b = g.samples(populate=True)
         threads = max(1, int(p.threads))
         with ThreadPoolExecutor(threads) if threads > 1 else _NoPool() as pool:
@@ -603,6 +605,8 @@ class VolumeMap:
                 ctx.count("nonfinite_samples", bad)
             else:
                 shade = GridShade(p.xs, p.rgb, p.sigma, p.table, p.opaque)
+            t_cast = time.perf_counter()
+            ctx.count("scan_seconds", t_cast - t_start)
             ctx.count("blocks", shade.opaque.size)
             ctx.count("blocks_transparent", int((shade.opaque == 0).sum()))
             ctx.count("table_nodes", shade.table.table.shape[0])
@@ -617,6 +621,7 @@ class VolumeMap:
 
             parts = [np.ascontiguousarray(split.rects[i::threads]) for i in range(threads)]
             out = list(pool.map(cast, parts))
+            ctx.count("cast_seconds", time.perf_counter() - t_cast)
         ctx.advance(split.nbytes)
         r = split.rects
         ctx.count("rays", int(((r[:, 1] - r[:, 0]) * (r[:, 3] - r[:, 2])).sum()))
