@@ -3,10 +3,19 @@
 from __future__ import annotations
 
 import os
+import shutil
+import subprocess
+import sys
+import tempfile
 
 import pytest
 
 os.environ.setdefault("SPARK_LOCAL_IP", "127.0.0.1")
+# commands the tests run go through a warm server of the suite's own (never the
+# user's), as a user's commands do; it is stopped when the session ends
+_SERVER_DIR = tempfile.mkdtemp(prefix="mrviz-test-server-")
+os.environ["MRVIZ_SERVER_DIR"] = _SERVER_DIR
+os.environ.setdefault("MRVIZ_SERVER_IDLE", "600")
 # Spark's Python workers must import the tests' own job modules (jobs_for_tests)
 _here = os.path.dirname(os.path.abspath(__file__))
 os.environ["PYTHONPATH"] = os.pathsep.join(
@@ -72,3 +81,9 @@ def data_dir() -> str:
     if not os.path.isdir(DATA):
         unavailable(f"real data folder {DATA} is absent (set MRVIZ_DATA)")
     return DATA
+
+
+def pytest_sessionfinish(session, exitstatus):
+    subprocess.run([sys.executable, "-m", "mrviz.cli", "server", "stop"], capture_output=True,
+                   timeout=120, check=False)
+    shutil.rmtree(_SERVER_DIR, ignore_errors=True)

@@ -80,8 +80,25 @@ def _command_parser(parser: argparse.ArgumentParser, name: str) -> argparse.Argu
 
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit status (2 user error, 1 job failed, 130
-    interrupted, 143 terminated)."""
+    interrupted, 143 terminated). The command runs in this user's warm server
+    (:mod:`mrviz.server`) when it can, else in this process."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    from mrviz.server import client
+
+    code = client.run(argv)
+    return run_in_process(argv) if code is None else code
+
+
+def _without_no_server(argv: list[str]) -> list[str]:
+    """``argv`` without ``--no-server`` (before a ``--``, which ends mrviz's own options)."""
+    cut = argv.index("--") if "--" in argv else len(argv)
+    return [a for a in argv[:cut] if a != "--no-server"] + argv[cut:]
+
+
+def run_in_process(argv: list[str]) -> int:
+    """Run the command ``argv`` in this process; returns its exit status."""
     parser = build_parser()
+    argv = _without_no_server(argv)
     args, extras = parser.parse_known_args(argv)
     if extras:
         _command_parser(parser, args.command).unknown(extras)  # type: ignore[attr-defined]

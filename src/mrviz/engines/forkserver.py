@@ -13,11 +13,22 @@ from __future__ import annotations
 import multiprocessing as mp
 
 _PRELOAD = "mrviz.engines.warm"
+_fork = False
+
+
+def use_fork() -> None:
+    """Workers are forked from this process itself from now on: it is a warm
+    process (the warm server's child for one command) with everything loaded."""
+    global _fork
+    _fork = True
 
 
 def context(modules: tuple[str, ...] = ()):
     """The ``forkserver`` multiprocessing context, preloading the engine (and
-    ``modules``) if its server is not running yet."""
+    ``modules``) if its server is not running yet; ``fork`` after
+    :func:`use_fork`."""
+    if _fork:
+        return mp.get_context("fork")
     ctx = mp.get_context("forkserver")
     ctx.set_forkserver_preload([_PRELOAD, *modules])
     return ctx
@@ -29,5 +40,7 @@ def prestart(modules: tuple[str, ...] = ()) -> None:
     already runs."""
     from multiprocessing import forkserver
 
+    if _fork:
+        return
     context(modules)
     forkserver.ensure_running()

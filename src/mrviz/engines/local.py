@@ -24,16 +24,16 @@ from mrviz.engines.forkserver import context, prestart
 from mrviz.engines.localfs import TaskSpec, execute
 from mrviz.errors import InputError, JobFailed, describe
 
-__all__ = ["LocalDriver", "prestart"]
+__all__ = ["LocalDriver", "prestart", "shutdown_pool"]
 
 
-def _worker_main(conn, steps_blob: bytes) -> None:
+def _worker_main(conn, steps_blob: bytes | None) -> None:
     # a worker ignores Ctrl-C and dies quietly on SIGTERM: the driver decides
     # what happens, stops the workers and removes their files
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
-        _serve(conn, pickle.loads(steps_blob))
+        _serve(conn, None if steps_blob is None else pickle.loads(steps_blob))
     except (BrokenPipeError, EOFError, ConnectionResetError):
         os._exit(1)  # the driver is gone: nobody to report to, no traceback
 
@@ -43,6 +43,10 @@ def _serve(conn, steps) -> None:
         spec = conn.recv()
         if spec is None:
             return
+        if isinstance(spec, _JobStart):
+            steps = pickle.loads(spec.steps_blob)
+            spec.enter()
+            continue
 
         def progress(n: int, _task=spec.task) -> None:
             conn.send(("progress", _task, n))
@@ -59,13 +63,29 @@ def _serve(conn, steps) -> None:
             conn.send(("done", result))
 
 
+class _JobStart:
+    """What a pooled worker needs before a job's first task: its steps, and the
+    caller's working directory and environment at the time of the call."""
+
+    def __init__(self, steps_blob: bytes):
+        self.steps_blob = steps_blob
+        self.cwd = os.getcwd()
+        self.env = dict(os.environ)
+
+    def enter(self) -> None:
+        os.chdir(self.cwd)
+        if os.environ != self.env:
+            os.environ.clear()
+            os.environ.update(self.env)
+
+
 @contextlib.contextmanager
-def _caller_main_hidden(steps_blob: bytes):
+def _caller_main_hidden(steps_blob: bytes | None):
     """Start workers without the caller's ``__main__``: multiprocessing would
     re-import it in every worker, which runs an unguarded script again (and
     fails for ``python - < script``). Only when the steps refer to objects of
     ``__main__`` (a job defined in the script itself) is it needed, and kept."""
-    if b"__main__" in steps_blob:
+    if steps_blob is not None and b"__main__" in steps_blob:
         yield
         return
     main = sys.modules.get("__main__")
@@ -78,7 +98,7 @@ def _caller_main_hidden(steps_blob: bytes):
 
 
 class _Worker:
-    def __init__(self, ctx, steps_blob: bytes):
+    def __init__(self, ctx, steps_blob: bytes | None = None):
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_worker_main, args=(child, steps_blob), daemon=True)
         with _caller_main_hidden(steps_blob):
@@ -86,6 +106,7 @@ class _Worker:
         child.close()
         self.spec: TaskSpec | None = None
         self.reported = 0
+        self.job: object = None  # the job whose steps the worker holds
 
     def stop(self) -> None:
         try:
@@ -99,6 +120,22 @@ class _Worker:
         self.proc.join(timeout=5)
 
 
+#: Idle workers kept between jobs of this process (a notebook, a script calling
+#: several jobs), with their imports and loaded kernels. A worker that a job
+#: leaves busy (it failed or was interrupted) is killed instead.
+_IDLE: list[_Worker] = []
+_IDLE_CTX: list = [None]
+
+
+def shutdown_pool() -> None:
+    """Stop the idle workers this process keeps between jobs."""
+    while _IDLE:
+        w = _IDLE.pop()
+        w.stop()
+        w.proc.join(timeout=5)
+        w.kill()
+
+
 class LocalDriver(FileDriver):
     """Runs tasks on a pool of ``settings.workers`` processes."""
 
@@ -109,30 +146,59 @@ class LocalDriver(FileDriver):
         self._ctx = context()
         self._workers: list[_Worker] = []
         self._steps_id = None
+        self._job: _JobStart | None = None
+        self._private = False  # workers started with the caller's __main__: not pooled
 
     def _pool(self, steps, tasks: int) -> list[_Worker]:
-        """The workers, started as needed: never more than the tasks at hand."""
+        """This job's workers, never more than the tasks at hand: idle ones kept
+        from earlier jobs of this process first, then new ones."""
         if self._steps_id != id(steps):
-            self.close()
-            self._blob = pickle.dumps(steps)
+            blob = pickle.dumps(steps)
+            self._job = _JobStart(blob)
             self._steps_id = id(steps)
-        while len(self._workers) < min(self.settings.workers, tasks):
-            self._workers.append(_Worker(self._ctx, self._blob))
+            self._private = b"__main__" in blob
+        if _IDLE_CTX[0] is not self._ctx:  # another start method: not those workers
+            shutdown_pool()
+            _IDLE_CTX[0] = self._ctx
+        want = min(self.settings.workers, tasks)
+        while len(self._workers) < want:
+            w = None
+            while _IDLE and not self._private:
+                w = _IDLE.pop()
+                if w.proc.is_alive():
+                    break
+                w.kill()
+                w = None
+            if w is None:
+                w = _Worker(self._ctx, self._job.steps_blob if self._private else None)
+                w.job = self._job if self._private else None
+            self._workers.append(w)
+        for w in self._workers:
+            if w.job is not self._job:
+                w.conn.send(self._job)
+                w.job = self._job
         return self._workers
 
     def close(self) -> None:
-        """Stop the workers: idle ones are asked to exit, busy ones (a job
-        that failed or was interrupted) are killed at once."""
+        """End the job's use of the workers: idle ones go back to the pool (or
+        are asked to exit, if started for this job's ``__main__``), busy ones
+        (a job that failed or was interrupted) are killed at once."""
+        keep = []
         for w in self._workers:
-            if w.spec is None:
+            if w.spec is None and w.proc.is_alive() and not self._private:
+                keep.append(w)
+            elif w.spec is None:
                 w.stop()
-            elif w.proc.is_alive():
+            else:
                 w.proc.kill()
         for w in self._workers:
-            w.proc.join(timeout=5)
-            w.kill()
+            if w not in keep:
+                w.proc.join(timeout=5)
+                w.kill()
+        _IDLE.extend(keep)
         self._workers = []
         self._steps_id = None
+        self._job = None
 
     def run_tasks(self, specs: list[TaskSpec], steps, phase) -> list[dict]:
         max_attempts = self.settings.max_attempts
@@ -163,7 +229,11 @@ class LocalDriver(FileDriver):
                         self._failed(w.spec, why, queue, errors, max_attempts)
                         w.spec = None
                         w.kill()
-                        workers[workers.index(w)] = _Worker(self._ctx, self._blob)
+                        new = _Worker(self._ctx,
+                                      self._job.steps_blob if self._private else None)
+                        new.conn.send(self._job)
+                        new.job = self._job
+                        workers[workers.index(w)] = new
         except BaseException:
             self.close()
             raise

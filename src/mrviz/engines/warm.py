@@ -1,10 +1,13 @@
-"""Imported by the local engine's fork server before it forks workers: loads
-numpy, the engine's task code and its numba kernels (from numba's disk cache),
-so each worker starts with them loaded instead of paying for it in its first
-task."""
+"""Warm processes: what the local engine's fork server preloads (importing
+this module loads numpy, the engine's task code and its sort kernels from
+numba's disk cache, so each worker starts with them loaded instead of paying
+for it in its first task), and, for the warm server, :func:`import_everything`
+and :func:`load_cached` (every kernel numba has cached for this machine)."""
 
 from __future__ import annotations
 
+import importlib
+import pkgutil
 import sys
 
 import numpy as np
@@ -47,3 +50,66 @@ def _warm() -> None:
 
 
 _warm()
+
+
+#: Modules a warm process never imports ahead: the server itself, and what
+#: needs an optional extra or starts something when imported.
+_SKIP = ("mrviz.server", "mrviz.viewer.notebook", "mrviz.engines.spark")
+
+
+def import_everything() -> int:
+    """Import every module of mrviz (but :data:`_SKIP`); a module whose
+    optional dependency is missing is left out. Returns how many were imported."""
+    import mrviz
+
+    n = 0
+    for info in pkgutil.walk_packages(mrviz.__path__, "mrviz."):
+        if info.name.startswith(_SKIP):
+            continue
+        try:
+            importlib.import_module(info.name)
+            n += 1
+        except ImportError:
+            pass
+    return n
+
+
+def load_cached() -> int:
+    """Load, into the dispatchers of every imported mrviz module, each
+    specialisation numba has cached on disk for this machine and this code
+    (numba's index key: signature, CPU name and features, bytecode hash),
+    without compiling anything. Returns how many were loaded.
+
+    A cache written on another CPU, or for other code, has another key and is
+    never loaded (numba would compile afresh when the kernel is called).
+    """
+    from numba.core.caching import NullCache
+    from numba.core.registry import CPUDispatcher
+
+    n = 0
+    for name, module in list(sys.modules.items()):
+        if not name.startswith("mrviz.") or module is None:
+            continue
+        for obj in list(vars(module).values()):
+            if not isinstance(obj, CPUDispatcher) or obj.__module__ != name:
+                continue
+            cache = obj._cache
+            if isinstance(cache, NullCache):
+                continue
+            try:
+                index = cache._cache_file._load_index()
+            except Exception:  # noqa: BLE001 - an index being rewritten: skip it
+                continue
+            codegen = obj.targetctx.codegen()
+            for key in index:
+                sig = key[0]
+                if tuple(sig) in obj.overloads or key != cache._index_key(sig, codegen):
+                    continue
+                cres = cache.load_overload(sig, obj.targetctx)
+                if cres is None:
+                    continue
+                obj.targetctx.insert_user_function(cres.entry_point, cres.fndesc,
+                                                   [cres.library])
+                obj.add_overload(cres)
+                n += 1
+    return n

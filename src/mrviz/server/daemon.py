@@ -1,0 +1,339 @@
+"""The warm server's process: ``python -m mrviz.server.daemon DIR FINGERPRINT``.
+
+It listens first (so the client that started it can connect at once), then
+warms up (imports every command and job, loads every kernel numba has cached
+for this machine), then greets its clients. For each command it forks a child
+that takes the client's standard streams, working directory, environment and
+umask and runs :func:`mrviz.cli.run_in_process`; the child sends its exit
+status to the client itself, so a command finishes and reports even if the
+server is killed meanwhile. The server stays single-threaded (it forks), reaps
+its children, sends SIGTERM to a command whose client has gone, reloads newly
+cached kernels between commands, and exits after ``MRVIZ_SERVER_IDLE`` seconds
+(default 600) without a command, or when a server of a newer install starts.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import signal
+import socket
+import sys
+import time
+
+from mrviz.server import protocol
+
+
+class Server:
+    def __init__(self, directory: str, fp: str, idle: float):
+        self.directory, self.fp, self.idle = directory, fp, idle
+        self.path = protocol.socket_path(directory, fp)
+        self.listener: socket.socket | None = _listen(self.path)
+        self._inode = os.stat(self.path).st_ino
+        self.children: dict[int, socket.socket] = {}  # command pid -> its client
+        self.started = time.time()
+        self.last_active = time.monotonic()
+        self.commands = 0
+        self.kernels = 0
+        self.stopping = False
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_w, False)
+        signal.set_wakeup_fd(self._wake_w)
+        signal.signal(signal.SIGCHLD, lambda *a: None)
+        signal.signal(signal.SIGTERM, self._on_term)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def _on_term(self, *a) -> None:
+        self.stopping = True
+
+    # ------------------------------------------------------------------ warm-up
+    def warm(self) -> None:
+        import mrviz.cli as cli
+        from mrviz.engines.warm import import_everything, load_cached
+
+        cli.build_parser()  # every command and, through them, the jobs and kernels
+        import_everything()
+        self.kernels = load_cached()
+        _retire_other_servers(self.directory, self.path)
+        self.last_active = time.monotonic()
+
+    # ------------------------------------------------------------------ loop
+    def serve(self) -> None:
+        while True:
+            self._reap()
+            if self.stopping:
+                self.close()  # new commands start a new server (or run in-process)
+                if not self.children:
+                    return
+            conns = list(self.children.values())
+            wait = 1.0 if self.children else max(0.05, self.idle - (
+                time.monotonic() - self.last_active))
+            listening = [self.listener] if self.listener is not None else []
+            ready, _, _ = select.select([*listening, self._wake_r, *conns], [], [], wait)
+            if not ready and not self.children and \
+                    time.monotonic() - self.last_active > self.idle:
+                self.stopping = True  # nobody waiting, nothing running, idle long enough
+                continue
+            if self._wake_r in ready:
+                os.read(self._wake_r, 4096)
+            for conn in conns:
+                if conn in ready:
+                    self._client_gone(conn)
+            if listening and self.listener in ready:
+                try:
+                    conn, _ = self.listener.accept()
+                except OSError:
+                    continue
+                self._handle(conn)
+
+    def _handle(self, conn: socket.socket) -> None:
+        if protocol.peer_uid(conn) != os.getuid():
+            conn.close()
+            return
+        try:
+            conn.settimeout(10.0)
+            protocol.send(conn, {"fingerprint": self.fp, "pid": os.getpid()})
+            msg, fds = protocol.recv(conn, max_fds=3)
+        except (OSError, ValueError):
+            conn.close()
+            return
+        cmd = (msg or {}).get("cmd")
+        try:
+            if cmd == "run" and len(fds) == 3:
+                self.last_active = time.monotonic()
+                self._run(conn, msg, fds)
+                return
+            if cmd == "status":
+                protocol.send(conn, self.status())
+            elif cmd == "stop":
+                self.stopping = True
+                protocol.send(conn, {"stopping": True, "running": len(self.children)})
+            elif cmd == "retire":
+                self.stopping = True
+        except OSError:
+            pass
+        finally:
+            for fd in fds:
+                os.close(fd)
+        conn.close()
+
+    def status(self) -> dict:
+        return {"pid": os.getpid(), "fingerprint": self.fp, "socket": self.path,
+                "started": self.started, "uptime": time.time() - self.started,
+                "idle": time.monotonic() - self.last_active if not self.children else 0.0,
+                "idle_limit": self.idle, "commands": self.commands,
+                "running": sorted(self.children), "kernels": self.kernels,
+                "mrviz": os.path.dirname(os.path.dirname(os.path.abspath(__file__)))}
+
+    def _run(self, conn: socket.socket, msg: dict, fds: list[int]) -> None:
+        conn.settimeout(None)
+        pid = os.fork()
+        if pid == 0:  # the command's process
+            code = 1
+            try:
+                if self.listener is not None:
+                    self.listener.close()
+                for c in self.children.values():
+                    c.close()
+                signal.set_wakeup_fd(-1)
+                os.close(self._wake_r)
+                os.close(self._wake_w)
+                code = _child(msg, fds)
+            finally:
+                try:
+                    protocol.send(conn, {"exit": code})
+                except OSError:
+                    pass
+                os._exit(code)
+        for fd in fds:
+            os.close(fd)
+        fds.clear()
+        self.commands += 1
+        self.children[pid] = conn
+        try:
+            protocol.send(conn, {"pid": pid})
+        except OSError:
+            pass
+
+    def _client_gone(self, conn: socket.socket) -> None:
+        """A client's connection is readable: it closed (the command has nobody
+        to report to), so the command is stopped as SIGTERM stops it."""
+        try:
+            data = conn.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return
+        except OSError:
+            data = b""
+        if data:
+            return
+        for pid, c in self.children.items():
+            if c is conn:
+                try:
+                    os.kill(pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+
+    def _reap(self) -> None:
+        while self.children:
+            try:
+                pid, status = os.waitpid(-1, os.WNOHANG)
+            except ChildProcessError:
+                return
+            if pid == 0:
+                return
+            conn = self.children.pop(pid, None)
+            if conn is None:
+                continue
+            code = os.waitstatus_to_exitcode(status)
+            try:  # the child reports itself; this covers a child killed by a signal
+                protocol.send(conn, {"exit": 128 - code if code < 0 else code})
+            except OSError:
+                pass
+            conn.close()
+            self.last_active = time.monotonic()
+            self._refresh_kernels()
+
+    def _refresh_kernels(self) -> None:
+        """Load what the last command compiled, so the next one forks with it."""
+        from mrviz.engines.warm import load_cached
+
+        try:
+            self.kernels += load_cached()
+        except Exception:  # noqa: BLE001 - a cache being written; next time
+            pass
+
+    def close(self) -> None:
+        """Stop listening; remove the socket if it is still this server's."""
+        if self.listener is None:
+            return
+        try:
+            if os.stat(self.path).st_ino == self._inode:
+                os.unlink(self.path)
+        except OSError:
+            pass
+        self.listener.close()
+        self.listener = None
+
+
+def _listen(path: str) -> socket.socket:
+    """Listen on ``path``: bound under a temporary name, then renamed into
+    place, so a client never connects to a half-made socket."""
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    tmp = f"{path}.tmp-{os.getpid()}"
+    try:
+        protocol.unix_call(s, "bind", tmp)
+        os.chmod(tmp, 0o600)
+        s.listen(64)
+        os.replace(tmp, path)
+    except BaseException:
+        s.close()
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    return s
+
+
+def _retire_other_servers(directory: str, mine: str) -> None:
+    """Ask servers of other installs (older fingerprints) to exit when idle."""
+    for name in os.listdir(directory):
+        p = os.path.join(directory, name)
+        if not (name.startswith("server-") and name.endswith(".sock")) or p == mine:
+            continue
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.settimeout(2.0)
+        try:
+            protocol.unix_call(s, "connect", p)
+            protocol.recv(s)
+            protocol.send(s, {"cmd": "retire"})
+        except OSError:
+            try:
+                os.unlink(p)  # nobody listens: a killed server's socket
+            except OSError:
+                pass
+        except ValueError:
+            pass
+        finally:
+            s.close()
+
+
+def _child(msg: dict, fds: list[int]) -> int:
+    """Become the command's process: its streams, directory, environment; run it."""
+    import tempfile
+
+    for target, fd in enumerate(fds):
+        os.dup2(fd, target)
+        os.close(fd)
+    sys.stdin = _text_stream(0, "r")
+    sys.stdout = _text_stream(1, "w")
+    sys.stderr = _text_stream(2, "w", errors="backslashreplace")
+    sys.__stdin__, sys.__stdout__, sys.__stderr__ = sys.stdin, sys.stdout, sys.stderr
+    os.chdir(msg["cwd"])
+    os.umask(int(msg.get("umask", 0o022)))
+    os.environ.clear()
+    os.environ.update(msg["env"])
+    tempfile.tempdir = None  # re-read TMPDIR
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)
+    argv = list(msg["argv"])
+    sys.argv = ["mrviz", *argv]
+    from mrviz.engines import forkserver
+
+    forkserver.use_fork()  # workers forked from this warm process
+    import atexit
+
+    import mrviz.cli as cli
+
+    try:
+        code = cli.run_in_process(argv)
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        if e.code is not None and not isinstance(e.code, int):
+            print(e.code, file=sys.stderr)
+    except BaseException:  # noqa: BLE001 - as an uncaught exception would be
+        import traceback
+
+        traceback.print_exc()
+        code = 1
+    try:
+        atexit._run_exitfuncs()
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except BaseException:  # noqa: BLE001 - a closed pipe at exit
+        pass
+    return int(code)
+
+
+def _text_stream(fd: int, mode: str, errors: str = "strict"):
+    import io
+
+    tty = os.isatty(fd)
+    raw = io.FileIO(fd, mode, closefd=False)
+    if mode == "r":
+        return io.TextIOWrapper(io.BufferedReader(raw), encoding="utf-8", errors=errors)
+    return io.TextIOWrapper(io.BufferedWriter(raw), encoding="utf-8", errors=errors,
+                            line_buffering=tty, write_through=(fd == 2))
+
+
+def main(argv: list[str]) -> int:
+    directory, fp = argv[0], argv[1]
+    idle = float(os.environ.get("MRVIZ_SERVER_IDLE", protocol.DEFAULT_IDLE))
+    try:
+        protocol.check_private(directory)
+    except protocol.Unusable as e:
+        print(f"mrviz server: {e}", file=sys.stderr)
+        return 2
+    server = Server(directory, fp, idle)
+    try:
+        server.warm()
+        server.serve()
+    finally:
+        server.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
