@@ -50,8 +50,10 @@ def _pack(data, offsets, payload, out):
             for i in range(4):
                 out[r, i] = (h >> (8 * i)) & 255
                 out[r, 4 + i] = (n >> (8 * i)) & 255
-            out[r, 8:8 + n] = data[lo:lo + n]
-            out[r, 8 + n:] = 0
+            for i in range(n):  # loops, not slice copies: numba compiles a slice copy
+                out[r, 8 + i] = data[lo + i]  # with seconds of error-message code
+            for i in range(8 + n, out.shape[1]):
+                out[r, i] = 0
             lo += n
             r += 1
             first = False
@@ -63,7 +65,8 @@ def _unpack(raw, size, out):
     pos = 0
     for r in range(raw.shape[0]):
         n = size[r]
-        out[pos:pos + n] = raw[r, 8:8 + n]
+        for i in range(n):
+            out[pos + i] = raw[r, 8 + i]
         pos += n
 
 

@@ -931,10 +931,44 @@ def estimate_sort_first_bytes(plan: RenderPlan, sample: np.ndarray, total: int) 
     and tile its bounding box overlaps), from a sample of triangles."""
     if len(sample) == 0 or total == 0:
         return 0.0
-    r = raster.triangle_tile_ranges(np.ascontiguousarray(sample, np.float32), plan.mvp, plan.W,
-                               plan.H, plan.T)
-    n = np.where(r[:, 0] <= r[:, 2], (r[:, 2] - r[:, 0] + 1) * (r[:, 3] - r[:, 1] + 1), 0)
-    return float(n.mean() * total * 44)
+    return float(tiles_overlapped(plan, sample).mean() * total * 44)
+
+
+def tiles_overlapped(plan: RenderPlan, tris: np.ndarray) -> np.ndarray:
+    """How many tiles each triangle's screen box overlaps (as
+    :func:`mrviz.kernels.raster.triangle_tile_ranges`, in numpy: the driver
+    plans without compiling or loading a kernel). A triangle crossing the near
+    plane counts every tile; one behind it, off-screen or not finite, none.
+
+    Parameters
+    ----------
+    tris : numpy.ndarray, shape (n, 3, 3)
+
+    Returns
+    -------
+    numpy.ndarray, shape (n,), int64
+    """
+    v = np.asarray(tris, np.float64).reshape(-1, 3)
+    clip = (v @ plan.mvp[:, :3].T + plan.mvp[:, 3]).reshape(-1, 3, 4)
+    cx, cy, cz, cw = (clip[..., i] for i in range(4))
+    behind = cz + cw < 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sx = np.where(behind, np.nan, (cx / cw + 1.0) * 0.5 * plan.W)
+        sy = np.where(behind, np.nan, (1.0 - cy / cw) * 0.5 * plan.H)
+    T = plan.T
+    x0 = np.maximum(0.0, np.floor(np.nanmin(np.where(behind, np.inf, sx), axis=1) - 1.0))
+    x1 = np.minimum(plan.W - 1.0, np.ceil(np.nanmax(np.where(behind, -np.inf, sx), axis=1) + 1))
+    y0 = np.maximum(0.0, np.floor(np.nanmin(np.where(behind, np.inf, sy), axis=1) - 1.0))
+    y1 = np.minimum(plan.H - 1.0, np.ceil(np.nanmax(np.where(behind, -np.inf, sy), axis=1) + 1))
+    ok = np.isfinite(tris).all(axis=(1, 2)) & (x0 <= x1) & (y0 <= y1)
+    with np.errstate(invalid="ignore"):
+        nx = np.where(ok, np.floor_divide(x1, T) - np.floor_divide(x0, T) + 1, 0)
+        ny = np.where(ok, np.floor_divide(y1, T) - np.floor_divide(y0, T) + 1, 0)
+    n = (nx * ny).astype(np.int64)
+    nb = behind.sum(axis=1)
+    n[(nb > 0) & (nb < 3) & np.isfinite(tris).all(axis=(1, 2))] = plan.ntx * plan.nty
+    n[nb == 3] = 0
+    return n
 
 
 # --------------------------------------------------------------------------- inputs
