@@ -316,3 +316,28 @@ def pause_job(phase: str, flag_dir: str, output: str | None = None, n: int = 200
     p = Pause(phase, flag_dir)
     step = Step("identity", PauseMap(p), VAL, KeyRange(500, 2), PauseReduce(p), VAL)
     return Job("identity", ListSource(splits(4, n)), [step], collect=True, output=output)
+
+
+@dataclass(frozen=True)
+class WhereSplit:
+    """A split whose map task writes where it ran: its process id, working
+    directory and ``$MRVIZ_TEST_MARK``, to ``log_dir/where-INDEX``."""
+
+    index: int
+    log_dir: str
+
+    @property
+    def nbytes(self) -> int:
+        return 1
+
+
+def map_where(split: WhereSplit, ctx):
+    with open(os.path.join(split.log_dir, f"where-{split.index}"), "w") as f:
+        f.write(f"{os.getpid()}\n{os.getcwd()}\n{os.environ.get('MRVIZ_TEST_MARK', '')}\n")
+    yield Batch(np.array([split.index], np.uint64), np.zeros(1, SUM))
+
+
+def where_job(log_dir: str, n_splits: int = 2) -> Job:
+    step = Step("where", map_where, SUM, KeyRange(8, 1), identity_reduce, SUM)
+    return Job("where", ListSource([WhereSplit(i, log_dir) for i in range(n_splits)]), [step],
+               collect=True)

@@ -20,6 +20,8 @@ import time
 
 import pytest
 
+from mrviz.kernels.compile_notice import MESSAGE as COMPILE_NOTICE
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 SRC = os.path.join(os.path.dirname(HERE), "src")
 
@@ -112,7 +114,9 @@ def test_cli_sigterm_exits_143_and_cleans_up(tmp_path, data_dir):
     os.kill(proc.pid, signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 143, err
-    assert err.strip() == "mrviz: terminated"
+    # one line; before it, on a cold numba cache, the one compile notice
+    *before, last = err.strip().splitlines()
+    assert last == "mrviz: terminated" and before in ([], [COMPILE_NOTICE]), err
     assert os.listdir(tmp) == []
     assert sorted(os.listdir(tmp_path)) == ["tmp"]
 

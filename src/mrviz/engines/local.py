@@ -173,10 +173,16 @@ class LocalDriver(FileDriver):
                 w = _Worker(self._ctx, self._job.steps_blob if self._private else None)
                 w.job = self._job if self._private else None
             self._workers.append(w)
-        for w in self._workers:
-            if w.job is not self._job:
+        for i, w in enumerate(self._workers):
+            if w.job is self._job:
+                continue
+            try:
                 w.conn.send(self._job)
-                w.job = self._job
+            except OSError:  # an idle worker that died since its last job
+                w.kill()
+                w = self._workers[i] = _Worker(self._ctx)
+                w.conn.send(self._job)
+            w.job = self._job
         return self._workers
 
     def close(self) -> None:
