@@ -292,3 +292,26 @@ def test_fingerprint_follows_the_install(tmp_path, monkeypatch):
     assert protocol.fingerprint() == base
     monkeypatch.setenv("MRVIZ_TMPDIR", str(tmp_path))  # read per command: same server
     assert protocol.fingerprint() == base
+
+
+def test_spark_commands_share_one_context_in_the_server(tmp_path, server_env):
+    """The Spark host keeps its SparkContext between commands (the second
+    command's report shows no start-up), relative paths mean the caller's
+    directory, and the bytes are the local engine's."""
+    soup = _soup(tmp_path / "s.soup", n=500)
+    ref = _mrviz(["render", "s.soup", "-o", "ref.png", "--size", "64x48"],
+                 _in_process(server_env), tmp_path)
+    assert ref.returncode == 0, ref.stderr
+    startup = []
+    for i in range(2):
+        r = _mrviz(["render", "s.soup", "-o", f"sp{i}.png", "--size", "64x48", "--engine",
+                    "spark", "--workers", "2", "--no-progress"], server_env, tmp_path,
+                   timeout=300)
+        assert r.returncode == 0, r.stderr
+        assert (tmp_path / f"sp{i}.png").read_bytes() == (tmp_path / "ref.png").read_bytes()
+        report = json.loads((tmp_path / f"sp{i}.report.json").read_text())
+        startup.append(report["spark_startup"])
+    (s,) = _status(server_env)
+    assert s["spark_host"] is not None and s["running"] == []
+    assert startup[1] < 0.5 < startup[0]  # the first started Spark, the second found it
+    assert os.path.exists(soup)

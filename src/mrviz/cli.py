@@ -80,11 +80,14 @@ def _command_parser(parser: argparse.ArgumentParser, name: str) -> argparse.Argu
 
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit status (2 user error, 1 job failed, 130
-    interrupted, 143 terminated). The command runs in this user's warm server
-    (:mod:`mrviz.server`) when it can, else in this process."""
-    argv = sys.argv[1:] if argv is None else list(argv)
+    interrupted, 143 terminated). As the ``mrviz`` command (``argv`` None: the
+    process's arguments) it runs in this user's warm server
+    (:mod:`mrviz.server`) when it can; called with ``argv``, in this process."""
+    if argv is not None:
+        return run_in_process(list(argv))
     from mrviz.server import client
 
+    argv = sys.argv[1:]
     code = client.run(argv)
     return run_in_process(argv) if code is None else code
 

@@ -131,6 +131,21 @@ def spark_context(settings: Settings):
         return sc
 
 
+def start_gateway() -> None:
+    """Start the driver JVM (Spark's py4j gateway) now, with this process's
+    own standard streams and the launch-time settings :func:`spark_context`
+    would give it, so that every later SparkContext of this process runs in
+    it (the warm server's Spark host does this before it takes commands: the
+    JVM then never holds a command's terminal or pipes)."""
+    from pyspark import SparkConf, SparkContext
+
+    conf = (SparkConf(loadDefaults=False)
+            .set("spark.driver.memory", os.environ.get("MRVIZ_SPARK_DRIVER_MEMORY", "2g"))
+            .set("spark.driver.extraJavaOptions", _log_options()))
+    with _LOCK, _jvm_stderr_quiet():
+        SparkContext._ensure_initialized(conf=conf)
+
+
 @contextlib.contextmanager
 def _jvm_stderr_quiet():
     """The driver JVM starts with its standard error on /dev/null (it prints
@@ -226,6 +241,14 @@ def _scratch(root: str | None) -> str:
                             else None)
 
 
+def _enter(cwd: str) -> None:
+    """A task runs in the driver's working directory where this machine has it
+    (relative paths in splits and outputs mean what they meant to the caller;
+    a reused Python worker may have been started elsewhere)."""
+    if os.getcwd() != cwd and os.path.isdir(cwd):
+        os.chdir(cwd)
+
+
 class _MapTask:
     """``mapPartitionsWithIndex`` function of a step's map side."""
 
@@ -234,10 +257,12 @@ class _MapTask:
         self.memory, self.output_dir, self.acc, self.first = (
             settings.memory, output_dir, acc, first)
         self.tmp_root = settings.tmp_dir
+        self.cwd = os.getcwd()
 
     def __call__(self, index: int, records):
         from pyspark import TaskContext as SparkTaskContext
 
+        _enter(self.cwd)
         step = self.steps[self.i]
         start, t0, c0 = time.time(), time.perf_counter(), time.process_time()
         if self.first:
@@ -302,10 +327,12 @@ class _ReduceTask:
         self.steps, self.i, self.memory, self.output_dir, self.acc = (
             steps, i, settings.memory, output_dir, acc)
         self.tmp_root = settings.tmp_dir
+        self.cwd = os.getcwd()
 
     def __call__(self, part: int, records):
         from pyspark import TaskContext as SparkTaskContext
 
+        _enter(self.cwd)
         step = self.steps[self.i]
         start, t0, c0 = time.time(), time.perf_counter(), time.process_time()
         stats = new_stats()
@@ -567,4 +594,4 @@ def _task_error(e: Exception) -> str:
     return lines[0] if lines else repr(e)
 
 
-__all__ = ["SparkDriver", "spark_context"]
+__all__ = ["SparkDriver", "spark_context", "start_gateway"]

@@ -14,6 +14,7 @@ cached kernels between commands, and exits after ``MRVIZ_SERVER_IDLE`` seconds
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import signal
@@ -35,6 +36,7 @@ class Server:
         self.last_active = time.monotonic()
         self.commands = 0
         self.kernels = 0
+        self.spark: SparkHost | None = None
         self.stopping = False
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_w, False)
@@ -63,21 +65,28 @@ class Server:
             self._reap()
             if self.stopping:
                 self.close()  # new commands start a new server (or run in-process)
-                if not self.children:
+                if not self._running():
                     return
             conns = list(self.children.values())
-            wait = 1.0 if self.children else max(0.05, self.idle - (
+            spark = self.spark
+            if spark is not None:
+                conns += [spark.ctrl] + ([spark.conn] if spark.conn is not None else [])
+            wait = 1.0 if self._running() else max(0.05, self.idle - (
                 time.monotonic() - self.last_active))
             listening = [self.listener] if self.listener is not None else []
             ready, _, _ = select.select([*listening, self._wake_r, *conns], [], [], wait)
-            if not ready and not self.children and \
+            if not ready and not self._running() and \
                     time.monotonic() - self.last_active > self.idle:
                 self.stopping = True  # nobody waiting, nothing running, idle long enough
                 continue
             if self._wake_r in ready:
                 os.read(self._wake_r, 4096)
+            if spark is not None and spark.ctrl in ready:
+                if not spark.done():
+                    self.spark = None  # the host is gone; the next Spark command makes one
+                self.last_active = time.monotonic()
             for conn in conns:
-                if conn in ready:
+                if conn in ready and (spark is None or conn is not spark.ctrl):
                     self._client_gone(conn)
             if listening and self.listener in ready:
                 try:
@@ -101,13 +110,16 @@ class Server:
         try:
             if cmd == "run" and len(fds) == 3:
                 self.last_active = time.monotonic()
+                if wants_spark_host(msg) and self._spark_host(conn, msg, fds):
+                    return
                 self._run(conn, msg, fds)
                 return
             if cmd == "status":
                 protocol.send(conn, self.status())
             elif cmd == "stop":
                 self.stopping = True
-                protocol.send(conn, {"stopping": True, "running": len(self.children)})
+                protocol.send(conn, {"stopping": True, "pid": os.getpid(),
+                                     "running": len(self.children)})
             elif cmd == "retire":
                 self.stopping = True
         except OSError:
@@ -117,12 +129,38 @@ class Server:
                 os.close(fd)
         conn.close()
 
+    def _running(self) -> bool:
+        return bool(self.children) or (self.spark is not None and self.spark.conn is not None)
+
+    def _spark_host(self, conn: socket.socket, msg: dict, fds: list[int]) -> bool:
+        """Hand a Spark command to the Spark host (started on the first one);
+        False when the host is busy or was started for another environment."""
+        if self.spark is None:
+            self.spark = SparkHost(msg, [c for c in (self.listener, *self.children.values())
+                                         if c is not None])
+        if not self.spark.accepts(msg):
+            return False
+        try:
+            self.spark.take(conn, msg, fds)
+        except OSError:
+            self.spark.stop()
+            self.spark = None
+            return False
+        for fd in fds:
+            os.close(fd)
+        fds.clear()
+        self.commands += 1
+        return True
+
     def status(self) -> dict:
         return {"pid": os.getpid(), "fingerprint": self.fp, "socket": self.path,
                 "started": self.started, "uptime": time.time() - self.started,
                 "idle": time.monotonic() - self.last_active if not self.children else 0.0,
                 "idle_limit": self.idle, "commands": self.commands,
-                "running": sorted(self.children), "kernels": self.kernels,
+                "running": sorted(self.children) + (
+                    [self.spark.pid] if self.spark is not None and self.spark.conn else []),
+                "spark_host": self.spark.pid if self.spark is not None else None,
+                "kernels": self.kernels,
                 "mrviz": os.path.dirname(os.path.dirname(os.path.abspath(__file__)))}
 
     def _run(self, conn: socket.socket, msg: dict, fds: list[int]) -> None:
@@ -166,12 +204,14 @@ class Server:
             data = b""
         if data:
             return
-        for pid, c in self.children.items():
-            if c is conn:
-                try:
-                    os.kill(pid, signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
+        pids = [pid for pid, c in self.children.items() if c is conn]
+        if self.spark is not None and self.spark.conn is conn:
+            pids.append(self.spark.pid)
+        for pid in pids:
+            try:
+                os.kill(pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
 
     def _reap(self) -> None:
         while self.children:
@@ -181,6 +221,16 @@ class Server:
                 return
             if pid == 0:
                 return
+            if self.spark is not None and pid == self.spark.pid:
+                if self.spark.conn is not None:  # died during a command
+                    code = os.waitstatus_to_exitcode(status)
+                    with contextlib.suppress(OSError):
+                        protocol.send(self.spark.conn, {"exit": 128 - code if code < 0
+                                                        else code or 1})
+                    self.spark.conn.close()
+                self.spark.ctrl.close()
+                self.spark = None
+                continue
             conn = self.children.pop(pid, None)
             if conn is None:
                 continue
@@ -201,6 +251,15 @@ class Server:
             self.kernels += load_cached()
         except Exception:  # noqa: BLE001 - a cache being written; next time
             pass
+
+    def shutdown(self) -> None:
+        """At exit: the Spark host stops its SparkContext and exits too."""
+        self.close()
+        if self.spark is not None:
+            self.spark.stop()
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(self.spark.pid, 0)
+            self.spark = None
 
     def close(self) -> None:
         """Stop listening; remove the socket if it is still this server's."""
@@ -260,35 +319,65 @@ def _retire_other_servers(directory: str, mine: str) -> None:
 
 def _child(msg: dict, fds: list[int]) -> int:
     """Become the command's process: its streams, directory, environment; run it."""
-    import tempfile
-
-    for target, fd in enumerate(fds):
-        os.dup2(fd, target)
-        os.close(fd)
-    sys.stdin = _text_stream(0, "r")
-    sys.stdout = _text_stream(1, "w")
-    sys.stderr = _text_stream(2, "w", errors="backslashreplace")
-    sys.__stdin__, sys.__stdout__, sys.__stderr__ = sys.stdin, sys.stdout, sys.stderr
-    os.chdir(msg["cwd"])
-    os.umask(int(msg.get("umask", 0o022)))
-    os.environ.clear()
-    os.environ.update(msg["env"])
-    tempfile.tempdir = None  # re-read TMPDIR
+    _adopt(msg, fds)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.signal(signal.SIGCHLD, signal.SIG_DFL)
     signal.signal(signal.SIGHUP, signal.SIG_DFL)
-    argv = list(msg["argv"])
-    sys.argv = ["mrviz", *argv]
     from mrviz.engines import forkserver
 
     forkserver.use_fork()  # workers forked from this warm process
     import atexit
 
+    code = _run_cli(msg["argv"])
+    try:
+        atexit._run_exitfuncs()
+    except BaseException:  # noqa: BLE001 - a closed pipe at exit
+        pass
+    return code
+
+
+def _adopt(msg: dict, fds: list[int]) -> None:
+    """Take the client's standard streams (``fds``: its 0, 1, 2), working
+    directory, umask and environment."""
+    import tempfile
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    for target, fd in enumerate(fds):
+        os.dup2(fd, target)
+        os.close(fd)
+    _streams()
+    os.chdir(msg["cwd"])
+    os.umask(int(msg.get("umask", 0o022)))
+    _set_environ(msg["env"])
+    tempfile.tempdir = None  # re-read TMPDIR
+
+
+def _set_environ(env: dict) -> None:
+    if os.environ != env:
+        os.environ.clear()
+        os.environ.update(env)
+
+
+def _streams() -> None:
+    """``sys.stdin/stdout/stderr`` anew over descriptors 0, 1, 2 (line-buffered
+    on a terminal, as a fresh interpreter's)."""
+    sys.stdin = _text_stream(0, "r")
+    sys.stdout = _text_stream(1, "w")
+    sys.stderr = _text_stream(2, "w", errors="backslashreplace")
+    sys.__stdin__, sys.__stdout__, sys.__stderr__ = sys.stdin, sys.stdout, sys.stderr
+
+
+def _run_cli(argv: list[str]) -> int:
+    """:func:`mrviz.cli.run_in_process` as the ``mrviz`` process would run it:
+    ``sys.argv`` set, ``SystemExit`` (argparse) and stray exceptions turned
+    into an exit status, the streams flushed."""
     import mrviz.cli as cli
 
+    sys.argv = ["mrviz", *argv]
     try:
-        code = cli.run_in_process(argv)
+        code = cli.run_in_process(list(argv))
     except SystemExit as e:
         code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
         if e.code is not None and not isinstance(e.code, int):
@@ -299,12 +388,144 @@ def _child(msg: dict, fds: list[int]) -> int:
         traceback.print_exc()
         code = 1
     try:
-        atexit._run_exitfuncs()
         sys.stdout.flush()
         sys.stderr.flush()
-    except BaseException:  # noqa: BLE001 - a closed pipe at exit
+    except BaseException:  # noqa: BLE001 - a closed pipe
         pass
     return int(code)
+
+
+# ---------------------------------------------------------------------- Spark host
+
+#: Environment that a Spark host's JVM and Python workers were started with and
+#: that a command must share to run there (the rest is per command).
+_SPARK_PER_COMMAND = ("MRVIZ_TMPDIR", "MRVIZ_SPARK_MASTER", "MRVIZ_SERVER",
+                      "MRVIZ_COMPILE_NOTICE", "MRVIZ_SPARK_EXECUTOR_WAIT")
+
+
+def _spark_env(env: dict) -> dict:
+    return {k: v for k, v in env.items()
+            if k.startswith(("MRVIZ_", "SPARK_", "PYSPARK", "JAVA")) and
+            not k.startswith(_SPARK_PER_COMMAND)}
+
+
+def wants_spark_host(msg: dict) -> bool:
+    """A ``--engine spark`` command without ``--verbose`` (whose Spark log
+    settings are fixed when the JVM starts)."""
+    argv = msg.get("argv", [])
+    head = argv[:argv.index("--")] if "--" in argv else argv
+    spark = any(a == "--engine=spark" or (a == "--engine" and b == "spark")
+                for a, b in zip(head, [*head[1:], ""], strict=True))
+    return spark and "--verbose" not in head and not msg["env"].get("MRVIZ_VERBOSE")
+
+
+class SparkHost:
+    """A child of the server that keeps one driver JVM, SparkContext and its
+    Python workers between ``--engine spark`` commands, and runs them one at a
+    time in its main thread, with each command's streams, directory and
+    environment (the JVM, started before any command, has the host's own
+    streams). While it is busy, another Spark command runs in a forked child
+    as any command does. A command interrupted by SIGINT or SIGTERM stops the
+    SparkContext after it (the next one starts afresh)."""
+
+    def __init__(self, msg: dict, close_in_child: list):
+        self.env = _spark_env(msg["env"])
+        self.ctrl, child = socket.socketpair()
+        self.conn: socket.socket | None = None
+        self.pid = os.fork()
+        if self.pid == 0:
+            code = 0
+            try:
+                for c in close_in_child:
+                    c.close()
+                self.ctrl.close()
+                code = _spark_host_main(child, msg)
+            finally:
+                os._exit(code)
+        child.close()
+
+    def accepts(self, msg: dict) -> bool:
+        return self.conn is None and _spark_env(msg["env"]) == self.env
+
+    def take(self, conn: socket.socket, msg: dict, fds: list[int]) -> None:
+        protocol.send(self.ctrl, msg, [conn.fileno(), *fds])
+        self.conn = conn
+
+    def done(self) -> bool:
+        """The host said its command ended (True), or it is gone (False)."""
+        try:
+            reply, _ = protocol.recv(self.ctrl)
+        except OSError:
+            reply = None
+        if self.conn is not None:
+            self.conn.close()
+            self.conn = None
+        return reply is not None
+
+    def stop(self) -> None:
+        try:
+            os.kill(self.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+        self.ctrl.close()
+
+
+def _spark_host_main(ctrl: socket.socket, first: dict) -> int:
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *a: stop.append(True))
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+    signal.set_wakeup_fd(-1)
+    home = {k: v for k, v in os.environ.items()}
+    home.update(_spark_env(first["env"]))  # the JVM and its workers get the caller's
+    _set_environ(home)
+    own = [os.dup(i) for i in (0, 1, 2)]
+    from mrviz.engines import spark
+
+    try:
+        spark.start_gateway()
+    except Exception:  # noqa: BLE001 - no Java: every command then says so itself
+        pass
+    while not stop:
+        try:
+            msg, fds = protocol.recv(ctrl, max_fds=4)
+        except InterruptedError:
+            continue
+        except OSError:
+            break
+        if msg is None:
+            break
+        conn = socket.socket(fileno=fds[0])
+        try:
+            protocol.send(conn, {"pid": os.getpid()})
+        except OSError:
+            pass
+        _adopt(msg, fds[1:])
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the command's: Terminated
+        code = 1
+        try:
+            code = _run_cli(msg["argv"])
+        finally:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, lambda *a: stop.append(True))
+            for i, fd in enumerate(own):
+                os.dup2(fd, i)
+            _streams()
+            os.chdir("/")
+            _set_environ(home)
+            if code in (130, 143):
+                spark._stop_active_context()
+        try:  # the server first: it must know the host is free before the next command
+            protocol.send(ctrl, {"done": code})
+        except OSError:
+            break
+        finally:
+            with contextlib.suppress(OSError):
+                protocol.send(conn, {"exit": code})
+            conn.close()
+    spark._stop_active_context()
+    return 0
 
 
 def _text_stream(fd: int, mode: str, errors: str = "strict"):
@@ -331,7 +552,7 @@ def main(argv: list[str]) -> int:
         server.warm()
         server.serve()
     finally:
-        server.close()
+        server.shutdown()
     return 0
 
 
