@@ -54,7 +54,7 @@ _warm()
 
 #: Modules a warm process never imports ahead: the server itself, and what
 #: needs an optional extra or starts something when imported.
-_SKIP = ("mrviz.server", "mrviz.viewer.notebook", "mrviz.engines.spark")
+_SKIP = ("mrviz.server", "mrviz.viewer.notebook", "mrviz.engines.spark", "mrviz.engines.dask")
 
 
 def import_everything() -> int:
