@@ -127,3 +127,51 @@ def test_the_driver_plans_a_render_without_kernels(tmp_path):
     # publish halves the levels above the reducers' blocks in the driver, after the tasks
     used = [k for k in r.stdout.split() if "soup" not in k]
     assert used == ["mrviz.kernels.downsample.halve_rgba"]
+
+
+USED = textwrap.dedent("""
+    import pickle, sys
+    import numpy as np
+    import mrviz
+    from numba.core.registry import CPUDispatcher
+    from mrviz.data import packaged_bunny
+    from mrviz.io.soup import write_soup
+    sys.path.insert(0, sys.argv[2])
+    from record_kernels import KINDS
+
+    D, kind = sys.argv[1], sys.argv[3]
+    v, f = packaged_bunny()
+    BUNNY = np.ascontiguousarray(v[f], np.float32)
+    SOUP = D + "/bunny.soup"
+    write_soup(SOUP, BUNNY)
+    before = {(n, k) for n, m in list(sys.modules.items()) if n.startswith("mrviz.") and m
+              for k, d in vars(m).items() if isinstance(d, CPUDispatcher) and d.overloads}
+    for line in KINDS[kind]:
+        exec(line)
+    used = sorted((n, k, tuple(sig)) for n, m in list(sys.modules.items())
+                  if n.startswith("mrviz.") and m is not None
+                  for k, d in vars(m).items()
+                  if isinstance(d, CPUDispatcher) and d.__module__ == n and (n, k) not in before
+                  for sig in d.overloads)
+    sys.stdout.buffer.write(pickle.dumps(used))
+""")
+
+
+def test_recorded_kernels_are_what_the_demo_job_compiles(tmp_path):
+    """The precompile record of the demo's kind of job (tools/record_kernels.py)
+    names exactly the kernels, with their argument types, that the job calls
+    today: after a change of a kernel's signature, record again."""
+    import pickle
+
+    from mrviz.engines import warm
+
+    kind = "render-opaque-tiles-png"
+    tools = os.path.join(os.path.dirname(HERE), "tools")
+    r = subprocess.run([sys.executable, "-c", USED, str(tmp_path), tools, kind],
+                       env=dict(os.environ, MRVIZ_SERVER="0"), capture_output=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr.decode()
+    used = {(m, k, tuple(str(t) for t in sig)) for m, k, sig in pickle.loads(r.stdout)}
+    rec = {(m, k, tuple(str(t) for t in sig)) for m, k, sig in warm.recorded(kind)}
+    assert len(used) >= 5
+    assert rec == used, f"record again: python tools/record_kernels.py --only {kind}"

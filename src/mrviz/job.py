@@ -520,6 +520,10 @@ class Job:
         it is a previous output of this kind (:func:`mrviz.io.atomic.check_outputs`).
     overwrite : bool
         Replace whatever is at ``output`` (never one of the job's inputs).
+    kernels : str
+        The name of the recorded set of kernels this job compiles
+        (:func:`mrviz.engines.warm.precompile`): on a cold numba cache the local
+        engine compiles them in the workers its first tasks leave idle.
     """
 
     name: str
@@ -530,3 +534,4 @@ class Job:
     collect: bool = False
     output_kind: str = ""
     overwrite: bool = False
+    kernels: str = ""

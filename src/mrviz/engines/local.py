@@ -47,6 +47,9 @@ def _serve(conn, steps) -> None:
             steps = pickle.loads(spec.steps_blob)
             spec.enter()
             continue
+        if isinstance(spec, _Precompile):
+            spec.run()
+            continue
 
         def progress(n: int, _task=spec.task) -> None:
             conn.send(("progress", _task, n))
@@ -77,6 +80,19 @@ class _JobStart:
         if os.environ != self.env:
             os.environ.clear()
             os.environ.update(self.env)
+
+
+class _Precompile:
+    """Compile a share of the job's recorded kernels (a cold cache) in a worker
+    the first tasks leave idle; its next message waits until it is done."""
+
+    def __init__(self, kernels: str, part: int, parts: int):
+        self.kernels, self.part, self.parts = kernels, part, parts
+
+    def run(self) -> None:
+        from mrviz.engines.warm import precompile
+
+        precompile(self.kernels, self.part, self.parts)
 
 
 @contextlib.contextmanager
@@ -148,11 +164,33 @@ class LocalDriver(FileDriver):
         self._steps_id = None
         self._job: _JobStart | None = None
         self._private = False  # workers started with the caller's __main__: not pooled
+        self._kernels = ""
+
+    def run(self, job):
+        self._kernels = job.kernels
+        return super().run(job)
+
+    def _precompile(self, busy: int) -> None:
+        """On a cold cache, start the workers the first tasks leave idle and
+        have them compile the job's recorded kernels meanwhile."""
+        from mrviz.engines.warm import cache_is_cold, recorded
+
+        idle = self.settings.workers - busy
+        if idle < 1 or not self._kernels or len(recorded(self._kernels)) < 2 \
+                or not cache_is_cold(self._kernels):
+            return
+        for part in range(idle):
+            w = _Worker(self._ctx)
+            w.conn.send(self._job)
+            w.job = self._job
+            w.conn.send(_Precompile(self._kernels, part, idle))
+            self._workers.append(w)
 
     def _pool(self, steps, tasks: int) -> list[_Worker]:
         """This job's workers, never more than the tasks at hand: idle ones kept
         from earlier jobs of this process first, then new ones."""
-        if self._steps_id != id(steps):
+        first = self._steps_id != id(steps)
+        if first:
             blob = pickle.dumps(steps)
             self._job = _JobStart(blob)
             self._steps_id = id(steps)
@@ -183,6 +221,8 @@ class LocalDriver(FileDriver):
                 w = self._workers[i] = _Worker(self._ctx)
                 w.conn.send(self._job)
             w.job = self._job
+        if first and not self._private:
+            self._precompile(len(self._workers))
         return self._workers
 
     def close(self) -> None:

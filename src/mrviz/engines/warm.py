@@ -7,6 +7,8 @@ and :func:`load_cached` (every kernel numba has cached for this machine)."""
 from __future__ import annotations
 
 import importlib
+import os
+import pickle
 import pkgutil
 import sys
 
@@ -112,4 +114,74 @@ def load_cached() -> int:
                                                    [cres.library])
                 obj.add_overload(cres)
                 n += 1
+    return n
+
+
+#: Signatures of the kernels each kind of job compiles, recorded by
+#: ``tools/record_kernels.py`` (numba types, pickled; numba's version beside).
+SIGNATURES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "kernel_signatures.pkl")
+_profiles: dict | None = None
+
+
+def recorded(name: str) -> list[tuple[str, str, tuple]]:
+    """The recorded kernels ``(module, name, argument types)`` of the job kind
+    ``name`` in the order a run compiled them; [] when none were recorded, or
+    they were recorded with another numba."""
+    global _profiles
+    if _profiles is None:
+        _profiles = {}
+        try:
+            import numba
+
+            with open(SIGNATURES, "rb") as f:
+                data = pickle.load(f)
+            if data.get("numba") == numba.__version__:
+                _profiles = data["profiles"]
+        except Exception:  # noqa: BLE001 - missing or unreadable: nothing to precompile
+            pass
+    return _profiles.get(name, [])
+
+
+def _dispatcher(module: str, name: str):
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError):
+        return None
+
+
+def cache_is_cold(name: str) -> bool:
+    """Whether numba's disk cache lacks a kernel of job kind ``name`` (its
+    index file is missing or older than its source), read from file times
+    alone: no numba target is started."""
+    for module, fn, _ in recorded(name):
+        d = _dispatcher(module, fn)
+        cache = getattr(d, "_cache", None)
+        index = getattr(getattr(cache, "_cache_file", None), "_index_path", None)
+        if index is None:
+            continue
+        try:
+            if os.stat(index).st_mtime < os.stat(d.py_func.__code__.co_filename).st_mtime:
+                return True
+        except OSError:
+            return True
+    return False
+
+
+def precompile(name: str, part: int = 0, parts: int = 1) -> int:
+    """Compile (or load from the cache) share ``part`` of ``parts`` of job kind
+    ``name``'s recorded kernels but the first, taken from the end of the job
+    backwards: the worker running the first task compiles from the start
+    meanwhile. Returns
+    how many kernels this call compiled or loaded; a kernel whose recorded
+    signature no longer fits is skipped (its job compiles it when it runs)."""
+    n = 0
+    for module, fn, args in recorded(name)[1:][::-1][part::parts]:
+        d = _dispatcher(module, fn)
+        if d is None or tuple(args) in getattr(d, "overloads", {}):
+            continue
+        try:
+            d.compile(tuple(args))
+            n += 1
+        except Exception:  # noqa: BLE001 - a stale record: the job compiles it itself
+            pass
     return n

@@ -1448,7 +1448,8 @@ def build_render_job(
         step = Step("render", RenderMap(plan), raster.FRAG_DTYPE, TilePartitionerFactory(plan),
                     RenderReduce(plan), combine=combine, combine_sorted=combine_sorted)
     job = Job("render", inp.source, [step], output=str(output), publish=TilePublish(plan),
-              output_kind=kind, overwrite=overwrite)
+              output_kind=kind, overwrite=overwrite,
+              kernels=f"render-{effect}-{chosen}-{kind}")
     job.view = dict(view or {}, shading=inp.shading)  # type: ignore[attr-defined]
     job.estimate = {  # type: ignore[attr-defined]
         "fragments": est, "triangles": count,

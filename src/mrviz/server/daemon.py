@@ -37,6 +37,7 @@ class Server:
         self.commands = 0
         self.kernels = 0
         self.spark: SparkHost | None = None
+        self.why = ""
         self.stopping = False
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_w, False)
@@ -47,23 +48,30 @@ class Server:
 
     def _on_term(self, *a) -> None:
         self.stopping = True
+        self.why = "SIGTERM"
 
     # ------------------------------------------------------------------ warm-up
     def warm(self) -> None:
         import mrviz.cli as cli
         from mrviz.engines.warm import import_everything, load_cached
 
+        t = time.perf_counter()
         cli.build_parser()  # every command and, through them, the jobs and kernels
         import_everything()
+        t1 = time.perf_counter()
         self.kernels = load_cached()
         _retire_other_servers(self.directory, self.path)
         self.last_active = time.monotonic()
+        _log(f"server {os.getpid()} ready: imports {t1 - t:.2f} s, {self.kernels} kernels "
+             f"loaded in {time.perf_counter() - t1:.2f} s")
 
     # ------------------------------------------------------------------ loop
     def serve(self) -> None:
         while True:
             self._reap()
             if self.stopping:
+                if self.listener is not None:
+                    _log(f"server {os.getpid()} stops: {self.why or 'asked to'}")
                 self.close()  # new commands start a new server (or run in-process)
                 if not self._running():
                     return
@@ -78,6 +86,7 @@ class Server:
             if not ready and not self._running() and \
                     time.monotonic() - self.last_active > self.idle:
                 self.stopping = True  # nobody waiting, nothing running, idle long enough
+                self.why = f"idle for {self.idle:.0f} s"
                 continue
             if self._wake_r in ready:
                 os.read(self._wake_r, 4096)
@@ -122,6 +131,7 @@ class Server:
                                      "running": len(self.children)})
             elif cmd == "retire":
                 self.stopping = True
+                self.why = "a server of a newer install started"
         except OSError:
             pass
         finally:
@@ -136,8 +146,10 @@ class Server:
         """Hand a Spark command to the Spark host (started on the first one);
         False when the host is busy or was started for another environment."""
         if self.spark is None:
-            self.spark = SparkHost(msg, [c for c in (self.listener, *self.children.values())
-                                         if c is not None])
+            # the host must hold no descriptor of this command (its pipes would
+            # stay open after it) nor of the server's
+            self.spark = SparkHost(msg, [c for c in (self.listener, conn, *self.children.values())
+                                         if c is not None], fds)
         if not self.spark.accepts(msg):
             return False
         try:
@@ -173,6 +185,10 @@ class Server:
                     self.listener.close()
                 for c in self.children.values():
                     c.close()
+                if self.spark is not None:
+                    self.spark.ctrl.close()
+                    if self.spark.conn is not None:
+                        self.spark.conn.close()
                 signal.set_wakeup_fd(-1)
                 os.close(self._wake_r)
                 os.close(self._wake_w)
@@ -272,6 +288,11 @@ class Server:
             pass
         self.listener.close()
         self.listener = None
+
+
+def _log(text: str) -> None:
+    """A line in the server's log (its standard error: ``server-FP.log``)."""
+    print(time.strftime("%Y-%m-%d %H:%M:%S ") + text, file=sys.stderr, flush=True)
 
 
 def _listen(path: str) -> socket.socket:
@@ -428,7 +449,7 @@ class SparkHost:
     as any command does. A command interrupted by SIGINT or SIGTERM stops the
     SparkContext after it (the next one starts afresh)."""
 
-    def __init__(self, msg: dict, close_in_child: list):
+    def __init__(self, msg: dict, close_in_child: list, fds_in_child: list[int]):
         self.env = _spark_env(msg["env"])
         self.ctrl, child = socket.socketpair()
         self.conn: socket.socket | None = None
@@ -438,6 +459,8 @@ class SparkHost:
             try:
                 for c in close_in_child:
                     c.close()
+                for fd in fds_in_child:
+                    os.close(fd)
                 self.ctrl.close()
                 code = _spark_host_main(child, msg)
             finally:
