@@ -106,7 +106,7 @@ DRIVER = textwrap.dedent("""
     from mrviz.io.soup import write_soup
     write_soup(out + "/s.soup", tris)
     mrviz.render(out + "/s.soup", out + "/a.png", size=(64, 48), workers=2)
-    mrviz.render(tris, out + "/b.dzi", size=(300, 200), workers=2)
+    mrviz.render(out + "/s.soup", out + "/b.dzi", size=(300, 200), workers=2)
     used = sorted(f"{name}.{k}" for name, m in list(sys.modules.items())
                   if name.startswith("mrviz.") and m is not None
                   for k, v in vars(m).items()
@@ -163,7 +163,7 @@ def test_recorded_kernels_are_what_the_demo_job_compiles(tmp_path):
     today: after a change of a kernel's signature, record again."""
     import pickle
 
-    from mrviz.engines import warm
+    from mrviz.engines import kernel_cache
 
     kind = "render-opaque-tiles-png"
     tools = os.path.join(os.path.dirname(HERE), "tools")
@@ -172,6 +172,6 @@ def test_recorded_kernels_are_what_the_demo_job_compiles(tmp_path):
                        timeout=600)
     assert r.returncode == 0, r.stderr.decode()
     used = {(m, k, tuple(str(t) for t in sig)) for m, k, sig in pickle.loads(r.stdout)}
-    rec = {(m, k, tuple(str(t) for t in sig)) for m, k, sig in warm.recorded(kind)}
+    rec = {(m, k, tuple(str(t) for t in sig)) for m, k, sig in kernel_cache.recorded(kind)}
     assert len(used) >= 5
     assert rec == used, f"record again: python tools/record_kernels.py --only {kind}"

@@ -522,7 +522,7 @@ class Job:
         Replace whatever is at ``output`` (never one of the job's inputs).
     kernels : str
         The name of the recorded set of kernels this job compiles
-        (:func:`mrviz.engines.warm.precompile`): on a cold numba cache the local
+        (:func:`mrviz.engines.kernel_cache.precompile`): on a cold numba cache the local
         engine compiles them in the workers its first tasks leave idle.
     """
 

@@ -90,7 +90,7 @@ class _Precompile:
         self.kernels, self.part, self.parts = kernels, part, parts
 
     def run(self) -> None:
-        from mrviz.engines.warm import precompile
+        from mrviz.engines.kernel_cache import precompile
 
         precompile(self.kernels, self.part, self.parts)
 
@@ -173,7 +173,7 @@ class LocalDriver(FileDriver):
     def _precompile(self, busy: int) -> None:
         """On a cold cache, start the workers the first tasks leave idle and
         have them compile the job's recorded kernels meanwhile."""
-        from mrviz.engines.warm import cache_is_cold, recorded
+        from mrviz.engines.kernel_cache import cache_is_cold, recorded
 
         idle = self.settings.workers - busy
         if idle < 1 or not self._kernels or len(recorded(self._kernels)) < 2 \

@@ -53,7 +53,7 @@ class Server:
     # ------------------------------------------------------------------ warm-up
     def warm(self) -> None:
         import mrviz.cli as cli
-        from mrviz.engines.warm import import_everything, load_cached
+        from mrviz.engines.kernel_cache import import_everything, load_cached
 
         t = time.perf_counter()
         cli.build_parser()  # every command and, through them, the jobs and kernels
@@ -261,7 +261,7 @@ class Server:
 
     def _refresh_kernels(self) -> None:
         """Load what the last command compiled, so the next one forks with it."""
-        from mrviz.engines.warm import load_cached
+        from mrviz.engines.kernel_cache import load_cached
 
         try:
             self.kernels += load_cached()
