@@ -85,7 +85,7 @@ def test_a_command_through_the_server_is_the_in_process_command(tmp_path, server
     (s,) = _status(server_env)
     assert s["commands"] == 2 and s["pid"] != os.getpid()
     # relative paths were the caller's: the outputs are in tmp_path, not the server's cwd
-    assert (tmp_path / "out1.report.json").exists()
+    assert list(tmp_path.glob("out1*.report.json"))
 
 
 def test_bad_input_and_option_errors_are_the_same_through_the_server(tmp_path, server_env):
@@ -309,7 +309,8 @@ def test_spark_commands_share_one_context_in_the_server(tmp_path, server_env):
                    timeout=300)
         assert r.returncode == 0, r.stderr
         assert (tmp_path / f"sp{i}.png").read_bytes() == (tmp_path / "ref.png").read_bytes()
-        report = json.loads((tmp_path / f"sp{i}.report.json").read_text())
+        (path,) = tmp_path.glob(f"sp{i}*.report.json")
+        report = json.loads(path.read_text())
         startup.append(report["spark_startup"])
     (s,) = _status(server_env)
     assert s["spark_host"] is not None and s["running"] == []
