@@ -61,6 +61,10 @@ def build_parser() -> argparse.ArgumentParser:
         prog="mrviz",
         description="Parallel visualization of out-of-core data as MapReduce jobs.",
     )
+    # taken anywhere before a "--" (stripped before parsing); declared here for --help
+    parser.add_argument("--no-server", action="store_true",
+                        help="run the command in this process, not in the warm server "
+                             "(also MRVIZ_SERVER=0; see mrviz server --help)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
