@@ -1,14 +1,18 @@
 """First-run time of each command: the whole command with numba's cache of
 mrviz's kernels cleared (as after an install or an upgrade), then the same
 command again (cache warm), and whether the "compiling kernels" notice was
-printed each time.
+printed each time; with the warm server (a new one for each command's first
+run, so its start is in the figure) and without it (``MRVIZ_SERVER=0``).
 
 The run works on a copy of ``src/`` in ``--workdir`` so the checkout's own
 cache is left alone; inputs are the shared data (``$MRVIZ_DATA``).
 
+Targets (issue 18): the first ``mrviz demo`` ≤ 8 s, every other command's
+first run ≤ 15 s.
+
 Usage::
 
-    python benchmarks/bench_first_run.py [--only demo render ...]
+    python benchmarks/bench_first_run.py [--only demo render ...] [--modes server no-server]
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ import sys
 import tempfile
 import time
 
-from _common import DATA
+from _common import DATA, uptime
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SRC = os.path.join(HERE, "..", "src")
@@ -64,8 +68,8 @@ def clear_cache(src: str) -> int:
     return n
 
 
-def run(src: str, argv: list[str]) -> tuple[float, bool]:
-    env = dict(os.environ, PYTHONPATH=src)
+def run(src: str, argv: list[str], env: dict) -> tuple[float, bool]:
+    env = dict(env, PYTHONPATH=src)
     t = time.perf_counter()
     r = subprocess.run([sys.executable, "-m", "mrviz.cli", *argv], env=env,
                        capture_output=True, text=True)
@@ -75,9 +79,19 @@ def run(src: str, argv: list[str]) -> tuple[float, bool]:
     return wall, NOTICE in r.stderr
 
 
+def stop_server(src: str, env: dict) -> None:
+    subprocess.run([sys.executable, "-m", "mrviz.cli", "server", "stop"],
+                   env=dict(env, PYTHONPATH=src), capture_output=True)
+
+
+TARGETS = {"demo": 8.0}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--only", nargs="*", default=None, help="run only these (name prefixes)")
+    ap.add_argument("--modes", nargs="*", default=["server", "no-server"],
+                    choices=["server", "no-server"])
     ap.add_argument("--workdir", default=os.path.join(tempfile.gettempdir(), "mrviz-first-run"))
     args = ap.parse_args(argv)
     src = os.path.join(args.workdir, "src")
@@ -85,16 +99,27 @@ def main(argv=None) -> int:
     shutil.rmtree(args.workdir, ignore_errors=True)
     shutil.copytree(SRC, src, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
     os.makedirs(out)
-    print(f"{'command':28s} {'first run s':>12s} {'notice':>7s} {'second run s':>13s} "
-          f"{'notice':>7s}", flush=True)
+    srv = os.path.join(args.workdir, "server")
+    os.mkdir(srv, 0o700)
+    envs = {"server": dict(os.environ, MRVIZ_SERVER="1", MRVIZ_SERVER_DIR=srv),
+            "no-server": dict(os.environ, MRVIZ_SERVER="0")}
+    print(f"# first run after clearing numba's cache; load {uptime()}")
+    print("| command | mode | first run | notice | second run | notice | target | first / target |")
+    print("|---|---|---|---|---|---|---|---|", flush=True)
     for name, cmd in commands(out).items():
         if args.only and not any(name.startswith(o) for o in args.only):
             continue
-        clear_cache(src)
-        cold, said = run(src, cmd)
-        warm, said2 = run(src, cmd)
-        print(f"{name:28s} {cold:12.1f} {'yes' if said else 'no':>7s} {warm:13.1f} "
-              f"{'yes' if said2 else 'no':>7s}", flush=True)
+        for mode in args.modes:
+            env = envs[mode]
+            stop_server(src, envs["server"])
+            clear_cache(src)
+            cold, said = run(src, cmd, env)
+            warm, said2 = run(src, cmd, env)
+            target = TARGETS.get(name, 15.0)
+            print(f"| {name} | {mode} | {cold:.1f} s | {'yes' if said else 'no'} | "
+                  f"{warm:.2f} s | {'yes' if said2 else 'no'} | ≤ {target:g} s | "
+                  f"{cold / target:.2f}× |", flush=True)
+    stop_server(src, envs["server"])
     shutil.rmtree(args.workdir, ignore_errors=True)
     return 0
 

@@ -241,6 +241,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="also Figure 8's table and Figure 9's renders")
     ap.add_argument("--out", default=None, help="keep results, meshes and figures here")
     ap.add_argument("--workdir", default=None, help="where the soups are written (temporary)")
+    ap.add_argument("--no-server", action="store_true",
+                    help="run each command in its own process (MRVIZ_SERVER=0), not in a "
+                         "warm server started for this run")
     ap.add_argument("--peer", nargs=3, metavar=("NAME", "SOUP", "DIVISIONS"),
                     help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -253,6 +256,12 @@ def main(argv: list[str] | None = None) -> int:
 
     folds = args.folds or ([2, 3] if args.quick else [11])
     work = tempfile.mkdtemp(prefix="bench-simplify-", dir=args.workdir)
+    # the commands' children inherit this: a server of this run only (warmed by the first
+    # command below), or none
+    os.environ["MRVIZ_SERVER"] = "0" if args.no_server else "1"
+    os.environ["MRVIZ_SERVER_DIR"] = os.path.join(work, "server")
+    os.mkdir(os.environ["MRVIZ_SERVER_DIR"], 0o700)
+    print(f"commands {'in their own processes' if args.no_server else 'through a warm server'}")
     out_dir = args.out or os.path.join(work, "results")
     os.makedirs(out_dir, exist_ok=True)
     rows = []
@@ -309,6 +318,8 @@ def main(argv: list[str] | None = None) -> int:
             json.dump(rows, f, indent=1, default=str)
         print(f"\nresults: {out_dir}")
     finally:
+        subprocess.run([sys.executable, "-m", "mrviz.cli", "server", "stop"],
+                       capture_output=True)
         if args.out is None:
             print("(temporary results removed; use --out DIR to keep them)")
         shutil.rmtree(work, ignore_errors=True)

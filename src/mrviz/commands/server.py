@@ -92,7 +92,9 @@ def run(args: argparse.Namespace) -> int:
         which = "this install" if r["fingerprint"] == current else "another install (retiring)"
         print(f"server {r['pid']}: {which}, up {_ago(r['uptime'])}, {r['commands']} "
               f"command(s) served, {state}, {r['kernels']} kernels loaded\n"
-              f"  socket {path}\n  mrviz {r['mrviz']}")
+              f"  socket {path}\n  mrviz {r['mrviz']}"
+              + (f"\n  Spark context held by process {r['spark_host']}" if r.get("spark_host")
+                 else ""))
     if args.action == "stop":
         _wait_gone([p for p, _ in live])
     return 0
