@@ -205,25 +205,40 @@ def bench_vtk(tris: np.ndarray, cam, size: int) -> dict:
     return {"wall": wall, "covered": covered}
 
 
-def bench_cli(soup: str, size: int, workers: int, engines: list[str], out_dir: str) -> dict:
-    """Wall seconds of ``mrviz render`` in a fresh process per engine (Spark:
-    its JVM start included; ``dask-own``: its own LocalCluster's start
-    included; ``dask``, ``dask-memory``: on a running ``dask scheduler`` with
-    ``workers`` ``dask worker`` processes)."""
+def same_bytes(size: int, workers: int, engines: list[str], out_dir: str) -> dict:
+    """Whether each engine's PNG of the last runs equals the local engine's, byte for byte."""
+    def png(engine: str) -> bytes:
+        with open(os.path.join(out_dir, f"mrviz_{size}_{workers}_{engine}.png"), "rb") as f:
+            return f.read()
+
+    ref = png("local")
+    return {e: png(e) == ref for e in engines}
+
+
+def bench_cli(soup: str, size: int, workers: int, engines: list[str], out_dir: str,
+              repeat: int = 1) -> dict:
+    """Wall seconds (best of ``repeat``) of ``mrviz render`` in a fresh process
+    per engine (Spark: its JVM start included; ``dask-own``: its own
+    LocalCluster's start included; ``dask``, ``dask-memory``: on a running
+    ``dask scheduler`` with ``workers`` ``dask worker`` processes)."""
     out = os.path.join(out_dir, f"cli_{size}.png")
     base = ["render", soup, "-o", out, "--size", f"{size}x{size}", "--azimuth", "30",
             "--elevation", "20", "--workers", str(workers), "--no-progress", "--overwrite"]
-    row = {"local": time_cli([*base, "--engine", "local"])}
+
+    def best(args: list[str]) -> float:
+        return min(time_cli(args) for _ in range(max(1, repeat)))
+
+    row = {"local": best([*base, "--engine", "local"])}
     if "spark" in engines:
-        row["spark"] = time_cli([*base, "--engine", "spark"])
+        row["spark"] = best([*base, "--engine", "spark"])
     if any(e.startswith("dask") for e in engines):
-        row["dask-own"] = time_cli([*base, "--engine", "dask"])
+        row["dask-own"] = best([*base, "--engine", "dask"])
         with dask_cluster(workers, out_dir) as sfile:
             time_cli(["render", soup, "-o", out, "--size", "256x256", "--engine", "dask",
                       "--dask-scheduler", sfile, "--overwrite"])  # workers load the kernels
             for e in ("dask", "dask-memory"):
-                row[e] = time_cli([*base, "--engine", "dask", "--dask-scheduler", sfile,
-                                   "--dask-shuffle", ENGINES[e][1]])
+                row[e] = best([*base, "--engine", "dask", "--dask-scheduler", sfile,
+                               "--dask-shuffle", ENGINES[e][1]])
     for name, wall in row.items():
         print(f"  cli {name}: {wall:.2f} s" + ("" if name == "local" else
               f"  {wall / row['local']:.2f}x local's time" + (
@@ -250,7 +265,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=3,
                     help="kernel-alone timings (mrviz and datashader numpy) are best of this")
     ap.add_argument("--job-repeat", type=int, default=3,
-                    help="whole jobs (the call and the command) are best of this")
+                    help="whole jobs (the call and the command, on every engine) are best "
+                         "of this")
     ap.add_argument("--kernel-only", action="store_true",
                     help="only the kernels alone (mrviz's z-buffer, datashader's trimesh); "
                          "no whole jobs, no dask, no VTK")
@@ -295,9 +311,13 @@ def main(argv: list[str] | None = None) -> int:
             row[f"cmd{w}"] = min((bench_command(soup, size, w, args.workdir)
                                   for _ in range(args.job_repeat)), key=lambda r: r["wall"])
         for e in others:
-            row[f"mrviz_{e}"] = bench_mrviz(soup, size, workers[-1], args.workdir, e)
+            row[f"mrviz_{e}"] = min((bench_mrviz(soup, size, workers[-1], args.workdir, e)
+                                     for _ in range(args.job_repeat)), key=lambda r: r["wall"])
+        if others and size <= 8192:
+            row["same_bytes"] = same_bytes(size, workers[-1], others, args.workdir)
         if args.cli and workers:
-            row["cli"] = bench_cli(soup, size, workers[-1], others, args.workdir)
+            row["cli"] = bench_cli(soup, size, workers[-1], others, args.workdir,
+                                   args.job_repeat)
         use_vtk = not args.no_vtk and size <= args.vtk_max_size
         tris, pr = load_projected(soup, cam)
         row["kernel"] = bench_kernel(tris, soup, size, args.repeat)
@@ -361,6 +381,9 @@ def _print_row(row: dict, n: int, workers: list[int], others: list[str] = ()) ->
             if e.startswith("dask") and row.get("mrviz_spark"):
                 print(f"  {e} speed / spark speed: {row['mrviz_spark']['wall'] / r['wall']:.2f}"
                       "  (target >= 1.0)")
+    if "same_bytes" in row:
+        print("  the same PNG bytes as the local engine: " + ", ".join(
+            f"{e} {'yes' if ok else 'NO'}" for e, ok in row["same_bytes"].items()))
     if "ds" in row:
         ds = row["ds"]["wall"]
         print(f"  kernel alone, mrviz / datashader numpy (1 core each): "

@@ -112,6 +112,37 @@ def test_render_with_the_memory_shuffle_gives_the_inline_png(cluster, tmp_path):
                                                           "scene.soup.json"]
 
 
+def test_memory_shuffle_map_outputs_spill_to_disk_beyond_the_workers_target():
+    """Held map outputs count at their arrays' bytes (the Batch sizeof): on
+    workers whose memory target is 1 MiB Dask spills them to disk (counted
+    at ~56 bytes each, they would never leave memory) and the job still gives
+    the inline engine's bytes."""
+    import dask
+    from distributed import Client, LocalCluster
+
+    big = J.splits(n_splits=4, n=100_000, key_range=1 << 40)
+    ref = mrviz.run(J.identity_job(big, reducers=2, key_range=1 << 40), engine="inline")
+    limits = {"distributed.worker.memory.target": (1 << 20) / (1 << 30),
+              "distributed.worker.memory.spill": False, "distributed.worker.memory.pause": False,
+              "distributed.worker.memory.terminate": False}
+    with dask.config.set(limits), \
+            LocalCluster(n_workers=2, threads_per_worker=1, processes=False, memory_limit="1GiB",
+                         dashboard_address=None) as cl, Client(cl, set_as_default=False) as c:
+        r = mrviz.run(J.identity_job(big, reducers=2, key_range=1 << 40), engine="dask",
+                      client=c, dask_shuffle="memory")
+        spilled = c.run(_bytes_spilled)
+    assert _same(ref.outputs, r.outputs)
+    # at least the map outputs (the input's bytes) went to disk and back
+    assert sum(spilled.values()) >= sum(sp.nbytes for sp in big), spilled
+
+
+def _bytes_spilled(dask_worker) -> int:
+    """Bytes a worker's tasks wrote to its spill directory so far (Dask's
+    own metrics: ``(context, ..., "disk-write", "bytes")``)."""
+    return int(sum(v for k, v in dask_worker.digests_total.items()
+                   if isinstance(k, tuple) and k[-2:] == ("disk-write", "bytes")))
+
+
 # --------------------------------------------------------------------------- faults
 
 
@@ -206,6 +237,27 @@ def test_a_job_reports_byte_weighted_progress_to_100_percent(cluster, capsys):
     shares = {round(100 * sum(c) / sum(sizes), 1)
               for k in range(4) for c in itertools.combinations(sizes, k)}
     assert set(float(m) for m in re.findall(r"\]\s+([0-9.]+)%", lines[0])) <= shares
+
+
+def test_every_kernel_releases_the_gil():
+    """Every numba kernel of mrviz is compiled with ``nogil=True``: a Dask
+    worker's thread talks to the scheduler (heartbeats, transfers) while its
+    task runs a long kernel."""
+    import importlib
+    import pkgutil
+
+    from numba.core.registry import CPUDispatcher
+
+    kernels, holding = 0, []
+    for info in pkgutil.walk_packages(mrviz.__path__, "mrviz."):
+        mod = importlib.import_module(info.name)
+        for name, obj in vars(mod).items():
+            if isinstance(obj, CPUDispatcher) and obj.__module__ == mod.__name__:
+                kernels += 1
+                if not obj.targetoptions.get("nogil"):
+                    holding.append(f"{info.name}.{name}")
+    assert kernels > 50  # the walk found the kernels (143 when written)
+    assert holding == []
 
 
 # --------------------------------------------------------------------------- one line, exit 1 or 2
@@ -353,3 +405,50 @@ def test_on_a_dask_scheduler_and_two_dask_workers(tmp_path):
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+
+
+# --------------------------------------------------------------------------- signals
+
+
+def _session_processes(sid: int) -> list[str]:
+    out = subprocess.run(["ps", "-o", "pid=,sid=,args=", "-e"], capture_output=True,
+                         text=True).stdout
+    return [ln for ln in out.splitlines() if ln.split()[1] == str(sid)]
+
+
+@pytest.mark.parametrize("to", ["driver", "group"])
+def test_sigterm_mid_job_exits_143_and_stops_its_own_cluster(tmp_path, data_dir, to):
+    """SIGTERM to a ``mrviz render --engine dask`` on its own LocalCluster,
+    once the job's work directory exists (the cluster is up, the maps run):
+    exit 143 with one line, no temporary file or directory left (the job's
+    nor Dask's worker directories), no process of its session alive (the
+    scheduler is in the command's process; the nanny and worker processes
+    are its children)."""
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    out = tmp_path / "b.png"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mrviz.cli", "render", os.path.join(data_dir, "bunny.obj"),
+         "-o", str(out), "--size", "4096x4096", "--supersample", "4", "--engine", "dask",
+         "--workers", "2", "--no-progress"], env=_env(tmp, MRVIZ_SERVER="0"),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    end = time.monotonic() + 120
+    while not [n for n in os.listdir(tmp) if n.startswith("mrviz-render-")]:
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < end, "the job never started"
+        time.sleep(0.05)
+    assert len(_session_processes(proc.pid)) >= 3  # the command, the cluster's workers
+    time.sleep(0.5)
+    if to == "group":
+        os.killpg(proc.pid, signal.SIGTERM)
+    else:
+        os.kill(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert err.strip() == "mrviz: terminated"
+    assert os.listdir(tmp) == []
+    assert sorted(os.listdir(tmp_path)) == ["tmp"]
+    deadline = time.monotonic() + 10
+    while _session_processes(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _session_processes(proc.pid) == [], "cluster processes left running"
