@@ -136,6 +136,12 @@ def _march(flat, nx, ny, nz, lox, loy, loz, a, b, ox, oy, oz, dx, dy, dz, t0, t1
     sample index per axis. Compiled without reference counting (called once
     a ray, no arrays made): no atomic count per array argument. Returns the
     samples taken.
+
+    The march goes block by block: where the ray leaves the block and
+    whether it may emit, then the block's samples in a loop of their own (no
+    block test a sample). Table lookups and compositing are in float32, the
+    table's own type (no conversion per table read); positions and the
+    trilinear interpolation stay in float64.
     """
     nxy = nx * ny
     ix = nx - 2
@@ -163,13 +169,14 @@ def _march(flat, nx, ny, nz, lox, loy, loz, a, b, ox, oy, oz, dx, dy, dz, t0, t1
     qx = ox - lox
     qy = oy - loy
     qz = oz - loz
-    r = acc[0]
-    g = acc[1]
-    bl = acc[2]
-    tr = acc[3]
+    f1 = np.float32(1.0)
+    r = np.float32(acc[0])
+    g = np.float32(acc[1])
+    bl = np.float32(acc[2])
+    tr = np.float32(acc[3])
+    ftmin = np.float32(tmin)
     taken = 0
-    none = np.uint64(0xFFFFFFFFFFFFFFFF)
-    cell_o = none
+    cell_o = np.uint64(0xFFFFFFFFFFFFFFFF)  # none yet
     a0 = a1 = a2 = a3 = b0 = b1 = b2 = b3 = 0.0
     # the front sample, at t0
     tp = t0
@@ -178,133 +185,141 @@ def _march(flat, nx, ny, nz, lox, loy, loz, a, b, ox, oy, oz, dx, dy, dz, t0, t1
     fp = math.isfinite(sp)
     chained = False  # ii, fu hold sp's table coordinate
     ii = 0
-    fu = 0.0
+    fu = np.float32(0.0)
     k = math.floor(t0 / dt) + 1.0
     klast = math.floor(t1 / dt)
-    kexit = -1.0  # the block of sample k is known while k <= kexit
     ended = False
     while k <= klast:
-        tn = k * dt
         px = qx + k * sx
         py = qy + k * sy
         pz = qz + k * sz
-        if k > kexit:  # a new block: where the ray leaves it, and may it emit?
-            gx = px + lox
-            gy = py + loy
-            gz = pz + loz
-            bx = min(max(int(gx * invc), 0), nbx - 1)
-            by = min(max(int(gy * invc), 0), nby - 1)
-            bz = min(max(int(gz * invc), 0), nbz - 1)
-            te = np.inf
-            if dx > 0.0:
-                te = min(te, (min((bx + 1) * cell, topx) - ox) / dx)
-            elif dx < 0.0:
-                te = min(te, (bx * cell - ox) / dx)
-            if dy > 0.0:
-                te = min(te, (min((by + 1) * cell, topy) - oy) / dy)
-            elif dy < 0.0:
-                te = min(te, (by * cell - oy) / dy)
-            if dz > 0.0:
-                te = min(te, (min((bz + 1) * cell, topz) - oz) / dz)
-            elif dz < 0.0:
-                te = min(te, (bz * cell - oz) / dz)
-            kexit = max(k, math.floor(te / dt))
-            if oflat[(bz * nby + by) * nbx + bx] == 0:
-                # a transparent block: every segment from a sample in it or
-                # in a neighbour to another is empty (the flags are dilated
-                # by one block), so go on from the block's last sample
-                k = min(kexit, klast)
-                tp = k * dt
-                sp = a * _sample(flat, nx, nxy, ix, iy, iz, qx + k * sx, qy + k * sy,
-                                 qz + k * sz) + b
-                taken += 1
-                fp = math.isfinite(sp)
-                u = min(max((sp - tlo) * tinv, 0.0), top_node)
-                ii = min(int(u), last_node - 1)
-                fu = u - ii
-                chained = not exact
-                k += 1.0
-                continue
-        ci = min(max(int(px), 0), ix)
-        cj = min(max(int(py), 0), iy)
-        ck = min(max(int(pz), 0), iz)
-        uo = np.uint64(ck * nxy + cj * nx + ci)
-        if uo != cell_o:  # a new cell: its 8 corners (half-voxel steps reuse them)
-            cell_o = uo
-            a0 = float(flat[uo])
-            a1 = float(flat[uo + u1])
-            a2 = float(flat[uo + unx])
-            a3 = float(flat[uo + unx1])
-            uo += unxy
-            b0 = float(flat[uo])
-            b1 = float(flat[uo + u1])
-            b2 = float(flat[uo + unx])
-            b3 = float(flat[uo + unx1])
-        fx = px - ci
-        fy = py - cj
-        fz = pz - ck
-        c00 = a0 + (a1 - a0) * fx
-        c01 = a2 + (a3 - a2) * fx
-        c10 = b0 + (b1 - b0) * fx
-        c11 = b2 + (b3 - b2) * fx
-        c0 = c00 + (c01 - c00) * fy
-        c1 = c10 + (c11 - c10) * fy
-        sn = a * (c0 + (c1 - c0) * fz) + b
-        taken += 1
-        fn = math.isfinite(sn)
-        if not (fn and fp):  # a non-finite end: the segment is transparent
-            chained = False
-        elif chained and not exact:  # a full step: the table
-            v = min(max((sn - tlo) * tinv, 0.0), top_node)
-            if nearest:  # nearest nodes: one 16-byte read
-                q = (np.uint64(int(ii + fu + 0.5)) * row + np.uint64(4 * int(v + 0.5)))
-                r += tr * ftab[q]
-                g += tr * ftab[q + e1]
-                bl += tr * ftab[q + e2]
-                tr *= 1.0 - ftab[q + e3]
-                jj = min(int(v), last_node - 1)
-                fv = v - jj
-            else:  # bilinear; the back node is the next segment's front node
-                jj = min(int(v), last_node - 1)
-                fv = v - jj
-                q = np.uint64(ii) * row + np.uint64(4 * jj)
-                w00 = (1.0 - fu) * (1.0 - fv)
-                w01 = (1.0 - fu) * fv
-                w10 = fu * (1.0 - fv)
-                w11 = fu * fv
-                q1 = q + row
-                r += tr * (w00 * ftab[q] + w01 * ftab[q + e4] + w10 * ftab[q1]
-                           + w11 * ftab[q1 + e4])
-                g += tr * (w00 * ftab[q + e1] + w01 * ftab[q + e5] + w10 * ftab[q1 + e1]
-                           + w11 * ftab[q1 + e5])
-                bl += tr * (w00 * ftab[q + e2] + w01 * ftab[q + e6] + w10 * ftab[q1 + e2]
-                            + w11 * ftab[q1 + e6])
-                tr *= 1.0 - (w00 * ftab[q + e3] + w01 * ftab[q + e7] + w10 * ftab[q1 + e3]
-                             + w11 * ftab[q1 + e7])
-            ii = jj
-            fu = fv
-        else:  # the first (shorter) piece, or every piece when exact: the oracle
-            acc[0] = r
-            acc[1] = g
-            acc[2] = bl
-            acc[3] = tr
-            _segment(sp, sn, tn - tp, xs, rgb, sig, acc)
-            r = acc[0]
-            g = acc[1]
-            bl = acc[2]
-            tr = acc[3]
-            if not exact:
-                u = min(max((sn - tlo) * tinv, 0.0), top_node)
-                ii = min(int(u), last_node - 1)
-                fu = u - ii
-                chained = True
-        if tr < tmin:
-            ended = True
+        # a new block: where the ray leaves it, and may it emit?
+        gx = px + lox
+        gy = py + loy
+        gz = pz + loz
+        bx = min(max(int(gx * invc), 0), nbx - 1)
+        by = min(max(int(gy * invc), 0), nby - 1)
+        bz = min(max(int(gz * invc), 0), nbz - 1)
+        te = np.inf
+        if dx > 0.0:
+            te = min(te, (min((bx + 1) * cell, topx) - ox) / dx)
+        elif dx < 0.0:
+            te = min(te, (bx * cell - ox) / dx)
+        if dy > 0.0:
+            te = min(te, (min((by + 1) * cell, topy) - oy) / dy)
+        elif dy < 0.0:
+            te = min(te, (by * cell - oy) / dy)
+        if dz > 0.0:
+            te = min(te, (min((bz + 1) * cell, topz) - oz) / dz)
+        elif dz < 0.0:
+            te = min(te, (bz * cell - oz) / dz)
+        kexit = max(k, math.floor(te / dt))
+        if oflat[(bz * nby + by) * nbx + bx] == 0:
+            # a transparent block: every segment from a sample in it or
+            # in a neighbour to another is empty (the flags are dilated
+            # by one block), so go on from the block's last sample
+            k = min(kexit, klast)
+            tp = k * dt
+            sp = a * _sample(flat, nx, nxy, ix, iy, iz, qx + k * sx, qy + k * sy,
+                             qz + k * sz) + b
+            taken += 1
+            fp = math.isfinite(sp)
+            u = min(max((sp - tlo) * tinv, 0.0), top_node)
+            ii = min(int(u), last_node - 1)
+            fu = np.float32(u - ii)
+            chained = not exact
+            k += 1.0
+            continue
+        kend = min(kexit, klast)
+        while k <= kend:  # the samples in this block
+            tn = k * dt
+            px = qx + k * sx
+            py = qy + k * sy
+            pz = qz + k * sz
+            ci = min(max(int(px), 0), ix)
+            cj = min(max(int(py), 0), iy)
+            ck = min(max(int(pz), 0), iz)
+            uo = np.uint64(ck * nxy + cj * nx + ci)
+            if uo != cell_o:  # a new cell: its 8 corners (half-voxel steps reuse them)
+                cell_o = uo
+                a0 = float(flat[uo])
+                a1 = float(flat[uo + u1])
+                a2 = float(flat[uo + unx])
+                a3 = float(flat[uo + unx1])
+                uo += unxy
+                b0 = float(flat[uo])
+                b1 = float(flat[uo + u1])
+                b2 = float(flat[uo + unx])
+                b3 = float(flat[uo + unx1])
+            fx = px - ci
+            fy = py - cj
+            fz = pz - ck
+            c00 = a0 + (a1 - a0) * fx
+            c01 = a2 + (a3 - a2) * fx
+            c10 = b0 + (b1 - b0) * fx
+            c11 = b2 + (b3 - b2) * fx
+            c0 = c00 + (c01 - c00) * fy
+            c1 = c10 + (c11 - c10) * fy
+            sn = a * (c0 + (c1 - c0) * fz) + b
+            taken += 1
+            fn = math.isfinite(sn)
+            if not (fn and fp):  # a non-finite end: the segment is transparent
+                chained = False
+            elif chained and not exact:  # a full step: the table
+                v = min(max((sn - tlo) * tinv, 0.0), top_node)
+                if nearest:  # nearest nodes: one 16-byte read
+                    q = (np.uint64(int(ii + fu + 0.5)) * row + np.uint64(4 * int(v + 0.5)))
+                    r += tr * ftab[q]
+                    g += tr * ftab[q + e1]
+                    bl += tr * ftab[q + e2]
+                    tr *= f1 - ftab[q + e3]
+                    jj = min(int(v), last_node - 1)
+                    fv = np.float32(v - jj)
+                else:  # bilinear; the back node is the next segment's front node
+                    jj = min(int(v), last_node - 1)
+                    fv = np.float32(v - jj)
+                    q = np.uint64(ii) * row + np.uint64(4 * jj)
+                    gu = f1 - fu
+                    gv = f1 - fv
+                    w00 = gu * gv
+                    w01 = gu * fv
+                    w10 = fu * gv
+                    w11 = fu * fv
+                    q1 = q + row
+                    r += tr * (w00 * ftab[q] + w01 * ftab[q + e4] + w10 * ftab[q1]
+                               + w11 * ftab[q1 + e4])
+                    g += tr * (w00 * ftab[q + e1] + w01 * ftab[q + e5] + w10 * ftab[q1 + e1]
+                               + w11 * ftab[q1 + e5])
+                    bl += tr * (w00 * ftab[q + e2] + w01 * ftab[q + e6] + w10 * ftab[q1 + e2]
+                                + w11 * ftab[q1 + e6])
+                    tr *= f1 - (w00 * ftab[q + e3] + w01 * ftab[q + e7] + w10 * ftab[q1 + e3]
+                                + w11 * ftab[q1 + e7])
+                ii = jj
+                fu = fv
+            else:  # the first (shorter) piece, or every piece when exact: the oracle
+                acc[0] = r
+                acc[1] = g
+                acc[2] = bl
+                acc[3] = tr
+                _segment(sp, sn, tn - tp, xs, rgb, sig, acc)
+                r = np.float32(acc[0])
+                g = np.float32(acc[1])
+                bl = np.float32(acc[2])
+                tr = np.float32(acc[3])
+                if not exact:
+                    u = min(max((sn - tlo) * tinv, 0.0), top_node)
+                    ii = min(int(u), last_node - 1)
+                    fu = np.float32(u - ii)
+                    chained = True
+            if tr < ftmin:
+                ended = True
+                break
+            sp = sn
+            fp = fn
+            tp = tn
+            k += 1.0
+        if ended:
             break
-        sp = sn
-        fp = fn
-        tp = tn
-        k += 1.0
     if not ended and t1 > tp:  # the last (shorter) piece
         sn = a * _sample(flat, nx, nxy, ix, iy, iz, qx + t1 * dx, qy + t1 * dy, qz + t1 * dz) + b
         taken += 1
