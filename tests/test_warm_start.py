@@ -175,3 +175,25 @@ def test_recorded_kernels_are_what_the_demo_job_compiles(tmp_path):
     rec = {(m, k, tuple(str(t) for t in sig)) for m, k, sig in kernel_cache.recorded(kind)}
     assert len(used) >= 5
     assert rec == used, f"record again: python tools/record_kernels.py --only {kind}"
+
+
+def test_repeated_renders_keep_the_same_workers(tmp_path):
+    """A script rendering again and again: after the first call no worker is
+    started (a kernel of the job kind's record that this input never calls
+    is not a cold cache), and the pool never holds more than ``workers``."""
+    import mrviz
+    from mrviz.engines import local
+    from mrviz.io.soup import write_soup
+
+    local.shutdown_pool()
+    rng = np.random.default_rng(3)
+    tris = (rng.random((500, 1, 3)) + 0.05 * rng.standard_normal((500, 3, 3))).astype(np.float32)
+    soup = str(tmp_path / "t.soup")
+    write_soup(soup, tris)
+    pools = []
+    for i in range(3):
+        mrviz.render(soup, str(tmp_path / f"o{i}.png"), size=(48, 48), workers=2)
+        pools.append({w.proc.pid for w in local._IDLE})
+    assert len(pools[0]) == 2 and pools[0] == pools[1] == pools[2], pools
+    assert (tmp_path / "o2.png").read_bytes() == (tmp_path / "o0.png").read_bytes()
+    local.shutdown_pool()

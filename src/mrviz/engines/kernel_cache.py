@@ -111,10 +111,15 @@ def _dispatcher(module: str, name: str):
 
 
 def cache_is_cold(name: str) -> bool:
-    """Whether numba's disk cache lacks a kernel of job kind ``name`` (its
-    index file is missing or older than its source), read from file times
-    alone: no numba target is started."""
-    for module, fn, _ in recorded(name):
+    """Whether numba's disk cache lacks most kernels of job kind ``name``
+    (their index files are missing or older than their source: a first run
+    after an install or an upgrade), read from file times alone: no numba
+    target is started. A few missing ones are not a cold cache: a kind's
+    record holds kernels that some inputs never call (crease normals of an
+    in-memory mesh), and an edited module leaves its unused kernels stale."""
+    kernels = recorded(name)
+    stale = 0
+    for module, fn, _ in kernels:
         d = _dispatcher(module, fn)
         cache = getattr(d, "_cache", None)
         index = getattr(getattr(cache, "_cache_file", None), "_index_path", None)
@@ -122,10 +127,10 @@ def cache_is_cold(name: str) -> bool:
             continue
         try:
             if os.stat(index).st_mtime < os.stat(d.py_func.__code__.co_filename).st_mtime:
-                return True
+                stale += 1
         except OSError:
-            return True
-    return False
+            stale += 1
+    return bool(kernels) and 2 * stale >= len(kernels)
 
 
 def precompile(name: str, part: int = 0, parts: int = 1) -> int:

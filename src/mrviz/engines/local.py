@@ -143,6 +143,16 @@ _IDLE: list[_Worker] = []
 _IDLE_CTX: list = [None]
 
 
+def _idle_worker() -> _Worker | None:
+    """A live idle worker from the pool (dead ones are reaped), or None."""
+    while _IDLE:
+        w = _IDLE.pop()
+        if w.proc.is_alive():
+            return w
+        w.kill()
+    return None
+
+
 def shutdown_pool() -> None:
     """Stop the idle workers this process keeps between jobs."""
     while _IDLE:
@@ -180,7 +190,7 @@ class LocalDriver(FileDriver):
                 or not cache_is_cold(self._kernels):
             return
         for part in range(idle):
-            w = _Worker(self._ctx)
+            w = _idle_worker() or _Worker(self._ctx)
             w.conn.send(self._job)
             w.job = self._job
             w.conn.send(_Precompile(self._kernels, part, idle))
@@ -200,13 +210,7 @@ class LocalDriver(FileDriver):
             _IDLE_CTX[0] = self._ctx
         want = min(self.settings.workers, tasks)
         while len(self._workers) < want:
-            w = None
-            while _IDLE and not self._private:
-                w = _IDLE.pop()
-                if w.proc.is_alive():
-                    break
-                w.kill()
-                w = None
+            w = None if self._private else _idle_worker()
             if w is None:
                 w = _Worker(self._ctx, self._job.steps_blob if self._private else None)
                 w.job = self._job if self._private else None
@@ -242,6 +246,11 @@ class LocalDriver(FileDriver):
                 w.proc.join(timeout=5)
                 w.kill()
         _IDLE.extend(keep)
+        while len(_IDLE) > self.settings.workers:  # the pool is this job's size at most
+            w = _IDLE.pop(0)
+            w.stop()
+            w.proc.join(timeout=5)
+            w.kill()
         self._workers = []
         self._steps_id = None
         self._job = None
