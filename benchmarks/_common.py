@@ -75,6 +75,37 @@ def time_cli(args: list[str]) -> float:
 
 
 @contextlib.contextmanager
+def commands_server(no_server: bool, directory: str) -> Iterator[str]:
+    """The commands this benchmark times (and their children inherit this):
+    through a warm server of this run only (its files in a temporary
+    directory under ``directory``, started by ``mrviz server start`` before
+    any timing, stopped after), or, with ``no_server``, each in its own
+    process (``MRVIZ_SERVER=0``). Yields what to print."""
+    import shutil
+    import sys
+    import tempfile
+
+    old = {k: os.environ.get(k) for k in ("MRVIZ_SERVER", "MRVIZ_SERVER_DIR")}
+    srv = tempfile.mkdtemp(prefix="mrviz-server-", dir=directory)
+    os.environ["MRVIZ_SERVER"] = "0" if no_server else "1"
+    os.environ["MRVIZ_SERVER_DIR"] = srv
+    cli = [sys.executable, "-m", "mrviz.cli", "server"]
+    try:
+        if not no_server:
+            subprocess.run([*cli, "start"], check=True, capture_output=True)
+        yield ("commands in their own processes (MRVIZ_SERVER=0)" if no_server
+               else "commands through a warm server (started before the timings)")
+    finally:
+        subprocess.run([*cli, "stop"], capture_output=True)
+        shutil.rmtree(srv, ignore_errors=True)
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@contextlib.contextmanager
 def dask_cluster(workers: int, directory: str, memory_limit: str = "2GiB") -> Iterator[str]:
     """A ``dask scheduler`` and ``workers`` ``dask worker`` processes of one
     thread each on 127.0.0.1, started from their command-line tools (what a

@@ -141,7 +141,8 @@ def plain_spark(path: str, out_dir: str, workers: int, nred: int,
 
 def cli_times(inp: str, work: str, nred: int, no_spark: bool, no_dask: bool,
               memory: int | None) -> dict:
-    """Wall seconds of ``mrviz baseline --input`` in a fresh process per engine."""
+    """Wall seconds of ``mrviz baseline --input`` per engine, run from the shell
+    (through the warm server or in its own process: see :func:`_common.commands_server`)."""
     from _common import dask_cluster, time_cli
 
     def run(name: str, extra: list[str]) -> float:
@@ -199,6 +200,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-dask", action="store_true")
     ap.add_argument("--cli", action="store_true",
                     help="also time the command per engine in a fresh process")
+    ap.add_argument("--no-server", action="store_true",
+                    help="--cli: each command in its own process (MRVIZ_SERVER=0), not "
+                         "through a warm server started for this run")
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args(argv)
     os.environ.setdefault("SPARK_LOCAL_IP", "127.0.0.1")
@@ -235,7 +239,12 @@ def main(argv=None) -> int:
             print(f"  {name}: {r.wall:.2f} s, {size / r.wall / 1e6:.0f} MB/s, ok={ok}",
                   flush=True)
         if args.cli:
-            row.update(cli_times(inp, work, nred, args.no_spark, args.no_dask, args.memory))
+            from _common import commands_server
+
+            with commands_server(args.no_server, work) as how:
+                print(f"  {how}", flush=True)
+                row.update(cli_times(inp, work, nred, args.no_spark, args.no_dask, args.memory))
+            row["cli_server"] = not args.no_server
         if not args.no_spark:
             out = os.path.join(work, "out-peer")
             wall = min(plain_spark(inp, out, 2, nred) for _ in range(1))
@@ -280,7 +289,8 @@ def _print_row(r: dict) -> None:
                 print(f"  {name + ' / spark engine':<27} {r[name + '_MBs'] / r['spark_MBs']:.2f}  "
                       "(target >= 1.0)")
     if "cli_local2_s" in r:
-        print("the command in a fresh process (mrviz baseline --input ... --no-verify):")
+        print("the command from the shell, " + ("through the warm server" if r.get("cli_server")
+              else "each in its own process") + " (mrviz baseline --input ... --no-verify):")
         names = {"cli_local2_s": "local, 2 workers", "cli_dask_own_s": "dask, own LocalCluster",
                  "cli_dask_s": "dask, running cluster, file shuffle",
                  "cli_dask_mem_s": "dask, running cluster, memory shuffle",

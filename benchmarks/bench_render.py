@@ -31,7 +31,14 @@ import tempfile
 import time
 
 import numpy as np
-from _common import PAPER_TRI_PER_CORE_S, dask_cluster, tiled_bunny_soup, time_cli, uptime
+from _common import (
+    PAPER_TRI_PER_CORE_S,
+    commands_server,
+    dask_cluster,
+    tiled_bunny_soup,
+    time_cli,
+    uptime,
+)
 
 
 def camera_for(path: str, size: int):
@@ -258,9 +265,12 @@ def main(argv: list[str] | None = None) -> int:
                          "local run with the last --workers count (Spark's context and Dask's "
                          "LocalCluster started by the warm-up, as a running cluster)")
     ap.add_argument("--cli", action="store_true",
-                    help="also time `mrviz render` per engine in a fresh process (the "
+                    help="also time `mrviz render` per engine from the shell (the "
                          "--engines, with Dask both with its own LocalCluster and on a "
                          "running dask scheduler + workers)")
+    ap.add_argument("--no-server", action="store_true",
+                    help="time each command in its own process (MRVIZ_SERVER=0), not through "
+                         "a warm server started for this run")
     ap.add_argument("--workdir", default=os.path.join(tempfile.gettempdir(), "mrviz-bench"))
     ap.add_argument("--repeat", type=int, default=3,
                     help="kernel-alone timings (mrviz and datashader numpy) are best of this")
@@ -291,6 +301,12 @@ def main(argv: list[str] | None = None) -> int:
         if e not in ENGINES:
             ap.error(f"--engines: unknown engine {e!r} (choose from {', '.join(ENGINES)})")
     os.makedirs(args.workdir, exist_ok=True)
+    with commands_server(args.no_server, args.workdir) as how:
+        print(how)
+        return _run(args, tri_target, sizes, workers, others)
+
+
+def _run(args, tri_target: int, sizes: list[int], workers: list[int], others: list[str]) -> int:
     soup = os.path.join(args.workdir, f"bunny_tiled_{tri_target}.soup")
     n = tiled_bunny_soup(soup, tri_target)
     print(f"mesh: {soup}: {n:,} triangles (bunny scan tiled)")
