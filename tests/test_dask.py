@@ -25,6 +25,7 @@ import mrviz
 from mrviz.errors import InputError, JobFailed
 from mrviz.io.soup import write_soup
 from mrviz.job import Job, ListSource, Step
+from mrviz.kernels.compile_notice import MESSAGE as COMPILE_NOTICE
 
 import jobs_for_tests as J
 
@@ -293,7 +294,8 @@ UNGUARDED = textwrap.dedent("""
     from mrviz.engines.dask import _OWN
     flags = os.environ["FLAGS"]
     box = {}
-    run = lambda: box.update(r=mrviz.run(J.pause_job("map", flags), engine="dask", workers=2))
+    run = lambda: box.update(r=mrviz.run(J.pause_job("map", flags), engine="dask", workers=2,
+                                         memory=300 << 20))
     t = threading.Thread(target=run)
     t.start()
     while not os.path.exists(os.path.join(flags, "map")):
@@ -301,8 +303,10 @@ UNGUARDED = textwrap.dedent("""
     os.kill(int(open(os.path.join(flags, "map")).read()), signal.SIGKILL)
     t.join()
     _OWN["cluster"].client.wait_for_workers(2, timeout=60)  # the nanny started a new one
-    again = mrviz.run(J.pause_job("map", flags), engine="dask", workers=2)
+    again = mrviz.run(J.pause_job("map", flags), engine="dask", workers=2, memory=300 << 20)
     print("records", sum(len(o) for o in box["r"].outputs), sum(len(o) for o in again.outputs))
+    info = _OWN["cluster"].client.scheduler_info()["workers"].values()
+    print("workers", *sorted(f"{w['nthreads']}:{w['memory_limit']}" for w in info))
 """)
 
 
@@ -314,7 +318,10 @@ def test_own_local_cluster_restarts_a_killed_worker_for_an_unguarded_script(tmp_
                        env=_env(tmp_path, FLAGS=str(tmp_path / "flags")), capture_output=True,
                        text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert r.stdout.split() == ["records", "80000", "80000"]
+    # its own LocalCluster: --workers processes of one thread, the memory limit of the budget
+    limit = 2 * (300 << 20) + (512 << 20)
+    assert r.stdout.split() == ["records", "80000", "80000", "workers", f"1:{limit}",
+                                f"1:{limit}"], r.stdout
     assert r.stderr == ""
     assert sorted(os.listdir(tmp_path)) == ["flags"]
 
@@ -416,28 +423,49 @@ def _session_processes(sid: int) -> list[str]:
     return [ln for ln in out.splitlines() if ln.split()[1] == str(sid)]
 
 
-@pytest.mark.parametrize("to", ["driver", "group"])
+def _holding(path) -> set[int]:
+    """Processes with a file open under ``path`` (a Dask worker holds its
+    directory's lock file)."""
+    path = str(path) + os.sep
+    pids = set()
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            fds = os.listdir(f"/proc/{pid}/fd")
+            if any(os.readlink(f"/proc/{pid}/fd/{fd}").startswith(path) for fd in fds):
+                pids.add(int(pid))
+        except OSError:  # gone, or not ours to read
+            continue
+    return pids
+
+
+@pytest.mark.parametrize("to", ["driver", "group", "client of the warm server"])
 def test_sigterm_mid_job_exits_143_and_stops_its_own_cluster(tmp_path, data_dir, to):
     """SIGTERM to a ``mrviz render --engine dask`` on its own LocalCluster,
     once the job's work directory exists (the cluster is up, the maps run):
     exit 143 with one line, no temporary file or directory left (the job's
-    nor Dask's worker directories), no process of its session alive (the
-    scheduler is in the command's process; the nanny and worker processes
-    are its children)."""
+    nor Dask's worker directories), no worker process alive: in-process
+    (``MRVIZ_SERVER=0``), none left in the command's session, signalled alone
+    or with its whole group; through the warm server (the command runs in a
+    forked child of the server, which the client forwards the signal to), the
+    processes that held the cluster's worker directories are gone."""
     tmp = tmp_path / "tmp"
     tmp.mkdir()
     out = tmp_path / "b.png"
+    served = to.startswith("client")
     proc = subprocess.Popen(
         [sys.executable, "-m", "mrviz.cli", "render", os.path.join(data_dir, "bunny.obj"),
          "-o", str(out), "--size", "4096x4096", "--supersample", "4", "--engine", "dask",
-         "--workers", "2", "--no-progress"], env=_env(tmp, MRVIZ_SERVER="0"),
+         "--workers", "2", "--no-progress"], env=_env(tmp, MRVIZ_SERVER="1" if served else "0"),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     end = time.monotonic() + 120
     while not [n for n in os.listdir(tmp) if n.startswith("mrviz-render-")]:
         assert proc.poll() is None, proc.communicate()
         assert time.monotonic() < end, "the job never started"
         time.sleep(0.05)
-    assert len(_session_processes(proc.pid)) >= 3  # the command, the cluster's workers
+    workers = _holding(tmp) - {proc.pid}
+    assert len(workers) >= 2, workers  # the cluster's two worker processes (and nannies)
+    if not served:
+        assert workers <= {int(ln.split()[0]) for ln in _session_processes(proc.pid)}
     time.sleep(0.5)
     if to == "group":
         os.killpg(proc.pid, signal.SIGTERM)
@@ -445,10 +473,16 @@ def test_sigterm_mid_job_exits_143_and_stops_its_own_cluster(tmp_path, data_dir,
         os.kill(proc.pid, signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 143, err
-    assert err.strip() == "mrviz: terminated"
+    *before, last = err.strip().splitlines()
+    assert last == "mrviz: terminated" and before in ([], [COMPILE_NOTICE]), err
     assert os.listdir(tmp) == []
     assert sorted(os.listdir(tmp_path)) == ["tmp"]
+
+    def alive() -> list:
+        return [p for p in workers if os.path.exists(f"/proc/{p}")] + (
+            [] if served else _session_processes(proc.pid))
+
     deadline = time.monotonic() + 10
-    while _session_processes(proc.pid) and time.monotonic() < deadline:
+    while alive() and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert _session_processes(proc.pid) == [], "cluster processes left running"
+    assert alive() == [], "cluster processes left running"
