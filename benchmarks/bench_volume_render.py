@@ -1,8 +1,11 @@
 """Benchmark of ``mrviz volume-render`` (issue 19) against VTK's volume mappers.
 
-mrviz is timed as a user times it: the command in a fresh process from the
-shell (``mrviz volume-render ...``), best of ``--repeat`` after one untimed
-warm-up run (numba's cache and the page cache warm). Its job report gives the
+mrviz is timed as a user times it: the command from the shell (``mrviz
+volume-render ...``), best of ``--repeat`` after one untimed warm-up run
+(numba's cache and the page cache warm), in a fresh process
+(``MRVIZ_SERVER=0``) and, with ``--server both`` (the default), also through
+the warm server (a private one, started by the warm-up run, stopped at the
+end): what a user gets from the second command on. Its job report gives the
 job's own wall time, the ray samples (grids) and the map CPU, hence samples
 per second per core. VTK renders offscreen (EGL / llvmpipe) in this process
 with 2 threads, timed around ``Render()`` after a warm-up render (its reading
@@ -90,16 +93,18 @@ def mrviz_command(inp: str, out: str, size: int, workers: int, extra: list[str])
             "--overwrite", *extra]
 
 
-def time_command(cmd: list[str], repeat: int, rss: bool = False) -> dict:
-    """Best wall of ``repeat`` runs of ``cmd`` from a fresh process after one
-    warm-up, with the best run's job report (and peak RSS of the tree)."""
+def time_command(cmd: list[str], repeat: int, rss: bool = False, env: dict | None = None
+                 ) -> dict:
+    """Best wall of ``repeat`` runs of ``cmd`` from the shell after one
+    warm-up, with the best run's job report (and peak RSS of the tree).
+    ``env``: the command's environment (the warm server on or off)."""
     out = cmd[cmd.index("-o") + 1]
     report = out + ".report.json"  # beside the output, its whole name + .report.json
     best = None
     for i in range(repeat + 1):
         wrap = ["/usr/bin/time", "-f", "%M"] if rss else []
         t = time.perf_counter()
-        p = subprocess.run(wrap + cmd, capture_output=True, text=True)
+        p = subprocess.run(wrap + cmd, capture_output=True, text=True, env=env)
         wall = time.perf_counter() - t
         if p.returncode != 0:
             raise SystemExit(f"{' '.join(cmd)} failed ({p.returncode}):\n{p.stderr[-2000:]}")
@@ -283,7 +288,7 @@ def _diff(png: str, ref: np.ndarray) -> float:
 
 
 def bench_input(name, inp, size, workers, tmp, extra, vtk_data, mappers, repeat, step=None,
-                rss=False, kernel=True):
+                rss=False, kernel=True, envs=None):
     """One row: the command at each worker count, then each VTK mapper on the
     same camera and transfer function (from the job's own plan)."""
     from mrviz.jobs.volume_render import build_volume_job
@@ -291,9 +296,13 @@ def bench_input(name, inp, size, workers, tmp, extra, vtk_data, mappers, repeat,
 
     out = os.path.join(tmp, f"{name}_{size}.png")
     row = {"input": name, "size": size, "load": uptime()}
-    for w in workers:
-        row[f"mrviz_w{w}"] = time_command(mrviz_command(inp, out, size, w, extra), repeat, rss)
     wmax = max(workers)
+    for w in workers:
+        row[f"mrviz_w{w}"] = time_command(mrviz_command(inp, out, size, w, extra), repeat, rss,
+                                          envs["no-server"] if envs else None)
+    if envs and "server" in envs:  # the warm server (issue 18): from the 2nd command on
+        row["mrviz_server"] = time_command(mrviz_command(inp, out, size, wmax, extra), repeat,
+                                           rss, envs["server"])
     png = out
     for th in ([1, wmax] if name not in ("reactor", "tets5m") else [1]) if kernel else []:
         row[f"kernel_t{th}"] = kernel_alone(inp, size, tmp, extra, th, repeat)
@@ -316,6 +325,8 @@ def bench_input(name, inp, size, workers, tmp, extra, vtk_data, mappers, repeat,
         if best:
             row["vtk_best"] = best
             row["ratio"] = best / row[f"mrviz_w{wmax}"]["wall"]
+            if "mrviz_server" in row:
+                row["ratio_server"] = best / row["mrviz_server"]["wall"]
     if len(workers) > 1:
         row["w2_over_w1"] = row[f"mrviz_w{min(workers)}"]["wall"] / row[f"mrviz_w{wmax}"]["wall"]
     print_row(row, workers)
@@ -324,13 +335,15 @@ def bench_input(name, inp, size, workers, tmp, extra, vtk_data, mappers, repeat,
 
 def print_row(row, workers):
     line = f"{row['input']:>10} {row['size']:>5}^2  load {row['load']}"
-    for w in workers:
-        r = row[f"mrviz_w{w}"]
+    runs = [(f"mrviz {w} worker(s), no server", row[f"mrviz_w{w}"]) for w in workers]
+    if "mrviz_server" in row:
+        runs.append((f"mrviz {max(workers)} worker(s), warm server", row["mrviz_server"]))
+    for what, r in runs:
         rate = ""
         if r["samples"]:
             rate = f", {r['samples'] / 1e6:.1f} M samples, " \
                    f"{r['samples'] / max(r['map_cpu'], 1e-9) / 1e6:.1f} M samples/core-s"
-        line += (f"\n    mrviz {w} worker(s): command {r['wall']:.2f} s, job {r['job_wall']:.2f} s"
+        line += (f"\n    {what}: command {r['wall']:.2f} s, job {r['job_wall']:.2f} s"
                  f" (map {r['map_wall']:.2f} s wall {r['map_cpu']:.2f} s cpu, reduce "
                  f"{r['reduce_wall']:.2f} s){rate}; {r['method']}, {r['integration']}")
         if r.get("cast_seconds") is not None:
@@ -356,7 +369,9 @@ def print_row(row, workers):
                                         f"diff| {v['mean_abs_rgb_diff']:.2f}/255"
                                         if "seconds" in v else v["error"]))
     if row.get("ratio"):
-        line += f"\n    fastest VTK / mrviz command = {row['ratio']:.2f}x"
+        line += f"\n    fastest VTK / mrviz command = {row['ratio']:.2f}x (no server)"
+    if row.get("ratio_server"):
+        line += f"\n    fastest VTK / mrviz command = {row['ratio_server']:.2f}x (warm server)"
     if row.get("w2_over_w1"):
         line += f"\n    {max(workers)} workers / 1 = {row['w2_over_w1']:.2f}x"
     print(line, flush=True)
@@ -385,6 +400,68 @@ def write_big(path: str, n: int = 1024) -> None:
             f.write(((v + 1.5) * (65535 / 3.0)).clip(0, 65535).astype("<u2").tobytes())
 
 
+def run_inputs(args, use_vtk: bool, tmp: str, envs: dict) -> list[dict]:
+    """The rows of every input of ``args.inputs``."""
+    rows = []
+    grid_mappers = ("vtkFixedPointVolumeRayCastMapper", "vtkSmartVolumeMapper")
+    tet_mappers = ("vtkProjectedTetrahedraMapper", "vtkUnstructuredGridVolumeRayCastMapper")
+    for name in args.inputs:
+        vtk_data, mappers, extra, step, sizes = None, grid_mappers, [], None, args.sizes
+        if name in ("head", "head-color"):
+            from mrviz.io.volume import open_volume
+
+            vol = open_volume(HEAD)
+            a = np.asarray(vol.memmap())
+            rng = (float(a.min()), float(a.max()))
+            tf = grey_tf(os.path.join(tmp, "grey.json"), *rng) if name == "head" \
+                else "viridis"
+            extra = ["--tf", tf]
+            inp = HEAD
+            if use_vtk:
+                vtk_data = (vtk_image(a, vol.array_spacing()), rng,
+                            float(np.linalg.norm(np.array(a.shape) - 1)))
+        elif name == "reactor":
+            from mrviz.io.tetmesh import read_tetmesh
+
+            inp, extra, sizes = REACTOR, ["--scalar", "Temp"], [1024]
+            mappers = tet_mappers
+            if use_vtk:
+                m = read_tetmesh(REACTOR, "Temp")
+                vtk_data = (vtk_ugrid(m), (float(m.scalar.min()), float(m.scalar.max())),
+                            float(np.linalg.norm(m.bounds[1] - m.bounds[0])))
+        elif name == "tets5m":
+            from mrviz.io.tetmesh import grid_to_tets
+
+            m = grid_to_tets(field(97))
+            inp, sizes, mappers = os.path.join(tmp, "tets5m.vtu"), [1024], tet_mappers
+            write_vtu(m, inp)
+            print(f"  wrote {inp}: {len(m.tets):,} tets", flush=True)
+            if use_vtk:
+                vtk_data = (vtk_ugrid(m), (float(m.scalar.min()), float(m.scalar.max())),
+                            float(np.linalg.norm(m.bounds[1] - m.bounds[0])))
+        elif name == "grid512":
+            v = field(512)
+            inp = os.path.join(tmp, "grid512.npy")
+            np.save(inp, v)
+            if use_vtk:
+                vtk_data = (vtk_image(v), (float(v.min()), float(v.max())),
+                            float(np.linalg.norm(np.array(v.shape) - 1)))
+        else:  # big
+            inp = os.path.join(tmp, "big.raw")
+            t = time.perf_counter()
+            write_big(inp)
+            print(f"  wrote {inp} (2 GiB) in {time.perf_counter() - t:.1f} s", flush=True)
+            sizes, mappers = [2048], ()
+        for size in sizes:
+            rows.append(bench_input(name, inp, size, args.workers, tmp, extra,
+                                    vtk_data if mappers else None, mappers, args.repeat,
+                                    step, rss=name == "big",
+                                    kernel=not args.no_kernel and name != "big",
+                                    envs=envs))
+        del vtk_data
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--inputs", nargs="+", choices=INPUTS,
@@ -392,6 +469,9 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", type=int, nargs="+", default=[1024])
     ap.add_argument("--workers", type=int, nargs="+", default=[2])
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--server", choices=("both", "off"), default="both",
+                    help="time the command also through the warm server (a private one, "
+                         "stopped at the end), besides a fresh process (MRVIZ_SERVER=0)")
     ap.add_argument("--no-vtk", action="store_true")
     ap.add_argument("--no-kernel", action="store_true",
                     help="skip the map task in-process (the kernel alone)")
@@ -401,62 +481,18 @@ def main(argv=None) -> int:
     use_vtk = not args.no_vtk and vtk_available()
     print(f"load {uptime()}; VTK {'on' if use_vtk else 'skipped'}", flush=True)
     rows = []
-    grid_mappers = ("vtkFixedPointVolumeRayCastMapper", "vtkSmartVolumeMapper")
-    tet_mappers = ("vtkProjectedTetrahedraMapper", "vtkUnstructuredGridVolumeRayCastMapper")
     with tempfile.TemporaryDirectory(prefix="bench_volume_", dir=args.tmp) as tmp:
-        for name in args.inputs:
-            vtk_data, mappers, extra, step, sizes = None, grid_mappers, [], None, args.sizes
-            if name in ("head", "head-color"):
-                from mrviz.io.volume import open_volume
-
-                vol = open_volume(HEAD)
-                a = np.asarray(vol.memmap())
-                rng = (float(a.min()), float(a.max()))
-                tf = grey_tf(os.path.join(tmp, "grey.json"), *rng) if name == "head" \
-                    else "viridis"
-                extra = ["--tf", tf]
-                inp = HEAD
-                if use_vtk:
-                    vtk_data = (vtk_image(a, vol.array_spacing()), rng,
-                                float(np.linalg.norm(np.array(a.shape) - 1)))
-            elif name == "reactor":
-                from mrviz.io.tetmesh import read_tetmesh
-
-                inp, extra, sizes = REACTOR, ["--scalar", "Temp"], [1024]
-                mappers = tet_mappers
-                if use_vtk:
-                    m = read_tetmesh(REACTOR, "Temp")
-                    vtk_data = (vtk_ugrid(m), (float(m.scalar.min()), float(m.scalar.max())),
-                                float(np.linalg.norm(m.bounds[1] - m.bounds[0])))
-            elif name == "tets5m":
-                from mrviz.io.tetmesh import grid_to_tets
-
-                m = grid_to_tets(field(97))
-                inp, sizes, mappers = os.path.join(tmp, "tets5m.vtu"), [1024], tet_mappers
-                write_vtu(m, inp)
-                print(f"  wrote {inp}: {len(m.tets):,} tets", flush=True)
-                if use_vtk:
-                    vtk_data = (vtk_ugrid(m), (float(m.scalar.min()), float(m.scalar.max())),
-                                float(np.linalg.norm(m.bounds[1] - m.bounds[0])))
-            elif name == "grid512":
-                v = field(512)
-                inp = os.path.join(tmp, "grid512.npy")
-                np.save(inp, v)
-                if use_vtk:
-                    vtk_data = (vtk_image(v), (float(v.min()), float(v.max())),
-                                float(np.linalg.norm(np.array(v.shape) - 1)))
-            else:  # big
-                inp = os.path.join(tmp, "big.raw")
-                t = time.perf_counter()
-                write_big(inp)
-                print(f"  wrote {inp} (2 GiB) in {time.perf_counter() - t:.1f} s", flush=True)
-                sizes, mappers = [2048], ()
-            for size in sizes:
-                rows.append(bench_input(name, inp, size, args.workers, tmp, extra,
-                                        vtk_data if mappers else None, mappers, args.repeat,
-                                        step, rss=name == "big",
-                                        kernel=not args.no_kernel and name != "big"))
-            del vtk_data
+        srv = os.path.join(tmp, "server")
+        os.mkdir(srv, 0o700)
+        envs = {"no-server": dict(os.environ, MRVIZ_SERVER="0")}
+        if args.server == "both":
+            envs["server"] = dict(os.environ, MRVIZ_SERVER="1", MRVIZ_SERVER_DIR=srv)
+        try:
+            rows += run_inputs(args, use_vtk, tmp, envs)
+        finally:
+            if "server" in envs:
+                subprocess.run(["mrviz", "server", "stop"], env=envs["server"],
+                               capture_output=True)
     if args.json:
         old = []
         if os.path.exists(args.json):
