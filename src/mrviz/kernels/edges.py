@@ -69,17 +69,19 @@ def outcode(cx, cy, cn, cw, g):
     return k
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _plane(p, v, g):
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
+def _plane(p, poly, i, g):
+    """Signed distance of vertex ``i`` of ``poly`` to clip plane ``p`` (>= 0 inside)."""
+    x, y, z, w = poly[i, 0], poly[i, 1], poly[i, 2], poly[i, 3]
     if p == 0:
-        return v[2] + v[3]
+        return z + w
     if p == 1:
-        return g * v[3] - v[0]
+        return g * w - x
     if p == 2:
-        return g * v[3] + v[0]
+        return g * w + x
     if p == 3:
-        return g * v[3] - v[1]
-    return g * v[3] + v[1]
+        return g * w - y
+    return g * w + y
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -100,6 +102,9 @@ def clip_polygon(poly, m, tmp, g):
     -------
     int
         The new vertex count (result in ``poly``); below 3 when nothing is left.
+
+    (Rows are copied in loops: numba compiles a slice assignment from an
+    array with its shape-checking error messages, seconds of compile.)
     """
     k = poly.shape[1]
     for p in range(5):
@@ -108,10 +113,11 @@ def clip_polygon(poly, m, tmp, g):
         out = 0
         for i in range(m):
             j = (i + 1) % m
-            dp = _plane(p, poly[i], g)
-            dq = _plane(p, poly[j], g)
+            dp = _plane(p, poly, i, g)
+            dq = _plane(p, poly, j, g)
             if dp >= 0.0:
-                tmp[out, :] = poly[i, :]
+                for a in range(k):
+                    tmp[out, a] = poly[i, a]
                 out += 1
             if (dp >= 0.0) != (dq >= 0.0):
                 # interpolate from the inside vertex, so the two triangles that
@@ -126,7 +132,9 @@ def clip_polygon(poly, m, tmp, g):
                         tmp[out, a] = poly[j, a] + t * (poly[i, a] - poly[j, a])
                 out += 1
         m = out
-        poly[:m, :] = tmp[:m, :]
+        for i in range(m):
+            for a in range(k):
+                poly[i, a] = tmp[i, a]
     return m
 
 
