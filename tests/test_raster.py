@@ -189,6 +189,20 @@ def test_window_and_tiled_keys():
     assert ex.min() >= 8 and ey.min() >= 8 and ey.max() < 24
 
 
+def test_large_triangle_seen_through_a_small_window():
+    # a triangle thousands of samples wide whose box in a 40 x 60 window is
+    # small: coverage is the hand-computed half plane x + y < 4000.7 of the
+    # sample centres, i + j <= 3999
+    w = h = 4096
+    tris = np.array([[(0.5, 0.5, 1.0), (4000.2, 0.5, 1.0), (0.5, 4000.2, 1.0)]], np.float32)
+    win = (1980, 1970, 2020, 2030)
+    zb, _, nf, _ = R.zbuffer_window(tris, pixel_mvp(w, h), w, h, flat(), window=win)
+    j, i = np.mgrid[1970:2030, 1980:2020]
+    want = i + j <= 3999
+    np.testing.assert_array_equal(np.isfinite(zb).reshape(want.shape), want)
+    assert nf == want.sum()
+
+
 def test_nonfinite_triangles_are_skipped_and_counted():
     tris = np.array(quad(0, 0, 8, 8) * 2, np.float32)
     tris[2, 0, 0] = np.nan
@@ -289,6 +303,16 @@ def test_near_plane_clipping_matches_raycast():
     close = both & (ref < 3)
     assert close.sum() > 100
     np.testing.assert_allclose(zb[close], ref[close], rtol=2e-4)
+    # clipped triangles keep their face colour (with ambient 1: the base colour),
+    # and a degenerate one (a segment through the near plane) draws nothing
+    lit = R.Shading(cam.eye, cam.forward, ambient=1.0, base=(200, 100, 50))
+    seg = np.array([[(0.3, 0.7, 5), (0.3, 0.7, -5), (0.3, 0.7, 0)]], np.float32)
+    for t in (tris, np.concatenate([tris, seg])):
+        z1, c1, _, _ = R.zbuffer_window(t, cam.matrix(), 24, 16, lit)
+        np.testing.assert_array_equal(z1, zb)
+        assert set(c1[np.isfinite(z1)].tolist()) == {int(R.pack_rgba(200, 100, 50))}
+        _, _, col, _ = R.rasterize(t, cam.matrix(), 24, 16, lit)
+        assert set(col.tolist()) == {int(R.pack_rgba(200, 100, 50))}
 
 
 @pytest.mark.parametrize("k, bg", [(1, None), (3, None), (4, (10, 200, 30))])
@@ -326,11 +350,10 @@ def test_back_face_culling_follows_the_normal_towards_the_eye():
         R.Shading(cam.eye, cam.forward, cull="sideways")
 
 
-def test_hierarchical_z_rejects_nothing_that_would_show():
-    # eight layers, each a mesh of small triangles over several 64 x 64 depth
-    # tiles with jittered depths, drawn in random, far-to-near and near-to-far
-    # order: the z-buffer (which skips triangles behind a tile's farthest depth)
-    # equals the nearest of all emitted fragments
+def test_layered_meshes_in_any_order_give_the_nearest_fragment():
+    # eight layers, each a mesh of small triangles with jittered depths, drawn in
+    # random, far-to-near and near-to-far order: the z-buffer equals the nearest
+    # of all emitted fragments, and every covered sample was counted once per layer
     w, h = 150, 140
     rng = np.random.default_rng(7)
     tris = []
@@ -359,4 +382,4 @@ def test_hierarchical_z_rejects_nothing_that_would_show():
         z, cc, nf, _ = R.zbuffer_window(tris[order], mvp, w, h, sh)
         np.testing.assert_array_equal(z, ref_z)
         np.testing.assert_array_equal(cc, ref_c)
-    assert nf < 0.5 * len(keys)  # near to far: most hidden triangles were skipped
+    assert nf == len(keys)
