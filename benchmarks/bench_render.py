@@ -3,9 +3,9 @@
 render, on the same triangle soup, camera and image sizes.
 
 The mesh is the Stanford bunny range scan (``../shared/data/bunny_scan.ply``)
-tiled ``k x k x k`` times until it has at least ``--triangles`` triangles (a
-generated torus knot when the data folder is absent), written once as a soup
-in ``--workdir``.
+tiled ``k x k x k`` times until it has at least ``--triangles`` triangles
+(12.47 M by default: 5^3 scans), written once as a soup in ``--workdir``; the
+bench refuses to run without the data folder.
 
 Usage::
 
@@ -143,8 +143,15 @@ def bench_datashader(pr: np.ndarray, size: int, use_dask: bool, repeat: int = 1)
 
     n = len(pr) // 3
     verts = pd.DataFrame({"x": pr[:, 0], "y": size - pr[:, 1], "z": pr[:, 2]})
-    simp = pd.DataFrame({"v0": np.arange(0, 3 * n, 3), "v1": np.arange(1, 3 * n, 3),
-                         "v2": np.arange(2, 3 * n, 3)})
+    # datashader draws only the triangles wound like the first one (du.mesh orients
+    # by it): give it every triangle wound one way, so it draws all of them, as
+    # mrviz draws both windings
+    v1, v2 = np.arange(1, 3 * n, 3), np.arange(2, 3 * n, 3)
+    x, y = pr[:, 0].reshape(n, 3), (size - pr[:, 1]).reshape(n, 3)
+    neg = ((x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0])
+           - (y[:, 1] - y[:, 0]) * (x[:, 2] - x[:, 0])) < 0
+    v1[neg], v2[neg] = v2[neg], v1[neg]
+    simp = pd.DataFrame({"v0": np.arange(0, 3 * n, 3), "v1": v1, "v2": v2})
     mesh = du.mesh(verts, simp)
     cvs = ds.Canvas(plot_width=size, plot_height=size, x_range=(0, size), y_range=(0, size))
     if use_dask:
@@ -280,8 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kernel-only", action="store_true",
                     help="only the kernels alone (mrviz's z-buffer, datashader's trimesh); "
                          "no whole jobs, no dask, no VTK")
-    ap.add_argument("--no-cull", action="store_true",
-                    help="skip the mrviz kernel run with back faces culled")
+    ap.add_argument("--cull", action="store_true",
+                    help="also time the mrviz kernel with back faces culled")
     ap.add_argument("--no-jobs", action="store_true", help="skip the whole-job runs")
     ap.add_argument("--no-datashader", action="store_true")
     ap.add_argument("--no-dask", action="store_true")
@@ -337,7 +344,7 @@ def _run(args, tri_target: int, sizes: list[int], workers: list[int], others: li
         use_vtk = not args.no_vtk and size <= args.vtk_max_size
         tris, pr = load_projected(soup, cam)
         row["kernel"] = bench_kernel(tris, soup, size, args.repeat)
-        if not args.no_cull:
+        if args.cull:
             row["kernel_cull"] = bench_kernel(tris, soup, size, args.repeat, cull="back")
         if not args.no_datashader:
             try:
@@ -402,11 +409,10 @@ def _print_row(row: dict, n: int, workers: list[int], others: list[str] = ()) ->
             f"{e} {'yes' if ok else 'NO'}" for e, ok in row["same_bytes"].items()))
     if "ds" in row:
         ds = row["ds"]["wall"]
-        print(f"  kernel alone, mrviz / datashader numpy (1 core each): "
-              f"{ds / row['kernel']['wall']:.2f}x (mrviz draws both windings, "
-              f"datashader only the first triangle's)")
+        print(f"  kernel alone, mrviz / datashader numpy (1 core each, both draw every "
+              f"triangle): {ds / row['kernel']['wall']:.2f}x")
         if "kernel_cull" in row:
-            print(f"  kernel alone, mrviz --cull back / datashader numpy (same faces drawn): "
+            print(f"  kernel alone, mrviz --cull back / datashader numpy (all triangles): "
                   f"{ds / row['kernel_cull']['wall']:.2f}x")
     if m1 and "ds" in row:
         c1 = row[f"cmd{workers[0]}"]["wall"]
@@ -431,7 +437,8 @@ def _print_row(row: dict, n: int, workers: list[int], others: list[str] = ()) ->
 def _print_summary(rows: list[dict]) -> None:
     if not any("ds" in r for r in rows):
         return
-    print("\nkernel alone, 1 core each, best of N (target: mrviz >= 2x datashader)")
+    print(f"\nkernel alone, 1 core each, best of N, every triangle drawn by both "
+          f"(target: mrviz >= 2x datashader); load {uptime()}")
     print(f"  {'size':>6s} {'mrviz s':>8s} {'cull s':>8s} {'ds s':>8s} {'ratio':>6s} "
           f"{'cull ratio':>10s}")
     for r in rows:
