@@ -479,7 +479,10 @@ def test_cells_of_kd_leaves_give_the_faces_oracles_image(data_dir, tmp_path):
     """Leaves of 4000 cells: many rays cross split planes with cells straddling
     them; the partials and passed-through fragments still give the exact image."""
     m, path = _reactor_tets(data_dir, tmp_path, 4000)
-    opts = dict(size=(64, 48), azimuth=30, elevation=25, background="black", engine="inline")
+    # a fixed transfer function: the default (auto) is placed on the histogram of the
+    # points, which a .tets stores once per leaf that uses them
+    opts = dict(size=(64, 48), azimuth=30, elevation=25, background="black", engine="inline",
+                tf="viridis")
     a, b = str(tmp_path / "faces.png"), str(tmp_path / "cells.png")
     volume_render(m, a, method="faces", **opts)
     res = volume_render(path, b, **opts)

@@ -237,7 +237,7 @@ def volume_render(
     input: Any,
     output: str,
     scalar: str | None = None,
-    tf: Any = "viridis",
+    tf: Any = "auto",
     method: str | None = None,
     size: tuple[int, int] = (512, 512),
     supersample: int = 1,
@@ -277,7 +277,9 @@ def volume_render(
     scalar : str, optional
         Point scalar of a mesh (may be omitted when it has just one).
     tf : str or TransferFunction
-        A preset (:data:`mrviz.kernels.transfer.PRESETS`) or a JSON file.
+        A preset (:data:`mrviz.kernels.tf_presets.PRESETS`; the default
+        ``"auto"`` is chosen from the data's histogram) or a JSON file
+        (format in :mod:`mrviz.kernels.transfer`).
     method : {"faces", "cells", "bricks", "rays"}, optional
         ``faces``: cell faces as fragments, sorted per pixel in the reduce (the
         paper's method; voxels as faces for grids); ``cells`` (``.tets``): each

@@ -174,8 +174,8 @@ CAMERA_OPTIONS = ("size", "supersample", "azimuth", "elevation", "zoom", "ortho"
                   "background", "tile")
 
 
-def add_camera_args(p: argparse.ArgumentParser, size: tuple[int, int] = (1024, 768)
-                    ) -> argparse._ArgumentGroup:
+def add_camera_args(p: argparse.ArgumentParser, size: tuple[int, int] = (1024, 768),
+                    background: str | None = None) -> argparse._ArgumentGroup:
     """The image and camera options of every command that renders; returns the
     group so a command can add its own options to it."""
     g = p.add_argument_group("image and camera")
@@ -196,8 +196,9 @@ def add_camera_args(p: argparse.ArgumentParser, size: tuple[int, int] = (1024, 7
                    help="world axis that points up in the image: x, y or z, or signed as "
                         "--up=-z (default: what the file says, else guessed from the data: "
                         "printed, and in the report)")
-    g.add_argument("--background", default=None,
-                   help="background colour R,G,B or #rrggbb (default transparent)")
+    g.add_argument("--background", default=background,
+                   help="background colour R,G,B, #rrggbb, white, black or transparent "
+                        f"(default {background or 'transparent'})")
     g.add_argument("--tile", type=int, default=None,
                    help="tile size in pixels (default: chosen from the image size)")
     return g

@@ -17,9 +17,26 @@ from mrviz.commands._common import (
 )
 from mrviz.viewer import add_view_option, view_if_asked
 
+TF_FORMAT = """
+A transfer-function file (--tf FILE.json) lists control points; colour and
+opacity are linear between them and constant beyond the first and last:
+
+  {"points": [[s, r, g, b, opacity], ...],  one or more, s ascending
+   "scalar": "data",                         s in the data's units, or "normalized":
+                                             0..1 over "range" (default the data's)
+   "range": [lo, hi],
+   "length": "world",                        opacity per world unit, or "diagonal":
+                                             per length of the bounding-box diagonal
+   "name": "..."}
+
+r, g, b are 0..1. The opacity is an extinction coefficient: a slab of
+thickness L lets exp(-opacity * L) of the light through. The job report
+records the function as resolved ("volume_render" -> "tf": data units,
+opacity per world unit), so a picture can be made again from it."""
+
 
 def register(subparsers) -> None:
-    from mrviz.kernels.transfer import PRESETS
+    from mrviz.kernels.tf_presets import PRESETS
 
     p = subparsers.add_parser(
         "volume-render", help="volume-render a tetrahedral mesh or a structured volume",
@@ -32,13 +49,17 @@ def register(subparsers) -> None:
                     "images composited in depth order in the reduce (bricks, for volumes too "
                     "large for one task); --method faces renders voxels as faces, as in the "
                     "paper.")
-    p.add_argument("input", help="volume mesh (.vtu/.vtk/.msh/.tets) or volume "
-                                 "(.nii[.gz]/.npy/raw)")
-    p.add_argument("-o", "--output", required=True, help="OUT.png or OUT.dzi")
+    p.add_argument("input", nargs="?", help="volume mesh (.vtu/.vtk/.msh/.tets) or volume "
+                                            "(.nii[.gz]/.npy/raw)")
+    p.add_argument("-o", "--output", help="OUT.png or OUT.dzi")
+    p.add_argument("--list-tf", action="store_true",
+                   help="describe every transfer-function preset and the JSON format, and "
+                        "exit")
     p.add_argument("--scalar", default=None, help="point scalar of a mesh to render")
-    p.add_argument("--tf", default="viridis",
-                   help=f"transfer function: a preset ({', '.join(PRESETS)}) or a JSON file "
-                        "(default viridis)")
+    p.add_argument("--tf", default="auto",
+                   help=f"transfer function: a preset ({', '.join(PRESETS)}; --list-tf "
+                        "describes them) or a JSON file (default auto: chosen from the data's "
+                        "histogram)")
     p.add_argument("--method", choices=["faces", "cells", "bricks", "rays"], default=None,
                    help="faces (meshes; voxels as faces for volumes), cells (.tets meshes: "
                         "leaves composited in the map), rays (volumes, image space) or bricks "
@@ -48,7 +69,8 @@ def register(subparsers) -> None:
     p.add_argument("--exact", action="store_true",
                    help="volumes: integrate every ray segment exactly instead of the "
                         "pre-integrated table (slower; the reference)")
-    g = add_camera_args(p, size=(512, 512))
+    # emitted light reads best on black (over white a see-through volume looks washed out)
+    g = add_camera_args(p, size=(512, 512), background="black")
     g.add_argument("--step", type=float, default=None,
                    help="volumes: sampling step in world units (default half a voxel)")
     g.add_argument("--brick", type=int, default=32, help="bricks: brick side in voxels (32)")
@@ -59,6 +81,16 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.list_tf:
+        from mrviz.kernels.tf_presets import list_text
+
+        print("\n".join(list_text()))
+        print(TF_FORMAT)
+        return 0
+    if args.input is None or args.output is None:
+        from mrviz.errors import InputError
+
+        raise InputError("volume-render: give the INPUT and -o OUT.png (or --list-tf)")
     prestart_engine(args, ("mrviz.jobs.volume_render",))
     from mrviz.api import volume_render
     from mrviz.io.tets import is_tets

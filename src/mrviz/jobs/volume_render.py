@@ -56,6 +56,7 @@ from mrviz.kernels import (
     raycast,
     tet_composite,
     tet_faces,
+    tf_presets,
     tileblock,
     transfer,
     volume_integrate,
@@ -603,6 +604,9 @@ class VolumeMap:
                 bmin, bmax, bad = scan_samples(data, a, b, SKIP_CELL, pool, threads)
                 shade = shade_grid(p.name, p.tf, p.diag, p.step, bmin, bmax)
                 ctx.count("nonfinite_samples", bad)
+                rng = _block_range(bmin, bmax)  # for the report (one such task per job)
+                ctx.count("data_min", rng[0])
+                ctx.count("data_max", rng[1])
             else:
                 shade = GridShade(p.xs, p.rgb, p.sigma, p.table, p.opaque)
             t_cast = time.perf_counter()
@@ -818,6 +822,7 @@ class _Input:
     scalar_range: tuple | None = None
     name: str = ""
     blocks: tuple | None = None  # grids: (bmin, bmax) per SKIP_CELL block
+    scalar_name: str = "voxel values"
 
 
 def _open(input: Any, scalar: str | None, spacing, origin, axes=None) -> _Input:
@@ -831,7 +836,7 @@ def _open(input: Any, scalar: str | None, spacing, origin, axes=None) -> _Input:
             raise InputError(f"{tf.path}: holds the point scalar {tf.scalar_name!r}, not "
                              f"{scalar!r} (convert again with --point-scalar {scalar})")
         return _Input("tetsfile", tets=tf, bounds=tf.bounds, scalar_range=tf.scalar_range,
-                      name=tf.path)
+                      name=tf.path, scalar_name=tf.scalar_name)
     if isinstance(input, TetMesh):
         mesh = input
     elif isinstance(input, (str, os.PathLike)) and \
@@ -854,7 +859,35 @@ def _open(input: Any, scalar: str | None, spacing, origin, axes=None) -> _Input:
         raise InputError(f"{name}: point scalar {mesh.scalar_name!r} has "
                          f"{int((~np.isfinite(mesh.scalar)).sum())} NaN or infinite values")
     return _Input("tets", mesh=mesh, bounds=mesh.bounds,
-                  scalar_range=(float(mesh.scalar.min()), float(mesh.scalar.max())), name=name)
+                  scalar_range=(float(mesh.scalar.min()), float(mesh.scalar.max())), name=name,
+                  scalar_name=mesh.scalar_name)
+
+
+#: A volume's histogram for a preset is taken from at most this many bytes of it
+#: (evenly spaced slices beyond).
+HISTOGRAM_BYTES = 64 << 20
+
+
+def _scalar_histogram(inp: _Input):
+    """The histogram of the scalar to render (:mod:`mrviz.kernels.histogram`),
+    for the presets placed on the data; a large volume's from evenly spaced
+    slices."""
+    from mrviz.kernels.histogram import histogram
+
+    if inp.kind == "tets":
+        return histogram([inp.mesh.scalar], inp.scalar_range)
+    if inp.kind == "tetsfile":
+        values = np.memmap(os.path.join(inp.tets.path, "scalar.f64"), "<f8", mode="r")
+        step = max(1, -(-values.nbytes // HISTOGRAM_BYTES))
+        return histogram([np.asarray(values[::step])], inp.scalar_range)
+    g = inp.grid
+    n0 = g.shape[0]
+    step = max(1, -(-int(np.prod(g.shape)) * 4 // HISTOGRAM_BYTES))
+    if g.volume is not None:
+        slabs = (g.volume.read_slab(z, z + 1) for z in range(0, n0, step))
+    else:
+        slabs = (np.asarray(g.array[z]) for z in range(0, n0, step))
+    return histogram(slabs, inp.scalar_range)
 
 
 def _input_up(inp: _Input, front: str | None) -> tuple[str, str | None, str]:
@@ -867,6 +900,76 @@ def _input_up(inp: _Input, front: str | None) -> tuple[str, str | None, str]:
         return vol.up, front or vol.front or None, (
             "the file's orientation" if vol.front else "the file's \"up\"")
     return "z", front, "the convention of scans and CFD meshes"
+
+
+#: A ``.tets`` mesh's points are read to frame what the transfer function shows
+#: only while they are at most this large (else its bounds are framed).
+VISIBLE_READ_BYTES = 64 << 20
+
+
+def _visible_points(inp: _Input, res, blocks: tuple | None) -> np.ndarray | None:
+    """The corners of a box around what the transfer function ``res`` shows
+    (the default view frames it, not the empty space around): a grid's
+    ``blocks`` (``bmin, bmax`` per :data:`SKIP_CELL` block) that may emit or
+    absorb, a mesh's points whose scalar meets a non-zero extinction; None to
+    frame the bounds (nothing visible, a grid not scanned here, a large
+    ``.tets``)."""
+    if res is None:
+        return None
+    if inp.kind == "grid":
+        if blocks is None:
+            return None
+        seen = preintegrate.opaque_cells(blocks[0], blocks[1], res.xs, res.rgb, res.sigma)
+        idx = np.nonzero(seen)
+        if not len(idx[0]):
+            return None
+        g = inp.grid
+        lo = np.array([idx[2].min(), idx[1].min(), idx[0].min()]) * SKIP_CELL
+        top = np.array([idx[2].max(), idx[1].max(), idx[0].max()]) + 1
+        hi = np.minimum(top * SKIP_CELL, np.array(g.shape[::-1]) - 1)
+        box = np.array([lo, hi], np.float64) * np.asarray(g.spacing) + np.asarray(g.origin)
+        return g.world(_box_corners(box))
+    if inp.kind == "tets":
+        pts, sca = np.asarray(inp.mesh.points, np.float64), np.asarray(inp.mesh.scalar)
+    else:
+        folder = inp.tets.path
+        if os.path.getsize(os.path.join(folder, "points.f64")) > VISIBLE_READ_BYTES:
+            return None
+        pts = np.fromfile(os.path.join(folder, "points.f64"), "<f8").reshape(-1, 3)
+        sca = np.fromfile(os.path.join(folder, "scalar.f64"), "<f8")
+    seen = np.interp(sca, res.xs, res.sigma) > 0
+    if not seen.any():
+        return None
+    p = pts[seen]
+    # the box's corners only: the same frame whichever order the points are stored in
+    return _box_corners(np.array([p.min(axis=0), p.max(axis=0)]))
+
+
+def _box_corners(box: np.ndarray) -> np.ndarray:
+    """The eight corners (8, 3) of a box (2, 3)."""
+    return np.array([[box[i, 0], box[j, 1], box[k, 2]]
+                     for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+
+
+#: A grid rendered by image-space rays is scanned in the driver too (for the
+#: framing and the report's resolved transfer function) only while it is at
+#: most this large; a larger one's are resolved in its map task only.
+VISIBLE_SCAN_BYTES = 64 << 20
+
+
+def _block_range(bmin: np.ndarray, bmax: np.ndarray) -> tuple[float, float] | None:
+    """The data range from the blocks' finite ranges (None: no finite sample)."""
+    has = bmin <= bmax
+    return (float(bmin[has].min()), float(bmax[has].max())) if has.any() else None
+
+
+def tf_summary(tfun: Any, scalar: str, rng: tuple[float, float] | None,
+               diag: float) -> dict[str, Any]:
+    """The report's ``tf``: the preset or file, the scalar, the data range the
+    transfer function was placed on and its control points resolved there
+    (``[s, r, g, b, opacity per world unit]``; None while the range is unknown)."""
+    return {"name": tfun.name, "scalar": scalar, "range": list(rng) if rng else None,
+            "points": tf_presets.resolved_rows(tfun, rng, diag) if rng else None}
 
 
 def _camera_array(cam: Camera) -> np.ndarray:
@@ -941,7 +1044,7 @@ def _mesh_leaves(inp: _Input, memory: int, tmp_dir: str | None) -> tuple[_Input,
             shutil.rmtree(tmp, ignore_errors=True)
             raise
     return _Input("tetsfile", tets=tf, bounds=inp.bounds, scalar_range=inp.scalar_range,
-                  name=inp.name), tmp
+                  name=inp.name, scalar_name=inp.scalar_name), tmp
 
 
 def _ray_splits(g: GridVolume, rp: RenderPlan) -> list[RaySplit]:
@@ -958,7 +1061,7 @@ def build_volume_job(
     input: Any,
     output: str,
     scalar: str | None = None,
-    tf: Any = "viridis",
+    tf: Any = "auto",
     method: str | None = None,
     size: tuple[int, int] = (512, 512),
     supersample: int = 1,
@@ -1021,12 +1124,14 @@ def build_volume_job(
         raise InputError(f"{output}: {w}x{h} is too large for one PNG; write a .dzi instead")
     check_outputs(image_outputs(output), input_files(input, tf), overwrite)
     bg = parse_background(background)
-    try:
-        tfun = transfer.get(tf)
+    try:  # a preset is built once the data's histogram is known
+        tfun = None if tf_presets.is_named(tf) else tf_presets.choose(tf)
     except ValueError as e:
         raise InputError(f"--tf: {e}") from None
 
     inp = _open(input, scalar, spacing, origin, axes)
+    if tfun is None:
+        tfun = tf_presets.choose(tf, lambda: _scalar_histogram(inp))
     if workers is None:
         workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
             os.cpu_count() or 1)
@@ -1041,27 +1146,38 @@ def build_volume_job(
         raise InputError(f"{inp.name}: the cells method renders tetrahedral meshes; "
                          "volumes use --method rays, bricks or faces")
     temporary = None
+    seen_inp = inp  # a mesh's points, before its leaves (which may be on disk)
     if method == "cells" and inp.kind == "tets":
         inp, temporary = _mesh_leaves(inp, mem, tmp_dir)
     b = inp.bounds
     diag = float(np.linalg.norm(b[1] - b[0]))
     view = None
     shade = None
-    if inp.kind == "grid" and method != "rays":
+    res, rng, blocks = None, None, None
+    if inp.kind == "grid" and (method != "rays" or int(np.prod(inp.grid.shape))
+                               * inp.grid.dtype.itemsize <= VISIBLE_SCAN_BYTES):
         # the sort-last and faces splits need the blocks here; image space
-        # scans in its map task (the driver never reads the volume)
-        bmin, bmax, _ = inp.grid.scan_blocks(SKIP_CELL)
+        # scans in its map task (the driver reads only a small volume, to
+        # frame what the transfer function shows and report it)
+        blocks = inp.grid.scan_blocks(SKIP_CELL)[:2]
+        rng = _block_range(*blocks)
+    if inp.kind == "grid" and method != "rays":
         step_ = step if step is not None else 0.5 * float(min(inp.grid.spacing))
-        shade = shade_grid(inp.name, tfun, diag, float(step_), bmin, bmax)
+        shade = shade_grid(inp.name, tfun, diag, float(step_), *blocks)
         res = transfer.ResolvedTF(shade.xs, shade.rgb, shade.sigma)
     elif inp.kind != "grid":
-        res = tfun.resolve(inp.scalar_range, diag)
+        rng = inp.scalar_range
+        res = tfun.resolve(rng, diag)
+    elif rng is not None:
+        res = tfun.resolve(rng, diag)
+    tf_report = tf_summary(tfun, inp.scalar_name, rng, diag)
     if camera is None:
         why = "given"
         if up is None:
             up, front, why = _input_up(inp, front)
         camera = Camera.around(b, w, h, azimuth=azimuth, elevation=elevation, zoom=zoom,
-                               ortho=ortho, fov=fov, up=up, front=front)
+                               ortho=ortho, fov=fov, up=up, front=front,
+                               points=_visible_points(seen_inp, res, blocks))
         view = view_summary(up, why, azimuth, elevation)
     else:
         camera = camera.resized(w, h)
@@ -1147,6 +1263,7 @@ def build_volume_job(
     job.estimate = estimate  # type: ignore[attr-defined]
     job.view = view  # type: ignore[attr-defined]
     job.temporary = temporary  # type: ignore[attr-defined]
+    job.tf = tf_report  # type: ignore[attr-defined]
     return job, plan
 
 
@@ -1167,10 +1284,17 @@ def volume_summary(job: Job, plan: VolumePlan, counters: dict | None = None
                        + f", {nodes} nodes")
     elif not plan.exact:
         integration = "exact (faces)"
+    tf = getattr(job, "tf", None)
+    if tf is not None and tf["range"] is None and "data_min" in c and plan.tf is not None:
+        # a large grid's range is known once its image-space task scanned it
+        tf = tf_summary(plan.tf, tf["scalar"], (c["data_min"], c["data_max"]), plan.diag)
     return {
         "size": [rp.width, rp.height], "supersample": rp.ss, "tile": rp.tile_px,
         "method": plan.method, "method_choice": job.estimate["method_choice"],  # type: ignore
         "integration": integration,
         "kind": rp.kind, "camera": rp.camera, "view": getattr(job, "view", None),
+        # the scalar, the transfer function resolved (data units, opacity per world
+        # unit) and the scalar range it was placed on
+        "tf": tf,
         "estimate": job.estimate,  # type: ignore[attr-defined]
     }

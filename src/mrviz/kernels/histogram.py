@@ -117,7 +117,7 @@ def histogram(chunks: Iterable[np.ndarray], value_range: tuple[float, float] | N
 def otsu(h: Histogram) -> float:
     """Otsu's threshold: the value splitting the histogram into the two
     classes of largest between-class variance (the upper edge of the last bin
-    of the lower class)."""
+    of the lower class; the middle of a gap of empty bins between them)."""
     p = h.counts.astype(np.float64) / max(1, h.total)
     x = h.centers
     w0 = np.cumsum(p)
@@ -127,8 +127,16 @@ def otsu(h: Histogram) -> float:
     with np.errstate(divide="ignore", invalid="ignore"):
         between = (mt * w0 - m) ** 2 / (w0 * w1)
     between[~np.isfinite(between)] = -1.0
-    k = int(np.argmax(between[:-1])) if len(between) > 1 else 0
-    return float(h.edges[k + 1])
+    if len(between) < 2:
+        return float(h.edges[1])
+    b = between[:-1]
+    k = int(np.argmax(b))
+    # empty bins between two classes give a plateau of equal scores: take its middle
+    # (a threshold in the gap, not at the foot of one class)
+    j = k
+    while j + 1 < len(b) and b[j + 1] >= b[k] * (1 - 1e-9):
+        j += 1
+    return float(h.edges[(k + j) // 2 + 1])
 
 
 def modes(h: Histogram, n: int = 4, smooth: float = 2.0, share: float = 0.005
@@ -158,7 +166,9 @@ def suggest_levels(h: Histogram, n: int = 3) -> list[float]:
     for a, b in zip(m[:-1], m[1:], strict=True):
         inside = (x > a) & (x < b)
         if inside.any():
-            out.append(float(x[inside][np.argmin(c[inside])]))
+            xs, cs = x[inside], c[inside]
+            low = np.flatnonzero(cs == cs.min())  # the valley's lowest bins: their middle
+            out.append(float(xs[low[len(low) // 2]]))
     out = sorted(set(round(v, 12) for v in out))
     if h.integer:
         out = sorted(set(float(np.floor(v) + 0.5) for v in out if h.lo < v < h.hi))
