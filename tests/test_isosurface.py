@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import warnings
 
 import numpy as np
@@ -482,16 +483,16 @@ def test_glass_outer_makes_the_innermost_surface_opaque(tmp_path, capsys):
                           size=(80, 80), slabs=3, azimuth=0, elevation=0, **kw)
         return np.asarray(Image.open(tmp_path / name).convert("RGBA")).astype(float)
 
-    im = image("auto.png", "s.npy", [0.0, 8.0], glass_outer=True)
+    im = image("auto.png", "s.npy", [0.0, 8.0], glass_outer=True, colormap="viridis")
     ring = (im[..., 3] > 0) & (im[..., 3] < 255)
     assert (im[..., 3] == 255).sum() > 200 and ring.sum() > 200
     np.testing.assert_allclose(im[40, 40], [*(a * lo + (1 - a) * hi), 255], atol=3)
     assert abs(np.median(im[..., 3][ring]) - 255 * (1 - (1 - a) ** 2)) <= 1
     # the same from the negated field: auto picks its lowest isovalue as inner
-    neg = image("neg.png", "n.npy", [-8.0, 0.0], glass_outer=True)
+    neg = image("neg.png", "n.npy", [-8.0, 0.0], glass_outer=True, colormap="viridis")
     np.testing.assert_allclose(neg[40, 40], [*(a * hi + (1 - a) * lo), 255], atol=3)
     # "low" on the first field: the outer sphere is the opaque one
-    low = image("low.png", "s.npy", [0.0, 8.0], glass_outer="low")
+    low = image("low.png", "s.npy", [0.0, 8.0], glass_outer="low", colormap="viridis")
     np.testing.assert_allclose(low[40, 40], [*lo, 255], atol=3)
     assert not ((low[..., 3] > 0) & (low[..., 3] < 255))[30:50, 30:50].any()
     # plain glass (all surfaces at opacity 0.3) through the command line
@@ -504,11 +505,81 @@ def test_glass_outer_makes_the_innermost_surface_opaque(tmp_path, capsys):
     assert main(["isosurface", str(tmp_path / "s.npy"), "--levels", "0.0", "8.0",
                  "--render", str(tmp_path / "cli.png"), "--size", "80x80", "--glass-outer",
                  "--slabs", "3", "--azimuth", "0", "--elevation", "0", "--engine", "inline",
-                 "--no-progress"]) == 0
+                 "--colormap", "viridis", "--no-progress"]) == 0
     assert open(tmp_path / "cli.png", "rb").read() == open(tmp_path / "auto.png", "rb").read()
     assert main(["isosurface", str(tmp_path / "s.npy"), "--levels", "0.0", "8.0",
                  "--glass-outer", "-o", str(tmp_path / "o"), "--engine", "inline"]) == 2
     assert "--glass-outer needs --render" in capsys.readouterr().err
+
+
+def test_several_isovalues_default_to_lighter_see_through_outer_shells(tmp_path, capsys):
+    """Issue 23: three concentric spheres (radii 16, 12, 8 at isovalues 0, 4, 8)
+    with no options: the innermost opaque, the middle one at opacity 0.3 and the
+    outermost at 2/3 of that; seen head-on, the centre pixel composites, front
+    to back, outer (a2) over middle (a1) over inner: a2*c2 + (1-a2)*(a1*c1 +
+    (1-a1)*c0), alpha 1; a pixel between radii 12 and 16 sees the outer shell
+    twice: alpha 1 - (1-a2)**2. The levels and their triangle counts are printed."""
+    from PIL import Image
+
+    from mrviz.jobs.isosurface_render import SHELL_COLORS
+
+    g = np.arange(40) - 19.5
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    np.save(tmp_path / "s.npy", (16.0 - np.sqrt(x * x + y * y + z * z)).astype(np.float32))
+    out = tmp_path / "shells.png"
+    assert main(["isosurface", str(tmp_path / "s.npy"), "--levels", "0", "4", "8", "--render",
+                 str(out), "--size", "80x80", "--azimuth", "0", "--elevation", "0",
+                 "--engine", "inline", "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    for v in ("0", "4"):
+        assert re.search(rf"^isovalue {v}: [1-9][0-9,]* triangles$", text, re.M), text
+    assert re.search(r"^isovalue 8: [1-9][0-9,]* triangles \(innermost, opaque\)$", text, re.M)
+    im = np.asarray(Image.open(out).convert("RGBA")).astype(float)
+    c0, c1, c2 = (np.array(c, float) for c in SHELL_COLORS[:3])
+    a1, a2 = 77 / 255, 51 / 255  # 0.3 and 0.2 as bytes
+    want = a2 * c2 + (1 - a2) * (a1 * c1 + (1 - a1) * c0)
+    np.testing.assert_allclose(im[40, 40], [*want, 255], atol=3)
+    # the ring between radii 12 and 16 (in pixels: the sphere spans the fit's width)
+    alpha = im[..., 3]
+    ring = (alpha > 0) & (alpha < 130)  # the middle ring is at 1 - 0.8**2 * 0.7**2: 175
+    assert ring.sum() > 100
+    assert abs(np.median(alpha[ring]) - 255 * (1 - (1 - a2) ** 2)) <= 2
+    rep = json.load(open(str(out) + ".report.json"))["isosurface"]
+    assert [r["isovalue"] for r in rep["surfaces"]] == [0.0, 4.0, 8.0]
+    assert rep["inner_opaque"] and rep["unique_sorted"][rep["inner"]] == 8.0
+    lo, hi = rep["data_range"]
+    assert lo == pytest.approx(float(16 - np.sqrt(3 * 19.5**2)), abs=1e-4)
+    assert hi == pytest.approx(float(16 - np.sqrt(3 * 0.5**2)), abs=1e-4)
+    # --effect opaque: no glass at all (every covered pixel opaque)
+    assert main(["isosurface", str(tmp_path / "s.npy"), "--levels", "0", "4", "8", "--render",
+                 str(tmp_path / "o.png"), "--size", "80x80", "--effect", "opaque",
+                 "--engine", "inline", "--no-progress"]) == 0
+    a = np.asarray(Image.open(tmp_path / "o.png").convert("RGBA"))[..., 3]
+    assert set(np.unique(a)) <= {0, 255} and (a == 255).sum() > 500
+    assert "(innermost)" in capsys.readouterr().out
+
+
+def test_render_warns_of_an_isovalue_outside_the_range(tmp_path, capsys):
+    """Issue 23: ``--levels 500 --render`` on data in [0, 130] warns (as ``-o``
+    does), prints the level's 0 triangles and records the range."""
+    np.save(tmp_path / "u.npy", np.linspace(0, 130, 8 ** 3).reshape(8, 8, 8).astype(np.float32))
+    out = tmp_path / "e.png"
+    assert main(["isosurface", str(tmp_path / "u.npy"), "--levels", "500", "60", "--render",
+                 str(out), "--size", "40x40", "--engine", "inline", "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "mrviz: warning:" in text and "isovalue 500 gives an empty surface (outside the " \
+        "data range [0, 130])" in text
+    assert "isovalue 500: 0 triangles" in text and "warning" not in text.split("isovalue 60")[1]
+    rep = json.load(open(str(out) + ".report.json"))["isosurface"]
+    assert rep["data_range"] == [0.0, 130.0]
+    assert rep["surfaces"][0] == {"isovalue": 500.0, "triangles": 0,
+                                  "warning": "outside the data range [0, 130]"}
+    from mrviz.api import render_isosurface
+    from mrviz.jobs.isosurface import IsosurfaceWarning
+
+    with pytest.warns(IsosurfaceWarning, match="isovalue 500 gives an empty surface"):
+        render_isosurface(str(tmp_path / "u.npy"), [500.0], str(tmp_path / "a.png"),
+                          engine="inline", size=(20, 20))
 
 
 def test_noisy_field_with_nans_welds_the_same_in_any_number_of_parts(tmp_path):

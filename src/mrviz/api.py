@@ -485,16 +485,18 @@ def render_isosurface(
         The engine keywords (:mod:`mrviz.api`).
     **view
         Options of :func:`render` (``size``, ``effect``, ``opacity``,
-        ``colormap``, ``azimuth``, ``elevation``, ``zoom``, ...). With several
-        isovalues every surface gets its own colour from the colormap
-        (``viridis`` unless given), low to high isovalue.
+        ``colormap``, ``azimuth``, ``elevation``, ``zoom``, ...). Several
+        isovalues in one image, with no ``effect`` given, are nested shells
+        (``glass_outer="auto"``): the innermost opaque and warm, the others
+        lighter and more see-through outwards; ``colormap`` colours each
+        surface by its isovalue instead.
 
     Returns
     -------
     JobResult
         ``report["isosurface"]``: the isovalues, the volume and the image.
     """
-    from mrviz.jobs.isosurface_render import build_isosurface_render_job
+    from mrviz.jobs.isosurface_render import build_isosurface_render_job, rendered_levels
     from mrviz.jobs.render import render_summary
 
     _expect(volume, ("volume",), "isosurface")
@@ -517,7 +519,8 @@ def render_isosurface(
                       dask_scheduler, dask_shuffle, client, max_attempts, progress, tmp_dir)
         result.report["render"] = render_summary(job, vplan.plans[0]) | {"view": vps[0].view}
         result.report["views"] = views_summary(job, vplan, vps, result)
-        result.report["isosurface"] = summary
+        result.report["isosurface"] = rendered_levels(summary, result.counters, job.volume,
+                                                      stacklevel=3)
         return _finish(result, report)
     outputs = [] if image is None else image_outputs(image)
     _check_report(report, input_files(volume), outputs, overwrite)
@@ -528,7 +531,8 @@ def render_isosurface(
     result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
                   dask_scheduler, dask_shuffle, client, max_attempts, progress, tmp_dir)
     result.report["render"] = render_summary(job, plan)
-    result.report["isosurface"] = summary
+    result.report["isosurface"] = rendered_levels(summary, result.counters, job.volume,
+                                                  stacklevel=3)
     return _finish(result, report)
 
 

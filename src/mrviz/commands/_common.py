@@ -214,7 +214,10 @@ SURFACE_OPTIONS = ("effect", "opacity", "kbuffer", "colormap", "shading")
 
 def add_surface_args(g: argparse._ArgumentGroup) -> None:
     """The surface-shading options (``render``, ``demo``-like, ``isosurface --render``)."""
-    g.add_argument("--effect", choices=["opaque", "glass", "colormap-glass"], default="opaque")
+    g.add_argument("--effect", choices=["opaque", "glass", "colormap-glass"], default=None,
+                   help="opaque (the default; isosurface --render with several isovalues: "
+                        "the innermost surface opaque, the others glass, lighter outwards), "
+                        "glass (every surface --opacity), colormap-glass")
     g.add_argument("--opacity", type=float, default=0.3,
                    help="opacity of each surface layer for the glass effects (default 0.3)")
     g.add_argument("--kbuffer", type=int, default=None, metavar="K",
@@ -230,7 +233,9 @@ def add_surface_args(g: argparse._ArgumentGroup) -> None:
 
 
 def surface_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    return {k: getattr(args, k) for k in SURFACE_OPTIONS}
+    """The keywords of :func:`add_surface_args`' options that were given or
+    have a default (the API's defaults stand for the others)."""
+    return {k: getattr(args, k) for k in SURFACE_OPTIONS if getattr(args, k) is not None}
 
 
 def render_line(result: Any, output: str) -> str:

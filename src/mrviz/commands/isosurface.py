@@ -56,16 +56,18 @@ def register(subparsers) -> None:
                    help="number of slabs (default: from --memory, at least one per worker)")
     p.add_argument("--render", default=None, metavar="OUT.png",
                    help="render the isosurfaces into OUT.png (or OUT.dzi) in the same job, "
-                        "without writing them (several isovalues get distinct colours; "
-                        "--effect glass for see-through surfaces); OUT.cdb (a Cinema "
+                        "without writing them (several isovalues: the innermost opaque and "
+                        "warm, the others glass, lighter and more see-through outwards; "
+                        "--effect glass for all see-through, --effect opaque for none); "
+                        "OUT.cdb (a Cinema "
                         "database) or OUT.mp4: one image per isovalue and view (--orbit, "
                         "--views), the volume read once")
     p.add_argument("--glass-outer", nargs="?", const="auto", default=None,
                    choices=["auto", "high", "low"], metavar="INNER",
-                   help="with --render: the innermost surface opaque, all others glass "
-                        "(--opacity); the innermost is the highest isovalue (high), the "
-                        "lowest (low), or, by default (auto), the one farther from the values "
-                        "of the first and last slices")
+                   help="with --render: which surface is the innermost, the opaque one (the "
+                        "default with several isovalues in one image): the highest isovalue "
+                        "(high), the lowest (low), or (auto) the one farther from the values of "
+                        "the first and last slices")
     add_volume_args(p)
     add_surface_args(add_camera_args(p))
     add_views_args(p)
@@ -124,22 +126,28 @@ def _check_outputs(args: argparse.Namespace) -> None:
     check_outputs(outs, input_files(args.volume), args.overwrite)
 
 
-def _extract(args: argparse.Namespace, levels, count) -> None:
-    from mrviz.api import isosurface
+def _warned(call):
+    """``call()``, its isosurface warnings printed as ``mrviz: warning: ...``."""
     from mrviz.jobs.isosurface import IsosurfaceWarning
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", IsosurfaceWarning)
-        result = isosurface(args.volume, levels, args.output, ply=not args.soup_only,
-                            normals=args.normals, count=count,
-                            soup=args.soup or args.soup_only, slabs=args.slabs,
-                            **volume_kwargs(args),
-                            **engine_kwargs(args, _report_path(args, args.output)))
+        result = call()
     for w in caught:
         if issubclass(w.category, IsosurfaceWarning):
             print(f"mrviz: warning: {w.message}")
         else:
             warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    return result
+
+
+def _extract(args: argparse.Namespace, levels, count) -> None:
+    from mrviz.api import isosurface
+
+    result = _warned(lambda: isosurface(
+        args.volume, levels, args.output, ply=not args.soup_only, normals=args.normals,
+        count=count, soup=args.soup or args.soup_only, slabs=args.slabs, **volume_kwargs(args),
+        **engine_kwargs(args, _report_path(args, args.output))))
     summary = result.report["isosurface"]
     for row in summary["levels"]:
         iso = "nan" if row["isovalue"] is None else f"{row['isovalue']:g}"
@@ -158,12 +166,19 @@ def _render(args: argparse.Namespace, levels, count) -> None:
 
     view = dict(camera_kwargs(args), **surface_kwargs(args))
     view = {k: v for k, v in view.items() if v is not None}
-    result = render_isosurface(args.volume, levels, args.render, count=count, slabs=args.slabs,
-                               **volume_kwargs(args), glass_outer=args.glass_outer or False,
-                               **view, **views_kwargs(args),
-                               **engine_kwargs(args, _report_path(args, args.render)))
+    result = _warned(lambda: render_isosurface(
+        args.volume, levels, args.render, count=count, slabs=args.slabs, **volume_kwargs(args),
+        glass_outer=args.glass_outer or False, **view, **views_kwargs(args),
+        **engine_kwargs(args, _report_path(args, args.render))))
     c = result.counters
     from mrviz.camera import view_line
+
+    iso = result.report["isosurface"]
+    inner = iso["unique_sorted"][iso["inner"]] if iso["inner"] is not None else None
+    for row in iso["surfaces"]:
+        note = "" if row["isovalue"] != inner else (
+            " (innermost, opaque)" if iso["inner_opaque"] else " (innermost)")
+        print(f"isovalue {row['isovalue']:g}: {row['triangles']:,} triangles{note}")
 
     print(f"wrote {args.render}: {int(c.get('isosurface_triangles', 0)):,} isosurface triangles "
           f"rendered, {int(c.get('fragments_generated', 0)):,} fragments, "

@@ -121,16 +121,24 @@ def even_levels(n: int, data_range: tuple[float, float] | None,
     return lv
 
 
+#: Volumes up to this size have their value range read before the job (one
+#: pass; the report and ``isosurface.json`` carry it); a larger one's is read
+#: only to explain an empty surface.
+RANGE_BYTES = 1 << 30
+
+
 def resolve_levels(levels: Any, count: Any, volume: Volume
                    ) -> tuple[np.ndarray, tuple[float, float] | None]:
     """Isovalues from ``levels`` (values) or ``count`` (evenly spaced inside the
-    data range, which is then computed and returned)."""
+    data range), and the data range (read when ``count`` needs it or the
+    volume is at most :data:`RANGE_BYTES`, else None)."""
     if (levels is None) == (count is None):
         raise InputError("give isovalues (--levels) or a number of isovalues (--count), "
                          "not both" if levels is not None else
                          "give isovalues (--levels) or a number of isovalues (--count)")
     if levels is not None:
-        return parse_levels(levels), None
+        lv = parse_levels(levels)
+        return lv, (volume.data_range() if volume.nbytes <= RANGE_BYTES else None)
     n = parse_count(count)
     rng = volume.data_range()
     return even_levels(n, rng, volume.value_dtype.kind in "iu"), rng
@@ -577,22 +585,32 @@ def isosurface_summary(output: str, vol: Volume, rng: tuple[float, float] | None
     :class:`IsosurfaceWarning`) for every isovalue that gave an empty surface."""
     with open(os.path.join(output, SUMMARY)) as f:
         summary = json.load(f)
-    empty = [r for r in summary["levels"] if r["triangles"] == 0]
-    if empty:
-        rng = rng or vol.data_range()
-        if summary["data_range"] is None and rng is not None:
-            summary["data_range"] = list(rng)
-        for r in empty:
-            if rng is None:
-                why = "the volume has no finite values"
-            elif rng[0] == rng[1]:
-                why = f"the volume is constant ({rng[0]:g})"
-            elif r["isovalue"] is not None and not rng[0] < r["isovalue"] <= rng[1]:
-                why = f"outside the data range [{rng[0]:g}, {rng[1]:g}]"
-            else:
-                why = "no cell crosses it"
-            r["warning"] = why
-            iso = "nan" if r["isovalue"] is None else f"{r['isovalue']:g}"
-            warnings.warn(f"{vol.name}: isovalue {iso} gives an empty surface ({why})",
-                          IsosurfaceWarning, stacklevel=stacklevel)
+    rng = warn_empty_levels(summary["levels"], vol, rng, stacklevel=stacklevel + 1)
+    if summary["data_range"] is None and rng is not None:
+        summary["data_range"] = list(rng)
     return summary
+
+
+def warn_empty_levels(rows: list[dict], vol: Volume, rng: tuple[float, float] | None,
+                      stacklevel: int = 3) -> tuple[float, float] | None:
+    """Issue an :class:`IsosurfaceWarning` (and set ``row["warning"]``) for
+    every row ``{"isovalue", "triangles"}`` that gave no triangles, saying why
+    (the data range is read for it when not given); returns the range."""
+    empty = [r for r in rows if r["triangles"] == 0]
+    if not empty:
+        return rng
+    rng = rng or vol.data_range()
+    for r in empty:
+        if rng is None:
+            why = "the volume has no finite values"
+        elif rng[0] == rng[1]:
+            why = f"the volume is constant ({rng[0]:g})"
+        elif r["isovalue"] is not None and not rng[0] < r["isovalue"] <= rng[1]:
+            why = f"outside the data range [{rng[0]:g}, {rng[1]:g}]"
+        else:
+            why = "no cell crosses it"
+        r["warning"] = why
+        iso = "nan" if r["isovalue"] is None else f"{r['isovalue']:g}"
+        warnings.warn(f"{vol.name}: isovalue {iso} gives an empty surface ({why})",
+                      IsosurfaceWarning, stacklevel=stacklevel)
+    return rng

@@ -64,6 +64,8 @@ class IsoTriangleSplit:
             nrm = np.ascontiguousarray(rec["n"]).reshape(n, 3, 3) if self.params.normals \
                 else None
             sc = np.full((n, 3), self.params.unique[u], np.float32)
+            if ctx is not None:
+                ctx.count(f"isosurface_triangles_{u}", n)
             if self.alphas is None:
                 yield u, tris, nrm, sc
             else:
@@ -111,6 +113,44 @@ def innermost_level(volume: Volume, unique: np.ndarray, inner: str = "auto") -> 
     return len(unique) - 1 if outside <= float(np.median(unique)) else 0
 
 
+#: The colours of nested surfaces, innermost first: a warm, saturated core and
+#: lighter, cooler shells around it (the outer ones must not hide the inner).
+SHELL_COLORS = ((222, 96, 62), (240, 178, 96), (226, 226, 200), (188, 210, 236),
+                (214, 226, 244))
+
+
+def shell_palette(unique: np.ndarray, inner: int, size: int = 256) -> np.ndarray:
+    """A colour table ``(size, 3)`` uint8 over ``unique[0] .. unique[-1]`` (the
+    render's scalar range) that gives each sorted distinct isovalue its
+    :data:`SHELL_COLORS` entry by its rank from the ``inner`` one (an index
+    into ``unique``); each row takes the colour of the nearest isovalue, so a
+    surface's scalar looks up its own colour exactly."""
+    u = np.asarray(unique, np.float64)
+    ranks = np.abs(np.arange(len(u)) - inner)
+    picks = np.array([SHELL_COLORS[min(int(r), len(SHELL_COLORS) - 1)] for r in ranks],
+                     np.uint8)
+    span = u[-1] - u[0] if len(u) > 1 and u[-1] > u[0] else 1.0
+    at = (u - u[0]) / span * (size - 1)
+    nearest = np.abs(np.arange(size)[:, None] - at[None, :]).argmin(axis=1)
+    return picks[nearest]
+
+
+def shell_alphas(n: int, inner: int, opacity: float) -> tuple[int, ...]:
+    """Fragment alphas (0..255) of ``n`` nested surfaces: the ``inner`` one
+    opaque, the others ``opacity`` next to it and less further out (the
+    outermost 2/3 of it), so every level shows through the ones around it."""
+    out = []
+    far = max(1, max(inner, n - 1 - inner))
+    for u in range(n):
+        r = abs(u - inner)
+        if r == 0:
+            out.append(255)
+            continue
+        a = opacity * (1.0 - (r - 1) / max(1, far - 1) / 3.0) if far > 1 else opacity
+        out.append(min(255, max(1, int(a * 255 + 0.5))))
+    return tuple(out)
+
+
 def volume_bounds(volume: Volume) -> np.ndarray:
     """World bounds ``(2, 3)`` of the grid points."""
     names = "xyz"
@@ -118,6 +158,52 @@ def volume_bounds(volume: Volume) -> np.ndarray:
     lo = np.asarray(volume.origin, np.float64)
     hi = lo + np.asarray(volume.spacing) * (np.asarray(n) - 1)
     return np.array([np.minimum(lo, hi), np.maximum(lo, hi)])
+
+
+#: A volume up to this size is read once before an isosurface render to frame
+#: the surfaces (:func:`crossing_bounds`), not the whole grid.
+FRAME_BYTES = 256 << 20
+
+
+def crossing_bounds(volume: Volume, unique: np.ndarray, max_bytes: int = FRAME_BYTES,
+                    chunk_bytes: int = 32 << 20) -> np.ndarray | None:
+    """World bounds ``(2, 3)`` that hold every isosurface of ``unique``: per
+    isovalue, the box of the grid points at or above it meets, grown by one
+    point, the box of those below (a crossed cell has a corner of each), and
+    the union over isovalues. One chunked pass over the volume (at most
+    ``max_bytes``, else None); None also when no isovalue crosses a cell."""
+    if volume.nbytes > max_bytes or not len(unique):
+        return None
+    shape = volume.shape
+    # [level][inside/outside][array axis] -> which indices along that axis hold a point
+    seen = [[[np.zeros(n, bool) for n in shape] for _ in range(2)] for _ in unique]
+    step = max(1, chunk_bytes // max(1, volume.slice_bytes))
+    for z in range(0, shape[0], step):
+        s = volume.read_slab(z, z + step)
+        for k, v in enumerate(unique):
+            m = s >= v  # NaN: outside (a conservative box)
+            for side, r in ((0, m), (1, ~m)):
+                row = r.any(axis=2)
+                seen[k][side][0][z:z + len(s)] |= row.any(axis=1)
+                seen[k][side][1] |= row.any(axis=0)
+                seen[k][side][2] |= r.any(axis=(0, 1))
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for per in seen:
+        if not all(a.any() for side in per for a in side):
+            continue  # all inside or all outside: no surface
+        for a in range(3):
+            (i_in,), (i_out,) = np.nonzero(per[0][a]), np.nonzero(per[1][a])
+            lo[a] = min(lo[a], max(i_in[0], i_out[0]) - 1)
+            hi[a] = max(hi[a], min(i_in[-1], i_out[-1]) + 1)
+    if not lo[0] <= hi[0]:
+        return None
+    lo, hi = np.maximum(lo, 0), np.minimum(hi, np.asarray(shape) - 1)
+    org, sp = np.asarray(volume.origin, np.float64), np.asarray(volume.spacing, np.float64)
+    box = np.empty((2, 3))
+    for w, name in enumerate("xyz"):
+        a = volume.axes.index(name)
+        box[:, w] = org[w] + sp[w] * np.array([lo[a], hi[a]])
+    return np.array([box.min(axis=0), box.max(axis=0)])
 
 
 @dataclass
@@ -129,13 +215,17 @@ class _IsoSetup:
     view: dict
     why: str
     normals: bool
+    rng: tuple[float, float] | None = None  # the data range, when read
+    inner: int | None = None  # index into params.unique of the innermost surface
 
 
 def _iso_setup(volume: Any, levels: Any, normals: bool, count: int | None, slabs: int | None,
                spacing: Any, origin: Any, axes: str | None, glass_outer: bool | str,
-               view: dict) -> _IsoSetup:
+               view: dict, shells: bool = False) -> _IsoSetup:
     """The volume, isovalues, triangle source and render options of an
-    isosurface render (one image, or many views)."""
+    isosurface render (one image, or many views). ``shells``: several
+    isovalues without an ``effect`` default to ``glass_outer`` (one image
+    holding them all)."""
     vol = volume if isinstance(volume, Volume) else open_volume(
         volume, spacing=spacing, origin=origin, axes=axes)
     view = dict(view)
@@ -143,45 +233,53 @@ def _iso_setup(volume: Any, levels: Any, normals: bool, count: int | None, slabs
     if shading not in ("auto", "smooth", "flat"):
         raise InputError(f"--shading: choose auto, smooth or flat, got {shading!r}")
     normals = bool(normals) and shading != "flat"  # smooth: the field's gradient
-    lv, _ = resolve_levels(levels, count, vol)
+    lv, rng = resolve_levels(levels, count, vol)
     params = make_params(lv, normals=normals, ply=False, soup=False, ids=False)
-    alphas = None
+    several = len(params.unique) > 1
+    if shells and several and not glass_outer and view.get("effect") is None:
+        glass_outer = "auto"  # several surfaces: see-through outer shells by default
+    alphas, inner = None, None
+    if several:
+        inner = innermost_level(vol, params.unique,
+                                str(glass_outer) if glass_outer not in (True, False) else "auto")
     if glass_outer:
         if view.get("effect") in (None, "opaque"):
             view["effect"] = "glass"
         opacity = float(view.get("opacity") or 0.3)
         if not 0.0 < opacity <= 1.0:
             raise InputError(f"--opacity: must be in (0, 1], got {opacity}")
-        inner = innermost_level(vol, params.unique,
-                                "auto" if glass_outer is True else str(glass_outer))
-        glass = min(255, max(1, int(opacity * 255 + 0.5)))
-        alphas = tuple(255 if u == inner else glass for u in range(len(params.unique)))
+        alphas = shell_alphas(len(params.unique), inner or 0, opacity)
     source = IsoTriangleSource(SlabSource(vol, slabs=slabs, ghost=1 if normals else 0), params,
                                alphas)
-    view.setdefault("bounds", volume_bounds(vol))
+    if view.get("bounds") is None and view.get("camera") is None:
+        box = crossing_bounds(vol, params.unique)
+        view["bounds"] = box if box is not None else volume_bounds(vol)
     why = "given"
     if view.get("up") is None:
         view["up"], why = (vol.up, "the file's orientation" if vol.front else
                            "the file's \"up\"") if vol.up else (
             "z", "the convention of scans (slices stacked along z)")
         view.setdefault("front", vol.front or None)
-    return _IsoSetup(vol, params, alphas, source, view, why, normals)
+    return _IsoSetup(vol, params, alphas, source, view, why, normals, rng, inner)
 
 
-def isovalue_shading(plan: Any, lo: float, hi: float, cmap: str | None) -> Any:
-    """``plan``'s shading coloured by isovalue through ``cmap`` over ``lo..hi``
-    (the render job cannot know the scalar range of a source it has not
-    read); ``plan.shading`` unchanged without a colormap."""
+def isovalue_shading(plan: Any, lo: float, hi: float, cmap: str | None,
+                     table: np.ndarray | None = None) -> Any:
+    """``plan``'s shading coloured by isovalue through ``cmap`` (or the colour
+    ``table``, (n, 3) uint8) over ``lo..hi`` (the render job cannot know the
+    scalar range of a source it has not read); ``plan.shading`` unchanged
+    without either."""
     from mrviz.kernels import raster
     from mrviz.kernels.colormap import lut
 
-    if cmap is None:
+    if cmap is None and table is None:
         return plan.shading
     if hi <= lo:
         hi = lo + 1.0
     sh = plan.shading
     return raster.Shading(sh.eye, sh.forward, ortho=sh.ortho, ambient=sh.ambient, base=sh.base,
-                          lut=lut(cmap), color_mode=raster.COLOR_SCALAR, vmin=lo, vmax=hi)
+                          lut=lut(cmap) if cmap is not None else table,
+                          color_mode=raster.COLOR_SCALAR, vmin=lo, vmax=hi)
 
 
 def build_isosurface_render_job(
@@ -215,10 +313,11 @@ def build_isosurface_render_job(
     if image is None:
         raise InputError("render_isosurface: give the image to write")
     iso = _iso_setup(volume, levels, normals, count, slabs, spacing, origin, axes, glass_outer,
-                     view)
+                     view, shells=True)
     params, view = iso.params, iso.view
     several = len(params.unique) > 1
-    cmap = view.get("colormap") or ("viridis" if several else None)
+    cmap = view.get("colormap")
+    table = shell_palette(params.unique, iso.inner) if several and cmap is None else None
     from mrviz.io.atomic import input_files
 
     job, plan = build_render_job(iso.source, image, workers=workers, reducers=reducers,
@@ -226,12 +325,20 @@ def build_isosurface_render_job(
     plan.fragment_alpha = iso.alphas is not None
     job.view = dict(job.view, up_from=iso.why,  # type: ignore
                     shading="smooth (the field's gradient)" if iso.normals else "flat")
+    job.volume = iso.vol  # type: ignore[attr-defined]
     if len(params.unique):
         plan.shading = isovalue_shading(plan, float(params.unique[0]), float(params.unique[-1]),
-                                        cmap)
-    summary = {"levels": [float(v) for v in params.levels], "volume": iso.vol.name,
-               "rendered": str(image)}
-    return job, plan, summary
+                                        cmap, table)
+    return job, plan, _summary(iso, image)
+
+
+def _summary(iso: _IsoSetup, output: Any) -> dict[str, Any]:
+    """The report's ``isosurface`` section before the job runs (completed by
+    :func:`rendered_levels`)."""
+    return {"levels": [float(v) for v in iso.params.levels], "volume": iso.vol.name,
+            "rendered": str(output), "data_range": list(iso.rng) if iso.rng else None,
+            "unique": [float(v) for v in iso.params.unique], "inner": iso.inner,
+            "inner_opaque": iso.alphas is not None}
 
 
 def build_isosurface_views_job(
@@ -302,6 +409,22 @@ def build_isosurface_views_job(
                                     meta={"isovalues": unique})
     job.view = {"up_from": iso.why,  # type: ignore[attr-defined]
                 "shading": "smooth (the field's gradient)" if iso.normals else "flat"}
-    summary = {"levels": [float(v) for v in params.levels], "volume": iso.vol.name,
-               "rendered": str(output), "images": len(vps)}
-    return job, vplan, vps, summary
+    job.volume = iso.vol  # type: ignore[attr-defined]
+    return job, vplan, vps, dict(_summary(iso, output), images=len(vps))
+
+
+def rendered_levels(summary: dict[str, Any], counters: dict[str, float], vol: Volume,
+                    stacklevel: int = 3) -> dict[str, Any]:
+    """The ``isosurface`` section of a render's report once the job ran: each
+    isovalue's triangle count, with a warning for every empty one
+    (:func:`mrviz.jobs.isosurface.warn_empty_levels`)."""
+    from mrviz.jobs.isosurface import warn_empty_levels
+
+    unique = summary["unique_sorted"] = summary.pop("unique")
+    rows = [{"isovalue": v, "triangles": int(counters.get(
+        f"isosurface_triangles_{unique.index(v)}", 0))} for v in summary["levels"]]
+    rng = summary["data_range"]
+    rng = warn_empty_levels(rows, vol, tuple(rng) if rng else None, stacklevel + 1)
+    summary["data_range"] = list(rng) if rng else None
+    summary["surfaces"] = rows
+    return summary
