@@ -121,3 +121,62 @@ def test_the_report_records_the_scalar_the_resolved_tf_and_the_range(tmp_path, c
     assert main(["volume-render", str(tmp_path / "v.npy"), "-o", str(again), "--tf",
                  str(tmp_path / "tf.json"), *common]) == 0
     assert again.read_bytes() == out.read_bytes()
+
+
+def test_auto_reads_the_files_histogram(tmp_path, monkeypatch):
+    """The default is placed on the histogram of the file's values, read by the
+    command (it was once given none, and placed its shells at 0.25, 0.5, 0.75):
+    a uint8 scan on a dark background gets mr-default, int16 Hounsfield units
+    ct-auto, each resolved on the file's range; a grid the driver does not scan
+    (image-space rays, larger than VISIBLE_SCAN_BYTES) records the range its
+    task found."""
+    from mrviz.api import volume_render
+    from mrviz.jobs import volume_render as vr
+
+    g = np.indices((24, 24, 24)).astype(np.float64) - 11.5
+    r = np.sqrt((g ** 2).sum(0))
+    mri = np.where(r < 10, np.clip(60 + 8 * r, 0, 255), np.abs(np.sin(r * 7)) * 3).round()
+    np.save(tmp_path / "mri.npy", mri.astype(np.uint8))
+    ct = np.where(r < 10, 40.0, -1000.0)
+    ct[r < 5] = 1200.0
+    np.save(tmp_path / "ct.npy", ct.astype(np.int16))
+    opts = dict(size=(32, 32), engine="inline")
+
+    def tf_of(name):
+        res = volume_render(str(tmp_path / f"{name}.npy"), str(tmp_path / f"{name}.png"),
+                            **opts, overwrite=True)
+        return res.report["volume_render"]["tf"]
+
+    rep = tf_of("mri")
+    assert rep["name"] == "auto (mr-default)"
+    assert rep["range"] == [float(mri.min()), float(mri.max())]
+    want = P.choose("auto", lambda: histogram([mri])).resolve(
+        (float(mri.min()), float(mri.max())), float(np.sqrt(3) * 23))
+    np.testing.assert_allclose(np.array(rep["points"])[:, 0], want.xs, atol=1e-6)
+    rep = tf_of("ct")
+    assert rep["name"] == "auto (ct-auto)" and rep["range"] == [-1000.0, 1200.0]
+    monkeypatch.setattr(vr, "VISIBLE_SCAN_BYTES", 0)
+    rep2 = tf_of("ct")
+    assert rep2 == rep
+
+
+def test_the_readmes_transfer_function_file(tmp_path):
+    """The README's example file loads as the table says: data units, opacity
+    per world unit, linear between points and constant beyond; "name" is kept."""
+    import os
+    import re
+
+    from mrviz.kernels.transfer import load
+
+    text = open(os.path.join(os.path.dirname(__file__), "..", "README.md")).read()
+    block = re.search(r"A transfer function of your own.*?```json\n(.*?)```", text, re.S).group(1)
+    doc = json.loads(block)
+    doc["name"] = "mine"
+    (tmp_path / "my.json").write_text(json.dumps(doc))
+    tf = load(str(tmp_path / "my.json"))
+    assert tf.name == "mine"
+    r = tf.resolve((0.0, 248.0), 400.0)  # per world unit: the diagonal changes nothing
+    rgb, sigma = r(np.array([-5.0, 30.0, 90.0, 120.0, 200.0]))
+    np.testing.assert_allclose(sigma, [0.0, 0.25, 2.75, 5.0, 5.0])
+    np.testing.assert_allclose(rgb[1], [0.45, 0.25, 0.2])
+    np.testing.assert_allclose(rgb[4], [1.0, 0.95, 0.9])

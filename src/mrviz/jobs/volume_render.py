@@ -883,10 +883,12 @@ def _scalar_histogram(inp: _Input):
     g = inp.grid
     n0 = g.shape[0]
     step = max(1, -(-int(np.prod(g.shape)) * 4 // HISTOGRAM_BYTES))
+    # a list: without the range the histogram takes two passes (at most
+    # HISTOGRAM_BYTES as float32)
     if g.volume is not None:
-        slabs = (g.volume.read_slab(z, z + 1) for z in range(0, n0, step))
+        slabs = [g.volume.read_slab(z, z + 1) for z in range(0, n0, step)]
     else:
-        slabs = (np.asarray(g.array[z]) for z in range(0, n0, step))
+        slabs = [np.asarray(g.array[z]) for z in range(0, n0, step)]
     return histogram(slabs, inp.scalar_range)
 
 
