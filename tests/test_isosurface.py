@@ -559,6 +559,36 @@ def test_several_isovalues_default_to_lighter_see_through_outer_shells(tmp_path,
     assert "(innermost)" in capsys.readouterr().out
 
 
+def test_render_frames_the_surfaces_not_the_grid(tmp_path):
+    """Issue 23: an isosurface render frames the box of its surfaces. Against
+    scikit-image's marching cubes: its vertices lie inside the box, and the box
+    is at most one grid step larger on every side (a crossed cell's corners);
+    spacing, origin and a transposed axis order are honoured."""
+    from skimage.measure import marching_cubes
+
+    from mrviz.io.volume import open_volume
+    from mrviz.jobs.isosurface_render import crossing_bounds
+
+    g = np.indices((30, 34, 38)).astype(np.float64)
+    # an off-centre ellipsoid (array axes 0, 1, 2) and a small blob elsewhere
+    f = 1.0 - ((g[0] - 9) / 6) ** 2 - ((g[1] - 20) / 9) ** 2 - ((g[2] - 14) / 5) ** 2
+    f = np.maximum(f, 0.6 - ((g[0] - 22) ** 2 + (g[1] - 8) ** 2 + (g[2] - 30) ** 2) / 4)
+    np.save(tmp_path / "f.npy", f.astype(np.float32))
+    vol = open_volume(str(tmp_path / "f.npy"))
+    levels = np.array([0.0, 0.5])
+    box = crossing_bounds(vol, levels, chunk_bytes=4 * 34 * 38 * 7)  # chunks of 7 slices
+    verts = np.concatenate([marching_cubes(f, v)[0] for v in levels])  # array axes 0, 1, 2
+    want = np.array([verts.min(axis=0), verts.max(axis=0)])[:, ::-1]  # world x = array axis 2
+    assert (box[0] <= want[0] + 1e-9).all() and (box[1] >= want[1] - 1e-9).all()
+    assert (want[0] - box[0] <= 1.0).all() and (box[1] - want[1] <= 1.0).all()
+    assert crossing_bounds(vol, np.array([5.0])) is None  # above everything: no surface
+    sp = open_volume(str(tmp_path / "f.npy"), spacing=(2.0, 3.0, 0.5), origin=(10, 20, 30))
+    np.testing.assert_allclose(crossing_bounds(sp, levels),
+                               box * [[2.0, 3.0, 0.5]] + [[10, 20, 30]])
+    tr = open_volume(str(tmp_path / "f.npy"), axes="xyz")  # array axis 0 is x
+    np.testing.assert_allclose(crossing_bounds(tr, levels), box[:, ::-1])
+
+
 def test_render_warns_of_an_isovalue_outside_the_range(tmp_path, capsys):
     """Issue 23: ``--levels 500 --render`` on data in [0, 130] warns (as ``-o``
     does), prints the level's 0 triangles and records the range."""
