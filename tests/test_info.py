@@ -52,14 +52,25 @@ def test_volume_info_matches_numpy(tmp_path, capsys):
 
 
 def test_otsu_against_skimage():
+    """Overlapping classes: scikit-image's threshold (within a bin). Classes
+    with empty bins between them score the same at every threshold in the gap:
+    scikit-image takes the first (the lower class's foot), mrviz the gap's
+    middle, which the raw values give."""
     from skimage.filters import threshold_otsu
 
     rng = np.random.default_rng(5)
+    v = np.concatenate([rng.normal(40, 12, 5000), rng.normal(80, 12, 2000)])
+    h = histogram([v])
+    width = (h.hi - h.lo) / 256
+    assert abs(otsu(h) - threshold_otsu(hist=(h.counts, h.centers))) <= width * 1.01
     v = np.concatenate([rng.normal(20, 5, 5000), rng.normal(90, 10, 2000)])
     h = histogram([v])
+    width = (h.hi - h.lo) / 256
+    lower, upper = v[v < 50].max(), v[v > 50].min()
+    assert upper - lower > 5 * width  # a real gap
     t = otsu(h)
-    ref = threshold_otsu(hist=(h.counts, h.centers))
-    assert abs(t - ref) <= (h.hi - h.lo) / 256 * 1.01
+    assert abs(t - (lower + upper) / 2) <= width * 1.01
+    assert lower <= threshold_otsu(hist=(h.counts, h.centers)) + width <= t
 
 
 def test_mesh_soup_tetmesh_and_image_info(tmp_path, capsys, data_dir):
