@@ -205,7 +205,7 @@ def load(path: str) -> TransferFunction:
     unknown = set(doc) - {"points", "scalar", "range", "length", "name"}
     if unknown:
         raise ValueError(f"{path}: unknown keys {sorted(unknown)} (allowed: points, scalar, "
-                         "range, length)")
+                         "range, length, name)")
     scalar = doc.get("scalar", "data")
     length = doc.get("length", "world")
     if scalar not in ("data", "normalized"):
@@ -217,7 +217,7 @@ def load(path: str) -> TransferFunction:
         raise ValueError(f"{path}: \"range\" must be [lo, hi]")
     try:
         return from_points(doc["points"], normalized=scalar == "normalized", range=rng,
-                           per_diagonal=length == "diagonal", name=path)
+                           per_diagonal=length == "diagonal", name=str(doc.get("name") or path))
     except (TypeError, ValueError) as e:
         msg = str(e)
         raise ValueError(msg if msg.startswith(path) else f"{path}: {msg}") from None
