@@ -325,8 +325,9 @@ def _iso_single(vol: str, levels: list, path: str, phi: float, **kw) -> bytes:
 def test_isovalue_sweep_is_one_image_per_isovalue_and_view(shells, tmp_path, eng):
     """``isosurface --render OUT.cdb --levels 0 8 --orbit 3``: six images,
     isovalue-major, each the single render of that isovalue from that view
-    (``--levels L --azimuth PHI``); the volume read as often as for one view;
-    the surfaces extracted once, not once a view."""
+    (``--levels L --azimuth PHI``, framed on the box of both surfaces); the
+    volume read as often as for one view; the surfaces extracted once, not once
+    a view."""
     out = str(tmp_path / "iso.cdb")
     res = mrviz.render_isosurface(shells, [0.0, 8.0], out, engine=eng, workers=2, size=SIZE,
                                   slabs=3, orbit=3, background="30,30,30")
@@ -335,10 +336,16 @@ def test_isovalue_sweep_is_one_image_per_isovalue_and_view(shells, tmp_path, eng
     got = [(_float_cell(r[2]), _float_cell(r[0])) for r in rows]
     assert got == [(lv, p) for lv in (0.0, 8.0) for p in (0.0, 120.0, 240.0)]
     images = set()
+    # one frame for the whole sweep (the box of all its surfaces), as a movie needs
+    from mrviz.io.volume import open_volume
+    from mrviz.jobs.isosurface_render import crossing_bounds
+
+    box = crossing_bounds(open_volume(shells), np.array([0.0, 8.0]))
     for (lv, phi), r in zip(got, rows, strict=True):
         with open(os.path.join(out, r[-1]), "rb") as f:
             data = f.read()
-        assert data == _iso_single(shells, [lv], str(tmp_path / f"{lv}_{phi}.png"), phi)
+        assert data == _iso_single(shells, [lv], str(tmp_path / f"{lv}_{phi}.png"), phi,
+                                   bounds=box)
         images.add(data)
     assert len(images) == 6  # six different pictures
     one = mrviz.render_isosurface(shells, [0.0, 8.0], str(tmp_path / "one.cdb"), engine=eng,

@@ -63,7 +63,9 @@ def main() -> int:
         if args.only and out not in args.only:
             continue
         print("$", " ".join(cmd), flush=True)
-        subprocess.run(cmd + ["--overwrite", "--no-progress"], cwd=work, check=True)
+        # each in a fresh process (no warm server left behind by a tool)
+        subprocess.run(cmd + ["--overwrite", "--no-progress"], cwd=work, check=True,
+                       env=dict(os.environ, MRVIZ_SERVER="0"))
         shutil.copyfile(os.path.join(work, out), os.path.join(OUT, out))
     return 0
 

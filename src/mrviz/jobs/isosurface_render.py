@@ -361,8 +361,10 @@ def build_isosurface_views_job(
 ) -> tuple[Job, Any, list, dict[str, Any]]:
     """Many views of the isosurfaces in one job, the volume read once: one
     image per isovalue and view (isovalue-major), each the single render of
-    that isovalue (``--levels L``) from that view; with ``glass_outer`` one
-    image per view holding every surface (the single render of all levels).
+    that isovalue (``--levels L``) from that view, all framed on the box of
+    every surface (:func:`crossing_bounds`: the frame stays put through a
+    sweep); with ``glass_outer`` one image per view holding every surface
+    (the single render of all levels).
 
     Returns
     -------
