@@ -397,12 +397,13 @@ def build_isosurface_views_job(
         lo, hi = ((unique[0], unique[-1]) if u == ALL_LAYERS else (unique[u], unique[u])) \
             if unique else (0.0, 1.0)
         several = u == ALL_LAYERS and len(unique) > 1
-        cmap = view.get("colormap") or ("viridis" if several else None)
+        cmap = view.get("colormap")  # else the single render's shell colours
+        table = shell_palette(params.unique, iso.inner) if several and cmap is None else None
         for v in views:
             vp = plan_view(setup, v.phi, v.theta, v.zoom)
             vp.plan.fragment_alpha = iso.alphas is not None
             if unique:
-                vp.plan.shading = isovalue_shading(vp.plan, lo, hi, cmap)
+                vp.plan.shading = isovalue_shading(vp.plan, lo, hi, cmap, table)
             vps.append(vp)
             layers.append(u)
     table = views_table(views, None if together else ("isovalue", unique))
