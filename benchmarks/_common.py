@@ -178,3 +178,33 @@ def tiled_bunny_soup(path: str, triangles: int) -> int:
                 for z in range(k):
                     w.write(tris + np.array([i, j, z], np.float32) * ext)
     return w.count
+
+
+def vtk_offscreen(tris, size: int):
+    """VTK's renderer for a triangle soup ``tris`` (n, 3, 3) float32: one
+    in-memory vtkPolyData behind a mapper, an actor and a ``size``×``size``
+    offscreen render window. Returns ``(window, renderer)``."""
+    import numpy as np
+    import vtk
+    from vtk.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray
+
+    n = len(tris)
+    pts = vtk.vtkPoints()
+    pts.SetData(numpy_to_vtk(np.ascontiguousarray(tris.reshape(-1, 3)), deep=True))
+    cells = vtk.vtkCellArray()
+    cells.SetData(numpy_to_vtkIdTypeArray(np.arange(0, 3 * n + 1, 3, dtype=np.int64), deep=True),
+                  numpy_to_vtkIdTypeArray(np.arange(3 * n, dtype=np.int64), deep=True))
+    poly = vtk.vtkPolyData()
+    poly.SetPoints(pts)
+    poly.SetPolys(cells)
+    mapper = vtk.vtkPolyDataMapper()
+    mapper.SetInputData(poly)
+    actor = vtk.vtkActor()
+    actor.SetMapper(mapper)
+    ren = vtk.vtkRenderer()
+    ren.AddActor(actor)
+    win = vtk.vtkRenderWindow()
+    win.SetOffScreenRendering(1)
+    win.AddRenderer(ren)
+    win.SetSize(size, size)
+    return win, ren

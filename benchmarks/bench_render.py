@@ -38,6 +38,7 @@ from _common import (
     tiled_bunny_soup,
     time_cli,
     uptime,
+    vtk_offscreen,
 )
 
 
@@ -181,27 +182,9 @@ def bench_datashader(pr: np.ndarray, size: int, use_dask: bool, repeat: int = 1)
 
 def bench_vtk(tris: np.ndarray, cam, size: int) -> dict:
     import vtk
-    from vtk.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray, vtk_to_numpy
+    from vtk.util.numpy_support import vtk_to_numpy
 
-    n = len(tris)
-    pts = vtk.vtkPoints()
-    pts.SetData(numpy_to_vtk(np.ascontiguousarray(tris.reshape(-1, 3)), deep=True))
-    cells = vtk.vtkCellArray()
-    cells.SetData(numpy_to_vtkIdTypeArray(np.arange(0, 3 * n + 1, 3, dtype=np.int64), deep=True),
-                  numpy_to_vtkIdTypeArray(np.arange(3 * n, dtype=np.int64), deep=True))
-    poly = vtk.vtkPolyData()
-    poly.SetPoints(pts)
-    poly.SetPolys(cells)
-    mapper = vtk.vtkPolyDataMapper()
-    mapper.SetInputData(poly)
-    actor = vtk.vtkActor()
-    actor.SetMapper(mapper)
-    ren = vtk.vtkRenderer()
-    ren.AddActor(actor)
-    win = vtk.vtkRenderWindow()
-    win.SetOffScreenRendering(1)
-    win.AddRenderer(ren)
-    win.SetSize(size, size)
+    win, ren = vtk_offscreen(tris, size)
     c = ren.GetActiveCamera()
     c.SetPosition(*cam.eye)
     c.SetFocalPoint(*cam.target)

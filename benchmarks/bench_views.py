@@ -39,7 +39,7 @@ import tempfile
 import time
 
 import numpy as np
-from _common import tiled_bunny_soup, uptime
+from _common import tiled_bunny_soup, uptime, vtk_offscreen
 
 
 def cameras(soup: str, views: int, size: int) -> list[dict]:
@@ -55,31 +55,12 @@ def vtk_child(soup: str, cams_json: str, size: int, out_dir: str) -> None:
     """Read the soup once into VTK, then render and write each view's PNG."""
     t0 = time.perf_counter()
     import vtk
-    from vtk.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray
 
     from mrviz.io.soup import read_soup
 
     tris, _ = read_soup(soup)
-    n = len(tris)
-    pts = vtk.vtkPoints()
-    pts.SetData(numpy_to_vtk(np.ascontiguousarray(tris.reshape(-1, 3)), deep=True))
+    win, ren = vtk_offscreen(tris, size)
     del tris
-    cells = vtk.vtkCellArray()
-    cells.SetData(numpy_to_vtkIdTypeArray(np.arange(0, 3 * n + 1, 3, dtype=np.int64), deep=True),
-                  numpy_to_vtkIdTypeArray(np.arange(3 * n, dtype=np.int64), deep=True))
-    poly = vtk.vtkPolyData()
-    poly.SetPoints(pts)
-    poly.SetPolys(cells)
-    mapper = vtk.vtkPolyDataMapper()
-    mapper.SetInputData(poly)
-    actor = vtk.vtkActor()
-    actor.SetMapper(mapper)
-    ren = vtk.vtkRenderer()
-    ren.AddActor(actor)
-    win = vtk.vtkRenderWindow()
-    win.SetOffScreenRendering(1)
-    win.AddRenderer(ren)
-    win.SetSize(size, size)
     t_load = time.perf_counter() - t0
     cams = json.load(open(cams_json))
     first = None
