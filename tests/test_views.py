@@ -301,6 +301,36 @@ def test_bad_outputs_are_one_line_and_leave_nothing(soup, tmp_path, capsys, monk
     assert sorted(os.listdir(tmp_path)) == before
 
 
+def _tree(folder: str) -> dict[str, bytes]:
+    out = {}
+    for root, _, files in os.walk(folder):
+        for f in files:
+            path = os.path.join(root, f)
+            with open(path, "rb") as fh:
+                out[os.path.relpath(path, folder)] = fh.read()
+    return out
+
+
+def test_dzi_views_are_the_single_pyramids(soup, tmp_path):
+    """``-o OUT.cdb --dzi --tile-format jpeg``: the database points at each
+    view's .dzi, whose descriptor and every tile equal the single render's."""
+    out = str(tmp_path / "d.cdb")
+    assert main(["render", soup, "-o", out, "--orbit", "2", "--dzi", "--tile-format", "jpeg",
+                 "--size", "300x200", "--engine", "local", "--workers", "2",
+                 "--no-progress"]) == 0
+    header, rows = read_spec_d(out)
+    assert [r[-1] for r in rows] == ["image/000000.dzi", "image/000001.dzi"]
+    for r in rows:
+        single = str(tmp_path / f"s{r[0]}" / "s.dzi")
+        os.makedirs(os.path.dirname(single))
+        mrviz.render(soup, single, size=(300, 200), azimuth=float(r[0]), elevation=25.0,
+                     tile_format="jpeg", engine="inline")
+        got = os.path.join(out, r[-1])
+        assert open(got, "rb").read() == open(single, "rb").read()
+        tiles = _tree(got[:-4] + "_files")
+        assert len(tiles) > 3 and tiles == _tree(single[:-4] + "_files")
+
+
 # ------------------------------------------------------------------- isovalue and time sweeps
 
 

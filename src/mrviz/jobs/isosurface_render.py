@@ -375,8 +375,14 @@ def build_isosurface_views_job(
         The ``isosurface`` section of the report.
     """
     from mrviz.io.atomic import input_files
-    from mrviz.jobs.render import plan_view, render_setup
-    from mrviz.jobs.views import ALL_LAYERS, assemble_views_job, check_views_output, views_table
+    from mrviz.jobs.render import render_setup
+    from mrviz.jobs.views import (
+        ALL_LAYERS,
+        assemble_views_job,
+        check_views_output,
+        plan_views,
+        views_table,
+    )
 
     size = tuple(view.pop("size", (1024, 768)))
     iso = _iso_setup(volume, levels, normals, count, slabs, spacing, origin, axes, glass_outer,
@@ -399,8 +405,7 @@ def build_isosurface_views_job(
         several = u == ALL_LAYERS and len(unique) > 1
         cmap = view.get("colormap")  # else the single render's shell colours
         table = shell_palette(params.unique, iso.inner) if several and cmap is None else None
-        for v in views:
-            vp = plan_view(setup, v.phi, v.theta, v.zoom)
+        for vp in plan_views([(setup, v) for v in views]):
             vp.plan.fragment_alpha = iso.alphas is not None
             if unique:
                 vp.plan.shading = isovalue_shading(vp.plan, lo, hi, cmap, table)

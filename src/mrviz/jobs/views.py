@@ -678,6 +678,22 @@ def assemble_views_job(source: Any, output: str, setup: Any, vps: list, layers: 
     return job, vplan
 
 
+def plan_views(items: Sequence[tuple[Any, View]]) -> list:
+    """:func:`~mrviz.jobs.render.plan_view` of each ``(setup, view)``, on
+    threads (framing a view fits its camera to ~200 k sample points in numpy,
+    ~0.1 s, which releases the GIL): the plans are those of the single
+    renders, in order."""
+    if len(items) < 4:
+        return [plan_view(st, v.phi, v.theta, v.zoom) for st, v in items]
+    from concurrent.futures import ThreadPoolExecutor
+
+    threads = min(len(items), len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                  else (os.cpu_count() or 1))
+    with ThreadPoolExecutor(max(1, threads)) as pool:
+        return list(pool.map(lambda it: plan_view(it[0], it[1].phi, it[1].theta, it[1].zoom),
+                             items))
+
+
 def time_steps(inputs: Sequence[Any]) -> list[Any]:
     """The time steps of several inputs in the order given; a directory
     stands for its meshes and soups (``.ply``, ``.obj``, ``.stl``, ``.soup``)
@@ -723,7 +739,7 @@ def build_views_job(input: Any, output: str, views: list[View], *,
     setups = [render_setup(inp, kind, size, supersample, effect, opacity, colormap, zoom, ortho,
                            outputs=outputs, output=output, inputs=inputs, overwrite=overwrite,
                            **options) for inp in steps]
-    vps = [plan_view(st, v.phi, v.theta, v.zoom) for st in setups for v in views]
+    vps = plan_views([(st, v) for st in setups for v in views])
     layers = [k for k in range(len(steps)) for _ in views]
     several = isinstance(input, (list, tuple))
     table = views_table(views, ("time", list(range(len(steps)))) if several else None)
