@@ -7,6 +7,8 @@ by hand from pixel centres ``(i + 0.5, j + 0.5)``.
 
 from __future__ import annotations
 
+import platform
+
 import numpy as np
 import pytest
 
@@ -383,3 +385,21 @@ def test_layered_meshes_in_any_order_give_the_nearest_fragment():
         np.testing.assert_array_equal(z, ref_z)
         np.testing.assert_array_equal(cc, ref_c)
     assert nf == len(keys)
+
+
+@pytest.mark.skipif(platform.machine() not in ("x86_64", "AMD64"),
+                    reason="checks x86-64 packed instructions in the compiled setup loop")
+def test_setup_batch_loop_is_vectorised():
+    """The triangle setup is one loop written to be vectorised; a read after a
+    write of the same iteration once kept it scalar (2.5x slower) unnoticed.
+    Compiled afresh (numba gives no assembly of cached code), its loop must use
+    packed float64 divisions (``divpd``/``vdivpd``), not only scalar ones."""
+    from numba import njit
+
+    from mrviz.kernels import raster_setup as S
+
+    fn = njit(nogil=True, error_model="numpy")(S.setup_batch.py_func)
+    F = np.zeros(S.NROWS * S.ST)
+    fn(F, 4, np.zeros(S.NP), False, 0, 0, 8, 8, S.CULL_NONE)
+    asm = fn.inspect_asm(fn.signatures[0])
+    assert "divpd" in asm, "setup_batch's loop is not vectorised"

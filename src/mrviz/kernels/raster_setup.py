@@ -157,6 +157,25 @@ def load_batch(tris, vnorm, has_vn, order, use_order, o0, m, F):
                 F[(R_N + j) * ST + k] = vnorm[t, j // 3, j % 3]
 
 
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
+def _light(x, y, z, bx, by, bz, cx, cy, cz, e, f, ortho, amb, has_vn, nx, ny, nz, nn):
+    """Headlight intensity at vertex ``(x, y, z)`` of normal ``b`` (when ``has_vn``;
+    else the face normal ``n`` lit from the centroid ``c``): the light from the
+    eye ``e``, or along the view axis ``f`` for an orthographic camera; the face
+    normal where ``b`` is zero or not finite."""
+    lx = -f[0] if ortho else e[0] - (x if has_vn else cx)
+    ly = -f[1] if ortho else e[1] - (y if has_vn else cy)
+    lz = -f[2] if ortho else e[2] - (z if has_vn else cz)
+    bx = bx if has_vn else nx
+    by = by if has_vn else ny
+    bz = bz if has_vn else nz
+    b32x, b32y, b32z = np.float32(bx), np.float32(by), np.float32(bz)
+    bl = float(np.sqrt(b32x * b32x + b32y * b32y + b32z * b32z))
+    good = (bl > 0.0) & np.isfinite(bl)
+    return headlight(bx if good else nx, by if good else ny, bz if good else nz,
+                     bl if good else np.sqrt(nn), lx, ly, lz, amb, has_vn)
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def setup_batch(F, m, P, has_vn, wx0, wy0, wx1, wy1, cull):
     """Transform, snap, test and set up the ``m`` triangles of rows ``R_W``
@@ -177,6 +196,8 @@ def setup_batch(F, m, P, has_vn, wx0, wy0, wx1, wy1, cull):
     hw, hh, g, amb = P[P_HW], P[P_HH], P[P_G], P[P_AMB]
     b0, b1, b2 = P[P_BASE], P[P_BASE + 1], P[P_BASE + 2]
     ortho = P[P_ORTHO] != 0.0
+    eye = (ex, ey, ez)
+    fwd = (fx, fy, fz)
     fwx0, fwy0 = float(wx0), float(wy0)
     fwx1, fwy1 = float(wx1 - 1), float(wy1 - 1)
     inv = 1.0 / SUB
@@ -194,12 +215,19 @@ def setup_batch(F, m, P, has_vn, wx0, wy0, wx1, wy1, cull):
         ny = uz * vx - ux * vz
         nz = ux * vy - uy * vx
         nn = nx * nx + ny * ny + nz * nz
+        # the vertex normals (rows of garbage without them, never used), read before
+        # any row is written: a read after a write of the same iteration defeats
+        # LLVM's dependence analysis ("unknown data dependence"): no vectorisation
+        a0x, a0y, a0z = F[k + np.uint64(R_N * ST)], F[k + np.uint64((R_N + 1) * ST)], \
+            F[k + np.uint64((R_N + 2) * ST)]
+        a1x, a1y, a1z = F[k + np.uint64((R_N + 3) * ST)], F[k + np.uint64((R_N + 4) * ST)], \
+            F[k + np.uint64((R_N + 5) * ST)]
+        a2x, a2y, a2z = F[k + np.uint64((R_N + 6) * ST)], F[k + np.uint64((R_N + 7) * ST)], \
+            F[k + np.uint64((R_N + 8) * ST)]
         sx = x0 + x1 + x2
         sy = y0 + y1 + y2
         sz = z0 + z1 + z2
-        # per vertex: clip coordinates, outcodes, snapped position, 1/w, eye depth and
-        # headlight (from the face's centroid, the vertex with normals, or along the
-        # view axis; on the vertex normal where it is non-zero and finite)
+        # per vertex: clip coordinates, outcodes, snapped position, 1/w and eye depth
         code_and = 31
         code_or = 0
         for v in range(3):
@@ -218,21 +246,15 @@ def setup_batch(F, m, P, has_vn, wx0, wy0, wx1, wy1, cull):
             F[k + np.uint64((R_Y + v) * ST)] = np.rint((1.0 - cy * q) * hh)
             F[k + np.uint64((R_Q + v) * ST)] = q
             F[k + np.uint64((R_D + v) * ST)] = (x - ex) * fx + (y - ey) * fy + (z - ez) * fz
-            lx = ex - (x if has_vn else sx / 3.0)
-            ly = ey - (y if has_vn else sy / 3.0)
-            lz = ez - (z if has_vn else sz / 3.0)
-            lx = -fx if ortho else lx
-            ly = -fy if ortho else ly
-            lz = -fz if ortho else lz
-            bx = F[k + np.uint64((R_N + 3 * v) * ST)] if has_vn else nx
-            by = F[k + np.uint64((R_N + 3 * v + 1) * ST)] if has_vn else ny
-            bz = F[k + np.uint64((R_N + 3 * v + 2) * ST)] if has_vn else nz
-            b32x, b32y, b32z = np.float32(bx), np.float32(by), np.float32(bz)
-            bl = float(np.sqrt(b32x * b32x + b32y * b32y + b32z * b32z))
-            good = (bl > 0.0) & np.isfinite(bl)
-            F[k + np.uint64((R_I + v) * ST)] = headlight(
-                bx if good else nx, by if good else ny, bz if good else nz,
-                bl if good else np.sqrt(nn), lx, ly, lz, amb, has_vn)
+        # headlight (from the face's centroid, the vertex with normals, or along the
+        # view axis; on the vertex normal where it is non-zero and finite)
+        ctx, cty, ctz = sx / 3.0, sy / 3.0, sz / 3.0  # the centroid
+        F[k + np.uint64(R_I * ST)] = _light(x0, y0, z0, a0x, a0y, a0z, ctx, cty, ctz, eye, fwd,
+                                            ortho, amb, has_vn, nx, ny, nz, nn)
+        F[k + np.uint64((R_I + 1) * ST)] = _light(x1, y1, z1, a1x, a1y, a1z, ctx, cty, ctz, eye,
+                                                  fwd, ortho, amb, has_vn, nx, ny, nz, nn)
+        F[k + np.uint64((R_I + 2) * ST)] = _light(x2, y2, z2, a2x, a2y, a2z, ctx, cty, ctz, eye,
+                                                  fwd, ortho, amb, has_vn, nx, ny, nz, nn)
         fin = np.isfinite(sx + sy + sz)
         X0, X1, X2 = F[k + np.uint64(R_X * ST)], F[k + np.uint64((R_X + 1) * ST)], \
             F[k + np.uint64((R_X + 2) * ST)]
