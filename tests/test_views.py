@@ -584,3 +584,181 @@ def test_cinema_viewer_sliders_drag_and_preload(soup, tmp_path, browser, server)
         page.close()
         httpd.shutdown()
         httpd.server_close()
+
+
+# ------------------------------------------------------- volume views and transfer functions
+
+
+@pytest.fixture(scope="module")
+def blob(tmp_path_factory) -> str:
+    """A small smooth volume (a tilted Gaussian blob, 28 x 20 x 24 float32)."""
+    z, y, x = np.mgrid[0:24, 0:20, 0:28].astype(np.float64)
+    v = np.exp(-((x - 13) ** 2 / 60 + (y - 10) ** 2 / 25 + (z - 12) ** 2 / 40)) \
+        + 0.3 * np.sin(x / 4.0) * np.cos(z / 5.0)
+    path = str(tmp_path_factory.mktemp("blob") / "blob.npy")
+    np.save(path, v.astype(np.float32))
+    return path
+
+
+VOL_SIZE = "40x32"
+VOL_TFS = ("viridis", "hot")
+
+
+def _volume_input(name: str, blob: str, data_dir: str) -> tuple[str, list[str]]:
+    """The input and options of each volume method: grids by rays, bricks and
+    voxel faces, the reactor mesh by cells (its default) and faces."""
+    if name in ("cells", "mesh-faces"):
+        reactor = os.path.join(data_dir, "reactor_tets.vtu")
+        return reactor, ["--scalar", "Temp"] + (["--method", "faces"] if name == "mesh-faces"
+                                                 else [])
+    return blob, ["--method", name] + (["--brick", "8"] if name == "bricks" else [])
+
+
+def _volume_single(inp: str, opts: list, path: str, phi: float, theta: float, tf: str) -> bytes:
+    """The single ``mrviz volume-render`` of one view and transfer function."""
+    assert main(["volume-render", inp, "-o", path, *opts, "--azimuth", repr(phi),
+                 "--elevation", repr(theta), "--tf", tf, "--size", VOL_SIZE, "--engine",
+                 "inline", "--no-progress"]) == 0
+    with open(path, "rb") as f:
+        return f.read()
+
+
+@pytest.mark.parametrize("method, eng", [
+    ("rays", "inline"), ("rays", "local"), ("bricks", "inline"), ("bricks", "local"),
+    ("faces", "inline"), ("cells", "inline"), ("cells", "local"), ("mesh-faces", "inline")])
+def test_volume_orbit_and_tf_sweep_are_the_single_commands(blob, data_dir, tmp_path, method,
+                                                           eng):
+    """``mrviz volume-render IN -o OUT.cdb --orbit 2 --tf viridis,hot``: four
+    images, transfer-function-major, each byte for byte the single command of
+    its view and transfer function; a ``tf`` column; the input read once."""
+    inp, opts = _volume_input(method, blob, data_dir)
+    out = str(tmp_path / "v.cdb")
+    report = str(tmp_path / "v.json")
+    assert main(["volume-render", inp, "-o", out, *opts, "--orbit", "2", "--elevation", "20",
+                 "--tf", ",".join(VOL_TFS), "--size", VOL_SIZE, "--engine", eng,
+                 "--workers", "2", "--reducers", "3", "--report", report,
+                 "--no-progress"]) == 0
+    header, rows = read_spec_d(out)
+    assert header == ["phi", "theta", "tf", "FILE"]
+    got = [(r[2], _float_cell(r[0]), _float_cell(r[1])) for r in rows]
+    assert got == [(tf, phi, 20.0) for tf in VOL_TFS for phi in (0.0, 180.0)]
+    images = set()
+    for (tf, phi, theta), r in zip(got, rows, strict=True):
+        with open(os.path.join(out, r[-1]), "rb") as f:
+            data = f.read()
+        assert data == _volume_single(inp, opts, str(tmp_path / f"{tf}_{phi}.png"), phi,
+                                      theta, tf), (tf, phi)
+        images.add(data)
+    assert len(images) == 4
+    import json
+
+    rep = json.load(open(report))
+    v = rep["views"]
+    assert v["count"] == 4 and v["groups"] == 1
+    one = mrviz.volume_render(inp, str(tmp_path / "one.png"), method=rep["volume_render"][
+        "method"], tf="viridis", size=(40, 32), engine="inline", brick=8,
+        scalar="Temp" if inp.endswith(".vtu") else None)
+    assert v["bytes_read"] == one.counters["bytes_read"] > 0  # once, not four times
+    assert [t["name"] for t in rep["volume_render"]["tfs"]] == list(VOL_TFS)
+
+
+def test_volume_movie_frames_and_dzi_views_are_the_single_renders(blob, tmp_path):
+    try:
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:
+        unavailable("imageio-ffmpeg is not installed (pip install 'mrviz[movie]')")
+    out = str(tmp_path / "o.mp4")
+    views = tmp_path / "views.csv"
+    views.write_text("phi,theta\n0,10\n90,40\n200,-30\n")
+    assert main(["volume-render", blob, "-o", out, "--views", str(views), "--size", "64x48",
+                 "--engine", "inline", "--no-progress"]) == 0
+    frames = _frames(out)
+    assert len(frames) == 3
+    want = []
+    for phi, theta in ((0, 10), (90, 40), (200, -30)):
+        path = str(tmp_path / f"{phi}.png")
+        mrviz.volume_render(blob, path, size=(64, 48), azimuth=phi, elevation=theta,
+                            background="black", engine="inline")
+        want.append(read_png(path)[..., :3].astype(np.float64))
+    for i, f in enumerate(frames):
+        errs = [np.abs(f.astype(np.float64) - w).mean() for w in want]
+        assert errs[i] < 4.0 and errs[i] < min(e for j, e in enumerate(errs) if j != i) / 2
+    # DZI views: each the single pyramid
+    cdb = str(tmp_path / "d.cdb")
+    mrviz.volume_render(blob, cdb, size=(300, 200), orbit=2, dzi=True, engine="local",
+                        workers=2)
+    header, rows = read_spec_d(cdb)
+    assert [r[-1] for r in rows] == ["image/000000.dzi", "image/000001.dzi"]
+    for r in rows:
+        single = str(tmp_path / f"s{r[0]}" / "s.dzi")
+        os.makedirs(os.path.dirname(single))
+        mrviz.volume_render(blob, single, size=(300, 200), azimuth=float(r[0]),
+                            engine="inline")
+        got = os.path.join(cdb, r[-1])
+        assert open(got, "rb").read() == open(single, "rb").read()
+        tiles = _tree(got[:-4] + "_files")
+        assert len(tiles) > 3 and tiles == _tree(single[:-4] + "_files")
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["-o", "{t}/x.cdb", "--tf", "viridis,"], "--tf"),
+    (["-o", "{t}/x.cdb", "--tf", "viridis,viridis"], "twice"),
+    (["-o", "{t}/x.cdb", "--tf", "viridis,nosuch"], "nosuch"),
+    (["-o", "{t}/x.cdb", "--tf", "viridis,{t}/EMPTY.json"], "no opacity"),
+    (["-o", "{t}/x.png", "--tf", "viridis,hot"], ".cdb"),
+    (["-o", "{t}/x.gif", "--orbit", "2"], ".mp4"),
+    (["-o", "{t}/x.cdb", "--orbit", "0"], "--orbit"),
+    (["-o", "{t}/x.cdb", "--views", "{t}/NEG"], "phi"),
+    (["-o", "{t}/x.mp4", "--orbit", "2", "--dzi"], "--dzi"),
+])
+def test_bad_volume_sweeps_are_one_line_and_leave_nothing(blob, data_dir, tmp_path, capsys,
+                                                          monkeypatch, args, needle):
+    import json
+
+    (tmp_path / "NEG").write_text("-30,10\n")
+    (tmp_path / "EMPTY.json").write_text(json.dumps({"points": [[0, 1, 1, 1, 0.0],
+                                                                [1, 1, 1, 1, 0.0]],
+                                                     "scalar": "normalized"}))
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    monkeypatch.setenv("MRVIZ_TMPDIR", str(scratch))
+    args = [a.replace("{t}", str(tmp_path)) for a in args]
+    before = sorted(os.listdir(tmp_path))
+    inputs = [(blob, [])]
+    if needle != "no opacity":  # (a mesh's empty transfer function draws an empty image)
+        inputs.append((os.path.join(data_dir, "reactor_tets.vtu"), ["--scalar", "Temp"]))
+    for inp, extra in inputs:
+        _fails(capsys, ["volume-render", inp, *args, *extra, "--size", "32x32", "--engine",
+                        "inline", "--no-progress"], needle)
+        assert sorted(os.listdir(tmp_path)) == before
+        assert os.listdir(scratch) == []
+
+
+def test_a_failed_sweep_leaves_no_mesh_leaves_behind(data_dir, tmp_path, monkeypatch):
+    """A mesh larger than the task budget has its k-d leaves written to a
+    temporary .tets; a transfer function failing after that removes them."""
+    from mrviz.camera import Camera
+    from mrviz.errors import InputError
+    from mrviz.jobs import volume_render as vr
+
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    monkeypatch.setenv("MRVIZ_TMPDIR", str(scratch))
+    reactor = os.path.join(data_dir, "reactor_tets.vtu")
+    real = vr.tf_presets.choose
+
+    def choose(tf, *a):
+        if tf == "hot":
+            raise InputError("hot: refused here")
+        return real(tf, *a)
+
+    monkeypatch.setattr(vr.tf_presets, "choose", choose)
+    with pytest.raises(InputError, match="refused here"):
+        mrviz.volume_render(reactor, str(tmp_path / "m.cdb"), scalar="Temp", orbit=2,
+                            tf="viridis,hot", size=(32, 32), memory=1 << 20, engine="inline")
+    assert os.listdir(scratch) == [] and not os.path.exists(tmp_path / "m.cdb")
+    with pytest.raises(InputError, match="camera"):
+        mrviz.volume_render(reactor, str(tmp_path / "c.cdb"), scalar="Temp", orbit=2,
+                            engine="inline", camera=Camera.around(np.array([[0, 0, 0],
+                                                                            [1, 1, 1]]),
+                                                                  32, 32))

@@ -273,13 +273,20 @@ def volume_render(
         ``.nii.gz``, ``.npy``, raw + ``.json``), a
         :class:`mrviz.io.volume.Volume`, or a 3-D array ``a[z, y, x]``.
     output : str
-        ``OUT.png`` or ``OUT.dzi``.
+        ``OUT.png`` or ``OUT.dzi``; ``OUT.cdb`` (a Cinema database) or
+        ``OUT.mp4`` (a movie) for many views (``orbit``, ``elevations``,
+        ``views``, ``fps``, ``dzi`` in ``options``, as for :func:`render`)
+        or several transfer functions: one image per transfer function and
+        view, each the single render of that pair, the input read once
+        (:mod:`mrviz.jobs.volume_views`).
     scalar : str, optional
         Point scalar of a mesh (may be omitted when it has just one).
-    tf : str or TransferFunction
+    tf : str, TransferFunction, or a list of them
         A preset (:data:`mrviz.kernels.tf_presets.PRESETS`; the default
         ``"auto"`` is chosen from the data's histogram) or a JSON file
-        (format in :mod:`mrviz.kernels.transfer`).
+        (format in :mod:`mrviz.kernels.transfer`). Several (a list, or
+        ``"A,B,..."``) sweep the transfer function: a ``tf`` column in the
+        database.
     method : {"faces", "cells", "bricks", "rays"}, optional
         ``faces``: cell faces as fragments, sorted per pixel in the reduce (the
         paper's method; voxels as faces for grids); ``cells`` (``.tets``): each
@@ -323,6 +330,41 @@ def volume_render(
                                            for k in ("spacing", "axes")):
         raise InputError(f"--spacing, --axes: {input} is a volume mesh, whose points carry "
                          "their own positions; these options are for volumes")
+    views = {k: options.pop(k) for k in VIEW_OPTIONS if k in options}
+    from mrviz.jobs.volume_views import tf_list
+
+    tfs = tf_list(tf)
+    if len(tfs) > 1 or str(output).lower().endswith((".cdb", ".mp4")) or any(
+            views.get(k) is not None for k in ("orbit", "elevations", "views")):
+        from mrviz.jobs.views import view_list, views_summary
+        from mrviz.jobs.volume_views import build_volume_views_job
+
+        if not str(output).lower().endswith((".cdb", ".mp4")) and len(tfs) > 1:
+            raise InputError(f"{output}: several transfer functions make several images; "
+                             "write -o OUT.cdb (a Cinema database) or OUT.mp4 (a movie)")
+        vl = view_list(views.get("orbit"), views.get("elevations"), views.get("views"),
+                       azimuth, elevation, zoom)
+        files = input_files(input, *tfs, views.get("views"))
+        _check_report(report, files, [(str(output), "views")], overwrite)
+        job, vplan, images, _ = build_volume_views_job(
+            input, output, vl, scalar=scalar, tf=tfs, method=method, size=size,
+            supersample=supersample, zoom=zoom, ortho=ortho, dzi=bool(views.get("dzi")),
+            fps=float(views.get("fps") or 24.0), overwrite=overwrite, inputs=files,
+            workers=workers, reducers=reducers, memory=memory, tmp_dir=tmp_dir, **options)
+        try:
+            result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
+                          dask_scheduler, dask_shuffle, client, max_attempts, progress,
+                          tmp_dir)
+        finally:
+            if getattr(job, "temporary", None):
+                shutil.rmtree(job.temporary, ignore_errors=True)
+        result.report["volume_render"] = volume_summary(job, images[0].plan, result.counters)
+        if len(tfs) > 1:
+            result.report["volume_render"]["tfs"] = job.tfs  # type: ignore[attr-defined]
+        result.report["views"] = views_summary(job, vplan, images, result, groups=1)
+        if _input_name(input):
+            result.report.setdefault("input", _input_name(input))
+        return _finish(result, report)
     inputs = input_files(input, tf)
     _check_report(report, inputs, image_outputs(output), overwrite)
     job, plan = build_volume_job(input, output, scalar, tf, method, size, supersample,
@@ -334,8 +376,6 @@ def volume_render(
                       dask_scheduler, dask_shuffle, client, max_attempts, progress, tmp_dir)
     finally:
         if getattr(job, "temporary", None):  # a mesh's leaves written for this job
-            import shutil
-
             shutil.rmtree(job.temporary, ignore_errors=True)
     result.report["volume_render"] = volume_summary(job, plan, result.counters)
     if _input_name(input):

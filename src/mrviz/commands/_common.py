@@ -247,7 +247,7 @@ def render_line(result: Any, output: str) -> str:
             f"{result.report.get('wall', 0):.2f} s")
 
 
-def add_views_args(p: argparse.ArgumentParser) -> None:
+def add_views_args(p: argparse.ArgumentParser, dzi_help: str | None = None) -> None:
     """The many-view options of every image command (:mod:`mrviz.jobs.views`):
     one job renders every view, its input read once."""
     g = p.add_argument_group("many views (output OUT.cdb, a Cinema database, or OUT.mp4)")
@@ -261,7 +261,8 @@ def add_views_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--fps", type=float, default=24.0,
                    help="frames a second of an .mp4 (default 24)")
     g.add_argument("--dzi", action="store_true",
-                   help="with OUT.cdb: each view as a Deep Zoom pyramid (--tile-format)")
+                   help=dzi_help or "with OUT.cdb: each view as a Deep Zoom pyramid "
+                                    "(--tile-format)")
 
 
 def views_kwargs(args: argparse.Namespace) -> dict[str, Any]:

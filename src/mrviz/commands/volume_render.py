@@ -7,12 +7,14 @@ import argparse
 from mrviz.commands._common import (
     add_camera_args,
     add_engine_args,
+    add_views_args,
     add_volume_args,
     camera_kwargs,
     engine_kwargs,
     prestart_engine,
     report_path,
     require_file,
+    views_kwargs,
     volume_kwargs,
 )
 from mrviz.viewer import add_view_option, view_if_asked
@@ -48,10 +50,15 @@ def register(subparsers) -> None:
                     "function, skipping empty space (rays), or ray-cast bricks into partial "
                     "images composited in depth order in the reduce (bricks, for volumes too "
                     "large for one task); --method faces renders voxels as faces, as in the "
-                    "paper.")
+                    "paper. Many views (--orbit, --elevations, --views) and transfer "
+                    "functions (--tf A,B,...) are one job writing a Cinema database (-o "
+                    "OUT.cdb) or a movie (-o OUT.mp4): the input read once, each image the "
+                    "single render of its view and transfer function.")
     p.add_argument("input", nargs="?", help="volume mesh (.vtu/.vtk/.msh/.tets) or volume "
                                             "(.nii[.gz]/.npy/raw)")
-    p.add_argument("-o", "--output", help="OUT.png or OUT.dzi")
+    p.add_argument("-o", "--output",
+                   help="OUT.png or OUT.dzi; OUT.cdb (a Cinema database) or OUT.mp4 (a movie) "
+                        "for many views or several transfer functions")
     p.add_argument("--list-tf", action="store_true",
                    help="describe every transfer-function preset and the JSON format, and "
                         "exit")
@@ -59,7 +66,8 @@ def register(subparsers) -> None:
     p.add_argument("--tf", default="auto",
                    help=f"transfer function: a preset ({', '.join(PRESETS)}; --list-tf "
                         "describes them) or a JSON file (default auto: chosen from the data's "
-                        "histogram)")
+                        "histogram); several, A,B,..., make one image per transfer function "
+                        "and view (-o OUT.cdb, a tf column, or OUT.mp4)")
     p.add_argument("--method", choices=["faces", "cells", "bricks", "rays"], default=None,
                    help="faces (meshes; voxels as faces for volumes), cells (.tets meshes: "
                         "leaves composited in the map), rays (volumes, image space) or bricks "
@@ -75,6 +83,7 @@ def register(subparsers) -> None:
                    help="volumes: sampling step in world units (default half a voxel)")
     g.add_argument("--brick", type=int, default=32, help="bricks: brick side in voxels (32)")
     add_volume_args(p)
+    add_views_args(p, dzi_help="with OUT.cdb: each view as a Deep Zoom pyramid")
     add_view_option(p)
     add_engine_args(p)
     p.set_defaults(func=run)
@@ -101,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
     result = volume_render(
         args.input, args.output, scalar=args.scalar, tf=args.tf, method=args.method,
         **camera_kwargs(args), **volume_kwargs(args), step=args.step, brick=args.brick,
-        exact=args.exact,
+        exact=args.exact, **views_kwargs(args),
         **engine_kwargs(args, report))
     c = result.counters
     if result.report["volume_render"]["method"] == "cells":
@@ -118,6 +127,10 @@ def run(args: argparse.Namespace) -> int:
     from mrviz.camera import view_line
 
     print(f"wrote {args.output}: {what}, {result.report.get('wall', 0):.2f} s")
+    if result.report.get("views"):
+        from mrviz.jobs.views import views_line
+
+        print(views_line(result.report["views"]))
     if view_line(result.report["volume_render"].get("view")):
         print(view_line(result.report["volume_render"].get("view")))
     print(f"report: {report}")

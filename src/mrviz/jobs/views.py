@@ -241,21 +241,27 @@ class ViewsPlan:
     layers : numpy.ndarray, shape (n,), int64
         The layer of the input each image draws (:func:`layered_chunks`): an
         isovalue's index, a time step's; :data:`ALL_LAYERS` draws every layer.
+    key_per_tile : numpy.ndarray, shape (n,), int64, optional
+        Keys a tile of each view spans: 1 for tile blocks (the default),
+        ``T * T`` for fragment keys (a sample's tile-major index, as the
+        volume renderer's faces and cells methods send).
     """
 
     plans: list[RenderPlan]
     offsets: np.ndarray
     reducers: int
     layers: np.ndarray
+    key_per_tile: np.ndarray | None = None
 
     @staticmethod
-    def of(plans: list[RenderPlan], reducers: int, layers: Sequence[int] | None = None
-           ) -> ViewsPlan:
-        tiles = np.array([p.ntx * p.nty for p in plans], np.uint64)
+    def of(plans: list[RenderPlan], reducers: int, layers: Sequence[int] | None = None,
+           fragment_keys: bool = False) -> ViewsPlan:
+        per = np.array([p.T * p.T if fragment_keys else 1 for p in plans], np.uint64)
+        tiles = np.array([p.ntx * p.nty for p in plans], np.uint64) * per
         offsets = np.concatenate([[0], np.cumsum(tiles)]).astype(np.uint64)
         lay = np.full(len(plans), ALL_LAYERS, np.int64) if layers is None else \
             np.asarray(layers, np.int64)
-        return ViewsPlan(plans, offsets, reducers, lay)
+        return ViewsPlan(plans, offsets, reducers, lay, per.astype(np.int64))
 
     def view_of(self, keys: np.ndarray) -> np.ndarray:
         """The view ``(n,)`` int64 of each key ``(n,)`` uint64."""
@@ -483,7 +489,8 @@ class ViewsCombine:
 class ViewsPartitioner:
     """Keys to reducers: a view's tile rows (PNG) or blocks of tiles (DZI),
     numbered across the views (``units[v]`` + the unit in the view), dealt
-    round-robin."""
+    round-robin; a key is a view's tile, or a sample of it
+    (``key_per_tile[v]`` keys a tile)."""
 
     num_partitions: int
     offsets: np.ndarray
@@ -491,10 +498,13 @@ class ViewsPartitioner:
     block: np.ndarray
     units: np.ndarray
     rows: bool
+    key_per_tile: np.ndarray | None = None
 
     def __call__(self, keys: np.ndarray) -> np.ndarray:
         v = np.searchsorted(self.offsets, keys, side="right").astype(np.int64) - 1
         tid = (keys - self.offsets[v]).astype(np.int64)
+        if self.key_per_tile is not None:
+            tid //= self.key_per_tile[v]
         ntx = self.ntx[v]
         ty, tx = tid // ntx, tid % ntx
         if self.rows:
@@ -519,7 +529,8 @@ class ViewsPartitionerFactory:
         n = max(1, min(int(info.reducers or self.vplan.reducers), int(per.sum())))
         return ViewsPartitioner(n, self.vplan.offsets,
                                 np.array([p.ntx for p in plans], np.int64),
-                                np.array([p.block for p in plans], np.int64), units, rows)
+                                np.array([p.block for p in plans], np.int64), units, rows,
+                                self.vplan.key_per_tile)
 
 
 # --------------------------------------------------------------------------- reduce
@@ -754,19 +765,23 @@ def build_views_job(input: Any, output: str, views: list[View], *,
     return job, vplan, vps
 
 
-def views_summary(job: Job, vplan: ViewsPlan, vps: list, result: Any) -> dict[str, Any]:
-    """The ``views`` section of the job report."""
+def views_summary(job: Job, vplan: ViewsPlan, vps: list, result: Any,
+                  groups: int | None = None) -> dict[str, Any]:
+    """The ``views`` section of the job report (``groups``: the reads of
+    each split, when not :func:`view_groups`')."""
     c = result.counters
     src = int(getattr(job.source, "nbytes", 0) or 0)
     p0 = vplan.plans[0]
+    if groups is None:
+        groups = len(view_groups(vplan.plans, job.views_setup.memory))  # type: ignore[attr-defined]
     return {
         "count": len(vplan.plans),
         "size": [p0.width, p0.height], "supersample": p0.ss, "kind": p0.kind,
-        "groups": len(view_groups(vplan.plans, job.views_setup.memory)),  # type: ignore[attr-defined]
+        "groups": groups,
         "input_bytes": src,
         "bytes_read": int(c.get("bytes_read", 0)),
         "input_reads": (c.get("bytes_read", 0) / src) if src else None,
-        "estimated_fragments": job.estimate["fragments"],  # type: ignore[attr-defined]
+        "estimated_fragments": job.estimate.get("fragments"),  # type: ignore[attr-defined]
         "view": vps[0].view,
         "cameras": [p.camera for p in vplan.plans[:1]],
     }

@@ -523,17 +523,70 @@ class _NoPool:
         return [fn(i) for i in items]
 
 
-class VolumeMap:
-    """``map(split, ctx)`` of the volume render step (picklable)."""
+#: Counters of what a split holds (not of the work per image): a many-view
+#: map task counts them for its first image only.
+SPLIT_FACTS = frozenset({"faces", "cells", "degenerate_cells", "voxels", "bricks",
+                         "bricks_empty", "blocks", "blocks_transparent", "table_nodes",
+                         "table_nearest", "nonfinite_samples", "data_min", "data_max",
+                         "scan_seconds"})
 
-    def __init__(self, plan: VolumePlan):
-        self.plan = plan
+
+class _LaterImage:
+    """The task context of a many-view map task's second and later images:
+    the split's facts (:data:`SPLIT_FACTS`) are counted by the first."""
+
+    def __init__(self, ctx: TaskContext):
+        self.ctx = ctx
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.ctx, name)
+
+    def count(self, name: str, value: float) -> None:
+        if name not in SPLIT_FACTS:
+            self.ctx.count(name, value)
+
+
+def _read(ctx: TaskContext, nbytes: int) -> None:
+    """Input bytes read (progress, and ``bytes_read``: once whatever the images)."""
+    ctx.advance(nbytes)
+    ctx.count("bytes_read", nbytes)
+
+
+def _shifted(batch: Batch, offset: int) -> Batch:
+    """``batch`` with ``offset`` added to its keys (image ``i``'s key space)."""
+    return batch if not offset else Batch(batch.keys + np.uint64(offset), batch.values)
+
+
+class VolumeMap:
+    """``map(split, ctx)`` of the volume render step (picklable).
+
+    Parameters
+    ----------
+    plan : VolumePlan or list of VolumePlan
+        One plan an image: a many-view job reads each split once and draws
+        it into every image (:mod:`mrviz.jobs.volume_views`).
+    offsets : sequence of int, optional
+        Image ``i``'s keys are its plan's keys plus ``offsets[i]`` (default 0).
+    """
+
+    def __init__(self, plan: VolumePlan | list[VolumePlan], offsets: Any = None):
+        self.plans = [plan] if isinstance(plan, VolumePlan) else list(plan)
+        self.offsets = [0] * len(self.plans) if offsets is None else [int(o) for o in offsets]
+        self.plan = self.plans[0]
+
+    def _images(self, ctx: TaskContext) -> Iterator[tuple[VolumePlan, int, Any]]:
+        """``(plan, key offset, context)`` of every image."""
+        later = _LaterImage(ctx)
+        for i, (p, off) in enumerate(zip(self.plans, self.offsets, strict=True)):
+            yield p, off, ctx if i == 0 else later
 
     def __call__(self, split: Any, ctx: TaskContext) -> Iterator[Batch]:
         if isinstance(split, FaceSplit):
-            ctx.advance(split.nbytes)
-            yield from _frag_batches(self.plan, split.points, split.scalar, split.faces,
-                                     split.cells, ctx)
+            _read(ctx, split.nbytes)
+            for p, off, c in self._images(ctx):
+                for b in _frag_batches(p, split.points, split.scalar, split.faces,
+                                       split.cells, c):
+                    yield _shifted(b, off)
         elif isinstance(split, RaySplit):
             yield from self._rays(split, ctx)
         elif isinstance(split, LeafSplit):
@@ -546,94 +599,109 @@ class VolumeMap:
     def _leaves(self, split: LeafSplit, ctx: TaskContext) -> Iterator[Batch]:
         """Each leaf alone: its faces rasterised; ``faces`` sends the fragments,
         ``cells`` composites them here (:func:`mrviz.kernels.tet_composite.composite_leaf`)."""
-        p = self.plan
-        rp = p.render
         tf = split.tets
         boxes = tf.boxes
         b = tf.bounds
         eps = 1e-6 * float(np.linalg.norm(b[1] - b[0]) + 1.0)
-        mvp = np.asarray(rp.mvp, np.float64)
-        cam = p.cam
         for li in split.leaves:
             pts, sca = tf.leaf_points(li)
             faces, cells, degenerate = tf.leaf_faces(li)
-            ctx.advance(pts.nbytes + sca.nbytes + 20 * len(faces))
-            if split.phase == 0:  # a leaf's cells counted once, whatever its tasks
-                ctx.count("cells", tf.leaves[li].cells)
-                ctx.count("degenerate_cells", degenerate)
-            if p.method == "faces":
-                yield from _frag_batches(p, pts, sca, faces, cells, ctx)
-                continue
-            ob = tet_composite.overlap_boxes(boxes, li, eps)
-            if split.phase == 0:
-                ctx.count("faces", len(faces))
-            for win in _leaf_windows(p, pts, faces, boxes[li], split.memory * split.period):
-                ctx.count("leaf_windows", 1)
-                k, d, sc, ce, edge = tet_faces.raster_faces(
-                    pts, sca, faces, cells, mvp, cam[0:3], cam[9:12], bool(cam[12]), rp.W,
-                    rp.H, win, -1, rp.ntx, 4 * len(faces) // split.period, RAY_BAND,
-                    split.period, split.phase)
-                ctx.count("fragments_generated", len(k))
-                if not len(k):
+            _read(ctx, pts.nbytes + sca.nbytes + 20 * len(faces))
+            ob = None
+            for p, off, c in self._images(ctx):
+                rp = p.render
+                mvp = np.asarray(rp.mvp, np.float64)
+                cam = p.cam
+                if split.phase == 0:  # a leaf's cells counted once, whatever its tasks
+                    c.count("cells", tf.leaves[li].cells)
+                    c.count("degenerate_cells", degenerate)
+                if p.method == "faces":
+                    for fb in _frag_batches(p, pts, sca, faces, cells, c):
+                        yield _shifted(fb, off)
                     continue
-                starts, d, sc, ce = tet_composite.bucket_by_sample(
-                    k, d, sc, ce, int((win[2] - win[0]) * (win[3] - win[1])))
-                del k
-                keys, od, oc, ov, passed = tet_composite.composite_leaf(
-                    starts, d, sc, ce, win, rp.T, rp.ntx, rp.W, rp.H, cam, ob, eps,
-                    p.xs, p.rgb, p.sigma, p.tmin)
-                vals = np.empty(len(keys), tet_composite.MIXED_DTYPE)
-                vals["depth"], vals["cell"], vals["v"] = od, oc, ov
-                ctx.count("fragments_passed", passed)
-                ctx.count("partials", len(keys) - passed)
-                if len(keys):
-                    yield Batch(keys, vals)
+                if ob is None:
+                    ob = tet_composite.overlap_boxes(boxes, li, eps)
+                if split.phase == 0:
+                    c.count("faces", len(faces))
+                for win in _leaf_windows(p, pts, faces, boxes[li],
+                                         split.memory * split.period):
+                    c.count("leaf_windows", 1)
+                    k, d, sc, ce, edge = tet_faces.raster_faces(
+                        pts, sca, faces, cells, mvp, cam[0:3], cam[9:12], bool(cam[12]), rp.W,
+                        rp.H, win, -1, rp.ntx, 4 * len(faces) // split.period, RAY_BAND,
+                        split.period, split.phase)
+                    c.count("fragments_generated", len(k))
+                    if not len(k):
+                        continue
+                    starts, d, sc, ce = tet_composite.bucket_by_sample(
+                        k, d, sc, ce, int((win[2] - win[0]) * (win[3] - win[1])))
+                    del k
+                    keys, od, oc, ov, passed = tet_composite.composite_leaf(
+                        starts, d, sc, ce, win, rp.T, rp.ntx, rp.W, rp.H, cam, ob, eps,
+                        p.xs, p.rgb, p.sigma, p.tmin)
+                    vals = np.empty(len(keys), tet_composite.MIXED_DTYPE)
+                    vals["depth"], vals["cell"], vals["v"] = od, oc, ov
+                    c.count("fragments_passed", passed)
+                    c.count("partials", len(keys) - passed)
+                    if len(keys):
+                        yield _shifted(Batch(keys, vals), off)
 
     def _rays(self, split: RaySplit, ctx: TaskContext) -> Iterator[Batch]:
         """Scan the volume, resolve the transfer function over its range, and
         cast the split's rays: ``plan.threads`` threads over interleaved
-        bands, one mapping of the volume (the kernels release the GIL)."""
+        bands, one mapping of the volume (the kernels release the GIL). A
+        many-view task maps and scans the volume once, resolves each
+        transfer function once and casts every image from that mapping."""
         p = self.plan
-        rp = p.render
         g = split.grid
         t_start = time.perf_counter()
         data, a, b = g.samples(populate=True)
         threads = max(1, int(p.threads))
+        scan = None
+        shades: dict[int, GridShade] = {}
         with ThreadPoolExecutor(threads) if threads > 1 else _NoPool() as pool:
-            if p.tf is not None:  # resolved here, not in the driver
-                bmin, bmax, bad = scan_samples(data, a, b, SKIP_CELL, pool, threads)
-                shade = shade_grid(p.name, p.tf, p.diag, p.step, bmin, bmax)
-                ctx.count("nonfinite_samples", bad)
-                rng = _block_range(bmin, bmax)  # for the report (one such task per job)
-                ctx.count("data_min", rng[0])
-                ctx.count("data_max", rng[1])
-            else:
-                shade = GridShade(p.xs, p.rgb, p.sigma, p.table, p.opaque)
-            t_cast = time.perf_counter()
-            ctx.count("scan_seconds", t_cast - t_start)
-            ctx.count("blocks", shade.opaque.size)
-            ctx.count("blocks_transparent", int((shade.opaque == 0).sum()))
-            ctx.count("table_nodes", shade.table.table.shape[0])
-            ctx.count("table_nearest", int(shade.table.nearest))
-            n0, n1, n2 = data.shape
-            args = (data.reshape(-1), n2, n1, n0, a, b, p.cam, g.axis_world,
-                    1.0 / np.asarray(g.spacing, np.float64), np.asarray(g.origin, np.float64))
-            rest = (rp.T, rp.ntx, rp.W, rp.H, *p.cast_args(shade))
+            for p, off, c in self._images(ctx):
+                rp = p.render
+                if p.tf is not None:  # resolved here, not in the driver
+                    if scan is None:
+                        scan = scan_samples(data, a, b, SKIP_CELL, pool, threads)
+                        ctx.count("nonfinite_samples", scan[2])
+                        rng = _block_range(scan[0], scan[1])  # for the report (one task)
+                        ctx.count("data_min", rng[0] if rng else math.nan)
+                        ctx.count("data_max", rng[1] if rng else math.nan)
+                    shade = shades.get(id(p.tf))
+                    if shade is None:
+                        shade = shades[id(p.tf)] = shade_grid(p.name, p.tf, p.diag, p.step,
+                                                              scan[0], scan[1])
+                else:
+                    shade = GridShade(p.xs, p.rgb, p.sigma, p.table, p.opaque)
+                t_cast = time.perf_counter()
+                c.count("scan_seconds", t_cast - t_start)
+                c.count("blocks", shade.opaque.size)
+                c.count("blocks_transparent", int((shade.opaque == 0).sum()))
+                c.count("table_nodes", shade.table.table.shape[0])
+                c.count("table_nearest", int(shade.table.nearest))
+                n0, n1, n2 = data.shape
+                args = (data.reshape(-1), n2, n1, n0, a, b, p.cam, g.axis_world,
+                        1.0 / np.asarray(g.spacing, np.float64), np.asarray(g.origin, np.float64))
+                rest = (rp.T, rp.ntx, rp.W, rp.H, *p.cast_args(shade))
 
-            def cast(rects: np.ndarray) -> tuple:
-                return raycast.cast_rays(*args, rects, *rest)
+                def cast(rects: np.ndarray, args: tuple = args, rest: tuple = rest) -> tuple:
+                    return raycast.cast_rays(*args, rects, *rest)
 
-            parts = [np.ascontiguousarray(split.rects[i::threads]) for i in range(threads)]
-            out = list(pool.map(cast, parts))
-            ctx.count("cast_seconds", time.perf_counter() - t_cast)
-        ctx.advance(split.nbytes)
-        r = split.rects
-        ctx.count("rays", int(((r[:, 1] - r[:, 0]) * (r[:, 3] - r[:, 2])).sum()))
-        ctx.count("ray_samples", sum(o[2] for o in out))
-        keys = np.concatenate([o[0] for o in out])
-        ctx.count("partials", len(keys))
-        if len(keys):
-            yield partial_blocks(rp, keys, None, np.concatenate([o[1] for o in out]))
+                parts = [np.ascontiguousarray(split.rects[i::threads]) for i in range(threads)]
+                out = list(pool.map(cast, parts))
+                c.count("cast_seconds", time.perf_counter() - t_cast)
+                r = split.rects
+                c.count("rays", int(((r[:, 1] - r[:, 0]) * (r[:, 3] - r[:, 2])).sum()))
+                c.count("ray_samples", sum(o[2] for o in out))
+                keys = np.concatenate([o[0] for o in out])
+                c.count("partials", len(keys))
+                if len(keys):
+                    yield _shifted(partial_blocks(rp, keys, None,
+                                                  np.concatenate([o[1] for o in out])), off)
+                del out, keys
+        _read(ctx, split.nbytes)
 
     def _voxel_faces(self, split: LayerSplit, ctx: TaskContext) -> Iterator[Batch]:
         g = split.grid
@@ -641,59 +709,69 @@ class VolumeMap:
         positive = np.full(3, not g.odd)
         for k in range(split.k0, split.k1):
             vals = g.read_planes(k, k + 2)
-            ctx.advance(vals.size * 4)
+            _read(ctx, vals.size * 4)
             pts = g.plane_points(k, k + 2)
             faces, cells = tet_faces.voxel_faces(n2, n1, n0, k, k + 1, k, positive)
-            ctx.count("voxels", (n1 - 1) * (n2 - 1))
-            yield from _frag_batches(self.plan, pts, np.ascontiguousarray(vals.ravel()),
-                                     faces, cells, ctx)
+            scalar = np.ascontiguousarray(vals.ravel())
+            for p, off, c in self._images(ctx):
+                c.count("voxels", (n1 - 1) * (n2 - 1))
+                for b in _frag_batches(p, pts, scalar, faces, cells, c):
+                    yield _shifted(b, off)
 
     def _bricks(self, split: LayerSplit, ctx: TaskContext) -> Iterator[Batch]:
-        p = self.plan
-        rp = p.render
+        """Ray-cast the split's bricks, a layer of bricks at a time; a
+        many-view task casts each layer into every image before the next (the
+        layer read once, from the page cache for the later images)."""
         g = split.grid
         n0, n1, n2 = g.shape
         B = split.brick
-        cam = p.camera
         axis_world = g.axis_world
         inv_sp = 1.0 / np.asarray(g.spacing, np.float64)
         org = np.asarray(g.origin, np.float64)
         top = np.array([n2 - 1, n1 - 1, n0 - 1], np.float64)
         data, a, b = g.samples()
         C = SKIP_CELL
+        cams = [p.camera for p in self.plans]
         for kb in range(split.k0, split.k1, B):
             ke = min(kb + B, split.k1)
-            layer: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-            for jb in range(0, n1 - 1, B):
-                je = min(jb + B, n1 - 1)
-                for ib in range(0, n2 - 1, B):
-                    ie = min(ib + B, n2 - 1)
-                    ctx.count("bricks", 1)
-                    if not p.opaque[kb // C:-(-ke // C), jb // C:-(-je // C),
-                                    ib // C:-(-ie // C)].any():
-                        ctx.count("bricks_empty", 1)  # never read
-                        continue
-                    box_lo = np.array([ib, jb, kb], np.float64)
-                    box_hi = np.array([ie, je, ke], np.float64)
-                    rect = _screen_rect(cam, g, box_lo, box_hi, rp)
-                    if rect[0] >= rect[1] or rect[2] >= rect[3]:
-                        continue
-                    # the brick's own samples, by byte range (a memory map's pages)
-                    sub = np.ascontiguousarray(data[kb:ke + 1, jb:je + 1, ib:ie + 1])
-                    ctx.advance(sub.nbytes)
-                    keys, dep, rgba, taken = raycast.cast_brick(
-                        sub.reshape(-1), sub.shape[2], sub.shape[1], sub.shape[0], box_lo, a, b,
-                        box_lo, box_hi, top, p.cam, axis_world, inv_sp, org, rect, rp.W, rp.H,
-                        rp.T, rp.ntx, *p.cast_args())
-                    ctx.count("rays", int((rect[1] - rect[0]) * (rect[3] - rect[2])))
-                    ctx.count("ray_samples", taken)
-                    ctx.count("partials", len(keys))
-                    if len(keys):
-                        layer.append((keys, dep, rgba))
-            if layer:  # one block per tile for the brick layer
-                yield partial_blocks(rp, np.concatenate([k for k, _, _ in layer]),
-                                     np.concatenate([d for _, d, _ in layer]),
-                                     np.concatenate([r for _, _, r in layer]))
+            read: set[tuple[int, int]] = set()
+            for i, (p, off, c) in enumerate(self._images(ctx)):
+                rp = p.render
+                cast_args = p.cast_args()
+                layer: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+                for jb in range(0, n1 - 1, B):
+                    je = min(jb + B, n1 - 1)
+                    for ib in range(0, n2 - 1, B):
+                        ie = min(ib + B, n2 - 1)
+                        c.count("bricks", 1)
+                        if not p.opaque[kb // C:-(-ke // C), jb // C:-(-je // C),
+                                        ib // C:-(-ie // C)].any():
+                            c.count("bricks_empty", 1)  # never read
+                            continue
+                        box_lo = np.array([ib, jb, kb], np.float64)
+                        box_hi = np.array([ie, je, ke], np.float64)
+                        rect = _screen_rect(cams[i], g, box_lo, box_hi, rp)
+                        if rect[0] >= rect[1] or rect[2] >= rect[3]:
+                            continue
+                        # the brick's own samples, by byte range (a memory map's pages)
+                        sub = np.ascontiguousarray(data[kb:ke + 1, jb:je + 1, ib:ie + 1])
+                        if (jb, ib) not in read:
+                            read.add((jb, ib))
+                            _read(ctx, sub.nbytes)
+                        keys, dep, rgba, taken = raycast.cast_brick(
+                            sub.reshape(-1), sub.shape[2], sub.shape[1], sub.shape[0], box_lo,
+                            a, b, box_lo, box_hi, top, p.cam, axis_world, inv_sp, org, rect,
+                            rp.W, rp.H, rp.T, rp.ntx, *cast_args)
+                        c.count("rays", int((rect[1] - rect[0]) * (rect[3] - rect[2])))
+                        c.count("ray_samples", taken)
+                        c.count("partials", len(keys))
+                        if len(keys):
+                            layer.append((keys, dep, rgba))
+                if layer:  # one block per tile for the brick layer
+                    yield _shifted(partial_blocks(rp, np.concatenate([k for k, _, _ in layer]),
+                                                  np.concatenate([d for _, d, _ in layer]),
+                                                  np.concatenate([r for _, _, r in layer])),
+                                   off)
 
 
 def _leaf_windows(p: VolumePlan, pts: np.ndarray, faces: np.ndarray, box: np.ndarray,
@@ -1049,53 +1127,93 @@ def _mesh_leaves(inp: _Input, memory: int, tmp_dir: str | None) -> tuple[_Input,
                   name=inp.name, scalar_name=inp.scalar_name), tmp
 
 
-def _ray_splits(g: GridVolume, rp: RenderPlan) -> list[RaySplit]:
-    """One image-space task: all bands of :data:`RAY_BAND` sample rows, cast
+def _ray_splits(g: GridVolume, W: int, H: int) -> list[RaySplit]:  # noqa: N803 - samples
+    """One image-space task: all bands of :data:`RAY_BAND` sample rows of a
+    ``W x H``-sample image, cast
     by the task's threads (dealt round-robin: load balance). One process
     maps the volume once; two processes each mapping and faulting in the
     same pages ran 40 % slower per sample on a 512^3 grid."""
-    bands = np.array([(0, rp.W, y, min(rp.H, y + RAY_BAND)) for y in range(0, rp.H, RAY_BAND)],
+    bands = np.array([(0, W, y, min(H, y + RAY_BAND)) for y in range(0, H, RAY_BAND)],
                      np.int64)
     return [RaySplit(0, g, bands, int(np.prod(g.shape)) * np.dtype(g.dtype).itemsize)]
 
 
-def build_volume_job(
-    input: Any,
-    output: str,
-    scalar: str | None = None,
-    tf: Any = "auto",
-    method: str | None = None,
-    size: tuple[int, int] = (512, 512),
-    supersample: int = 1,
-    azimuth: float | None = None,
-    elevation: float | None = None,
-    zoom: float = 1.0,
-    ortho: bool = False,
-    *,
-    fov: float = 30.0,
-    up: str | None = None,
-    front: str | None = None,
-    camera: Camera | None = None,
-    background: Any = None,
-    tile: int | None = None,
-    step: float | None = None,
-    brick: int = DEFAULT_BRICK,
-    exact: bool = False,
-    faces_per_split: int | None = None,
-    layers_per_split: int | None = None,
-    spacing: Any = None,
-    origin: Any = None,
-    axes: str | None = None,
-    workers: int | None = None,
-    reducers: int | None = None,
-    memory: int | None = None,
-    overwrite: bool = False,
-    tmp_dir: str | None = None,
-) -> tuple[Job, VolumePlan]:
-    """Validate the options and build the volume render job (parameters as
-    :func:`volume_render`)."""
-    from mrviz.io.atomic import check_outputs, image_outputs, input_files
+@dataclass
+class VolumeSetup:
+    """What every image of one volume input shares, planned once (the input
+    opened, the method chosen, a grid's blocks scanned): a single render
+    plans one view of it (:func:`plan_volume_view`), a many-view job many
+    (:mod:`mrviz.jobs.volume_views`)."""
 
+    inp: _Input
+    seen: _Input  # a mesh's points before its leaves (which may be on disk): the framing
+    method: str
+    choice: str
+    width: int
+    height: int
+    ss: int
+    kind: str
+    background: Any
+    workers: int
+    memory: int
+    diag: float
+    step: float
+    exact: bool
+    tile: int | None
+    reducers: int | None
+    ortho: bool
+    fov: float
+    up: str | None
+    front: str | None
+    why: str
+    camera: Camera | None
+    blocks: tuple | None
+    rng: tuple | None
+    splits: list
+    estimate: dict
+    est_bytes: float | None  # None: from each view's camera (mesh faces)
+    faces_pick: np.ndarray | None = None  # mesh faces: sample points for the estimate
+    nfaces: int = 0
+    temporary: str | None = None
+    histogram: Any = None
+
+
+class _Once:
+    """A function of no arguments called at most once (its value kept)."""
+
+    def __init__(self, fn: Any):
+        self.fn, self.done, self.value = fn, False, None
+
+    def __call__(self) -> Any:
+        if not self.done:
+            self.value, self.done = self.fn(), True
+        return self.value
+
+
+@dataclass
+class VolumeShade:
+    """One transfer function resolved for a :class:`VolumeSetup`."""
+
+    tfun: Any
+    res: Any  # mrviz.kernels.transfer.ResolvedTF, or None (resolved in the map task)
+    shade: GridShade | None
+    report: dict
+
+
+def check_tf(tf: Any) -> Any:
+    """The transfer function ``tf`` names, or None for a preset placed on the
+    data (built once its histogram is known); :class:`InputError` when it
+    names nothing."""
+    try:
+        return None if tf_presets.is_named(tf) else tf_presets.choose(tf)
+    except ValueError as e:
+        raise InputError(f"--tf: {e}") from None
+
+
+def check_image_options(size: Any, supersample: int, zoom: float, method: str | None,
+                        tile: int | None, brick: int, step: float | None
+                        ) -> tuple[int, int, int]:
+    """``(width, height, supersample)`` once the image options are valid."""
     try:
         w, h = (int(v) for v in size)
     except (TypeError, ValueError):
@@ -1118,22 +1236,24 @@ def build_volume_job(
         raise InputError(f"--brick: must be at least 1 voxel, got {brick}")
     if step is not None and not (math.isfinite(step) and step > 0):
         raise InputError(f"--step: must be positive, got {step}")
-    ext = os.path.splitext(str(output))[1].lower()
-    if ext not in (".png", ".dzi"):
-        raise InputError(f"{output}: output must end in .png or .dzi")
-    kind = ext[1:]
-    if kind == "png" and w * h > PNG_MAX_PIXELS:
-        raise InputError(f"{output}: {w}x{h} is too large for one PNG; write a .dzi instead")
-    check_outputs(image_outputs(output), input_files(input, tf), overwrite)
-    bg = parse_background(background)
-    try:  # a preset is built once the data's histogram is known
-        tfun = None if tf_presets.is_named(tf) else tf_presets.choose(tf)
-    except ValueError as e:
-        raise InputError(f"--tf: {e}") from None
+    return w, h, ss
 
+
+def volume_setup(input: Any, kind: str, w: int, h: int, ss: int, scalar: str | None = None,
+                 method: str | None = None, *, ortho: bool = False, fov: float = 30.0,
+                 up: str | None = None, front: str | None = None,
+                 camera: Camera | None = None, background: Any = None,
+                 tile: int | None = None, step: float | None = None,
+                 brick: int = DEFAULT_BRICK, exact: bool = False,
+                 faces_per_split: int | None = None, layers_per_split: int | None = None,
+                 spacing: Any = None, origin: Any = None, axes: str | None = None,
+                 workers: int | None = None, reducers: int | None = None,
+                 memory: int | None = None, tmp_dir: str | None = None) -> VolumeSetup:
+    """Open the input, choose the method, scan a grid's blocks and cut the
+    splits: everything of a volume render but the transfer function
+    (:func:`shade_volume`) and the view (:func:`plan_volume_view`)."""
+    bg = parse_background(background)
     inp = _open(input, scalar, spacing, origin, axes)
-    if tfun is None:
-        tfun = tf_presets.choose(tf, lambda: _scalar_histogram(inp))
     if workers is None:
         workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
             os.cpu_count() or 1)
@@ -1153,9 +1273,7 @@ def build_volume_job(
         inp, temporary = _mesh_leaves(inp, mem, tmp_dir)
     b = inp.bounds
     diag = float(np.linalg.norm(b[1] - b[0]))
-    view = None
-    shade = None
-    res, rng, blocks = None, None, None
+    rng, blocks = None, None
     if inp.kind == "grid" and (method != "rays" or int(np.prod(inp.grid.shape))
                                * inp.grid.dtype.itemsize <= VISIBLE_SCAN_BYTES):
         # the sort-last and faces splits need the blocks here; image space
@@ -1163,36 +1281,24 @@ def build_volume_job(
         # frame what the transfer function shows and report it)
         blocks = inp.grid.scan_blocks(SKIP_CELL)[:2]
         rng = _block_range(*blocks)
-    if inp.kind == "grid" and method != "rays":
-        step_ = step if step is not None else 0.5 * float(min(inp.grid.spacing))
-        shade = shade_grid(inp.name, tfun, diag, float(step_), *blocks)
-        res = transfer.ResolvedTF(shade.xs, shade.rgb, shade.sigma)
     elif inp.kind != "grid":
         rng = inp.scalar_range
-        res = tfun.resolve(rng, diag)
-    elif rng is not None:
-        res = tfun.resolve(rng, diag)
-    tf_report = tf_summary(tfun, inp.scalar_name, rng, diag)
-    if camera is None:
-        why = "given"
-        if up is None:
-            up, front, why = _input_up(inp, front)
-        camera = Camera.around(b, w, h, azimuth=azimuth, elevation=elevation, zoom=zoom,
-                               ortho=ortho, fov=fov, up=up, front=front,
-                               points=_visible_points(seen_inp, res, blocks))
-        view = view_summary(up, why, azimuth, elevation)
-    else:
-        camera = camera.resized(w, h)
+    why = "given"
+    if camera is None and up is None:
+        up, front, why = _input_up(inp, front)
 
     estimate: dict[str, Any] = {"method_choice": choice}
+    pick, nfaces = None, 0
+    est_bytes: float | None
     if inp.kind == "tetsfile":
         tf = inp.tets
         period = 1
         if method == "cells":
             period = max(1, -(-LEAF_TASKS_PER_WORKER * max(1, workers) // len(tf.leaves)))
         own = getattr(tf, "only", None)  # leaves in memory: a split holds its own
-        splits = [LeafSplit(len(tf.leaves) * ph + i, own([i]) if own else tf, [i], mem, period,
-                            ph) for ph in range(period) for i in range(len(tf.leaves))]
+        splits: list = [LeafSplit(len(tf.leaves) * ph + i, own([i]) if own else tf, [i], mem,
+                                  period, ph) for ph in range(period)
+                        for i in range(len(tf.leaves))]
         npix = float(w * h * ss * ss)
         if method == "cells":
             est = npix * max(1.0, len(tf.leaves) ** (1.0 / 3.0)) * 1.5
@@ -1209,10 +1315,10 @@ def build_volume_job(
         per = int(faces_per_split or max(4096, min(1 << 20, -(-len(faces) // (2 * workers)))))
         splits = [FaceSplit(i, pts, sca, faces[s:s + per], cells[s:s + per])
                   for i, s in enumerate(range(0, len(faces), per))]
-        pick = faces[np.linspace(0, len(faces) - 1, min(len(faces), 4096)).astype(np.int64)]
-        est = estimate_fragments(camera, ss, pts[pick].astype(np.float32), len(faces))
-        est_bytes = est * (8 + tet_faces.FACE_FRAG_DTYPE.itemsize)
-        estimate.update(fragments=est, faces=len(faces), cells=len(inp.mesh.tets),
+        sel = faces[np.linspace(0, len(faces) - 1, min(len(faces), 4096)).astype(np.int64)]
+        pick, nfaces = pts[sel].astype(np.float32), len(faces)
+        est_bytes = None  # from each view's camera
+        estimate.update(faces=len(faces), cells=len(inp.mesh.tets),
                         degenerate_cells=degenerate)
     else:
         g = inp.grid
@@ -1231,6 +1337,7 @@ def build_volume_job(
             est = float(w * h * ss * ss)
             est_bytes = est * 4 * PARTIAL_WORDS
             estimate.update(partials=est)
+            splits = _ray_splits(g, w * ss, h * ss)
         else:
             splits = _grid_splits(g, int(brick), int(layers_per_split or
                                                      max(1, -(-nl // (4 * workers)))))
@@ -1240,32 +1347,144 @@ def build_volume_job(
             estimate.update(fragments=est, voxels=nv)
     if step is None:
         step = 0.5 * float(min(inp.grid.spacing)) if inp.kind == "grid" else 0.0
-    tile_px, block, nred = image_tiles.choose_tile_and_reducers(
-        w, h, ss, kind, est_bytes, workers, mem, tile, reducers)
-    shading = raster.Shading(camera.eye, camera.forward, ortho=camera.ortho)
-    rp = RenderPlan(w, h, ss, tile_px, camera.matrix(), shading, "volume", 0.0, 0, kind,
-                       block, nred, bg, None, camera.to_dict())
-    if method == "rays":  # resolved in the map task
-        plan = VolumePlan(rp, method, None, None, None, _camera_array(camera), float(step),
-                          exact=bool(exact), tf=tfun, diag=diag, name=inp.name,
-                          threads=max(1, int(workers)))
-        splits = _ray_splits(inp.grid, rp)
+    return VolumeSetup(inp, seen_inp, method, choice, w, h, ss, kind, bg, int(workers), mem,
+                       diag, float(step), bool(exact), tile, reducers, bool(ortho),
+                       float(fov), up, front, why, camera, blocks, rng, splits, estimate,
+                       est_bytes, pick, nfaces, temporary)
+
+
+def shade_volume(setup: VolumeSetup, tf: Any) -> VolumeShade:
+    """Resolve the transfer function ``tf`` over the input's data: a grid's
+    table and empty blocks (unless its image-space map task resolves it)."""
+    inp = setup.inp
+    tfun = check_tf(tf)
+    if tfun is None:
+        if setup.histogram is None:  # one histogram for every preset placed on the data
+            setup.histogram = _Once(lambda: _scalar_histogram(setup.seen))
+        tfun = tf_presets.choose(tf, setup.histogram)
+    res, shade = None, None
+    if inp.kind == "grid" and setup.method != "rays":
+        shade = shade_grid(inp.name, tfun, setup.diag, setup.step, *setup.blocks)
+        res = transfer.ResolvedTF(shade.xs, shade.rgb, shade.sigma)
+    elif inp.kind != "grid" or setup.rng is not None:
+        res = tfun.resolve(setup.rng, setup.diag)
+    return VolumeShade(tfun, res, shade, tf_summary(tfun, inp.scalar_name, setup.rng,
+                                                    setup.diag))
+
+
+@dataclass
+class VolumeViewPlan:
+    """One image's plan: the :class:`VolumePlan`, the report's view and estimate."""
+
+    plan: VolumePlan
+    view: dict | None
+    estimate: dict
+    shuffle_bytes: float = 0.0
+
+
+def plan_volume_view(setup: VolumeSetup, vs: VolumeShade, azimuth: float | None = None,
+                     elevation: float | None = None, zoom: float = 1.0) -> VolumeViewPlan:
+    """The plan of one image of ``setup`` through the transfer function ``vs``
+    (the camera framed on what it shows, tiles and reducers), as its single
+    render plans it."""
+    st, inp = setup, setup.inp
+    w, h, ss = st.width, st.height, st.ss
+    view = None
+    if st.camera is None:
+        camera = Camera.around(inp.bounds, w, h, azimuth=azimuth, elevation=elevation,
+                               zoom=zoom, ortho=st.ortho, fov=st.fov, up=st.up, front=st.front,
+                               points=_visible_points(st.seen, vs.res, st.blocks))
+        view = view_summary(st.up, st.why, azimuth, elevation)
     else:
-        plan = VolumePlan(rp, method, res.xs, res.rgb, res.sigma, _camera_array(camera),
-                          float(step), exact=bool(exact), name=inp.name)
-    if shade is not None:
-        plan.table, plan.opaque = shade.table, shade.opaque
+        camera = st.camera.resized(w, h)
+    estimate = dict(st.estimate)
+    est_bytes = st.est_bytes
+    if est_bytes is None:  # mesh faces: from this view
+        est = estimate_fragments(camera, ss, st.faces_pick, st.nfaces)
+        est_bytes = est * (8 + tet_faces.FACE_FRAG_DTYPE.itemsize)
+        estimate = {"method_choice": estimate["method_choice"], "fragments": est} | {
+            k: v for k, v in estimate.items() if k != "method_choice"}
+    tile_px, block, nred = image_tiles.choose_tile_and_reducers(
+        w, h, ss, st.kind, est_bytes, st.workers, st.memory, st.tile, st.reducers)
+    shading = raster.Shading(camera.eye, camera.forward, ortho=camera.ortho)
+    rp = RenderPlan(w, h, ss, tile_px, camera.matrix(), shading, "volume", 0.0, 0, st.kind,
+                    block, nred, st.background, None, camera.to_dict())
+    if st.method == "rays":  # resolved in the map task
+        plan = VolumePlan(rp, st.method, None, None, None, _camera_array(camera), st.step,
+                          exact=st.exact, tf=vs.tfun, diag=st.diag, name=inp.name,
+                          threads=max(1, st.workers))
+    else:
+        res = vs.res
+        plan = VolumePlan(rp, st.method, res.xs, res.rgb, res.sigma, _camera_array(camera),
+                          st.step, exact=st.exact, name=inp.name)
+    if vs.shade is not None:
+        plan.table, plan.opaque = vs.shade.table, vs.shade.opaque
         estimate["blocks_transparent"] = int((plan.opaque == 0).sum())
         estimate["blocks"] = int(plan.opaque.size)
+    return VolumeViewPlan(plan, view, estimate, float(est_bytes))
+
+
+def drop_temporary(setup: VolumeSetup) -> None:
+    """Remove the mesh leaves ``setup`` wrote to disk, if any."""
+    if setup.temporary:
+        import shutil
+
+        shutil.rmtree(setup.temporary, ignore_errors=True)
+
+
+def build_volume_job(
+    input: Any,
+    output: str,
+    scalar: str | None = None,
+    tf: Any = "auto",
+    method: str | None = None,
+    size: tuple[int, int] = (512, 512),
+    supersample: int = 1,
+    azimuth: float | None = None,
+    elevation: float | None = None,
+    zoom: float = 1.0,
+    ortho: bool = False,
+    *,
+    overwrite: bool = False,
+    brick: int = DEFAULT_BRICK,
+    step: float | None = None,
+    tile: int | None = None,
+    **options: Any,
+) -> tuple[Job, VolumePlan]:
+    """Validate the options and build the volume render job (parameters as
+    :func:`volume_render`)."""
+    from mrviz.io.atomic import check_outputs, image_outputs, input_files
+
+    w, h, ss = check_image_options(size, supersample, zoom, method, tile, brick, step)
+    ext = os.path.splitext(str(output))[1].lower()
+    if ext not in (".png", ".dzi"):
+        raise InputError(f"{output}: output must end in .png or .dzi")
+    kind = ext[1:]
+    if kind == "png" and w * h > PNG_MAX_PIXELS:
+        raise InputError(f"{output}: {w}x{h} is too large for one PNG; write a .dzi instead")
+    check_outputs(image_outputs(output), input_files(input, tf), overwrite)
+    parse_background(options.get("background"))
+    check_tf(tf)
+    setup = volume_setup(input, kind, w, h, ss, scalar, method, ortho=ortho, brick=brick,
+                         step=step, tile=tile, **options)
+    try:
+        vs = shade_volume(setup, tf)
+        vv = plan_volume_view(setup, vs, azimuth, elevation, zoom)
+    except BaseException:
+        drop_temporary(setup)
+        raise
+    plan = vv.plan
+    rp = plan.render
     st = Step("volume-render", VolumeMap(plan), plan.value_dtype,
-              image_tiles.TilePartitionerFactory(rp, tile_keys=method in ("bricks", "rays")),
+              image_tiles.TilePartitionerFactory(rp, tile_keys=setup.method in ("bricks",
+                                                                                "rays")),
               VolumeReduce(plan))
-    job = Job("volume-render", ListSource(splits), [st], output=str(output),
+    job = Job("volume-render", ListSource(setup.splits), [st], output=str(output),
               publish=image_tiles.TilePublish(rp), output_kind=kind, overwrite=overwrite)
-    job.estimate = estimate  # type: ignore[attr-defined]
-    job.view = view  # type: ignore[attr-defined]
-    job.temporary = temporary  # type: ignore[attr-defined]
-    job.tf = tf_report  # type: ignore[attr-defined]
+    job.estimate = vv.estimate  # type: ignore[attr-defined]
+    job.view = vv.view  # type: ignore[attr-defined]
+    job.temporary = setup.temporary  # type: ignore[attr-defined]
+    job.tf = vs.report  # type: ignore[attr-defined]
     return job, plan
 
 
