@@ -5,11 +5,16 @@ from one in-memory copy, on the same soup, cameras and image size.
 The soup is the tiled bunny lattice (12.47 M triangles for ``--triangles
 10000000``, written once in ``--workdir`` by :func:`_common.tiled_bunny_soup`).
 
-* ``mrviz one job``: ``mrviz render SOUP -o OUT.cdb --orbit N`` in a fresh
-  process, as a user times it; the report gives how often the input was read
+Every ``mrviz`` command is timed from the shell as a user types it, through a
+warm server of this run (started before the timings and stopped after,
+:func:`_common.commands_server`), or with ``--no-server`` each in its own
+process (``MRVIZ_SERVER=0``); the output says which.
+
+* ``mrviz one job``: ``mrviz render SOUP -o OUT.cdb --orbit N``, as a user
+  times it; the report gives how often the input was read
   (``views.bytes_read`` against the soup's size; the map's ``bytes_in``).
 * ``mrviz separate``: ``mrviz render SOUP -o vK.png --azimuth PHI`` for each
-  view, each a fresh process (``--separate K``: time K of them and scale to N,
+  view, each its own command (``--separate K``: time K of them and scale to N,
   said so in the output).
 * ``VTK``: a child process reads the soup once into a ``vtkPolyData``, then per
   view sets the camera (mrviz's, from the same plan), renders offscreen
@@ -18,6 +23,14 @@ The soup is the tiled bunny lattice (12.47 M triangles for ``--triangles
   start of the read to the last PNG.
 * the per-view cost: (one job of N views - one job of 1 view) / (N - 1)
   against the 1-view job.
+
+``--part volume``: the same three for ``mrviz volume-render`` of the head MRI
+(``t1_head_256.nii.gz``, bench_volume_render's grey ramp, VTK opacity 0 -> 0.5
+per unit length): ``-o OUT.cdb --orbit N`` in one command against N separate
+``mrviz volume-render --azimuth PHI`` commands, and against VTK's fastest CPU
+mapper for it in bench_volume_render (``vtkFixedPointVolumeRayCastMapper``, 2
+threads, the same sample distance, mrviz's cameras) rendering the N views from
+one in-memory copy, a child process timed from the read to the last PNG.
 
 Usage::
 
@@ -39,7 +52,7 @@ import tempfile
 import time
 
 import numpy as np
-from _common import tiled_bunny_soup, uptime, vtk_offscreen
+from _common import commands_server, tiled_bunny_soup, uptime, vtk_offscreen
 
 
 def cameras(soup: str, views: int, size: int) -> list[dict]:
@@ -185,7 +198,7 @@ def movie(soup: str, frames: int, w: int, h: int, workers: int, work: str,
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--part", choices=["orbit", "separate", "vtk", "iso", "movie"],
+    ap.add_argument("--part", choices=["orbit", "separate", "vtk", "iso", "movie", "volume"],
                     action="append", help="what to run (default: orbit, separate, vtk); "
                     "each part is one bench invocation of a few minutes")
     ap.add_argument("--triangles", type=int, default=10_000_000)
@@ -196,7 +209,8 @@ def main() -> None:
     ap.add_argument("--separate", type=int, default=None, metavar="K",
                     help="time K separate commands and scale to --views (default: all)")
     ap.add_argument("--no-server", action="store_true",
-                    help="MRVIZ_SERVER=0: every command a fresh process without the warm server")
+                    help="MRVIZ_SERVER=0: every command a fresh process (default: through a "
+                         "warm server of this run, started before the timings)")
     ap.add_argument("--volume", default=None, help="iso: a raw float32 field (with sidecar); "
                     "default: the 512^3 mixing layer of bench_isosurface, written once")
     ap.add_argument("--levels", type=int, default=8, help="iso: isovalues (default 8)")
@@ -209,11 +223,18 @@ def main() -> None:
                                                         tempfile.gettempdir()))
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args()
-    parts = a.part or ["orbit", "separate", "vtk"]
     if a.quick:
         a.triangles, a.views, a.size = 1_000_000, 8, 512
-    env = {"MRVIZ_SERVER": "0"} if a.no_server else None
-    how = "MRVIZ_SERVER=0 (fresh processes)" if a.no_server else "the mrviz command as installed"
+    os.makedirs(a.workdir, exist_ok=True)
+    with commands_server(a.no_server, a.workdir) as how:
+        run(a, how)
+
+
+def run(a: argparse.Namespace, how: str) -> None:
+    """The parts asked for, every command through ``how`` (the run's own warm
+    server, or fresh processes: :func:`_common.commands_server`)."""
+    parts = a.part or ["orbit", "separate", "vtk"]
+    env = None  # MRVIZ_SERVER as commands_server set it
     work = tempfile.mkdtemp(prefix="bench-views-", dir=a.workdir)
     soup = a.soup or os.path.join(a.workdir, f"bunny_tiled_{a.triangles}.soup")
     if set(parts) & {"orbit", "separate", "vtk", "movie"}:
@@ -283,6 +304,8 @@ def main() -> None:
                  if k != n else "")
               + f"; one job is {r['separate'] / r['one_job']:.2f}x faster; load {uptime()}",
               flush=True)
+    if "volume" in parts:
+        volume_part(a, work, env, how)
     if "movie" in parts:
         w, h = (int(x) for x in a.movie_size.split("x"))
         wall, rep = movie(soup, a.frames, w, h, a.workers, work, env, a.memory)
@@ -294,8 +317,139 @@ def main() -> None:
     shutil.rmtree(work, ignore_errors=True)
 
 
+def vtk_volume_child(tf_json: str, cams_json: str, size: int, step: float, out_dir: str
+                     ) -> None:
+    """Read the head MRI once into a vtkImageData, then render each view
+    with vtkFixedPointVolumeRayCastMapper (2 threads) and write its PNG."""
+    t0 = time.perf_counter()
+    import vtk
+    from bench_volume_render import HEAD, _vtk_props, vtk_image
+
+    from mrviz.io.volume import open_volume
+    from mrviz.kernels import transfer
+
+    vol = open_volume(HEAD)
+    arr = np.asarray(vol.memmap())
+    rng = (float(arr.min()), float(arr.max()))
+    data = vtk_image(arr, vol.array_spacing())
+    del arr
+    res = transfer.get(tf_json).resolve(rng, 1.0)
+    vtk.vtkMultiThreader.SetGlobalMaximumNumberOfThreads(2)
+    mapper = vtk.vtkFixedPointVolumeRayCastMapper()
+    mapper.SetInputData(data)
+    mapper.SetSampleDistance(step)
+    mapper.AutoAdjustSampleDistancesOff()
+    mapper.SetImageSampleDistance(1.0)
+    v = vtk.vtkVolume()
+    v.SetMapper(mapper)
+    v.SetProperty(_vtk_props(res))
+    ren = vtk.vtkRenderer()
+    ren.SetBackground(0, 0, 0)
+    ren.AddVolume(v)
+    win = vtk.vtkRenderWindow()
+    win.SetOffScreenRendering(1)
+    win.AddRenderer(ren)
+    win.SetSize(size, size)
+    t_load = time.perf_counter() - t0
+    for i, cd in enumerate(json.load(open(cams_json))):
+        c = ren.GetActiveCamera()
+        c.SetPosition(*cd["eye"])
+        c.SetFocalPoint(*cd["target"])
+        c.SetViewUp(*cd["up"])
+        c.SetViewAngle(cd["fov"])
+        ren.ResetCameraClippingRange()
+        win.Render()
+        grab = vtk.vtkWindowToImageFilter()
+        grab.SetInput(win)
+        grab.ReadFrontBufferOff()
+        grab.Update()
+        w = vtk.vtkPNGWriter()
+        w.SetFileName(os.path.join(out_dir, f"vtk_{i:04d}.png"))
+        w.SetInputConnection(grab.GetOutputPort())
+        w.Write()
+    print(json.dumps({"load": t_load, "total": time.perf_counter() - t0,
+                      "mapper": "vtkFixedPointVolumeRayCastMapper"}))
+
+
+def volume_part(a: argparse.Namespace, work: str, env: dict | None, how: str) -> None:
+    """The head MRI's orbit: one command, separate commands, VTK (see the
+    module's docstring)."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from bench_volume_render import HEAD, grey_tf
+
+    from mrviz.io.volume import open_volume
+    from mrviz.jobs.views import view_list
+    from mrviz.jobs.volume_views import build_volume_views_job
+
+    arr = np.asarray(open_volume(HEAD).memmap())
+    tf = grey_tf(os.path.join(work, "grey.json"), float(arr.min()), float(arr.max()))
+    del arr
+    n, size = a.views, a.size
+    common = ["--tf", tf, "--size", f"{size}x{size}", "--workers", str(a.workers),
+              "--background", "black", "--no-progress", "--overwrite"]
+    print(f"volume {HEAD}: 256^3 uint8; {n} views of {size}^2 on {a.workers} workers, "
+          f"grey ramp; {how}; load {uptime()}", flush=True)
+    cli(["volume-render", HEAD, "-o", os.path.join(work, "w.cdb"), "--orbit", "2",
+         *common[:2], "--size", "64x64", "--no-progress", "--overwrite"], env)  # warm
+    walls = {}
+    for k in (1, n):
+        out = os.path.join(work, f"vol{k}.cdb")
+        walls[k] = cli(["volume-render", HEAD, "-o", out, "--orbit", str(k), *common], env)
+        rep = json.load(open(out + ".report.json"))
+        shutil.copy(os.path.join(out, "image", "000000.png"), os.path.join(work, "vfirst.png"))
+        shutil.rmtree(out, ignore_errors=True)
+    t1, tn = walls[1], walls[n]
+    v = rep["views"]
+    per = (tn - t1) / max(1, n - 1)
+    print(f"mrviz volume-render, one command, 1 view: {t1:.2f} s; {n} views: {tn:.2f} s "
+          f"({tn / n:.3f} s a view; each extra view {per:.3f} s = {per / t1:.2f}x the 1-view "
+          f"command); job wall {rep['wall']:.2f} s; method {rep['volume_render']['method']}; "
+          f"the volume read {v['input_reads']:.2f} times; peak RSS "
+          f"{(rep.get('peak_rss') or 0) / 2**20:,.0f} MiB; load {uptime()}", flush=True)
+    k = a.separate or n
+    sep = []
+    for i in np.linspace(0, n - 1, k).round().astype(int):
+        png = os.path.join(work, f"vsep_{i}.png")
+        sep.append(cli(["volume-render", HEAD, "-o", png, "--azimuth", repr(360.0 * int(i) / n),
+                        *common], env))
+        os.remove(png)
+        os.remove(png + ".report.json")
+    total = sum(sep) * n / len(sep)
+    what = "" if k == n else f" (scaled from {k}: {', '.join(f'{w:.2f}' for w in sep)})"
+    print(f"mrviz {n} separate volume-render commands: {total:.2f} s{what}, {total / n:.2f} s "
+          f"each; one command ({tn:.2f} s) is {total / tn:.2f}x faster; load {uptime()}",
+          flush=True)
+    _, vplan, images, _ = build_volume_views_job(HEAD, os.path.join(work, "c.cdb"),
+                                                 view_list(orbit=n), tf=tf, size=(size, size))
+    cj = os.path.join(work, "vcams.json")
+    json.dump([p.camera for p in vplan.plans], open(cj, "w"))
+    out = os.path.join(work, "vtk_vol")
+    os.makedirs(out, exist_ok=True)
+    t = time.perf_counter()
+    p = subprocess.run([sys.executable, __file__, "--vtk-volume-child", tf, cj, str(size),
+                        repr(images[0].plan.step), out], capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    if p.returncode:
+        raise SystemExit(f"VTK volume child failed:\n{p.stderr[-2000:]}")
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    from mrviz.io.image import read_png
+
+    diff = np.abs(read_png(os.path.join(out, "vtk_0000.png"))[..., :3].astype(int)
+                  - read_png(os.path.join(work, "vfirst.png"))[..., :3].astype(int)).mean()
+    shutil.rmtree(out, ignore_errors=True)
+    print(f"VTK {r['mapper']}, one in-memory copy, {n} views + PNG: {wall:.2f} s (load "
+          f"{r['load']:.2f} s, render+write {(r['total'] - r['load']) / n:.3f} s a view; "
+          f"view 0 differs from mrviz's by {diff:.2f}/255 mean |RGB|); "
+          f"mrviz one command ({tn:.2f} s) is {wall / tn:.2f}x faster; load {uptime()}",
+          flush=True)
+
+
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--vtk-child":
         vtk_child(sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5])
+    elif len(sys.argv) > 1 and sys.argv[1] == "--vtk-volume-child":
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        vtk_volume_child(sys.argv[2], sys.argv[3], int(sys.argv[4]), float(sys.argv[5]),
+                         sys.argv[6])
     else:
         main()
