@@ -9,6 +9,7 @@ bytes or an independent truth."""
 from __future__ import annotations
 
 import itertools
+import json
 import os
 import re
 import signal
@@ -486,3 +487,127 @@ def test_sigterm_mid_job_exits_143_and_stops_its_own_cluster(tmp_path, data_dir,
     while alive() and time.monotonic() < deadline:
         time.sleep(0.1)
     assert alive() == [], "cluster processes left running"
+    if served:  # the server's Dask host runs the next command, on a new cluster
+        _small_soup(tmp_path / "s.soup")
+        args = ["render", "s.soup", "--size", "64x48", "--no-progress"]
+        ref = _cli([*args, "-o", "ref.png", "--engine", "inline"], tmp_path, MRVIZ_SERVER="0")
+        assert ref.returncode == 0, ref.stderr
+        r = subprocess.run([sys.executable, "-m", "mrviz.cli", *args, "-o", "next.png",
+                            "--engine", "dask", "--workers", "2"], cwd=tmp_path,
+                           env=_env(tmp, MRVIZ_SERVER="1"), capture_output=True, text=True,
+                           timeout=300)
+        assert r.returncode == 0, r.stderr
+        assert (tmp_path / "next.png").read_bytes() == (tmp_path / "ref.png").read_bytes()
+
+
+# --------------------------------------------------------------------------- kept warm
+
+
+def _small_soup(path, n=600, seed=4) -> None:
+    rng = np.random.default_rng(seed)
+    c = rng.random((n, 1, 3)).astype(np.float32)
+    write_soup(str(path), c + 0.04 * rng.standard_normal((n, 3, 3)).astype(np.float32))
+
+
+OWN_CLUSTER_JOBS = textwrap.dedent("""
+    # three jobs on this process's own LocalCluster, each from its own directory
+    # with its own $MRVIZ_TEST_MARK; a worker is killed between the second and third
+    import json, os, signal, sys, mrviz, jobs_for_tests as J
+    from mrviz.engines.dask import _OWN
+    runs = []
+    for i, mark in enumerate(["first", "second", "third"]):
+        d = os.path.join(sys.argv[1], f"run{i}")
+        os.mkdir(d)
+        os.chdir(d)
+        os.environ["MRVIZ_TEST_MARK"] = mark
+        r = mrviz.run(J.where_job(d, n_splits=4), engine="dask", workers=2)
+        where = [open(os.path.join(d, n)).read().split("\\n")[:3]
+                 for n in sorted(os.listdir(d)) if n.startswith("where-")]
+        runs.append({"records": sum(len(b) for b in r.outputs), "where": where,
+                     "scheduler": r.report["dask"]["scheduler"],
+                     "workers": sorted(_OWN["cluster"].client.run(os.getpid).values())})
+        if i == 1:
+            os.kill(runs[-1]["workers"][0], signal.SIGKILL)
+    print(json.dumps(runs))
+""")
+
+
+def test_own_local_cluster_tasks_run_in_the_callers_directory_and_environment(tmp_path):
+    """The engine's own LocalCluster serves one job after another (the warm
+    server's Dask host relies on it): each job's tasks see the working
+    directory and environment of its caller at the time of the call, not the
+    ones the workers started with; a worker killed between jobs is replaced
+    (its nanny's new process) and the next job runs on two workers again."""
+    r = subprocess.run([sys.executable, "-c", OWN_CLUSTER_JOBS, str(tmp_path)], cwd=tmp_path,
+                       env=_env(tmp_path), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    runs = json.loads(r.stdout)
+    for i, (run, mark) in enumerate(zip(runs, ["first", "second", "third"], strict=True)):
+        assert run["records"] == 4
+        assert {(cwd, m) for _, cwd, m in run["where"]} == {(str(tmp_path / f"run{i}"), mark)}
+        assert {int(p) for p, _, _ in run["where"]} <= set(run["workers"])
+        assert len(run["workers"]) == 2 and run["scheduler"] == runs[0]["scheduler"]
+    assert runs[0]["workers"] == runs[1]["workers"]  # the same processes
+    killed = runs[1]["workers"][0]
+    assert killed not in runs[2]["workers"] and runs[1]["workers"][1] in runs[2]["workers"]
+
+
+def _worker_pids(address: str) -> list[int]:
+    from distributed import Client
+
+    with Client(address, timeout=20, set_as_default=False) as c:
+        return sorted(c.run(os.getpid).values())
+
+
+def test_the_warm_server_keeps_a_local_cluster_between_dask_commands(tmp_path):
+    """``--engine dask`` commands without a scheduler run in the server's Dask
+    host on one LocalCluster: the inline engine's bytes, the same scheduler and
+    worker processes for the next command (no start-up in its report), a
+    killed worker replaced, a new cluster for another worker count, and
+    nothing left once the server stops (processes, worker directories)."""
+    srv, tmp = tmp_path / "srv", tmp_path / "tmp"
+    srv.mkdir(mode=0o700)
+    tmp.mkdir()
+    env = _env(tmp, MRVIZ_SERVER="1", MRVIZ_SERVER_DIR=str(srv), MRVIZ_SERVER_IDLE="120")
+    _small_soup(tmp_path / "s.soup")
+    args = ["render", "s.soup", "--size", "64x48", "--no-progress"]
+
+    def mrviz_cli(*extra, **kw):
+        return subprocess.run([sys.executable, "-m", "mrviz.cli", *extra], cwd=tmp_path,
+                              env={**env, **kw}, capture_output=True, text=True, timeout=300)
+
+    def render(name, *extra):
+        r = mrviz_cli(*args, "-o", f"{name}.png", "--engine", "dask", *extra)
+        assert r.returncode == 0, r.stderr
+        assert (tmp_path / f"{name}.png").read_bytes() == (tmp_path / "ref.png").read_bytes()
+        rep = json.loads((tmp_path / f"{name}.png.report.json").read_text())
+        return rep["dask"]
+
+    ref = mrviz_cli(*args, "-o", "ref.png", "--engine", "inline", MRVIZ_SERVER="0")
+    assert ref.returncode == 0, ref.stderr
+    try:
+        first = render("d0", "--workers", "2")
+        pids = _worker_pids(first["scheduler"])
+        second = render("d1", "--workers", "2")
+        assert second["scheduler"] == first["scheduler"] and second["startup"] < 0.5
+        assert _worker_pids(first["scheduler"]) == pids and len(pids) == 2
+        status = mrviz_cli("server", "status", "--json")
+        (s,) = json.loads(status.stdout)
+        host = s["dask_host"]
+        assert host is not None and s["running"] == []
+        os.kill(pids[0], signal.SIGKILL)
+        third = render("d2", "--workers", "2")
+        assert third["scheduler"] == first["scheduler"]
+        now = _worker_pids(first["scheduler"])
+        assert len(now) == 2 and pids[0] not in now and pids[1] in now
+        other = render("d3", "--workers", "1")
+        assert other["scheduler"] != first["scheduler"] and other["threads"] == 1
+        held = _worker_pids(other["scheduler"]) + [host]
+    finally:
+        stop = mrviz_cli("server", "stop")
+    assert stop.returncode == 0, stop.stderr
+    deadline = time.monotonic() + 20
+    while [p for p in held if os.path.exists(f"/proc/{p}")] and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert [p for p in held if os.path.exists(f"/proc/{p}")] == []
+    assert os.listdir(tmp) == []

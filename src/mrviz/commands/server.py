@@ -94,6 +94,8 @@ def run(args: argparse.Namespace) -> int:
               f"command(s) served, {state}, {r['kernels']} kernels loaded\n"
               f"  socket {path}\n  mrviz {r['mrviz']}"
               + (f"\n  Spark context held by process {r['spark_host']}" if r.get("spark_host")
+                 else "")
+              + (f"\n  Dask LocalCluster held by process {r['dask_host']}" if r.get("dask_host")
                  else ""))
     if args.action == "stop":
         _wait_gone([p for p, _ in live])

@@ -4,7 +4,14 @@ Where the tasks run: on the cluster of ``settings.client``, of the scheduler at
 ``settings.dask_scheduler`` (an address or a scheduler file), or else on a
 ``LocalCluster`` of ``settings.workers`` processes with one thread each, started
 once per process (its workers forked from the local engine's warm fork server)
-and kept for the process's later jobs.
+and kept for the process's later jobs: a new one when the worker count, the
+memory budget or the scratch directory changes, or when a worker is lost and
+not replaced by its nanny. The warm server's Dask host
+(:class:`mrviz.server.daemon.EngineHost`) is such a process: its cluster serves
+one ``--engine dask`` command after another. On a cluster of its own the
+engine takes the caller's working directory and environment into every task
+(its workers may have been started for an earlier command, elsewhere), as the
+local engine's pooled workers do.
 
 A step is a phase of map futures (``client.map``, one per split), then a phase
 of reduce futures, one per partition; the driver waits for each phase, as the
@@ -62,7 +69,8 @@ from mrviz.engines.tasks import run_map, run_map_only, run_reduce
 from mrviz.errors import InputError, JobFailed, describe
 from mrviz.job import Batch, BatchSplit, Job, PlanInfo, TaskContext
 
-__all__ = ["DaskDriver", "OwnCluster", "close_all", "dask_client", "worker_memory_limit"]
+__all__ = ["DaskDriver", "OwnCluster", "close_all", "dask_client", "prestart_workers",
+           "worker_memory_limit"]
 
 #: A LocalCluster worker's memory limit is this plus twice the task budget:
 #: the process itself (Python, numpy, numba's kernels, distributed) and room
@@ -76,6 +84,9 @@ EMBED_STEPS_BYTES = 64 << 10
 #: cluster to return before it removes their work directory
 #: (``$MRVIZ_DASK_DRAIN_WAIT``).
 DRAIN_WAIT = 30.0
+#: Seconds a job waits for the nanny of its own LocalCluster to replace a lost
+#: worker before it replaces the cluster.
+WORKER_WAIT = 10.0
 
 _LOCK = threading.Lock()
 _OWN: dict[str, Any] = {}  # the LocalCluster this process started: key, cluster, client
@@ -148,17 +159,13 @@ class OwnCluster:
         import dask
         from distributed import Client, LocalCluster
 
-        from mrviz.engines.forkserver import prestart
-        from mrviz.engines.local import _caller_main_hidden
-
         dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"})
         _workers_without_caller_main()
         _quiet_logs()
         self.scratch = tempfile.mkdtemp(prefix="mrviz-dask-", dir=directory)
         # (the scheduler's HTTP server on a free port: 8787 may be another cluster's)
         try:
-            with _caller_main_hidden(b""):
-                prestart(("distributed",))
+            with prestart_workers():
                 self.cluster = LocalCluster(
                     n_workers=workers, threads_per_worker=1, processes=True,
                     memory_limit=worker_memory_limit(memory), local_directory=self.scratch,
@@ -172,6 +179,23 @@ class OwnCluster:
     def address(self) -> str:
         return self.cluster.scheduler_address
 
+    def usable(self, workers: int) -> bool:
+        """Its client is connected and ``workers`` workers answer (a lost
+        worker's replacement, which its nanny starts at once, is waited for up
+        to :data:`WORKER_WAIT` seconds). Asked of the workers themselves: the
+        scheduler may list a worker killed a moment ago."""
+        end = time.monotonic() + WORKER_WAIT
+        while self.client.status == "running":
+            try:
+                if len(self.client.run(os.getpid, on_error="ignore")) >= workers:
+                    return True
+            except Exception:  # noqa: BLE001 - the scheduler is gone
+                return False
+            if time.monotonic() > end:
+                return False
+            time.sleep(0.05)
+        return False
+
     def close(self) -> None:
         """Stop the workers (killed if busy) and the scheduler; remove the scratch."""
         with contextlib.suppress(Exception):
@@ -179,6 +203,23 @@ class OwnCluster:
         with contextlib.suppress(Exception):
             self.cluster.close(timeout=10)
         shutil.rmtree(self.scratch, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def prestart_workers():
+    """Start the fork server that a LocalCluster's workers of this process
+    fork from (the local engine's, with ``distributed`` preloaded) if it is
+    not running, and hide the caller's ``__main__`` while inside (where the
+    cluster starts its workers). Processes forked from it have the streams
+    this process had when it started: the warm server's Dask host starts it
+    before its first command, so that no worker holds a command's streams
+    open after the command."""
+    from mrviz.engines.forkserver import prestart
+    from mrviz.engines.local import _caller_main_hidden
+
+    with _caller_main_hidden(b""):
+        prestart(("distributed",))
+        yield
 
 
 #: The name distributed's Nanny gives the worker processes it starts.
@@ -210,10 +251,10 @@ def _workers_without_caller_main() -> None:
 
 
 def _local_cluster(settings: Settings):
-    key = (settings.workers, settings.memory, settings.tmp_dir)
+    key = (settings.workers, settings.memory, settings.tmp_dir or tempfile.gettempdir())
     with _LOCK:
         own = _OWN.get("cluster")
-        if own is not None and _OWN["key"] == key and own.client.status == "running":
+        if own is not None and _OWN["key"] == key and own.usable(settings.workers):
             return own.client
         _close_own()
         _OWN.update(key=key, cluster=OwnCluster(settings.workers, settings.memory,
@@ -231,6 +272,12 @@ def _quiet_logs() -> None:
     warnings about lost workers and retried connections are not the user's
     business unless ``--verbose``)."""
     logging.getLogger("distributed").setLevel(_log_level())
+
+
+def _is_own(client) -> bool:
+    """Whether ``client`` is of this process's own LocalCluster."""
+    own = _OWN.get("cluster")
+    return own is not None and client is own.client
 
 
 def _close_own() -> None:
@@ -286,8 +333,34 @@ def _steps(steps) -> list:
     return _loads(steps.blob) if isinstance(steps, _StepsBlob) else steps
 
 
-def _file_task(spec: TaskSpec, steps) -> dict:
+@dataclass(frozen=True)
+class _Caller:
+    """The driver's working directory and environment when the job started,
+    entered by each task on the engine's own LocalCluster (one thread per
+    worker: one task at a time)."""
+
+    cwd: str
+    env: dict
+
+    @classmethod
+    def here(cls) -> _Caller:
+        return cls(os.getcwd(), dict(os.environ))
+
+    def enter(self) -> None:
+        os.chdir(self.cwd)
+        if os.environ != self.env:
+            os.environ.clear()
+            os.environ.update(self.env)
+
+
+def _enter(caller: _Caller | None) -> None:
+    if caller is not None:
+        caller.enter()
+
+
+def _file_task(spec: TaskSpec, steps, caller: _Caller | None = None) -> dict:
     """A task of the file shuffle: the local engine's task, its manifest back."""
+    _enter(caller)
     try:
         return execute(spec, _steps(steps))
     except InputError as e:  # bad input is not retried
@@ -330,11 +403,13 @@ def _manifest(stats: dict, ctx: TaskContext, t0: float, c0: float, **extra: Any)
     return {"stats": stats, "counters": ctx.counters, **extra}
 
 
-def _memory_map(spec: TaskSpec, steps, prev: tuple | None = None) -> tuple[dict, Any]:
+def _memory_map(spec: TaskSpec, steps, prev: tuple | None = None,
+                caller: _Caller | None = None) -> tuple[dict, Any]:
     """A map task of the memory shuffle. ``prev`` is the previous step's task
     output this map reads (None for the first step: ``spec.split``). Returns
     (manifest, runs): ``{partition: [Batch, ...] in run order}``, or for a
     map-only step its list of batches."""
+    _enter(caller)
     step = _steps(steps)[spec.step]
     t0, c0 = time.perf_counter(), time.process_time()
     stats = new_stats()
@@ -368,9 +443,11 @@ def _pick(map_output: tuple, part: int) -> list[Batch]:
     return map_output[1].get(part, [])
 
 
-def _memory_reduce(spec: TaskSpec, steps, *parts: list[Batch]) -> tuple[dict, list[Batch]]:
+def _memory_reduce(spec: TaskSpec, steps, *parts: list[Batch],
+                   caller: _Caller | None = None) -> tuple[dict, list[Batch]]:
     """A reduce task of the memory shuffle over its partition's runs from each
     map task (``parts``, in map-task order); returns (manifest, output batches)."""
+    _enter(caller)
     step = _steps(steps)[spec.step]
     t0, c0 = time.perf_counter(), time.process_time()
     stats = new_stats()
@@ -433,6 +510,7 @@ class DaskDriver(FileDriver):
         self._aborted = False
         self._failures = 0
         self._startup = 0.0
+        self._caller: _Caller | None = None
 
     # the job -----------------------------------------------------------------
     def run(self, job: Job):
@@ -443,6 +521,7 @@ class DaskDriver(FileDriver):
         check_job_output(job)  # before a cluster starts for nothing
         t = time.perf_counter()
         self.client = dask_client(self.settings)
+        self._caller = _Caller.here() if _is_own(self.client) else None
         if self.settings.workers is None:
             self.settings = replace(self.settings, workers=_cluster_threads(self.client))
         self._startup = time.perf_counter() - t
@@ -467,7 +546,8 @@ class DaskDriver(FileDriver):
         """The file shuffle needs the job's work directory on every worker."""
         if self.settings.dask_shuffle != "file":
             return
-        seen = self.client.run(os.path.isdir, work)
+        # (a worker that does not answer is gone and runs no task)
+        seen = self.client.run(os.path.isdir, work, on_error="ignore")
         blind = sorted(addr for addr, ok in seen.items() if not ok)
         if blind:
             raise InputError(
@@ -483,8 +563,7 @@ class DaskDriver(FileDriver):
         if self._aborted and self.client is not None:
             with contextlib.suppress(Exception):
                 self.client.cancel(self._pending, force=True)
-            own = _OWN.get("cluster")
-            if own is not None and self.client is own.client:
+            if _is_own(self.client):
                 with _LOCK:
                     _close_own()
             else:
@@ -529,7 +608,7 @@ class DaskDriver(FileDriver):
         steps_f = self._steps_on_cluster(steps)
 
         def submit(batch: list[TaskSpec]) -> list[tuple]:
-            futures = self.client.map(_file_task, batch, steps=steps_f,
+            futures = self.client.map(_file_task, batch, steps=steps_f, caller=self._caller,
                                       key=[self._key(s) for s in batch], pure=False)
             return [(f, None) for f in futures]
 
@@ -619,7 +698,8 @@ class DaskDriver(FileDriver):
                 out = []
                 for spec in batch:
                     hf = self.client.submit(_memory_map, spec, steps_f, by_task.get(spec.task),
-                                            key=self._key(spec), pure=False)
+                                            caller=self._caller, key=self._key(spec),
+                                            pure=False)
                     out.append((self.client.submit(_first, hf, key=self._key(spec) + "-m"),
                                 hf))
                 return out
@@ -669,7 +749,7 @@ class DaskDriver(FileDriver):
             out = []
             for spec in batch:
                 hf = self.client.submit(_memory_reduce, spec, steps_f, *picks[spec.task],
-                                        key=self._key(spec), pure=False)
+                                        caller=self._caller, key=self._key(spec), pure=False)
                 out.append((self.client.submit(_first, hf, key=self._key(spec) + "-m"), hf))
             return out
 

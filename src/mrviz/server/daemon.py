@@ -10,6 +10,12 @@ server is killed meanwhile. The server stays single-threaded (it forks), reaps
 its children, sends SIGTERM to a command whose client has gone, reloads newly
 cached kernels between commands, and exits after ``MRVIZ_SERVER_IDLE`` seconds
 (default 600) without a command, or when a server of a newer install starts.
+
+Two engines are kept warm in a *host* of their own, a child of the server that
+runs their commands one at a time in its main thread (:class:`EngineHost`):
+``spark`` (its driver JVM, SparkContext and Python workers) and ``dask``
+without a scheduler (the engine's own ``LocalCluster``: scheduler, nannies and
+worker processes). A host exits with the server.
 """
 
 from __future__ import annotations
@@ -36,7 +42,7 @@ class Server:
         self.last_active = time.monotonic()
         self.commands = 0
         self.kernels = 0
-        self.spark: SparkHost | None = None
+        self.hosts: dict[str, EngineHost] = {}  # engine -> its host
         self.why = ""
         self.stopping = False
         self._wake_r, self._wake_w = os.pipe()
@@ -76,9 +82,10 @@ class Server:
                 if not self._running():
                     return
             conns = list(self.children.values())
-            spark = self.spark
-            if spark is not None:
-                conns += [spark.ctrl] + ([spark.conn] if spark.conn is not None else [])
+            hosts = list(self.hosts.items())
+            ctrls = {h.ctrl for _, h in hosts}
+            for _, h in hosts:
+                conns += [h.ctrl] + ([h.conn] if h.conn is not None else [])
             wait = 1.0 if self._running() else max(0.05, self.idle - (
                 time.monotonic() - self.last_active))
             listening = [self.listener] if self.listener is not None else []
@@ -90,12 +97,13 @@ class Server:
                 continue
             if self._wake_r in ready:
                 os.read(self._wake_r, 4096)
-            if spark is not None and spark.ctrl in ready:
-                if not spark.done():
-                    self.spark = None  # the host is gone; the next Spark command makes one
-                self.last_active = time.monotonic()
+            for engine, h in hosts:
+                if h.ctrl in ready:
+                    if not h.done() and self.hosts.get(engine) is h:
+                        del self.hosts[engine]  # gone; the engine's next command makes one
+                    self.last_active = time.monotonic()
             for conn in conns:
-                if conn in ready and (spark is None or conn is not spark.ctrl):
+                if conn in ready and conn not in ctrls:
                     self._client_gone(conn)
             if listening and self.listener in ready:
                 try:
@@ -119,7 +127,8 @@ class Server:
         try:
             if cmd == "run" and len(fds) == 3:
                 self.last_active = time.monotonic()
-                if wants_spark_host(msg) and self._spark_host(conn, msg, fds):
+                engine = hosted_engine(msg)
+                if engine is not None and self._host(engine, conn, msg, fds):
                     return
                 self._run(conn, msg, fds)
                 return
@@ -140,23 +149,30 @@ class Server:
         conn.close()
 
     def _running(self) -> bool:
-        return bool(self.children) or (self.spark is not None and self.spark.conn is not None)
+        return bool(self.children) or any(h.conn is not None for h in self.hosts.values())
 
-    def _spark_host(self, conn: socket.socket, msg: dict, fds: list[int]) -> bool:
-        """Hand a Spark command to the Spark host (started on the first one);
+    def _sockets(self) -> list[socket.socket]:
+        """Every socket the server holds: a forked process closes them all."""
+        held = [c for c in (self.listener, *self.children.values()) if c is not None]
+        for h in self.hosts.values():
+            held += [h.ctrl] + ([h.conn] if h.conn is not None else [])
+        return held
+
+    def _host(self, engine: str, conn: socket.socket, msg: dict, fds: list[int]) -> bool:
+        """Hand a command to ``engine``'s host (started on its first command);
         False when the host is busy or was started for another environment."""
-        if self.spark is None:
+        host = self.hosts.get(engine)
+        if host is None:
             # the host must hold no descriptor of this command (its pipes would
             # stay open after it) nor of the server's
-            self.spark = SparkHost(msg, [c for c in (self.listener, conn, *self.children.values())
-                                         if c is not None], fds)
-        if not self.spark.accepts(msg):
+            host = self.hosts[engine] = EngineHost(engine, msg, [conn, *self._sockets()], fds)
+        if not host.accepts(msg):
             return False
         try:
-            self.spark.take(conn, msg, fds)
+            host.take(conn, msg, fds)
         except OSError:
-            self.spark.stop()
-            self.spark = None
+            host.stop()
+            del self.hosts[engine]
             return False
         for fd in fds:
             os.close(fd)
@@ -169,9 +185,10 @@ class Server:
                 "started": self.started, "uptime": time.time() - self.started,
                 "idle": time.monotonic() - self.last_active if not self.children else 0.0,
                 "idle_limit": self.idle, "commands": self.commands,
-                "running": sorted(self.children) + (
-                    [self.spark.pid] if self.spark is not None and self.spark.conn else []),
-                "spark_host": self.spark.pid if self.spark is not None else None,
+                "running": sorted([*self.children, *(
+                    h.pid for h in self.hosts.values() if h.conn is not None)]),
+                "spark_host": self.hosts["spark"].pid if "spark" in self.hosts else None,
+                "dask_host": self.hosts["dask"].pid if "dask" in self.hosts else None,
                 "kernels": self.kernels,
                 "mrviz": os.path.dirname(os.path.dirname(os.path.abspath(__file__)))}
 
@@ -181,14 +198,8 @@ class Server:
         if pid == 0:  # the command's process
             code = 1
             try:
-                if self.listener is not None:
-                    self.listener.close()
-                for c in self.children.values():
+                for c in self._sockets():
                     c.close()
-                if self.spark is not None:
-                    self.spark.ctrl.close()
-                    if self.spark.conn is not None:
-                        self.spark.conn.close()
                 signal.set_wakeup_fd(-1)
                 os.close(self._wake_r)
                 os.close(self._wake_w)
@@ -221,8 +232,7 @@ class Server:
         if data:
             return
         pids = [pid for pid, c in self.children.items() if c is conn]
-        if self.spark is not None and self.spark.conn is conn:
-            pids.append(self.spark.pid)
+        pids += [h.pid for h in self.hosts.values() if h.conn is conn]
         for pid in pids:
             try:
                 os.kill(pid, signal.SIGTERM)
@@ -237,15 +247,15 @@ class Server:
                 return
             if pid == 0:
                 return
-            if self.spark is not None and pid == self.spark.pid:
-                if self.spark.conn is not None:  # died during a command
+            engine = next((e for e, h in self.hosts.items() if h.pid == pid), None)
+            if engine is not None:
+                h = self.hosts.pop(engine)
+                if h.conn is not None:  # died during a command
                     code = os.waitstatus_to_exitcode(status)
                     with contextlib.suppress(OSError):
-                        protocol.send(self.spark.conn, {"exit": 128 - code if code < 0
-                                                        else code or 1})
-                    self.spark.conn.close()
-                self.spark.ctrl.close()
-                self.spark = None
+                        protocol.send(h.conn, {"exit": 128 - code if code < 0 else code or 1})
+                    h.conn.close()
+                h.ctrl.close()
                 continue
             conn = self.children.pop(pid, None)
             if conn is None:
@@ -269,13 +279,16 @@ class Server:
             pass
 
     def shutdown(self) -> None:
-        """At exit: the Spark host stops its SparkContext and exits too."""
+        """At exit: each host stops what it keeps (SparkContext, LocalCluster)
+        and exits too."""
         self.close()
-        if self.spark is not None:
-            self.spark.stop()
+        hosts = list(self.hosts.values())
+        self.hosts.clear()
+        for h in hosts:
+            h.stop()
+        for h in hosts:
             with contextlib.suppress(ChildProcessError):
-                os.waitpid(self.spark.pid, 0)
-            self.spark = None
+                os.waitpid(h.pid, 0)
 
     def close(self) -> None:
         """Stop listening; remove the socket if it is still this server's."""
@@ -416,7 +429,7 @@ def _run_cli(argv: list[str]) -> int:
     return int(code)
 
 
-# ---------------------------------------------------------------------- Spark host
+# ---------------------------------------------------------------------- engine hosts
 
 #: Environment that a Spark host's JVM and Python workers were started with and
 #: that a command must share to run there (the rest is per command).
@@ -430,27 +443,102 @@ def _spark_env(env: dict) -> dict:
             not k.startswith(_SPARK_PER_COMMAND)}
 
 
-def wants_spark_host(msg: dict) -> bool:
-    """A ``--engine spark`` command without ``--verbose`` (whose Spark log
-    settings are fixed when the JVM starts)."""
+def _dask_env(env: dict) -> dict:
+    """Dask's configuration from the environment, read once when dask is
+    imported: a command must share it to run in the Dask host. (Worker count,
+    memory budget and ``$MRVIZ_TMPDIR`` are the engine's business: it starts a
+    new cluster when they change.)"""
+    return {k: v for k, v in env.items() if k.startswith("DASK_")}
+
+
+def _spark_start() -> None:
+    from mrviz.engines import spark
+
+    try:
+        spark.start_gateway()
+    except Exception:  # noqa: BLE001 - no Java: every command then says so itself
+        pass
+
+
+def _spark_reset() -> None:
+    from mrviz.engines import spark
+
+    spark._stop_active_context()
+
+
+def _dask_start() -> None:
+    # the processes of the cluster that the first command starts must not
+    # inherit its streams (its caller would wait for them to close): the
+    # workers' fork server starts now, with the host's own
+    from mrviz.engines import dask
+
+    try:
+        with dask.prestart_workers():
+            pass
+    except ImportError:  # no distributed: every command then says so itself
+        pass
+
+
+def _dask_reset() -> None:
+    from mrviz.engines import dask
+
+    dask.close_all()
+
+
+#: engine -> (the environment a command must share with its host, what the host
+#: does first, what it does after an interrupted command and at exit)
+_HOSTED = {"spark": (_spark_env, _spark_start, _spark_reset),
+           "dask": (_dask_env, _dask_start, _dask_reset)}
+
+
+def _option(head: list[str], name: str) -> str | None:
+    """The value of the last ``name VALUE`` or ``name=VALUE`` in ``head``."""
+    value = None
+    for a, b in zip(head, [*head[1:], None], strict=True):
+        if a == name:
+            value = b
+        elif a.startswith(name + "="):
+            value = a[len(name) + 1:]
+    return value
+
+
+def hosted_engine(msg: dict) -> str | None:
+    """The engine whose host runs this command: ``spark`` for ``--engine
+    spark``; ``dask`` for ``--engine dask`` without a scheduler
+    (``--dask-scheduler`` or ``$MRVIZ_DASK_SCHEDULER``: such a command runs in
+    a forked child and connects to that cluster); None for any other command
+    and with ``--verbose`` (whose log settings are fixed when the JVM or the
+    cluster starts)."""
     argv = msg.get("argv", [])
     head = argv[:argv.index("--")] if "--" in argv else argv
-    spark = any(a == "--engine=spark" or (a == "--engine" and b == "spark")
-                for a, b in zip(head, [*head[1:], ""], strict=True))
-    return spark and "--verbose" not in head and not msg["env"].get("MRVIZ_VERBOSE")
+    env = msg["env"]
+    if "--verbose" in head or env.get("MRVIZ_VERBOSE"):
+        return None
+    engine = _option(head, "--engine")
+    if engine == "dask" and (_option(head, "--dask-scheduler") or
+                             env.get("MRVIZ_DASK_SCHEDULER")):
+        return None
+    return engine if engine in _HOSTED else None
 
 
-class SparkHost:
-    """A child of the server that keeps one driver JVM, SparkContext and its
-    Python workers between ``--engine spark`` commands, and runs them one at a
-    time in its main thread, with each command's streams, directory and
-    environment (the JVM, started before any command, has the host's own
-    streams). While it is busy, another Spark command runs in a forked child
-    as any command does. A command interrupted by SIGINT or SIGTERM stops the
-    SparkContext after it (the next one starts afresh)."""
+class EngineHost:
+    """A child of the server that keeps an engine warm between its commands
+    and runs them one at a time in its main thread, with each command's
+    streams, directory and environment: for ``spark`` one driver JVM,
+    SparkContext and its Python workers; for ``dask`` the engine's own
+    ``LocalCluster`` (:mod:`mrviz.engines.dask` keeps it in the process, and
+    starts another when the worker count, memory budget or scratch directory
+    changes, or when a worker is lost for good). What the host starts before
+    any command has the host's own streams (the JVM; the fork server that the
+    cluster's workers come from), so that no process it keeps holds a
+    command's streams open after the command.
+    While it is busy, another command of the engine runs in a forked child as
+    any command does. A command interrupted by SIGINT or SIGTERM stops what
+    the host keeps after it (the next one starts afresh)."""
 
-    def __init__(self, msg: dict, close_in_child: list, fds_in_child: list[int]):
-        self.env = _spark_env(msg["env"])
+    def __init__(self, engine: str, msg: dict, close_in_child: list, fds_in_child: list[int]):
+        self.engine = engine
+        self.env = _HOSTED[engine][0](msg["env"])
         self.ctrl, child = socket.socketpair()
         self.conn: socket.socket | None = None
         self.pid = os.fork()
@@ -462,13 +550,13 @@ class SparkHost:
                 for fd in fds_in_child:
                     os.close(fd)
                 self.ctrl.close()
-                code = _spark_host_main(child, msg)
+                code = _host_main(child, msg, engine)
             finally:
                 os._exit(code)
         child.close()
 
     def accepts(self, msg: dict) -> bool:
-        return self.conn is None and _spark_env(msg["env"]) == self.env
+        return self.conn is None and _HOSTED[self.engine][0](msg["env"]) == self.env
 
     def take(self, conn: socket.socket, msg: dict, fds: list[int]) -> None:
         protocol.send(self.ctrl, msg, [conn.fileno(), *fds])
@@ -493,22 +581,18 @@ class SparkHost:
         self.ctrl.close()
 
 
-def _spark_host_main(ctrl: socket.socket, first: dict) -> int:
+def _host_main(ctrl: socket.socket, first: dict, engine: str) -> int:
+    shared_env, start, reset = _HOSTED[engine]
     stop = []
     signal.signal(signal.SIGTERM, lambda *a: stop.append(True))
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGCHLD, signal.SIG_DFL)
     signal.set_wakeup_fd(-1)
     home = {k: v for k, v in os.environ.items()}
-    home.update(_spark_env(first["env"]))  # the JVM and its workers get the caller's
+    home.update(shared_env(first["env"]))  # what the engine starts with: the caller's
     _set_environ(home)
     own = [os.dup(i) for i in (0, 1, 2)]
-    from mrviz.engines import spark
-
-    try:
-        spark.start_gateway()
-    except Exception:  # noqa: BLE001 - no Java: every command then says so itself
-        pass
+    start()
     while not stop:
         try:
             msg, fds = protocol.recv(ctrl, max_fds=4)
@@ -538,7 +622,7 @@ def _spark_host_main(ctrl: socket.socket, first: dict) -> int:
             os.chdir("/")
             _set_environ(home)
             if code in (130, 143):
-                spark._stop_active_context()
+                reset()
         try:  # the server first: it must know the host is free before the next command
             protocol.send(ctrl, {"done": code})
         except OSError:
@@ -547,7 +631,7 @@ def _spark_host_main(ctrl: socket.socket, first: dict) -> int:
             with contextlib.suppress(OSError):
                 protocol.send(conn, {"exit": code})
             conn.close()
-    spark._stop_active_context()
+    reset()
     return 0
 
 
