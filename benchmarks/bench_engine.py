@@ -140,24 +140,31 @@ def plain_spark(path: str, out_dir: str, workers: int, nred: int,
 
 
 def cli_times(inp: str, work: str, nred: int, no_spark: bool, no_dask: bool,
-              memory: int | None) -> dict:
-    """Wall seconds of ``mrviz baseline --input`` per engine, run from the shell
-    (through the warm server or in its own process: see :func:`_common.commands_server`)."""
+              memory: int | None, repeat: int = 1) -> dict:
+    """Wall seconds (best of ``repeat``, every run printed) of ``mrviz baseline
+    --input`` per engine, run from the shell (through the warm server, which
+    keeps Spark's JVM and the own LocalCluster after their first command, or
+    in its own process: see :func:`_common.commands_server`)."""
     from _common import dask_cluster, time_cli
 
     def run(name: str, extra: list[str]) -> float:
         out = os.path.join(work, f"cli-{name}")
-        wall = time_cli(["baseline", "--input", inp, "-o", out, "--reducers", str(nred),
-                         "--no-verify", "--no-progress", *extra]
-                        + (["--memory", str(memory)] if memory else []))
-        shutil.rmtree(out)
-        os.remove(out + ".report.json")
-        print(f"  cli {name}: {wall:.2f} s", flush=True)
-        return wall
+        walls = []
+        for _ in range(max(1, repeat)):
+            walls.append(time_cli(["baseline", "--input", inp, "-o", out, "--reducers",
+                                   str(nred), "--no-verify", "--no-progress", *extra]
+                                  + (["--memory", str(memory)] if memory else [])))
+            shutil.rmtree(out)
+            os.remove(out + ".report.json")
+        print(f"  cli {name}: {min(walls):.2f} s (runs {' '.join(f'{w:.2f}' for w in walls)})",
+              flush=True)
+        return min(walls)
 
     row = {"cli_local2_s": run("local2", ["--engine", "local", "--workers", "2"])}
     if not no_dask:
         row["cli_dask_own_s"] = run("dask_own", ["--engine", "dask", "--workers", "2"])
+        row["cli_dask_own_mem_s"] = run("dask_own_mem", ["--engine", "dask", "--workers", "2",
+                                                         "--dask-shuffle", "memory"])
         with dask_cluster(2, work) as sfile:
             warm = os.path.join(work, "warm.bin")
             B.generate(warm, 8 << 20)  # the running cluster's workers load the kernels once
@@ -167,6 +174,9 @@ def cli_times(inp: str, work: str, nred: int, no_spark: bool, no_dask: bool,
                 key = "cli_dask_s" if shuffle == "file" else "cli_dask_mem_s"
                 row[key] = run(f"dask_{shuffle}", ["--engine", "dask", "--dask-scheduler",
                                                    sfile, "--dask-shuffle", shuffle])
+            from mrviz.engines.dask import close_all
+
+            close_all()  # this process's client, before its scheduler stops
     if not no_spark:
         row["cli_spark_s"] = run("spark", ["--engine", "spark", "--workers", "2"])
     return row
@@ -203,26 +213,34 @@ def main(argv=None) -> int:
     ap.add_argument("--no-server", action="store_true",
                     help="--cli: each command in its own process (MRVIZ_SERVER=0), not "
                          "through a warm server started for this run")
+    ap.add_argument("--cli-repeat", type=int, default=1,
+                    help="--cli: best of this many runs of each command")
+    ap.add_argument("--cli-only", action="store_true",
+                    help="--cli: only the commands (no raw I/O, sorts, calls or plain Spark)")
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args(argv)
     os.environ.setdefault("SPARK_LOCAL_IP", "127.0.0.1")
     print(f"load average {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f}", flush=True)
-    warm_up(args.tmp, args.no_spark, args.no_dask, args.memory)
+    if not args.cli_only:
+        warm_up(args.tmp, args.no_spark, args.no_dask, args.memory)
     rows = []
     for size in args.sizes:
         work = tempfile.mkdtemp(prefix="mrviz-bench-", dir=args.tmp)
         inp = os.path.join(work, "input.bin")
         B.generate(inp, size)
         row = {"size": size}
-        row["raw_write_MBs"], row["raw_read_MBs"] = raw_write_read(
-            os.path.join(work, "raw.bin"), size)
-        row["sort_numpy_s"], row["sort_radix_s"] = sort_keys(inp)
         nred = max(2, size // (170 << 20))
         runs = [("local1", "local", 1, "file"), ("local2", "local", 2, "file")]
         if not args.no_spark:
             runs.append(("spark", "spark", 2, "file"))
         if not args.no_dask:
             runs += [("dask", "dask", 2, "file"), ("dask_mem", "dask", 2, "memory")]
+        if args.cli_only:
+            runs = []
+        else:
+            row["raw_write_MBs"], row["raw_read_MBs"] = raw_write_read(
+                os.path.join(work, "raw.bin"), size)
+            row["sort_numpy_s"], row["sort_radix_s"] = sort_keys(inp)
         for name, engine, workers, shuffle in runs:
             out = os.path.join(work, f"out-{name}")
             job = B.baseline_job(inp, out)
@@ -243,9 +261,10 @@ def main(argv=None) -> int:
 
             with commands_server(args.no_server, work) as how:
                 print(f"  {how}", flush=True)
-                row.update(cli_times(inp, work, nred, args.no_spark, args.no_dask, args.memory))
+                row.update(cli_times(inp, work, nred, args.no_spark, args.no_dask, args.memory,
+                                     args.cli_repeat))
             row["cli_server"] = not args.no_server
-        if not args.no_spark:
+        if not args.no_spark and not args.cli_only:
             out = os.path.join(work, "out-peer")
             wall = min(plain_spark(inp, out, 2, nred) for _ in range(1))
             row["plain_spark_s"] = wall
@@ -263,6 +282,28 @@ def main(argv=None) -> int:
 def _print_row(r: dict) -> None:
     gib = r["size"] / (1 << 30)
     print(f"\n== {gib:g} GiB ==")
+    if "local2_s" in r:
+        _print_calls(r)
+    if "cli_local2_s" in r:
+        print("the command from the shell, " + ("through the warm server" if r.get("cli_server")
+              else "each in its own process") + " (mrviz baseline --input ... --no-verify):")
+        names = {"cli_local2_s": "local, 2 workers", "cli_dask_own_s": "dask, own LocalCluster",
+                 "cli_dask_own_mem_s": "dask, own LocalCluster, memory shuffle",
+                 "cli_dask_s": "dask, running cluster, file shuffle",
+                 "cli_dask_mem_s": "dask, running cluster, memory shuffle",
+                 "cli_spark_s": "spark local[2]"}
+        for key, label in names.items():
+            if key in r:
+                extra = "" if key == "cli_local2_s" else \
+                    f"  {r[key] / r['cli_local2_s']:.2f}x local's time (dask target <= 1.5)"
+                if key.startswith("cli_dask") and "cli_spark_s" in r:
+                    extra += f", {r['cli_spark_s'] / r[key]:.2f}x spark's speed (target >= 1.0)"
+                print(f"  {label:<38} {r[key]:7.2f} s{extra}")
+    print(f"load average {r['load'][0]:.2f} {r['load'][1]:.2f}")
+    sys.stdout.flush()
+
+
+def _print_calls(r: dict) -> None:
     print(f"raw sequential write+fsync {r['raw_write_MBs']:8.0f} MB/s   "
           f"read {r['raw_read_MBs']:8.0f} MB/s")
     print(f"in-memory key sort: numpy {r['sort_numpy_s']:.2f} s, radix {r['sort_radix_s']:.2f} s")
@@ -288,22 +329,6 @@ def _print_row(r: dict) -> None:
             if "spark_s" in r:
                 print(f"  {name + ' / spark engine':<27} {r[name + '_MBs'] / r['spark_MBs']:.2f}  "
                       "(target >= 1.0)")
-    if "cli_local2_s" in r:
-        print("the command from the shell, " + ("through the warm server" if r.get("cli_server")
-              else "each in its own process") + " (mrviz baseline --input ... --no-verify):")
-        names = {"cli_local2_s": "local, 2 workers", "cli_dask_own_s": "dask, own LocalCluster",
-                 "cli_dask_s": "dask, running cluster, file shuffle",
-                 "cli_dask_mem_s": "dask, running cluster, memory shuffle",
-                 "cli_spark_s": "spark local[2]"}
-        for key, label in names.items():
-            if key in r:
-                extra = "" if key == "cli_local2_s" else \
-                    f"  {r[key] / r['cli_local2_s']:.2f}x local's time (dask target <= 1.5)"
-                if key.startswith("cli_dask") and "cli_spark_s" in r:
-                    extra += f", {r['cli_spark_s'] / r[key]:.2f}x spark's speed (target >= 1.0)"
-                print(f"  {label:<38} {r[key]:7.2f} s{extra}")
-    print(f"load average {r['load'][0]:.2f} {r['load'][1]:.2f}")
-    sys.stdout.flush()
 
 
 if __name__ == "__main__":

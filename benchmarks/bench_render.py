@@ -214,22 +214,28 @@ def same_bytes(size: int, workers: int, engines: list[str], out_dir: str) -> dic
 
 def bench_cli(soup: str, size: int, workers: int, engines: list[str], out_dir: str,
               repeat: int = 1) -> dict:
-    """Wall seconds (best of ``repeat``) of ``mrviz render`` in a fresh process
-    per engine (Spark: its JVM start included; ``dask-own``: its own
-    LocalCluster's start included; ``dask``, ``dask-memory``: on a running
-    ``dask scheduler`` with ``workers`` ``dask worker`` processes)."""
+    """Wall seconds (best of ``repeat``; every run printed) of ``mrviz render``
+    from the shell per engine (in its own process: Spark's JVM start and the
+    own LocalCluster's start included in each run; through the warm server:
+    in the first run only, the server then keeps them; ``dask-own``,
+    ``dask-own-memory``: the engine's own LocalCluster, the two shuffles;
+    ``dask``, ``dask-memory``: on a running ``dask scheduler`` with
+    ``workers`` ``dask worker`` processes)."""
     out = os.path.join(out_dir, f"cli_{size}.png")
     base = ["render", soup, "-o", out, "--size", f"{size}x{size}", "--azimuth", "30",
             "--elevation", "20", "--workers", str(workers), "--no-progress", "--overwrite"]
 
     def best(args: list[str]) -> float:
-        return min(time_cli(args) for _ in range(max(1, repeat)))
+        walls = [time_cli(args) for _ in range(max(1, repeat))]
+        print(f"    runs: {' '.join(f'{w:.2f}' for w in walls)} s", flush=True)
+        return min(walls)
 
     row = {"local": best([*base, "--engine", "local"])}
     if "spark" in engines:
         row["spark"] = best([*base, "--engine", "spark"])
     if any(e.startswith("dask") for e in engines):
         row["dask-own"] = best([*base, "--engine", "dask"])
+        row["dask-own-memory"] = best([*base, "--engine", "dask", "--dask-shuffle", "memory"])
         with dask_cluster(workers, out_dir) as sfile:
             time_cli(["render", soup, "-o", out, "--size", "256x256", "--engine", "dask",
                       "--dask-scheduler", sfile, "--overwrite"])  # workers load the kernels
