@@ -266,8 +266,9 @@ class Camera:
             pts = _corners(b)
             if points is not None:
                 p = np.asarray(points, np.float64).reshape(-1, 3)
-                p = p[np.isfinite(p).all(axis=1)]
-                if len(p) and np.ptp(p, axis=0).max() > 0:
+                if not np.isfinite(p).all():
+                    p = p[np.isfinite(p).all(axis=1)]
+                if len(p) and (_column_max(p) - _column_min(p)).max() > 0:
                     pts = p
             dist, target, oh = _fit_points(pts, back, upv, math.tan(half_v), aspect, ortho)
         eye = target + back * dist
@@ -347,7 +348,7 @@ def _fit_points(c: np.ndarray, back: np.ndarray, upv: np.ndarray, tan_v: float, 
     s = np.cross(f, upv)
     s /= np.linalg.norm(s)
     u = np.cross(s, f)
-    center = (c.min(axis=0) + c.max(axis=0)) / 2.0
+    center = (_column_min(c) + _column_max(c)) / 2.0
     rel = c - center
     x, y, z = rel @ s, rel @ u, rel @ f
     cx, cy = (x.max() + x.min()) / 2.0, (y.max() + y.min()) / 2.0
@@ -355,7 +356,7 @@ def _fit_points(c: np.ndarray, back: np.ndarray, upv: np.ndarray, tan_v: float, 
     x, y = x - cx, y - cy
     half_h = max(float(np.abs(x).max()), 1e-12)
     half_v = max(float(np.abs(y).max()), 1e-12)
-    radius = float(np.linalg.norm(rel, axis=1).max())
+    radius = float(np.sqrt((rel[:, 0] ** 2 + rel[:, 1] ** 2 + rel[:, 2] ** 2).max()))
     if ortho:
         oh = 2.0 * max(half_v, half_h / aspect) / FIT_MARGIN
         return 3.0 * radius, target, oh
@@ -372,16 +373,46 @@ def _fit_points(c: np.ndarray, back: np.ndarray, upv: np.ndarray, tan_v: float, 
     depth = dist + z
 
     def centred(p: np.ndarray) -> float:
-        # the offset at which the nearest and farthest projected extents balance
+        # the offset at which the nearest and farthest projected extents balance,
+        # by bisection; every few steps only the points that can still give the
+        # largest (smallest) projection somewhere in the narrowed range are kept,
+        # so the maxima, and the result, are those of all the points
         lo, hi = float(p.min()), float(p.max())
-        for _ in range(60):
+        pa, da, pb, db = p, depth, p, depth  # candidates for the maximum, the minimum
+        for it in range(60):
+            if it % 6 == 5 and len(pa) + len(pb) > 64:
+                pa, da = _may_be_extreme(pa, da, lo, hi, largest=True)
+                pb, db = _may_be_extreme(pb, db, lo, hi, largest=False)
             e = (lo + hi) / 2.0
-            q = (p - e) / depth
-            lo, hi = (e, hi) if q.max() + q.min() > 0 else (lo, e)
+            lo, hi = (e, hi) if ((pa - e) / da).max() + ((pb - e) / db).min() > 0 else (lo, e)
         return (lo + hi) / 2.0
 
     target = target + centred(x) * s + centred(y) * u
     return dist, target, 2.0 * radius
+
+
+def _column_min(c: np.ndarray) -> np.ndarray:
+    """``c.min(axis=0)`` of ``(n, 3)`` points, a column at a time (numpy's reduction
+    across the short axis is about 20 times slower)."""
+    return np.array([c[:, k].min() for k in range(c.shape[1])])
+
+
+def _column_max(c: np.ndarray) -> np.ndarray:
+    """``c.max(axis=0)``, a column at a time."""
+    return np.array([c[:, k].max() for k in range(c.shape[1])])
+
+
+def _may_be_extreme(p: np.ndarray, d: np.ndarray, lo: float, hi: float, largest: bool
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The points ``p`` ``(n,)`` at depths ``d`` ``(n,)`` (positive) whose
+    projection ``(p - e) / d``, falling as ``e`` rises, can be the largest
+    (``largest``) or the smallest of all for some ``e`` in ``[lo, hi]``, with a
+    margin far above rounding: a point whose best value in the range is below
+    the others' worst cannot be."""
+    at_lo, at_hi = (p - lo) / d, (p - hi) / d
+    tol = 1e-9 * max(float(np.abs(at_lo).max()), float(np.abs(at_hi).max()), 1e-300)
+    keep = at_lo >= at_hi.max() - tol if largest else at_hi <= at_lo.min() + tol
+    return p[keep], d[keep]
 
 
 #: A box axis this much thinner than both others is up (terrain, a plate, a map).
