@@ -762,3 +762,24 @@ def test_a_failed_sweep_leaves_no_mesh_leaves_behind(data_dir, tmp_path, monkeyp
                             engine="inline", camera=Camera.around(np.array([[0, 0, 0],
                                                                             [1, 1, 1]]),
                                                                   32, 32))
+
+
+def test_volume_tf_objects_sweep_through_the_api(blob, tmp_path):
+    """``mrviz.volume_render(..., tf=[TF1, TF2], views=[...])``: one image per
+    transfer function object, named in the ``tf`` column (numbered when two
+    share a name), each the single render with that object."""
+    from mrviz.kernels import transfer as TF
+
+    a = TF.from_points([[-0.3, 0.2, 0.4, 1.0, 0.0], [1.2, 1.0, 0.9, 0.3, 0.6]])
+    b = TF.from_points([[-0.3, 1.0, 0.1, 0.1, 0.3], [1.2, 0.1, 1.0, 0.2, 0.05]])
+    out = str(tmp_path / "t.cdb")
+    mrviz.volume_render(blob, out, tf=[a, b], views=[(30.0, 10.0)], size=(40, 32),
+                        engine="inline")
+    header, rows = read_spec_d(out)
+    assert header == ["phi", "theta", "tf", "FILE"]
+    assert [r[2] for r in rows] == ["custom 1", "custom 2"]
+    for tf, r in zip((a, b), rows, strict=True):
+        single = str(tmp_path / f"{r[2]}.png")
+        mrviz.volume_render(blob, single, tf=tf, azimuth=30.0, elevation=10.0, size=(40, 32),
+                            engine="inline")
+        assert open(os.path.join(out, r[-1]), "rb").read() == open(single, "rb").read()

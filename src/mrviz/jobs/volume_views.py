@@ -77,19 +77,22 @@ def tf_list(tf: Any) -> list[Any]:
                          f"skin, got {tf!r}")
     seen: set[str] = set()
     for t in items:
-        name = tf_name(t)
-        if name in seen:
-            raise InputError(f"--tf: {name!r} is given twice")
-        seen.add(name)
+        if isinstance(t, (str, os.PathLike)):
+            if os.fspath(t) in seen:
+                raise InputError(f"--tf: {os.fspath(t)!r} is given twice")
+            seen.add(os.fspath(t))
     return items
 
 
-def tf_name(tf: Any) -> str:
-    """A transfer function's value in the database's ``tf`` column: the text
-    given (a preset, a file), else the function's name."""
-    if isinstance(tf, (str, os.PathLike)):
-        return os.fspath(tf)
-    return str(getattr(tf, "name", None) or tf)
+def tf_names(tfs: Sequence[Any]) -> list[str]:
+    """Each transfer function's value in the database's ``tf`` column: the
+    text given (a preset, a file), else the function's name (numbered when
+    two share one)."""
+    names = [os.fspath(t) if isinstance(t, (str, os.PathLike))
+             else str(getattr(t, "name", "") or "custom") for t in tfs]
+    if len(set(names)) < len(names):
+        names = [n if names.count(n) == 1 else f"{n} {i + 1}" for i, n in enumerate(names)]
+    return names
 
 
 class _ImageContext:
@@ -181,7 +184,7 @@ def build_volume_views_job(input: Any, output: str, views: Sequence[View], *,
     est = sum(im.shuffle_bytes for im in images)
     nred = int(setup.reducers or max(setup.workers, math.ceil(est * 2.3 / setup.memory), 1))
     vplan = ViewsPlan.of([p.render for p in plans], nred, fragment_keys=fragment_keys)
-    names = [tf_name(t) for t in tfs]
+    names = tf_names(tfs)
     table = views_table(views, ("tf", names) if len(tfs) > 1 else None)
     meta = {"size": [w, h], "kind": setup.kind,
             "title": os.path.basename(os.path.normpath(str(output))), "tf": names}
