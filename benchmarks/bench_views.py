@@ -36,6 +36,10 @@ Usage::
 
     python benchmarks/bench_views.py --views 36 --size 1024 --workers 2
     python benchmarks/bench_views.py --quick        # 1 M triangles, 8 views of 512^2
+    python benchmarks/bench_views.py --part orbit --part separate --cold   # from the disk
+
+``--cold`` drops the soup from the page cache before every timed command, as for a
+mesh larger than memory (the one job's later groups of views may still find it cached).
 
 Print with each table the load average (``/proc/loadavg``).
 """
@@ -120,6 +124,17 @@ def run_vtk(soup: str, cams: list[dict], size: int, work: str) -> dict:
     return res
 
 
+def evict(path: str) -> None:
+    """Drop ``path``'s pages from the page cache (``posix_fadvise`` DONTNEED): its
+    next read comes from the disk, as for data larger than memory."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+    finally:
+        os.close(fd)
+
+
 def cli(args: list[str], env: dict | None = None) -> float:
     """Wall seconds of ``mrviz ARGS`` from the shell: a fresh ``mrviz``
     process (``MRVIZ_SERVER`` as ``env`` says, else as the caller's), exits
@@ -133,9 +148,11 @@ def cli(args: list[str], env: dict | None = None) -> float:
     return wall
 
 
-def one_job(soup: str, n: int, size: int, workers: int, work: str, env: dict | None = None
-            ) -> tuple[float, dict]:
+def one_job(soup: str, n: int, size: int, workers: int, work: str, env: dict | None = None,
+            cold: bool = False) -> tuple[float, dict]:
     out = os.path.join(work, f"orbit{n}.cdb")
+    if cold:
+        evict(soup)
     wall = cli(["render", soup, "-o", out, "--orbit", str(n), "--size", f"{size}x{size}",
                 "--workers", str(workers), "--no-progress", "--overwrite"], env)
     rep = json.load(open(out + ".report.json"))
@@ -144,13 +161,15 @@ def one_job(soup: str, n: int, size: int, workers: int, work: str, env: dict | N
 
 
 def separate(soup: str, n: int, size: int, workers: int, work: str, sample: int,
-             env: dict | None = None) -> tuple[float, list[float]]:
+             env: dict | None = None, cold: bool = False) -> tuple[float, list[float]]:
     """Seconds of ``sample`` separate commands (evenly spread over the orbit),
-    scaled to ``n``."""
+    scaled to ``n``; with ``cold`` each reads the soup from the disk."""
     walls = []
     for k in np.linspace(0, n - 1, sample).round().astype(int):
         phi = 360.0 * int(k) / n
         out = os.path.join(work, f"sep_{k}.png")
+        if cold:
+            evict(soup)
         walls.append(cli(["render", soup, "-o", out, "--azimuth", repr(phi),
                           "--size", f"{size}x{size}", "--workers", str(workers),
                           "--no-progress", "--overwrite"], env))
@@ -211,6 +230,9 @@ def main() -> None:
     ap.add_argument("--no-server", action="store_true",
                     help="MRVIZ_SERVER=0: every command a fresh process (default: through a "
                          "warm server of this run, started before the timings)")
+    ap.add_argument("--cold", action="store_true",
+                    help="orbit, separate: drop the soup from the page cache before each "
+                         "command, so each reads it from the disk (data larger than memory)")
     ap.add_argument("--volume", default=None, help="iso: a raw float32 field (with sidecar); "
                     "default: the 512^3 mixing layer of bench_isosurface, written once")
     ap.add_argument("--levels", type=int, default=8, help="iso: isovalues (default 8)")
@@ -241,15 +263,17 @@ def run(a: argparse.Namespace, how: str) -> None:
         ntri = tiled_bunny_soup(soup, a.triangles)
         size_b = os.path.getsize(soup)
         print(f"soup {soup}: {ntri:,} triangles, {size_b / 2**20:,.0f} MiB; {a.views} views of "
-              f"{a.size}^2 on {a.workers} workers; {how}; load {uptime()}", flush=True)
+              f"{a.size}^2 on {a.workers} workers; {how}"
+              f"{'; the soup read from the disk by every command (--cold)' if a.cold else ''}; "
+              f"load {uptime()}", flush=True)
         # warm numba's cache, the server and the page cache (not timed)
         cli(["render", soup, "-o", os.path.join(work, "warm.cdb"), "--orbit", "2",
              "--size", "64x64", "--workers", str(a.workers), "--no-progress", "--overwrite"],
             env)
     tn = None
     if "orbit" in parts:
-        t1, _ = one_job(soup, 1, a.size, a.workers, work, env)
-        tn, rep = one_job(soup, a.views, a.size, a.workers, work, env)
+        t1, _ = one_job(soup, 1, a.size, a.workers, work, env, a.cold)
+        tn, rep = one_job(soup, a.views, a.size, a.workers, work, env, a.cold)
         v = rep["views"]
         bytes_in = rep["steps"][0]["map"]["bytes_in"]
         per = (tn - t1) / max(1, a.views - 1)
@@ -262,9 +286,9 @@ def run(a: argparse.Namespace, how: str) -> None:
               f"{bytes_in / size_b:.3f}x the input (target within 5 %)", flush=True)
     if "separate" in parts:
         if tn is None:
-            tn, _ = one_job(soup, a.views, a.size, a.workers, work, env)
+            tn, _ = one_job(soup, a.views, a.size, a.workers, work, env, a.cold)
         k = a.separate or a.views
-        sep, walls = separate(soup, a.views, a.size, a.workers, work, k, env)
+        sep, walls = separate(soup, a.views, a.size, a.workers, work, k, env, a.cold)
         what = "" if k == a.views else f" (scaled from {k}: {', '.join(f'{w:.2f}' for w in walls)})"
         print(f"mrviz {a.views} separate commands: {sep:.2f} s{what}, {sep / a.views:.2f} s each; "
               f"one job ({tn:.2f} s) is {sep / tn:.2f}x faster (target >= 4x); "
