@@ -68,10 +68,25 @@ def cameras(soup: str, views: int, size: int) -> list[dict]:
     return [p.camera for p in vplan.plans]
 
 
+def write_png(win, path: str) -> None:
+    """Write what the offscreen VTK window ``win`` shows to the PNG ``path``
+    (its back buffer, as each view is rendered)."""
+    import vtk
+
+    grab = vtk.vtkWindowToImageFilter()
+    grab.SetInput(win)
+    grab.ReadFrontBufferOff()
+    grab.Update()
+    w = vtk.vtkPNGWriter()
+    w.SetFileName(path)
+    w.SetInputConnection(grab.GetOutputPort())
+    w.Write()
+
+
 def vtk_child(soup: str, cams_json: str, size: int, out_dir: str) -> None:
     """Read the soup once into VTK, then render and write each view's PNG."""
     t0 = time.perf_counter()
-    import vtk
+    import vtk  # noqa: F401  (VTK's import is timed with the load)
 
     from mrviz.io.soup import read_soup
 
@@ -89,14 +104,7 @@ def vtk_child(soup: str, cams_json: str, size: int, out_dir: str) -> None:
         c.SetViewAngle(cd["fov"])
         c.SetClippingRange(cd["near"], cd["far"])
         win.Render()
-        grab = vtk.vtkWindowToImageFilter()
-        grab.SetInput(win)
-        grab.ReadFrontBufferOff()
-        grab.Update()
-        w = vtk.vtkPNGWriter()
-        w.SetFileName(os.path.join(out_dir, f"vtk_{i:04d}.png"))
-        w.SetInputConnection(grab.GetOutputPort())
-        w.Write()
+        write_png(win, os.path.join(out_dir, f"vtk_{i:04d}.png"))
         if first is None:
             first = time.perf_counter() - t0
     win.Finalize()
@@ -383,14 +391,7 @@ def vtk_volume_child(tf_json: str, cams_json: str, size: int, step: float, out_d
         c.SetViewAngle(cd["fov"])
         ren.ResetCameraClippingRange()
         win.Render()
-        grab = vtk.vtkWindowToImageFilter()
-        grab.SetInput(win)
-        grab.ReadFrontBufferOff()
-        grab.Update()
-        w = vtk.vtkPNGWriter()
-        w.SetFileName(os.path.join(out_dir, f"vtk_{i:04d}.png"))
-        w.SetInputConnection(grab.GetOutputPort())
-        w.Write()
+        write_png(win, os.path.join(out_dir, f"vtk_{i:04d}.png"))
     print(json.dumps({"load": t_load, "total": time.perf_counter() - t0,
                       "mapper": "vtkFixedPointVolumeRayCastMapper"}))
 
