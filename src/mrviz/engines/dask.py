@@ -485,11 +485,26 @@ def _first(output: tuple) -> dict:
     return output[0]
 
 
-def _executing(tag: str, dask_worker=None) -> int:
-    """How many of the job ``tag``'s tasks this worker is running (for
-    ``client.run``: a cancelled task runs on until it returns)."""
-    state = dask_worker.state
-    return sum(str(ts.key).startswith(tag) for ts in (*state.executing, *state.long_running))
+#: Worker task states in which a task may still run (a cancelled one that was
+#: executing runs on until it returns; a ready one may start before the cancel arrives).
+_WORKER_LIVE = frozenset({"executing", "long-running", "cancelled", "resumed", "ready",
+                          "constrained", "waiting", "fetch", "flight"})
+#: Scheduler task states from which a task may still be sent to a worker.
+_SCHEDULER_LIVE = frozenset({"waiting", "queued", "no-worker", "processing"})
+
+
+def _live_on_worker(tag: str, dask_worker=None) -> int:
+    """How many of the job ``tag``'s tasks this worker runs or may still run
+    (for ``client.run``)."""
+    return sum(str(ts.key).startswith(tag) and ts.state in _WORKER_LIVE
+               for ts in list(dask_worker.state.tasks.values()))
+
+
+def _live_on_scheduler(tag: str, dask_scheduler=None) -> int:
+    """How many of the job ``tag``'s tasks the scheduler may still send to a
+    worker (for ``client.run_on_scheduler``)."""
+    return sum(str(key).startswith(tag) and ts.state in _SCHEDULER_LIVE
+               for key, ts in list(dask_scheduler.tasks.items()))
 
 
 # --------------------------------------------------------------------------- driver
@@ -572,11 +587,17 @@ class DaskDriver(FileDriver):
         self._steps_future, self._steps_key = None, None
 
     def _wait_for_running(self) -> None:
+        # the cancel reaches the scheduler and the workers asynchronously: a
+        # queued task can still start after one empty look, so two in a row,
+        # of the scheduler's states and the workers' both, are needed
         end = time.monotonic() + float(os.environ.get("MRVIZ_DASK_DRAIN_WAIT", DRAIN_WAIT))
+        clean = 0
         with contextlib.suppress(Exception):
             while time.monotonic() < end:
-                running = self.client.run(_executing, self._tag)
-                if not any(running.values()):
+                queued = self.client.run_on_scheduler(_live_on_scheduler, self._tag)
+                running = self.client.run(_live_on_worker, self._tag, on_error="ignore")
+                clean = clean + 1 if not queued and not any(running.values()) else 0
+                if clean >= 2:
                     return
                 time.sleep(0.05)
 
