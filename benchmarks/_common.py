@@ -180,25 +180,35 @@ def tiled_bunny_soup(path: str, triangles: int) -> int:
     return w.count
 
 
-def vtk_offscreen(tris, size: int):
-    """VTK's renderer for a triangle soup ``tris`` (n, 3, 3) float32: one
-    in-memory vtkPolyData behind a mapper, an actor and a ``size``×``size``
-    offscreen render window. Returns ``(window, renderer)``."""
+def vtk_soup_polydata(tris):
+    """A triangle soup ``tris`` (n, 3, 3) (or its (3n, 3) points) as an
+    in-memory vtkPolyData: its points copied, triangle ``i`` the points
+    ``3i, 3i + 1, 3i + 2``."""
     import numpy as np
     import vtk
     from vtk.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray
 
-    n = len(tris)
-    pts = vtk.vtkPoints()
-    pts.SetData(numpy_to_vtk(np.ascontiguousarray(tris.reshape(-1, 3)), deep=True))
+    pts = np.ascontiguousarray(np.asarray(tris).reshape(-1, 3))
+    n = len(pts) // 3
+    points = vtk.vtkPoints()
+    points.SetData(numpy_to_vtk(pts, deep=True))
     cells = vtk.vtkCellArray()
     cells.SetData(numpy_to_vtkIdTypeArray(np.arange(0, 3 * n + 1, 3, dtype=np.int64), deep=True),
                   numpy_to_vtkIdTypeArray(np.arange(3 * n, dtype=np.int64), deep=True))
     poly = vtk.vtkPolyData()
-    poly.SetPoints(pts)
+    poly.SetPoints(points)
     poly.SetPolys(cells)
+    return poly
+
+
+def vtk_offscreen(tris, size: int):
+    """VTK's renderer for a triangle soup ``tris`` (n, 3, 3) float32: one
+    in-memory vtkPolyData (:func:`vtk_soup_polydata`) behind a mapper, an actor
+    and a ``size``×``size`` offscreen render window. Returns ``(window, renderer)``."""
+    import vtk
+
     mapper = vtk.vtkPolyDataMapper()
-    mapper.SetInputData(poly)
+    mapper.SetInputData(vtk_soup_polydata(tris))
     actor = vtk.vtkActor()
     actor.SetMapper(mapper)
     ren = vtk.vtkRenderer()

@@ -56,7 +56,7 @@ import tempfile
 import time
 
 import numpy as np
-from _common import data_file, peak_rss
+from _common import data_file, peak_rss, vtk_soup_polydata
 
 BUNNY = data_file("bunny.obj")
 VTK_BYTES_PER_CELL = 88
@@ -109,18 +109,10 @@ def _load_soup_points(path: str) -> np.ndarray:
 
 def peer_vtk(path: str, divisions: int) -> dict:
     import vtk
-    from vtk.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray
 
     pts = _load_soup_points(path)
     n = len(pts) // 3
-    points = vtk.vtkPoints()
-    points.SetData(numpy_to_vtk(pts, deep=True))
-    cells = vtk.vtkCellArray()
-    cells.SetData(numpy_to_vtkIdTypeArray(np.arange(0, 3 * n + 1, 3, dtype=np.int64), deep=True),
-                  numpy_to_vtkIdTypeArray(np.arange(3 * n, dtype=np.int64), deep=True))
-    poly = vtk.vtkPolyData()
-    poly.SetPoints(points)
-    poly.SetPolys(cells)
+    poly = vtk_soup_polydata(pts)
     del pts
     qc = vtk.vtkQuadricClustering()
     qc.SetInputData(poly)

@@ -354,8 +354,8 @@ def vtk_volume_child(tf_json: str, cams_json: str, size: int, step: float, out_d
     """Read the head MRI once into a vtkImageData, then render each view
     with vtkFixedPointVolumeRayCastMapper (2 threads) and write its PNG."""
     t0 = time.perf_counter()
-    import vtk
-    from bench_volume_render import HEAD, _vtk_props, vtk_image
+    import vtk  # noqa: F401  (VTK's import is timed with the load)
+    from bench_volume_render import HEAD, vtk_image, vtk_volume_window
 
     from mrviz.io.volume import open_volume
     from mrviz.kernels import transfer
@@ -366,22 +366,8 @@ def vtk_volume_child(tf_json: str, cams_json: str, size: int, step: float, out_d
     data = vtk_image(arr, vol.array_spacing())
     del arr
     res = transfer.get(tf_json).resolve(rng, 1.0)
-    vtk.vtkMultiThreader.SetGlobalMaximumNumberOfThreads(2)
-    mapper = vtk.vtkFixedPointVolumeRayCastMapper()
-    mapper.SetInputData(data)
-    mapper.SetSampleDistance(step)
-    mapper.AutoAdjustSampleDistancesOff()
-    mapper.SetImageSampleDistance(1.0)
-    v = vtk.vtkVolume()
-    v.SetMapper(mapper)
-    v.SetProperty(_vtk_props(res))
-    ren = vtk.vtkRenderer()
-    ren.SetBackground(0, 0, 0)
-    ren.AddVolume(v)
-    win = vtk.vtkRenderWindow()
-    win.SetOffScreenRendering(1)
-    win.AddRenderer(ren)
-    win.SetSize(size, size)
+    win, ren = vtk_volume_window(data, "vtkFixedPointVolumeRayCastMapper", res, step, size,
+                                 size)
     t_load = time.perf_counter() - t0
     for i, cd in enumerate(json.load(open(cams_json))):
         c = ren.GetActiveCamera()

@@ -154,13 +154,13 @@ def _vtk_props(res, unit: float = 1.0):
     return prop
 
 
-def run_vtk(data, mapper_name: str, cam, res, repeat: int = 3, step: float | None = None
-            ) -> tuple[float, float, np.ndarray]:
-    """Best seconds of ``repeat`` ``Render()`` calls, their CPU seconds, and
-    the (h, w, 3) uint8 image. ``step``: the ray casters' sample distance
-    (world units), fixed (no automatic adjustment)."""
+def vtk_volume_window(data, mapper_name: str, res, step: float | None, width: int,
+                      height: int):
+    """VTK's offscreen renderer of the volume ``data`` with the mapper class
+    ``mapper_name`` on 2 threads and the transfer function ``res``; ``step``:
+    the ray casters' sample distance (world units), fixed (no automatic
+    adjustment). Returns ``(window, renderer)``."""
     import vtk
-    from vtk.util import numpy_support as ns
 
     vtk.vtkMultiThreader.SetGlobalMaximumNumberOfThreads(2)
     mapper = getattr(vtk, mapper_name)()
@@ -180,7 +180,19 @@ def run_vtk(data, mapper_name: str, cam, res, repeat: int = 3, step: float | Non
     win = vtk.vtkRenderWindow()
     win.SetOffScreenRendering(1)
     win.AddRenderer(ren)
-    win.SetSize(cam.width, cam.height)
+    win.SetSize(width, height)
+    return win, ren
+
+
+def run_vtk(data, mapper_name: str, cam, res, repeat: int = 3, step: float | None = None
+            ) -> tuple[float, float, np.ndarray]:
+    """Best seconds of ``repeat`` ``Render()`` calls, their CPU seconds, and
+    the (h, w, 3) uint8 image. ``step``: the ray casters' sample distance
+    (world units), fixed (no automatic adjustment)."""
+    import vtk
+    from vtk.util import numpy_support as ns
+
+    win, ren = vtk_volume_window(data, mapper_name, res, step, cam.width, cam.height)
     c = ren.GetActiveCamera()
     c.SetPosition(*cam.eye)
     c.SetFocalPoint(*cam.target)
