@@ -321,6 +321,8 @@ class FragmentMapper:
         self.generated = 0
         self.skipped = 0
         self.triangles = 0
+        #: triangles skipped as hidden (:meth:`add` with ``groups``)
+        self.culled = 0
         self.tiles = plan.shuffle == "tiles"
         self.sort_first = plan.shuffle == "triangles"
         p = plan
@@ -361,11 +363,14 @@ class FragmentMapper:
 
     # feeding ----------------------------------------------------------------
     def add(self, tris: np.ndarray, normals: np.ndarray | None = None,
-            scalars: np.ndarray | None = None, alpha: int | None = None) -> Iterator[Batch]:
+            scalars: np.ndarray | None = None, alpha: int | None = None,
+            groups: raster.SpatialGroups | None = None) -> Iterator[Batch]:
         """Rasterise triangles ``(n, 3, 3)`` (optional per-vertex ``normals``
         ``(n, 3, 3)`` and ``scalars`` ``(n, 3)``); yields batches.
         ``alpha`` (0..255, glass modes) is written into the fragments' colour
-        (see ``RenderPlan.fragment_alpha``)."""
+        (see ``RenderPlan.fragment_alpha``). ``groups``: the same triangles
+        and normals as :class:`~mrviz.kernels.raster.SpatialGroups`, drawn
+        with occlusion culling when :attr:`occludes` (the same image)."""
         p = self.plan
         tris = np.ascontiguousarray(tris, np.float32).reshape(-1, 3, 3)
         self.triangles += len(tris)
@@ -383,8 +388,13 @@ class FragmentMapper:
             zb, cb, dirty = self._buffers(win)
             dirty[:] = 1
             t = time.perf_counter()
-            _, _, nf, sk = raster.zbuffer_window(tris, p.mvp, p.W, p.H, p.shading, normals, scalars,
-                                            window=win, zb=zb, cb=cb)
+            if groups is not None and self.occludes and scalars is None:
+                _, _, nf, sk, culled = raster.zbuffer_groups(groups, p.mvp, p.W, p.H, p.shading,
+                                                             window=win, zb=zb, cb=cb)
+                self.culled += culled
+            else:
+                _, _, nf, sk = raster.zbuffer_window(tris, p.mvp, p.W, p.H, p.shading, normals,
+                                                     scalars, window=win, zb=zb, cb=cb)
             self.times["raster"] += time.perf_counter() - t
             self.generated += nf
             self.skipped += sk
@@ -403,6 +413,14 @@ class FragmentMapper:
                                            window=win, order=idx, zb=zb, cb=cb)
             self.generated += nf
             yield from self._emit(w)
+
+    @property
+    def occludes(self) -> bool:
+        """Opaque samples of the base colour in one window: :meth:`add` can
+        take :class:`~mrviz.kernels.raster.SpatialGroups` (per-vertex scalars
+        aside)."""
+        return (self.plan.opaque and not self.sort_first and self._single
+                and self.plan.shading.color_mode == raster.COLOR_BASE)
 
     @property
     def window_major(self) -> bool:

@@ -60,6 +60,7 @@ from mrviz.jobs.render import (
     triangle_reader,
     window_tiles,
 )
+from mrviz.kernels import raster
 
 #: Outputs of a many-view render: a Cinema database or a movie.
 VIEW_OUTPUTS = (".cdb", ".mp4")
@@ -415,7 +416,7 @@ class ViewsMap:
         chunk = max(4096, ctx.memory // 16 // 48)
         nbytes = int(getattr(split, "nbytes", 0))
         reader = triangle_reader(inner)
-        generated = skipped = triangles = 0
+        generated = skipped = triangles = culled = 0
         times = {"read": 0.0, "raster": 0.0, "emit": 0.0}
         for gi, group in enumerate(groups):
             progress.first = gi == 0
@@ -433,9 +434,14 @@ class ViewsMap:
                 for layer, *c in layered_chunks(split, progress, chunk):
                     if gi == 0:
                         triangles += len(c[0])
-                    for m, v, lv in zip(mappers, group, lay, strict=True):
-                        if lv == layer or lv == ALL_LAYERS:
-                            for b in m.add(*c):
+                    todo = [lv == layer or lv == ALL_LAYERS for lv in lay]
+                    sg = None  # one spatial sort of the chunk for the views that cull with it
+                    if c[2] is None and sum(t and m.occludes
+                                            for t, m in zip(todo, mappers, strict=True)) >= 2:
+                        sg = raster.SpatialGroups(c[0], c[1])
+                    for m, v, t in zip(mappers, group, todo, strict=True):
+                        if t:
+                            for b in m.add(*c, groups=sg):
                                 yield _shifted(b, int(offsets[v]))
                 for m, v in zip(mappers, group, strict=True):
                     for b in m.finish():
@@ -449,9 +455,11 @@ class ViewsMap:
                                else sum(m.skipped for m in firsts.values()))
             for m in mappers:
                 generated += m.generated
+                culled += m.culled
                 for k, t in m.times.items():
                     times[k] += t
         ctx.count("fragments_generated", generated)
+        ctx.count("triangles_culled", culled)
         ctx.count("triangles", triangles)
         ctx.count("triangles_skipped", skipped)
         for k, t in times.items():

@@ -30,7 +30,10 @@ The work is done by :mod:`~mrviz.kernels.raster_setup` (vertex stage and
 triangle setup, many triangles at once), :mod:`~mrviz.kernels.raster_draw`
 (set-up triangles to samples) and :mod:`~mrviz.kernels.raster_resolve`
 (z-buffers to fragments and pixels, per-key combines);
-:mod:`~mrviz.kernels.raster_bins` says which tiles a triangle may touch. This
+:mod:`~mrviz.kernels.raster_bins` says which tiles a triangle may touch;
+:mod:`~mrviz.kernels.raster_occlusion` skips groups of triangles hidden in a
+z-buffer (:class:`SpatialGroups`, :func:`zbuffer_groups`: one sort of a chunk
+for many views). This
 module holds the calls (:func:`rasterize`, :func:`zbuffer_window`) and names
 the kernels the jobs use.
 """
@@ -41,8 +44,11 @@ import numpy as np
 
 from mrviz.kernels import edges as E
 from mrviz.kernels import raster_draw as D
+from mrviz.kernels import raster_occlusion as O
 from mrviz.kernels import raster_setup as S
 from mrviz.kernels.edges import MAX_SIDE  # noqa: F401
+from mrviz.kernels.footprint import unit_boxes
+from mrviz.kernels.morton import triangle_codes
 from mrviz.kernels.raster_bins import bin_by_window, mark_dirty, triangle_tile_ranges  # noqa: F401
 from mrviz.kernels.raster_draw import COLOR_BASE, COLOR_DEPTH, COLOR_SCALAR  # noqa: F401
 from mrviz.kernels.raster_resolve import (  # noqa: F401
@@ -58,6 +64,7 @@ from mrviz.kernels.raster_resolve import (  # noqa: F401
     to_uint8_rgba,
     zbuffer_scatter,
 )
+from mrviz.kernels.sort import argsort_keys, gather
 
 #: Value of one fragment.
 FRAG_DTYPE = np.dtype([("depth", "<f4"), ("color", "<u4")])
@@ -261,3 +268,98 @@ def zbuffer_window(tris, mvp, width, height, shading: Shading, normals=None, sca
         if ng:  # near-plane, guard-band and large triangles
             nfrag += c.general(gen, True, 0, ng, D.MODE_ZBUF, zb, cb, _K0, _Z0, _C0, 0)[1]
     return zb, cb, int(nfrag), int(skipped)
+
+
+class SpatialGroups:
+    """Triangles in Morton order of their centroids, cut into groups with their
+    world boxes: the one preparation of a chunk that every view's
+    :func:`zbuffer_groups` uses.
+
+    Parameters
+    ----------
+    tris : numpy.ndarray, shape (n, 3, 3)
+    normals : numpy.ndarray, shape (n, 3, 3), optional
+
+    Attributes
+    ----------
+    tris, normals : numpy.ndarray
+        The triangles (and normals) in the groups' order.
+    starts : numpy.ndarray, shape (ng + 1,), int64
+    lo, hi : numpy.ndarray, shape (ng, 3), float64
+        Each group's box of finite triangles
+        (:func:`mrviz.kernels.footprint.unit_boxes`).
+    bad : int
+        Triangles with a non-finite coordinate (never drawn).
+    """
+
+    def __init__(self, tris: np.ndarray, normals: np.ndarray | None = None):
+        tris = np.ascontiguousarray(tris, np.float32).reshape(-1, 3, 3)
+        n = len(tris)
+        lo, hi, _ = unit_boxes(tris, max(1, n))
+        box = (lo[0], hi[0]) if lo[0, 0] <= hi[0, 0] else (np.zeros(3), np.zeros(3))
+        order = argsort_keys(triangle_codes(tris, *box))[1]
+        self.tris = _gather_triangles(tris, order)
+        self.normals = None if normals is None else _gather_triangles(normals, order)
+        ng = -(-n // O.GROUP)
+        self.starts = np.minimum(np.arange(ng + 1, dtype=np.int64) * O.GROUP, n)
+        self.lo, self.hi, self.bad = unit_boxes(self.tris, O.GROUP)
+
+
+def zbuffer_groups(groups: SpatialGroups, mvp, width, height, shading: Shading, window=None,
+                   zb=None, cb=None) -> tuple[np.ndarray, np.ndarray, int, int, int]:
+    """:func:`zbuffer_window` of the base colour over :class:`SpatialGroups`,
+    nearest group first, skipping the groups hidden in the z-buffer: the same
+    bytes.
+
+    Returns
+    -------
+    zb, cb, fragments, skipped :
+        As :func:`zbuffer_window` (fragments of the groups drawn; skipped: every
+        non-finite triangle, drawn or not).
+    culled : int
+        Triangles in the groups skipped.
+    """
+    c = _Call(groups.tris, mvp, width, height, shading, groups.normals, None, window, None)
+    if c.sh.color_mode != COLOR_BASE:
+        raise ValueError("zbuffer_groups draws the base colour only")
+    ww, wh = int(c.win[2] - c.win[0]), int(c.win[3] - c.win[1])
+    if zb is None:
+        zb = np.full(ww * wh, np.inf, np.float32)
+        cb = np.zeros(ww * wh, np.uint32)
+    ng = len(groups.lo)
+    rect = np.empty((ng, 4), np.int64)
+    gz = np.empty(ng, np.float32)
+    O.group_rects(groups.lo, groups.hi, c.P, c.win, O.OCC_TILE, rect, gz)
+    gorder = argsort_keys(_float_keys(gz))[1]
+    t = O.OCC_TILE
+    tz = np.empty(-(-ww // t) * -(-wh // t), np.float32)
+    O.tile_zmax(zb, ww, wh, t, tz)
+    lists = np.empty(2 * S.VCH, np.int64)
+    gen = np.empty(8 * S.VCH, np.int64)
+    i, nfrag, culled = 0, 0, 0
+    while i < ng:
+        i, ngen, nf, cu = O.draw_groups(c.tris, c.vn, groups.starts, gorder, i, rect, gz, c.P,
+                                            c.win, c.cull, zb, cb, c.F, lists, gen, tz, t)
+        nfrag += nf
+        culled += cu
+        if ngen:  # near-plane, guard-band and large triangles of group gorder[i - 1]
+            nf = c.general(gen, True, 0, ngen, D.MODE_ZBUF, zb, cb, _K0, _Z0, _C0, 0)[1]
+            nfrag += nf
+            g = gorder[i - 1]
+            O.update_tiles(zb, ww, wh, t, tz, *rect[g], groups.starts[g + 1] - groups.starts[g],
+                           nf)
+    return zb, cb, int(nfrag), int(groups.bad), int(culled)
+
+
+def _gather_triangles(a: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """``a[order]`` of an (n, 3, 3) float32 array, as 36-byte records."""
+    a = np.ascontiguousarray(a, np.float32).reshape(-1, 9)
+    return gather(a.view(np.dtype((np.void, 36))).reshape(-1), order).view(np.float32).reshape(
+        -1, 3, 3)
+
+
+def _float_keys(v: np.ndarray) -> np.ndarray:
+    """uint64 keys in the order of float32 values (-inf first)."""
+    b = np.ascontiguousarray(v, np.float32).view(np.uint32).astype(np.uint64)
+    neg = b >= np.uint64(1 << 31)
+    return np.where(neg, np.uint64(0xFFFFFFFF) - b, b + np.uint64(1 << 31))
