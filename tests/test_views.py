@@ -625,12 +625,17 @@ def _volume_single(inp: str, opts: list, path: str, phi: float, theta: float, tf
 
 @pytest.mark.parametrize("method, eng", [
     ("rays", "inline"), ("rays", "local"), ("bricks", "inline"), ("bricks", "local"),
-    ("faces", "inline"), ("cells", "inline"), ("cells", "local"), ("mesh-faces", "inline")])
+    ("faces", "inline"), ("cells", "inline"), ("cells", "local"), ("mesh-faces", "inline"),
+    ("rays", "spark"), ("cells", "spark"), ("bricks", "dask"), ("mesh-faces", "dask")])
 def test_volume_orbit_and_tf_sweep_are_the_single_commands(blob, data_dir, tmp_path, method,
-                                                           eng):
+                                                           eng, request, monkeypatch):
     """``mrviz volume-render IN -o OUT.cdb --orbit 2 --tf viridis,hot``: four
     images, transfer-function-major, each byte for byte the single command of
-    its view and transfer function; a ``tf`` column; the input read once."""
+    its view and transfer function (on the inline engine); a ``tf`` column; the
+    input read once. Every method on inline, the split ones on local, and two
+    each on Spark and Dask (its session cluster)."""
+    if eng == "dask":
+        monkeypatch.setenv("MRVIZ_DASK_SCHEDULER", request.getfixturevalue("dask_scheduler"))
     inp, opts = _volume_input(method, blob, data_dir)
     out = str(tmp_path / "v.cdb")
     report = str(tmp_path / "v.json")
