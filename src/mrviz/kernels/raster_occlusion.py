@@ -4,9 +4,10 @@ A chunk of triangles in Morton order of their centroids is cut into groups of
 :data:`GROUP` consecutive triangles, each in a small world box
 (:func:`mrviz.kernels.footprint.unit_boxes`, once for every view). For a
 view, a group's box gives a rectangle of tiles of :data:`OCC_TILE` ² samples
-and a lower bound of the depth of any sample its triangles can write (:func:`group_rects`: the least
-eye depth of the box's corners, rounded down to float32; every path clamps a
-sample's depth to at least ``float32(min(vertex depths))``). The groups are
+and a lower bound of the depth of any sample its triangles can write
+(:func:`group_rects`: the least eye depth of the box's corners, rounded down
+to float32; every path clamps a sample's depth to at least
+``float32(min(vertex depths))``). The groups are
 drawn nearest bound first (:func:`draw_groups`), and a group is skipped when
 every tile of its rectangle already holds only depths strictly nearer than
 its bound: none of its samples could win or tie the z-test.
