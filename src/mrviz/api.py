@@ -334,9 +334,10 @@ def volume_render(
     from mrviz.jobs.volume_views import tf_list
 
     tfs = tf_list(tf)
+    vplan = images = None
     if len(tfs) > 1 or str(output).lower().endswith((".cdb", ".mp4")) or any(
             views.get(k) is not None for k in ("orbit", "elevations", "views")):
-        from mrviz.jobs.views import view_list, views_summary
+        from mrviz.jobs.views import view_list
         from mrviz.jobs.volume_views import build_volume_views_job
 
         if not str(output).lower().endswith((".cdb", ".mp4")) and len(tfs) > 1:
@@ -351,26 +352,14 @@ def volume_render(
             supersample=supersample, zoom=zoom, ortho=ortho, dzi=bool(views.get("dzi")),
             fps=float(views.get("fps") or 24.0), overwrite=overwrite, inputs=files,
             workers=workers, reducers=reducers, memory=memory, tmp_dir=tmp_dir, **options)
-        try:
-            result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
-                          dask_scheduler, dask_shuffle, client, max_attempts, progress,
-                          tmp_dir)
-        finally:
-            if getattr(job, "temporary", None):
-                shutil.rmtree(job.temporary, ignore_errors=True)
-        result.report["volume_render"] = volume_summary(job, images[0].plan, result.counters)
-        if len(tfs) > 1:
-            result.report["volume_render"]["tfs"] = job.tfs  # type: ignore[attr-defined]
-        result.report["views"] = views_summary(job, vplan, images, result, groups=1)
-        if _input_name(input):
-            result.report.setdefault("input", _input_name(input))
-        return _finish(result, report)
-    inputs = input_files(input, tf)
-    _check_report(report, inputs, image_outputs(output), overwrite)
-    job, plan = build_volume_job(input, output, scalar, tf, method, size, supersample,
-                                 azimuth, elevation, zoom, ortho, workers=workers,
-                                 reducers=reducers, memory=memory, overwrite=overwrite,
-                                 tmp_dir=tmp_dir, **options)
+        plan = images[0].plan
+    else:
+        inputs = input_files(input, tf)
+        _check_report(report, inputs, image_outputs(output), overwrite)
+        job, plan = build_volume_job(input, output, scalar, tf, method, size, supersample,
+                                     azimuth, elevation, zoom, ortho, workers=workers,
+                                     reducers=reducers, memory=memory, overwrite=overwrite,
+                                     tmp_dir=tmp_dir, **options)
     try:
         result = _run(job, engine, workers, reducers, memory, split_bytes, spark_master,
                       dask_scheduler, dask_shuffle, client, max_attempts, progress, tmp_dir)
@@ -378,6 +367,12 @@ def volume_render(
         if getattr(job, "temporary", None):  # a mesh's leaves written for this job
             shutil.rmtree(job.temporary, ignore_errors=True)
     result.report["volume_render"] = volume_summary(job, plan, result.counters)
+    if images is not None:
+        from mrviz.jobs.views import views_summary
+
+        if len(tfs) > 1:
+            result.report["volume_render"]["tfs"] = job.tfs  # type: ignore[attr-defined]
+        result.report["views"] = views_summary(job, vplan, images, result, groups=1)
     if _input_name(input):
         result.report.setdefault("input", _input_name(input))
     return _finish(result, report)
