@@ -330,7 +330,7 @@ def zbuffer_groups(groups: SpatialGroups, mvp, width, height, shading: Shading, 
     rect = np.empty((ng, 4), np.int64)
     gz = np.empty(ng, np.float32)
     O.group_rects(groups.lo, groups.hi, c.P, c.win, O.OCC_TILE, rect, gz)
-    gorder = argsort_keys(_float_keys(gz))[1]
+    gorder = np.argsort(gz, kind="stable")  # nearest bound first
     t = O.OCC_TILE
     tz = np.empty(-(-ww // t) * -(-wh // t), np.float32)
     O.tile_zmax(zb, ww, wh, t, tz)
@@ -357,9 +357,3 @@ def _gather_triangles(a: np.ndarray, order: np.ndarray) -> np.ndarray:
     return gather(a.view(np.dtype((np.void, 36))).reshape(-1), order).view(np.float32).reshape(
         -1, 3, 3)
 
-
-def _float_keys(v: np.ndarray) -> np.ndarray:
-    """uint64 keys in the order of float32 values (-inf first)."""
-    b = np.ascontiguousarray(v, np.float32).view(np.uint32).astype(np.uint64)
-    neg = b >= np.uint64(1 << 31)
-    return np.where(neg, np.uint64(0xFFFFFFFF) - b, b + np.uint64(1 << 31))
